@@ -1,0 +1,515 @@
+//! Model configurations as `const` values (CRN-SPEC §1–§4, §12.2).
+//!
+//! Every tensor shape and buffer size of the engine is a `const fn` of a [`ModelConfig`], so
+//! firmware can size its static arena at compile time. The architecture's fixed structure
+//! (SECOND strides 1,2,2; radar FPN strides 0.5,1,2; DepthNet of three BasicBlocks) is not a
+//! field: the fields are the dimensions that the released configs and the range family vary.
+//!
+//! Consistency rules (checked by [`ModelConfig::check`] and by a `const` assertion for every
+//! shipped configuration):
+//! - `image_h`, `image_w` are multiples of `feature_stride`;
+//! - the radar canvas (rows = depth extent / pillar depth, cols = image width / pillar width)
+//!   halves to exactly the camera frustum grid (`depth_bins` × `feat_w`), because the radar FPN
+//!   output must line up with the image frustum columns (§2);
+//! - the BEV grid is square-celled and the depth range starts in front of the camera.
+
+/// Dimensions of one CRN model. All lengths in metres carry `_m`, pixels `_px`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ModelConfig {
+    /// Name used on the command line (`crn plan --config NAME`).
+    pub name: &'static str,
+    /// Number of cameras N (model input order FRONT_LEFT, FRONT, FRONT_RIGHT, BACK_LEFT, BACK,
+    /// BACK_RIGHT for the nuScenes rig).
+    pub cameras: usize,
+    /// Width of the raw camera image in pixels (nuScenes: 1600).
+    pub raw_image_w: usize,
+    /// Height of the raw camera image in pixels (nuScenes: 900).
+    pub raw_image_h: usize,
+    /// Network input height after resize and crop (256).
+    pub image_h: usize,
+    /// Network input width after resize (704).
+    pub image_w: usize,
+    /// Stride of the camera neck features relative to the network input (16).
+    pub feature_stride: usize,
+    /// Channels of the camera neck output fed to DepthNet (256 for R18, 512 for R50).
+    pub neck_channels: usize,
+    /// DepthNet mid channels (256).
+    pub depth_mid_channels: usize,
+    /// Image context channels C (80); the radar context has the same width.
+    pub context_channels: usize,
+    /// Depth bins D (70 over [2, 58) m).
+    pub depth_bins: usize,
+    /// Lower edge of the first depth bin (2.0 m).
+    pub depth_min_m: f32,
+    /// Depth bin size (0.8 m).
+    pub depth_step_m: f32,
+    /// Radar points kept per camera after filtering (1536); later points are truncated.
+    pub radar_points_per_camera: usize,
+    /// Radar sweeps kept at evaluation: sweep indices `0..radar_sweeps` (6).
+    pub radar_sweeps: usize,
+    /// Pillar width along the image column u (8 px).
+    pub pillar_width_px: usize,
+    /// Pillar size along depth (0.4 m = half a depth bin).
+    pub pillar_depth_m: f32,
+    /// Points per pillar (8); extra points are dropped and counted.
+    pub max_points_per_pillar: usize,
+    /// Pillars per camera (1024 at eval); extra pillars are dropped and counted.
+    pub max_pillars: usize,
+    /// PillarFeatureNet output channels of its two layers (16, 64).
+    pub pfn_channels: [usize; 2],
+    /// SECOND stage channels (64, 128, 256).
+    pub second_channels: [usize; 3],
+    /// SECOND convolutions after the (strided) first conv of each stage (2, 3, 3 for R18).
+    pub second_layers: [usize; 3],
+    /// Radar SECONDFPN output channels per branch (64 for R18); three branches are concatenated.
+    pub radar_fpn_channels: usize,
+    /// Mid channels of the radar prediction heads (96).
+    pub radar_head_mid_channels: usize,
+    /// Radar feature normalisation: rcs_n = (rcs − mean) / std.
+    pub rcs_mean: f32,
+    /// See [`ModelConfig::rcs_mean`].
+    pub rcs_std: f32,
+    /// Radar speed normalisation: spd_n = (|(vx, vy)| − mean) / std.
+    pub speed_mean: f32,
+    /// See [`ModelConfig::speed_mean`].
+    pub speed_std: f32,
+    /// BEV cells along ego x (columns).
+    pub bev_x: usize,
+    /// BEV cells along ego y (rows).
+    pub bev_y: usize,
+    /// BEV cell size (0.8 m).
+    pub bev_cell_m: f32,
+    /// Ego x and y of the lower BEV edge (−51.2 m); the upper edge is `bev_min_m + bev_x·cell`.
+    pub bev_min_m: f32,
+    /// Lower z bound of the single BEV voxel (−5 m).
+    pub z_min_m: f32,
+    /// Upper z bound of the single BEV voxel (3 m).
+    pub z_max_m: f32,
+}
+
+/// Largest camera count any configuration may use (diagnostics arrays are sized by it).
+pub const MAX_CAMERAS: usize = 8;
+
+/// Why a configuration is inconsistent.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ConfigError {
+    /// Zero cameras or more than [`MAX_CAMERAS`].
+    CameraCount,
+    /// Image size not a multiple of the feature stride, or zero.
+    ImageSize,
+    /// Radar canvas does not halve onto the `depth_bins × feat_w` frustum grid.
+    RadarCanvas,
+    /// A channel count is zero.
+    Channels,
+    /// BEV grid empty or cell size not positive.
+    BevGrid,
+    /// A capacity is zero or too large for its index type.
+    Capacity,
+    /// Depth range does not start in front of the camera, or a step is not positive.
+    DepthRange,
+}
+
+impl ModelConfig {
+    /// Camera feature rows H = image_h / stride (16).
+    pub const fn feat_h(&self) -> usize {
+        self.image_h / self.feature_stride
+    }
+    /// Camera feature columns W = image_w / stride (44).
+    pub const fn feat_w(&self) -> usize {
+        self.image_w / self.feature_stride
+    }
+    /// Pixels of one camera feature map (H·W).
+    pub const fn feat_pixels(&self) -> usize {
+        self.feat_h() * self.feat_w()
+    }
+    /// Frustum columns per camera (D·W): one pooled point per (depth bin, image column).
+    pub const fn frustum_columns(&self) -> usize {
+        self.depth_bins * self.feat_w()
+    }
+    /// Frustum points per camera (D·H·W), used by the validity mask V.
+    pub const fn frustum_points(&self) -> usize {
+        self.depth_bins * self.feat_h() * self.feat_w()
+    }
+    /// Upper edge of the depth range, exclusive (58 m for D = 70).
+    pub const fn depth_max_m(&self) -> f32 {
+        self.depth_min_m + self.depth_step_m * self.depth_bins as f32
+    }
+    /// Radar canvas rows (depth direction): depth extent / pillar depth (140).
+    pub const fn radar_rows(&self) -> usize {
+        // Exact for the shipped configs (0.4 m pillars, 0.8 m bins): 2·D.
+        let ratio = self.depth_step_m / self.pillar_depth_m;
+        let r = ratio as usize;
+        if (r as f32) == ratio {
+            r * self.depth_bins
+        } else {
+            0
+        }
+    }
+    /// Radar canvas columns (image u direction): image width / pillar width (88).
+    pub const fn radar_cols(&self) -> usize {
+        self.image_w / self.pillar_width_px
+    }
+    /// Radar canvas cells (rows·cols).
+    pub const fn radar_cells(&self) -> usize {
+        self.radar_rows() * self.radar_cols()
+    }
+    /// Spatial size (rows, cols) of SECOND stage `k` (strides 1, 2, 2 with padding 1).
+    pub const fn second_hw(&self, k: usize) -> (usize, usize) {
+        let (mut h, mut w) = (self.radar_rows(), self.radar_cols());
+        let mut i = 1;
+        while i <= k {
+            h = (h + 1) / 2;
+            w = (w + 1) / 2;
+            i += 1;
+        }
+        (h, w)
+    }
+    /// Channels of the concatenated radar FPN output (3 branches).
+    pub const fn radar_fpn_out(&self) -> usize {
+        3 * self.radar_fpn_channels
+    }
+    /// Channels of one pooled frustum column / BEV cell: [I_ctx (C) | C_R (C)].
+    pub const fn bev_channels(&self) -> usize {
+        2 * self.context_channels
+    }
+    /// BEV cells (X·Y).
+    pub const fn bev_cells(&self) -> usize {
+        self.bev_x * self.bev_y
+    }
+    /// Perception range (half the BEV extent along x), metres.
+    pub const fn range_m(&self) -> f32 {
+        -self.bev_min_m
+    }
+    /// Radar depth filter of the online transform: keep points with depth below this.
+    pub const fn radar_max_depth_m(&self) -> f32 {
+        self.depth_max_m()
+    }
+    /// Depth of the dummy point inserted for a camera without radar points (max depth − 1).
+    pub const fn radar_dummy_depth_m(&self) -> f32 {
+        self.depth_max_m() - 1.0
+    }
+    /// Resize factor applied to raw images (704 / 1600 = 0.44).
+    pub const fn ida_scale(&self) -> f32 {
+        self.image_w as f32 / self.raw_image_w as f32
+    }
+    /// Rows cropped from the top after resizing (396 − 256 = 140).
+    pub const fn ida_crop_top(&self) -> f32 {
+        let resized_h = (self.raw_image_h as f32 * self.ida_scale() + 0.5) as usize;
+        (resized_h - self.image_h) as f32
+    }
+
+    /// Checks the consistency rules listed in the module documentation.
+    pub const fn check(&self) -> Result<(), ConfigError> {
+        if self.cameras == 0 || self.cameras > MAX_CAMERAS {
+            return Err(ConfigError::CameraCount);
+        }
+        if self.feature_stride == 0
+            || self.image_h == 0
+            || self.image_w == 0
+            || self.image_h % self.feature_stride != 0
+            || self.image_w % self.feature_stride != 0
+            || self.raw_image_w == 0
+            || self.raw_image_h == 0
+        {
+            return Err(ConfigError::ImageSize);
+        }
+        if !(self.depth_min_m > 0.0 && self.depth_step_m > 0.0 && self.pillar_depth_m > 0.0)
+            || self.depth_bins == 0
+        {
+            return Err(ConfigError::DepthRange);
+        }
+        if self.pillar_width_px == 0
+            || self.image_w % self.pillar_width_px != 0
+            || self.radar_rows() == 0
+        {
+            return Err(ConfigError::RadarCanvas);
+        }
+        // The stride-2 deblock of SECOND stage 2 doubles its input; for an odd stage-1 size
+        // (D = 105 at 76.8 m) that is one row more than D and the extra row is cropped.
+        let (h1, w1) = self.second_hw(1);
+        let (h2, w2) = self.second_hw(2);
+        if h1 != self.depth_bins
+            || w1 != self.feat_w()
+            || 2 * h2 < h1
+            || 2 * h2 - h1 > 1
+            || 2 * w2 < w1
+            || 2 * w2 - w1 > 1
+        {
+            return Err(ConfigError::RadarCanvas);
+        }
+        if self.neck_channels == 0
+            || self.depth_mid_channels == 0
+            || self.context_channels == 0
+            || self.pfn_channels[0] == 0
+            || self.pfn_channels[1] == 0
+            || self.second_channels[0] == 0
+            || self.second_channels[1] == 0
+            || self.second_channels[2] == 0
+            || self.radar_fpn_channels == 0
+            || self.radar_head_mid_channels == 0
+        {
+            return Err(ConfigError::Channels);
+        }
+        if self.bev_x == 0 || self.bev_y == 0 || !(self.bev_cell_m > 0.0) {
+            return Err(ConfigError::BevGrid);
+        }
+        if self.radar_points_per_camera == 0
+            || self.max_points_per_pillar == 0
+            || self.max_points_per_pillar > 255
+            || self.max_pillars == 0
+            || self.max_pillars >= u16::MAX as usize
+            || self.radar_sweeps == 0
+        {
+            return Err(ConfigError::Capacity);
+        }
+        Ok(())
+    }
+
+    /// True when [`ModelConfig::check`] passes (usable in `const` assertions).
+    pub const fn is_consistent(&self) -> bool {
+        self.check().is_ok()
+    }
+
+    /// Fingerprint of every dimension (FNV-1a, 64 bit). A weight blob records the fingerprint
+    /// of the configuration it was converted for; the engine refuses any other.
+    pub const fn fingerprint(&self) -> u64 {
+        let mut h = Fnv::new();
+        h = h.usize(self.cameras).usize(self.raw_image_w).usize(self.raw_image_h);
+        h = h.usize(self.image_h).usize(self.image_w).usize(self.feature_stride);
+        h = h.usize(self.neck_channels).usize(self.depth_mid_channels);
+        h = h.usize(self.context_channels).usize(self.depth_bins);
+        h = h.f32(self.depth_min_m).f32(self.depth_step_m);
+        h = h.usize(self.radar_points_per_camera).usize(self.radar_sweeps);
+        h = h.usize(self.pillar_width_px).f32(self.pillar_depth_m);
+        h = h.usize(self.max_points_per_pillar).usize(self.max_pillars);
+        h = h.usize(self.pfn_channels[0]).usize(self.pfn_channels[1]);
+        let mut k = 0;
+        while k < 3 {
+            h = h.usize(self.second_channels[k]).usize(self.second_layers[k]);
+            k += 1;
+        }
+        h = h.usize(self.radar_fpn_channels).usize(self.radar_head_mid_channels);
+        h = h.f32(self.rcs_mean).f32(self.rcs_std).f32(self.speed_mean).f32(self.speed_std);
+        h = h.usize(self.bev_x).usize(self.bev_y).f32(self.bev_cell_m).f32(self.bev_min_m);
+        h = h.f32(self.z_min_m).f32(self.z_max_m);
+        h.0
+    }
+}
+
+/// FNV-1a 64 in `const fn` form.
+#[derive(Clone, Copy)]
+struct Fnv(u64);
+
+impl Fnv {
+    const fn new() -> Self {
+        Fnv(0xcbf2_9ce4_8422_2325)
+    }
+    const fn u32(self, v: u32) -> Self {
+        let mut h = self.0;
+        let bytes = v.to_le_bytes();
+        let mut i = 0;
+        while i < 4 {
+            h ^= bytes[i] as u64;
+            h = h.wrapping_mul(0x0000_0100_0000_01b3);
+            i += 1;
+        }
+        Fnv(h)
+    }
+    const fn usize(self, v: usize) -> Self {
+        self.u32(v as u32)
+    }
+    const fn f32(self, v: f32) -> Self {
+        self.u32(v.to_bits())
+    }
+}
+
+/// CRN-R18 (CRN-SPEC §1–§4): 6 cameras, 256×704 input, 16×44 features, C = 80, D = 70 over
+/// [2, 58) m, radar canvas 140×88, 128×128 BEV at 0.8 m (±51.2 m).
+pub const CRN_R18: ModelConfig = ModelConfig {
+    name: "crn-r18",
+    cameras: 6,
+    raw_image_w: 1600,
+    raw_image_h: 900,
+    image_h: 256,
+    image_w: 704,
+    feature_stride: 16,
+    neck_channels: 256,
+    depth_mid_channels: 256,
+    context_channels: 80,
+    depth_bins: 70,
+    depth_min_m: 2.0,
+    depth_step_m: 0.8,
+    radar_points_per_camera: 1536,
+    radar_sweeps: 6,
+    pillar_width_px: 8,
+    pillar_depth_m: 0.4,
+    max_points_per_pillar: 8,
+    max_pillars: 1024,
+    pfn_channels: [16, 64],
+    second_channels: [64, 128, 256],
+    second_layers: [2, 3, 3],
+    radar_fpn_channels: 64,
+    radar_head_mid_channels: 96,
+    rcs_mean: 4.783,
+    rcs_std: 7.576,
+    speed_mean: 0.677,
+    speed_std: 1.976,
+    bev_x: 128,
+    bev_y: 128,
+    bev_cell_m: 0.8,
+    bev_min_m: -51.2,
+    z_min_m: -5.0,
+    z_max_m: 3.0,
+};
+
+/// The range family of CRN-SPEC §12.2: cell size 0.8 m, X = Y = 2R / 0.8, D = round(70·R/51.2),
+/// radar canvas rows 2·D.
+pub const fn range_config(name: &'static str, range_m: f32) -> ModelConfig {
+    let cells = (2.0 * range_m / 0.8 + 0.5) as usize;
+    let depth_bins = (70.0 * range_m / 51.2 + 0.5) as usize;
+    ModelConfig {
+        name,
+        depth_bins,
+        bev_x: cells,
+        bev_y: cells,
+        bev_min_m: -range_m,
+        ..CRN_R18
+    }
+}
+
+/// 51.2 m: identical dimensions to [`CRN_R18`] (128×128, D = 70).
+pub const CRN_R18_RANGE_51: ModelConfig = range_config("crn-r18-51m", 51.2);
+/// 76.8 m: 192×192 BEV, D = 105, radar canvas 210×88.
+pub const CRN_R18_RANGE_77: ModelConfig = range_config("crn-r18-77m", 76.8);
+/// 102.4 m: 256×256 BEV, D = 140, radar canvas 280×88.
+pub const CRN_R18_RANGE_102: ModelConfig = range_config("crn-r18-102m", 102.4);
+/// 153.6 m: 384×384 BEV, D = 210, radar canvas 420×88.
+pub const CRN_R18_RANGE_154: ModelConfig = range_config("crn-r18-154m", 153.6);
+/// 204.8 m: 512×512 BEV, D = 280, radar canvas 560×88.
+pub const CRN_R18_RANGE_205: ModelConfig = range_config("crn-r18-205m", 204.8);
+
+/// A configuration small enough for a microcontroller, with every stage of CRN-R18 at reduced
+/// width: 6 cameras, 64×176 input (4×11 features at stride 16), neck 32 ch, DepthNet mid 32,
+/// C = 16, D = 14 over [2, 13.2) m, radar canvas 28×22, 128 points and 128 pillars per camera,
+/// PFN 8/16, SECOND 16/32/64 with one extra conv per stage, radar FPN 8 per branch, head mid 24,
+/// BEV 32×32 at 0.8 m (±12.8 m).
+pub const TINY: ModelConfig = ModelConfig {
+    name: "tiny",
+    cameras: 6,
+    raw_image_w: 1600,
+    raw_image_h: 900,
+    image_h: 64,
+    image_w: 176,
+    feature_stride: 16,
+    neck_channels: 32,
+    depth_mid_channels: 32,
+    context_channels: 16,
+    depth_bins: 14,
+    depth_min_m: 2.0,
+    depth_step_m: 0.8,
+    radar_points_per_camera: 128,
+    radar_sweeps: 6,
+    pillar_width_px: 8,
+    pillar_depth_m: 0.4,
+    max_points_per_pillar: 8,
+    max_pillars: 128,
+    pfn_channels: [8, 16],
+    second_channels: [16, 32, 64],
+    second_layers: [1, 1, 1],
+    radar_fpn_channels: 8,
+    radar_head_mid_channels: 24,
+    rcs_mean: 4.783,
+    rcs_std: 7.576,
+    speed_mean: 0.677,
+    speed_std: 1.976,
+    bev_x: 32,
+    bev_y: 32,
+    bev_cell_m: 0.8,
+    bev_min_m: -12.8,
+    z_min_m: -5.0,
+    z_max_m: 3.0,
+};
+
+/// Every shipped configuration, in the order `crn plan` lists them.
+pub const ALL_CONFIGS: [&ModelConfig; 7] = [
+    &CRN_R18,
+    &CRN_R18_RANGE_51,
+    &CRN_R18_RANGE_77,
+    &CRN_R18_RANGE_102,
+    &CRN_R18_RANGE_154,
+    &CRN_R18_RANGE_205,
+    &TINY,
+];
+
+/// Looks a shipped configuration up by its name.
+pub fn by_name(name: &str) -> Option<&'static ModelConfig> {
+    ALL_CONFIGS.iter().copied().find(|c| c.name == name)
+}
+
+const _: () = {
+    let mut i = 0;
+    while i < ALL_CONFIGS.len() {
+        assert!(ALL_CONFIGS[i].is_consistent());
+        i += 1;
+    }
+};
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn r18_shapes_match_the_spec() {
+        let c = &CRN_R18;
+        assert_eq!((c.feat_h(), c.feat_w()), (16, 44));
+        assert_eq!((c.radar_rows(), c.radar_cols()), (140, 88));
+        assert_eq!(c.second_hw(1), (70, 44));
+        assert_eq!(c.second_hw(2), (35, 22));
+        assert_eq!(c.bev_channels(), 160);
+        assert_eq!(c.frustum_columns(), 3080);
+        assert!((c.depth_max_m() - 58.0).abs() < 1e-4);
+        assert!((c.ida_scale() - 0.44).abs() < 1e-7);
+        assert_eq!(c.ida_crop_top(), 140.0);
+    }
+
+    #[test]
+    fn range_family_follows_section_12_2() {
+        let expect = [(128, 70), (192, 105), (256, 140), (384, 210), (512, 280)];
+        let got = [
+            &CRN_R18_RANGE_51,
+            &CRN_R18_RANGE_77,
+            &CRN_R18_RANGE_102,
+            &CRN_R18_RANGE_154,
+            &CRN_R18_RANGE_205,
+        ];
+        for (c, (cells, d)) in got.iter().zip(expect) {
+            assert_eq!((c.bev_x, c.bev_y, c.depth_bins), (cells, cells, d), "{}", c.name);
+            assert_eq!(c.radar_rows(), 2 * d);
+            assert!(c.check().is_ok());
+        }
+        assert_eq!(CRN_R18_RANGE_51.fingerprint(), CRN_R18.fingerprint());
+        assert_ne!(CRN_R18_RANGE_77.fingerprint(), CRN_R18.fingerprint());
+    }
+
+    #[test]
+    fn inconsistent_configs_are_rejected() {
+        let bad = ModelConfig { depth_bins: 71, ..CRN_R18 };
+        assert!(bad.check().is_ok(), "odd D: the deblock output is cropped by one row");
+        let bad = ModelConfig { image_w: 700, ..CRN_R18 };
+        assert_eq!(bad.check(), Err(ConfigError::ImageSize));
+        let bad = ModelConfig { cameras: 0, ..CRN_R18 };
+        assert_eq!(bad.check(), Err(ConfigError::CameraCount));
+        let bad = ModelConfig { pillar_width_px: 16, ..CRN_R18 };
+        assert_eq!(bad.check(), Err(ConfigError::RadarCanvas));
+        let bad = ModelConfig { max_pillars: 70_000, ..CRN_R18 };
+        assert_eq!(bad.check(), Err(ConfigError::Capacity));
+    }
+
+    #[test]
+    fn tiny_is_consistent_and_small() {
+        assert!(TINY.check().is_ok());
+        assert_eq!((TINY.feat_h(), TINY.feat_w()), (4, 11));
+        assert_eq!((TINY.radar_rows(), TINY.radar_cols()), (28, 22));
+        assert_eq!(by_name("tiny"), Some(&TINY));
+    }
+}

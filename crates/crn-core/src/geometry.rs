@@ -1,0 +1,1 @@
+//! Geometry: calibration inversion and the frustum → BEV lookup tables (CRN-SPEC §4).

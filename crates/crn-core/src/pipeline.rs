@@ -1,0 +1,1 @@
+//! The engine: runs the stages of one frame over the planned arena.

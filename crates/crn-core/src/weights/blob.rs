@@ -1,0 +1,1 @@
+//! Weight blob format (see docs/blob-format.md). Owned by the weights work item.

@@ -1,0 +1,4 @@
+//! Weights: the model's layer list ([`manifest`]) and the in-place blob format ([`blob`]).
+
+pub mod blob;
+pub mod manifest;
