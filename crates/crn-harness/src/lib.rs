@@ -1,1 +1,8 @@
-//! crn-harness: f64 reference, synthetic scenes, safetensors I/O and metrics for crn.
+//! crn-harness: the std side of crn. It holds an independent f64 reference of every stage
+//! (written from CRN-SPEC.md, never calling crn-core kernels), synthetic scenes and weights,
+//! safetensors I/O, comparison metrics and the host weight converter.
+
+pub mod metrics;
+pub mod tensor;
+
+pub use tensor::{Tensor, TensorMap};
