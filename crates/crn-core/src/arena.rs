@@ -13,7 +13,10 @@ impl<'a> Arena<'a> {
     /// Wraps `bytes` (at least `plan.arena_bytes`, start aligned to [`ALIGN`]).
     pub fn new(bytes: &'a mut [u8], plan: Plan) -> Result<Self> {
         if bytes.len() < plan.arena_bytes {
-            return Err(Error::ArenaTooSmall { needed: plan.arena_bytes, given: bytes.len() });
+            return Err(Error::ArenaTooSmall {
+                needed: plan.arena_bytes,
+                given: bytes.len(),
+            });
         }
         if (bytes.as_ptr() as usize) % ALIGN != 0 {
             return Err(Error::ArenaMisaligned);
@@ -46,7 +49,10 @@ impl<'a> Arena<'a> {
             let tail = core::mem::take(&mut rest);
             let (_, tail) = tail.split_at_mut(p.offset - consumed);
             if tail.len() < len {
-                return Err(Error::ArenaTooSmall { needed: p.offset + len, given: consumed });
+                return Err(Error::ArenaTooSmall {
+                    needed: p.offset + len,
+                    given: consumed,
+                });
             }
             let (mine, tail) = tail.split_at_mut(len);
             rest = tail;
@@ -113,7 +119,10 @@ mod tests {
             Err(Error::ArenaTooSmall { .. })
         ));
         let n = p.arena_bytes;
-        assert_eq!(Arena::new(&mut mem.0[1..n + 1], p).err(), Some(Error::ArenaMisaligned));
+        assert_eq!(
+            Arena::new(&mut mem.0[1..n + 1], p).err(),
+            Some(Error::ArenaMisaligned)
+        );
     }
 
     #[test]

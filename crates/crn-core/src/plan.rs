@@ -261,7 +261,15 @@ const fn spec(
     first: Step,
     last: Step,
 ) -> BufferSpec {
-    BufferSpec { id, name, dtype, shape, rank, first, last }
+    BufferSpec {
+        id,
+        name,
+        dtype,
+        shape,
+        rank,
+        first,
+        last,
+    }
 }
 
 /// Number of u32 words holding `bits` bits.
@@ -289,49 +297,313 @@ pub const fn buffers(cfg: &ModelConfig) -> [BufferSpec; BUFFER_COUNT] {
     let (h2, w2) = cfg.second_hw(2);
     let (by, bx) = (cfg.bev_y, cfg.bev_x);
     [
-        spec(B::LutCell, "lut.cell", I32, [n, d, w, 1], 3, S::Lut, S::PoolFinish),
-        spec(B::LutVMask, "lut.v_mask", U32, [n, mask_words(d * h * w), 1, 1], 2, S::Lut, S::PoolFinish),
-        spec(B::LutAMask, "lut.a_mask", U32, [n, mask_words(h * w), 1, 1], 2, S::Lut, S::PoolFinish),
-        spec(B::LutCount, "lut.count", U32, [by, bx, 1, 1], 2, S::Lut, S::PoolFinish),
-        spec(B::LutRecip, "lut.recip", F32, [by, bx, 1, 1], 2, S::Lut, S::PoolFinish),
-        spec(B::Bev, "pool.bev", F32, [c2, by, bx, 1], 3, S::CamReduce, S::PoolFinish),
-        spec(B::RadarPv, "radar.pv", F32, [cfg.radar_points_per_camera, 5, 1, 1], 2, S::RadarProject, S::RadarVoxelize),
-        spec(B::PillarPoints, "radar.pillar_points", F32, [p, slots, 5, 1], 3, S::RadarVoxelize, S::RadarPfn),
-        spec(B::PillarCoords, "radar.pillar_coords", U32, [p, 2, 1, 1], 2, S::RadarVoxelize, S::RadarScatter),
-        spec(B::PillarCounts, "radar.pillar_counts", U8, [p, 1, 1, 1], 1, S::RadarVoxelize, S::RadarPfn),
-        spec(B::PillarMap, "radar.pillar_map", U16, [rr, rc, 1, 1], 2, S::RadarVoxelize, S::RadarVoxelize),
-        spec(B::PillarFeatures, "radar.pillar_features", F32, [p, pf1, 1, 1], 2, S::RadarPfn, S::RadarScatter),
-        spec(B::PfnScratch, "radar.pfn_scratch", F32, [slots, 2 * pf0 + pf1, 1, 1], 2, S::RadarPfn, S::RadarPfn),
-        spec(B::RadarCanvas, "radar.canvas", F32, [pf1, rr, rc, 1], 3, S::RadarScatter, S::Second0),
-        spec(B::Second0Out, "radar.second0", F32, [sc[0], h0, w0, 1], 3, S::Second0, S::Second1),
-        spec(B::Second0Tmp, "radar.second0_tmp", F32, [sc[0], h0, w0, 1], 3, S::Second0, S::Second0),
-        spec(B::Second1Out, "radar.second1", F32, [sc[1], h1, w1, 1], 3, S::Second1, S::Second2),
-        spec(B::Second1Tmp, "radar.second1_tmp", F32, [sc[1], h1, w1, 1], 3, S::Second1, S::Second1),
-        spec(B::Second2Out, "radar.second2", F32, [sc[2], h2, w2, 1], 3, S::Second2, S::Fpn2),
-        spec(B::Second2Tmp, "radar.second2_tmp", F32, [sc[2], h2, w2, 1], 3, S::Second2, S::Second2),
-        spec(B::RadarFpn, "radar.fpn", F32, [cfg.radar_fpn_out(), d, w, 1], 3, S::Fpn0, S::RadarOccupancyHead),
-        spec(B::RadarHeadMid, "radar.head_mid", F32, [cfg.radar_head_mid_channels, d, w, 1], 3, S::RadarContextHead, S::RadarOccupancyHead),
-        spec(B::RadarContext, "radar.context", F32, [c, d, w, 1], 3, S::RadarContextHead, S::Pool),
-        spec(B::RadarOccupancy, "radar.occupancy", F32, [1, d, w, 1], 3, S::RadarOccupancyHead, S::RvtBuild),
-        spec(B::CamA, "camera.act_a", F32, [mid, h, w, 1], 3, S::CamReduce, S::CamDepth),
-        spec(B::CamB, "camera.act_b", F32, [mid, h, w, 1], 3, S::CamContext, S::CamDepth),
-        spec(B::CamC, "camera.act_c", F32, [mid, h, w, 1], 3, S::CamDepth, S::CamDepth),
-        spec(B::CameraContext, "camera.context", F32, [c, h, w, 1], 3, S::CamContext, S::RvtBuild),
-        spec(B::CameraDepth, "camera.depth", F32, [d, h, w, 1], 3, S::CamDepth, S::RvtBuild),
-        spec(B::RvtIn, "rvt.agg_in", F32, [c2, w, d, 1], 3, S::RvtBuild, S::ViewAgg),
-        spec(B::RvtTmp, "rvt.agg_tmp", F32, [c2, w, d, 1], 3, S::ViewAgg, S::ViewAgg),
-        spec(B::RvtFrustum, "rvt.frustum", F32, [c, d, w, 1], 3, S::ViewAgg, S::Pool),
+        spec(
+            B::LutCell,
+            "lut.cell",
+            I32,
+            [n, d, w, 1],
+            3,
+            S::Lut,
+            S::PoolFinish,
+        ),
+        spec(
+            B::LutVMask,
+            "lut.v_mask",
+            U32,
+            [n, mask_words(d * h * w), 1, 1],
+            2,
+            S::Lut,
+            S::PoolFinish,
+        ),
+        spec(
+            B::LutAMask,
+            "lut.a_mask",
+            U32,
+            [n, mask_words(h * w), 1, 1],
+            2,
+            S::Lut,
+            S::PoolFinish,
+        ),
+        spec(
+            B::LutCount,
+            "lut.count",
+            U32,
+            [by, bx, 1, 1],
+            2,
+            S::Lut,
+            S::PoolFinish,
+        ),
+        spec(
+            B::LutRecip,
+            "lut.recip",
+            F32,
+            [by, bx, 1, 1],
+            2,
+            S::Lut,
+            S::PoolFinish,
+        ),
+        spec(
+            B::Bev,
+            "pool.bev",
+            F32,
+            [c2, by, bx, 1],
+            3,
+            S::CamReduce,
+            S::PoolFinish,
+        ),
+        spec(
+            B::RadarPv,
+            "radar.pv",
+            F32,
+            [cfg.radar_points_per_camera, 5, 1, 1],
+            2,
+            S::RadarProject,
+            S::RadarVoxelize,
+        ),
+        spec(
+            B::PillarPoints,
+            "radar.pillar_points",
+            F32,
+            [p, slots, 5, 1],
+            3,
+            S::RadarVoxelize,
+            S::RadarPfn,
+        ),
+        spec(
+            B::PillarCoords,
+            "radar.pillar_coords",
+            U32,
+            [p, 2, 1, 1],
+            2,
+            S::RadarVoxelize,
+            S::RadarScatter,
+        ),
+        spec(
+            B::PillarCounts,
+            "radar.pillar_counts",
+            U8,
+            [p, 1, 1, 1],
+            1,
+            S::RadarVoxelize,
+            S::RadarPfn,
+        ),
+        spec(
+            B::PillarMap,
+            "radar.pillar_map",
+            U16,
+            [rr, rc, 1, 1],
+            2,
+            S::RadarVoxelize,
+            S::RadarVoxelize,
+        ),
+        spec(
+            B::PillarFeatures,
+            "radar.pillar_features",
+            F32,
+            [p, pf1, 1, 1],
+            2,
+            S::RadarPfn,
+            S::RadarScatter,
+        ),
+        spec(
+            B::PfnScratch,
+            "radar.pfn_scratch",
+            F32,
+            [slots, 2 * pf0 + pf1, 1, 1],
+            2,
+            S::RadarPfn,
+            S::RadarPfn,
+        ),
+        spec(
+            B::RadarCanvas,
+            "radar.canvas",
+            F32,
+            [pf1, rr, rc, 1],
+            3,
+            S::RadarScatter,
+            S::Second0,
+        ),
+        spec(
+            B::Second0Out,
+            "radar.second0",
+            F32,
+            [sc[0], h0, w0, 1],
+            3,
+            S::Second0,
+            S::Second1,
+        ),
+        spec(
+            B::Second0Tmp,
+            "radar.second0_tmp",
+            F32,
+            [sc[0], h0, w0, 1],
+            3,
+            S::Second0,
+            S::Second0,
+        ),
+        spec(
+            B::Second1Out,
+            "radar.second1",
+            F32,
+            [sc[1], h1, w1, 1],
+            3,
+            S::Second1,
+            S::Second2,
+        ),
+        spec(
+            B::Second1Tmp,
+            "radar.second1_tmp",
+            F32,
+            [sc[1], h1, w1, 1],
+            3,
+            S::Second1,
+            S::Second1,
+        ),
+        spec(
+            B::Second2Out,
+            "radar.second2",
+            F32,
+            [sc[2], h2, w2, 1],
+            3,
+            S::Second2,
+            S::Fpn2,
+        ),
+        spec(
+            B::Second2Tmp,
+            "radar.second2_tmp",
+            F32,
+            [sc[2], h2, w2, 1],
+            3,
+            S::Second2,
+            S::Second2,
+        ),
+        spec(
+            B::RadarFpn,
+            "radar.fpn",
+            F32,
+            [cfg.radar_fpn_out(), d, w, 1],
+            3,
+            S::Fpn0,
+            S::RadarOccupancyHead,
+        ),
+        spec(
+            B::RadarHeadMid,
+            "radar.head_mid",
+            F32,
+            [cfg.radar_head_mid_channels, d, w, 1],
+            3,
+            S::RadarContextHead,
+            S::RadarOccupancyHead,
+        ),
+        spec(
+            B::RadarContext,
+            "radar.context",
+            F32,
+            [c, d, w, 1],
+            3,
+            S::RadarContextHead,
+            S::Pool,
+        ),
+        spec(
+            B::RadarOccupancy,
+            "radar.occupancy",
+            F32,
+            [1, d, w, 1],
+            3,
+            S::RadarOccupancyHead,
+            S::RvtBuild,
+        ),
+        spec(
+            B::CamA,
+            "camera.act_a",
+            F32,
+            [mid, h, w, 1],
+            3,
+            S::CamReduce,
+            S::CamDepth,
+        ),
+        spec(
+            B::CamB,
+            "camera.act_b",
+            F32,
+            [mid, h, w, 1],
+            3,
+            S::CamContext,
+            S::CamDepth,
+        ),
+        spec(
+            B::CamC,
+            "camera.act_c",
+            F32,
+            [mid, h, w, 1],
+            3,
+            S::CamDepth,
+            S::CamDepth,
+        ),
+        spec(
+            B::CameraContext,
+            "camera.context",
+            F32,
+            [c, h, w, 1],
+            3,
+            S::CamContext,
+            S::RvtBuild,
+        ),
+        spec(
+            B::CameraDepth,
+            "camera.depth",
+            F32,
+            [d, h, w, 1],
+            3,
+            S::CamDepth,
+            S::RvtBuild,
+        ),
+        spec(
+            B::RvtIn,
+            "rvt.agg_in",
+            F32,
+            [c2, w, d, 1],
+            3,
+            S::RvtBuild,
+            S::ViewAgg,
+        ),
+        spec(
+            B::RvtTmp,
+            "rvt.agg_tmp",
+            F32,
+            [c2, w, d, 1],
+            3,
+            S::ViewAgg,
+            S::ViewAgg,
+        ),
+        spec(
+            B::RvtFrustum,
+            "rvt.frustum",
+            F32,
+            [c, d, w, 1],
+            3,
+            S::ViewAgg,
+            S::Pool,
+        ),
     ]
 }
 
 /// Places every buffer of `cfg` (greedy by size over lifetimes) and computes the lower bound.
 pub const fn plan(cfg: &ModelConfig) -> Plan {
     let specs = buffers(cfg);
-    let empty = Placement { spec: specs[0], offset: 0, bytes: 0 };
+    let empty = Placement {
+        spec: specs[0],
+        offset: 0,
+        bytes: 0,
+    };
     let mut placed = [empty; BUFFER_COUNT];
     let mut i = 0;
     while i < BUFFER_COUNT {
-        placed[i] = Placement { spec: specs[i], offset: 0, bytes: align_up(specs[i].bytes()) };
+        placed[i] = Placement {
+            spec: specs[i],
+            offset: 0,
+            bytes: align_up(specs[i].bytes()),
+        };
         i += 1;
     }
     // Order: largest first, ties by id (deterministic).
@@ -415,7 +687,11 @@ pub const fn plan(cfg: &ModelConfig) -> Plan {
         }
         s += 1;
     }
-    Plan { buffers: placed, arena_bytes: arena, lower_bound: lower }
+    Plan {
+        buffers: placed,
+        arena_bytes: arena,
+        lower_bound: lower,
+    }
 }
 
 #[cfg(test)]
@@ -444,7 +720,11 @@ mod tests {
                         continue;
                     }
                     let disjoint = a.offset + a.bytes <= b.offset || b.offset + b.bytes <= a.offset;
-                    assert!(disjoint, "{}: {} and {} overlap", cfg.name, a.spec.name, b.spec.name);
+                    assert!(
+                        disjoint,
+                        "{}: {} and {} overlap",
+                        cfg.name, a.spec.name, b.spec.name
+                    );
                 }
             }
         }

@@ -1,0 +1,1 @@
+//! Camera stream: DepthNet (CRN-SPEC §1).

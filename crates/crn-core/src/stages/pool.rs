@@ -1,0 +1,1 @@
+//! Voxel pooling to BEV (CRN-SPEC §4).

@@ -1,0 +1,1 @@
+//! Radar stream (CRN-SPEC §2).

@@ -1,0 +1,1 @@
+//! Radar-assisted view transformation (CRN-SPEC §3).
