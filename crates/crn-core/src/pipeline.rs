@@ -1,1 +1,469 @@
 //! The engine: runs the stages of one frame over the planned arena.
+//!
+//! A frame runs camera by camera (camera → radar → rvt → pool for camera 0, then camera 1, …),
+//! accumulating every camera's frustum columns into the BEV sum, then finishes the average.
+//! This keeps only one camera's intermediate tensors alive (see [`crate::plan`]).
+//!
+//! Any stage can start from named tensors supplied by the caller ([`FrameInputs`]): stages
+//! before [`StageRange::from`] are skipped and their outputs that later stages need are copied
+//! in from the inputs; stages after [`StageRange::to`] are not run. Every stage output is
+//! handed to an [`Observer`] as it is produced (per camera for per-camera tensors), which is
+//! how the host dumps tensors by name and how firmware computes CRCs.
+
+use crate::arena::Arena;
+use crate::config::{ModelConfig, MAX_CAMERAS};
+use crate::error::{Error, InputName, Result};
+use crate::geometry::{self, CameraProjection, LutStats};
+use crate::input::{CameraCalib, RadarPoint};
+use crate::plan::{plan, BufferId};
+use crate::stages::radar::RadarDiag;
+use crate::stages::{camera, pool, radar, rvt};
+use crate::weights::blob::Blob;
+use crate::weights::ModelWeights;
+
+/// The stages of the front half, in execution order.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub enum Stage {
+    /// DepthNet: `camera.neck` → `camera.context`, `camera.depth`.
+    Camera = 0,
+    /// Radar stream: `radar.points` → `radar.context`, `radar.occupancy`.
+    Radar,
+    /// RVT: camera outputs + `radar.occupancy` → `rvt.frustum`.
+    Rvt,
+    /// Voxel pooling: `rvt.frustum` + `radar.context` → `pool.bev`.
+    Pool,
+}
+
+/// Every stage, in order.
+pub const STAGES: [Stage; 4] = [Stage::Camera, Stage::Radar, Stage::Rvt, Stage::Pool];
+
+impl Stage {
+    /// Name on the command line.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Stage::Camera => "camera",
+            Stage::Radar => "radar",
+            Stage::Rvt => "rvt",
+            Stage::Pool => "pool",
+        }
+    }
+    /// Looks a stage up by name.
+    pub fn from_name(name: &str) -> Option<Stage> {
+        STAGES.iter().copied().find(|s| s.name() == name)
+    }
+    /// The tensors this stage produces.
+    pub const fn outputs(self) -> &'static [TensorName] {
+        match self {
+            Stage::Camera => &[TensorName::CameraContext, TensorName::CameraDepth],
+            Stage::Radar => &[TensorName::RadarContext, TensorName::RadarOccupancy],
+            Stage::Rvt => &[TensorName::RvtFrustum],
+            Stage::Pool => &[TensorName::PoolBev],
+        }
+    }
+}
+
+/// Named stage tensors (dumped by name; any of them can be an input).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub enum TensorName {
+    /// `camera.context` (N, C, H, W).
+    CameraContext,
+    /// `camera.depth` (N, D, H, W), softmax over D.
+    CameraDepth,
+    /// `radar.context` (N, C, D, W).
+    RadarContext,
+    /// `radar.occupancy` (N, 1, D, W), sigmoid.
+    RadarOccupancy,
+    /// `rvt.frustum` (N, C, D, W): ViewAggregation output I_ctx.
+    RvtFrustum,
+    /// `pool.bev` (2C, Y, X): [rvt.frustum | radar.context] averaged per BEV cell.
+    PoolBev,
+}
+
+/// Every stage tensor, in production order.
+pub const TENSORS: [TensorName; 6] = [
+    TensorName::CameraContext,
+    TensorName::CameraDepth,
+    TensorName::RadarContext,
+    TensorName::RadarOccupancy,
+    TensorName::RvtFrustum,
+    TensorName::PoolBev,
+];
+
+impl TensorName {
+    /// Dotted name (`camera.depth`, …).
+    pub const fn name(self) -> &'static str {
+        match self {
+            TensorName::CameraContext => "camera.context",
+            TensorName::CameraDepth => "camera.depth",
+            TensorName::RadarContext => "radar.context",
+            TensorName::RadarOccupancy => "radar.occupancy",
+            TensorName::RvtFrustum => "rvt.frustum",
+            TensorName::PoolBev => "pool.bev",
+        }
+    }
+    /// Looks a tensor up by name.
+    pub fn from_name(name: &str) -> Option<TensorName> {
+        TENSORS.iter().copied().find(|t| t.name() == name)
+    }
+    /// The stage producing it.
+    pub const fn producer(self) -> Stage {
+        match self {
+            TensorName::CameraContext | TensorName::CameraDepth => Stage::Camera,
+            TensorName::RadarContext | TensorName::RadarOccupancy => Stage::Radar,
+            TensorName::RvtFrustum => Stage::Rvt,
+            TensorName::PoolBev => Stage::Pool,
+        }
+    }
+    /// True for tensors with a leading camera dimension.
+    pub const fn per_camera(self) -> bool {
+        !matches!(self, TensorName::PoolBev)
+    }
+    /// Full shape including the camera dimension; rank in `.1`.
+    pub const fn shape(self, cfg: &ModelConfig) -> ([usize; 4], usize) {
+        let (n, c, d, h, w) =
+            (cfg.cameras, cfg.context_channels, cfg.depth_bins, cfg.feat_h(), cfg.feat_w());
+        match self {
+            TensorName::CameraContext => ([n, c, h, w], 4),
+            TensorName::CameraDepth => ([n, d, h, w], 4),
+            TensorName::RadarContext | TensorName::RvtFrustum => ([n, c, d, w], 4),
+            TensorName::RadarOccupancy => ([n, 1, d, w], 4),
+            TensorName::PoolBev => ([cfg.bev_channels(), cfg.bev_y, cfg.bev_x, 1], 3),
+        }
+    }
+    /// Elements of the full tensor.
+    pub const fn len(self, cfg: &ModelConfig) -> usize {
+        let (s, r) = self.shape(cfg);
+        let mut n = 1;
+        let mut i = 0;
+        while i < r {
+            n *= s[i];
+            i += 1;
+        }
+        n
+    }
+    /// Elements of one camera's slice (the whole tensor when not per camera).
+    pub const fn per_camera_len(self, cfg: &ModelConfig) -> usize {
+        if self.per_camera() {
+            self.len(cfg) / cfg.cameras
+        } else {
+            self.len(cfg)
+        }
+    }
+    const fn buffer(self) -> BufferId {
+        match self {
+            TensorName::CameraContext => BufferId::CameraContext,
+            TensorName::CameraDepth => BufferId::CameraDepth,
+            TensorName::RadarContext => BufferId::RadarContext,
+            TensorName::RadarOccupancy => BufferId::RadarOccupancy,
+            TensorName::RvtFrustum => BufferId::RvtFrustum,
+            TensorName::PoolBev => BufferId::Bev,
+        }
+    }
+    const fn input_name(self) -> InputName {
+        match self {
+            TensorName::CameraContext => InputName::CameraContext,
+            TensorName::CameraDepth => InputName::CameraDepth,
+            TensorName::RadarContext => InputName::RadarContext,
+            TensorName::RadarOccupancy => InputName::RadarOccupancy,
+            TensorName::RvtFrustum | TensorName::PoolBev => InputName::RvtFrustum,
+        }
+    }
+}
+
+/// Which stages to run, inclusive on both ends.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct StageRange {
+    /// First stage run.
+    pub from: Stage,
+    /// Last stage run.
+    pub to: Stage,
+}
+
+impl StageRange {
+    /// Every stage.
+    pub const ALL: StageRange = StageRange { from: Stage::Camera, to: Stage::Pool };
+
+    /// A range; [`Error::StageRange`] when `from` comes after `to`.
+    pub fn new(from: Stage, to: Stage) -> Result<Self> {
+        if from > to {
+            Err(Error::StageRange)
+        } else {
+            Ok(StageRange { from, to })
+        }
+    }
+    /// True when `s` runs.
+    pub fn runs(&self, s: Stage) -> bool {
+        self.from <= s && s <= self.to
+    }
+    /// True when a stage at or after `s` runs (so `s`'s outputs are needed).
+    fn needs_after(&self, s: Stage) -> bool {
+        self.to > s && self.from <= self.to
+    }
+}
+
+/// The caller's inputs for one frame. Per-camera tensors cover all cameras, camera-major.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct FrameInputs<'i> {
+    /// `radar.points` (P, 7), ego frame. `Some(&[])` is a frame without radar.
+    pub radar_points: Option<&'i [RadarPoint]>,
+    /// `camera.neck` (N, neck_channels, H, W).
+    pub camera_neck: Option<&'i [f32]>,
+    /// `camera.context` (when starting after the camera stage).
+    pub camera_context: Option<&'i [f32]>,
+    /// `camera.depth`.
+    pub camera_depth: Option<&'i [f32]>,
+    /// `radar.context`.
+    pub radar_context: Option<&'i [f32]>,
+    /// `radar.occupancy`.
+    pub radar_occupancy: Option<&'i [f32]>,
+    /// `rvt.frustum`.
+    pub rvt_frustum: Option<&'i [f32]>,
+}
+
+impl<'i> FrameInputs<'i> {
+    fn tensor(&self, t: TensorName) -> Option<&'i [f32]> {
+        match t {
+            TensorName::CameraContext => self.camera_context,
+            TensorName::CameraDepth => self.camera_depth,
+            TensorName::RadarContext => self.radar_context,
+            TensorName::RadarOccupancy => self.radar_occupancy,
+            TensorName::RvtFrustum => self.rvt_frustum,
+            TensorName::PoolBev => None,
+        }
+    }
+}
+
+/// Receives every stage output as it is produced.
+pub trait Observer {
+    /// `camera` is `Some(n)` for per-camera tensors (`data` is camera n's slice) and `None`
+    /// for `pool.bev`.
+    fn stage_output(&mut self, name: TensorName, camera: Option<usize>, data: &[f32]);
+}
+
+/// An observer that ignores everything.
+pub struct NoObserver;
+
+impl Observer for NoObserver {
+    fn stage_output(&mut self, _: TensorName, _: Option<usize>, _: &[f32]) {}
+}
+
+/// What happened to the inputs of one frame.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct FrameDiagnostics {
+    /// Radar counters summed over cameras (frame-level counters counted once).
+    pub radar: RadarDiag,
+    /// Radar counters per camera (first `cfg.cameras` entries used).
+    pub radar_per_camera: [RadarDiag; MAX_CAMERAS],
+    /// Stages that ran, as a bit set over `Stage as u8`.
+    pub stages_run: u8,
+}
+
+/// The inference engine for one configuration: weights borrowed in place, one arena.
+pub struct Engine<'w, 'a> {
+    cfg: ModelConfig,
+    weights: ModelWeights<'w>,
+    arena: Arena<'a>,
+    projections: heapless::Vec<CameraProjection, MAX_CAMERAS>,
+    lut: Option<LutStats>,
+}
+
+impl<'w, 'a> Engine<'w, 'a> {
+    /// An engine over a weight blob (parsed and validated in place) and an arena of at least
+    /// `plan(cfg).arena_bytes` bytes aligned to 64.
+    pub fn new(cfg: &ModelConfig, blob: &'w [u8], arena: &'a mut [u8]) -> Result<Self> {
+        let blob = Blob::parse(blob, cfg)?;
+        let weights = ModelWeights::from_lookup(cfg, |name, shape| blob.f32(name, shape))?;
+        Self::with_weights(cfg, weights, arena)
+    }
+
+    /// An engine over already resolved weights.
+    pub fn with_weights(cfg: &ModelConfig, weights: ModelWeights<'w>, arena: &'a mut [u8]) -> Result<Self> {
+        cfg.check()?;
+        let arena = Arena::new(arena, plan(cfg))?;
+        Ok(Engine { cfg: *cfg, weights, arena, projections: heapless::Vec::new(), lut: None })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &ModelConfig {
+        &self.cfg
+    }
+
+    /// Validates the calibration and builds the lookup tables (once per calibration).
+    pub fn set_calibration(&mut self, calib: &[CameraCalib]) -> Result<LutStats> {
+        self.lut = None;
+        self.projections.clear();
+        if calib.len() != self.cfg.cameras {
+            return Err(Error::ShapeMismatch { expected: self.cfg.cameras, got: calib.len() });
+        }
+        let mut projections = heapless::Vec::new();
+        for (n, c) in calib.iter().enumerate() {
+            let p = CameraProjection::new(c, n)?;
+            projections.push(p).map_err(|_| Error::ShapeMismatch { expected: MAX_CAMERAS, got: n })?;
+        }
+        let stats = geometry::build_luts(&self.cfg, calib, &mut self.arena)?;
+        self.projections = projections;
+        self.lut = Some(stats);
+        Ok(stats)
+    }
+
+    /// Lookup-table statistics of the current calibration.
+    pub fn lut_stats(&self) -> Option<LutStats> {
+        self.lut
+    }
+
+    /// Runs the stages of `range` for one frame.
+    pub fn run(
+        &mut self,
+        inputs: &FrameInputs<'_>,
+        range: StageRange,
+        obs: &mut dyn Observer,
+    ) -> Result<FrameDiagnostics> {
+        let cfg = self.cfg;
+        let mut diag = FrameDiagnostics::default();
+        if range.from > range.to {
+            return Err(Error::StageRange);
+        }
+        let needs_lut = range.runs(Stage::Radar) || range.runs(Stage::Rvt) || range.runs(Stage::Pool);
+        if needs_lut && self.lut.is_none() {
+            return Err(Error::LutMissing);
+        }
+        // Check every supplied tensor once, up front.
+        let neck_len = cfg.neck_channels * cfg.feat_pixels();
+        if range.runs(Stage::Camera) {
+            let neck = inputs.camera_neck.ok_or(Error::MissingInput(InputName::CameraNeck))?;
+            check(neck.len(), neck_len * cfg.cameras)?;
+        }
+        if range.runs(Stage::Radar) && inputs.radar_points.is_none() {
+            return Err(Error::MissingInput(InputName::RadarPoints));
+        }
+        for t in TENSORS {
+            if t.per_camera() && !range.runs(t.producer()) && range.from > t.producer() && needed(t, range) {
+                let data = inputs.tensor(t).ok_or(Error::MissingInput(t.input_name()))?;
+                check(data.len(), t.len(&cfg))?;
+            }
+        }
+        if range.runs(Stage::Pool) {
+            pool::clear(&cfg, &mut self.arena)?;
+        }
+        for n in 0..cfg.cameras {
+            // Camera stream.
+            if range.runs(Stage::Camera) {
+                let neck = inputs.camera_neck.unwrap_or(&[]);
+                let neck = neck.get(n * neck_len..(n + 1) * neck_len).unwrap_or(&[]);
+                camera::run(&cfg, &self.weights, neck, &mut self.arena)?;
+                self.observe(obs, Stage::Camera, n)?;
+            } else {
+                self.load(inputs, Stage::Camera, n, range)?;
+            }
+            // Radar stream.
+            if range.runs(Stage::Radar) {
+                let points = inputs.radar_points.unwrap_or(&[]);
+                let proj = self.projections.get(n).ok_or(Error::LutMissing)?;
+                let d = &mut diag.radar_per_camera[n];
+                radar::run(&cfg, &self.weights, proj, points, n == 0, &mut self.arena, d)?;
+                self.observe(obs, Stage::Radar, n)?;
+            } else {
+                self.load(inputs, Stage::Radar, n, range)?;
+            }
+            // Radar-assisted view transformation.
+            if range.runs(Stage::Rvt) {
+                rvt::run(&cfg, &self.weights, n, &mut self.arena)?;
+                self.observe(obs, Stage::Rvt, n)?;
+            } else {
+                self.load(inputs, Stage::Rvt, n, range)?;
+            }
+            if range.runs(Stage::Pool) {
+                pool::accumulate(&cfg, n, &mut self.arena)?;
+            }
+        }
+        if range.runs(Stage::Pool) {
+            pool::finish(&cfg, &mut self.arena)?;
+            let bev = self.arena.f32(BufferId::Bev)?;
+            obs.stage_output(TensorName::PoolBev, None, bev);
+        }
+        for s in STAGES {
+            if range.runs(s) {
+                diag.stages_run |= 1 << s as u8;
+            }
+        }
+        for d in &diag.radar_per_camera[..cfg.cameras] {
+            add_diag(&mut diag.radar, d);
+        }
+        Ok(diag)
+    }
+
+    /// `pool.bev` of the last run that included the pool stage.
+    pub fn bev(&mut self) -> Result<&[f32]> {
+        let b = self.arena.f32(BufferId::Bev)?;
+        Ok(b)
+    }
+
+    fn observe(&mut self, obs: &mut dyn Observer, stage: Stage, cam: usize) -> Result<()> {
+        for &t in stage.outputs() {
+            let buf = self.arena.f32(t.buffer())?;
+            obs.stage_output(t, Some(cam), buf);
+        }
+        Ok(())
+    }
+
+    /// Copies camera `cam`'s slice of the outputs of a skipped `stage` from the inputs, for
+    /// those outputs a later running stage reads.
+    fn load(&mut self, inputs: &FrameInputs<'_>, stage: Stage, cam: usize, range: StageRange) -> Result<()> {
+        if !range.needs_after(stage) || range.from <= stage {
+            return Ok(());
+        }
+        let cfg = self.cfg;
+        for &t in stage.outputs() {
+            if !needed(t, range) {
+                continue;
+            }
+            let len = t.per_camera_len(&cfg);
+            let src = inputs.tensor(t).ok_or(Error::MissingInput(t.input_name()))?;
+            let src = src.get(cam * len..(cam + 1) * len).ok_or(Error::ShapeMismatch {
+                expected: t.len(&cfg),
+                got: src.len(),
+            })?;
+            let dst = self.arena.f32(t.buffer())?;
+            check(dst.len(), len)?;
+            dst.copy_from_slice(src);
+        }
+        Ok(())
+    }
+}
+
+/// True when a stage in `range` reads tensor `t`.
+fn needed(t: TensorName, range: StageRange) -> bool {
+    match t {
+        TensorName::CameraContext | TensorName::CameraDepth | TensorName::RadarOccupancy => {
+            range.runs(Stage::Rvt)
+        }
+        TensorName::RadarContext | TensorName::RvtFrustum => range.runs(Stage::Pool),
+        TensorName::PoolBev => false,
+    }
+}
+
+/// Sums per-camera radar counters (frame-level counters are only set for camera 0).
+fn add_diag(total: &mut RadarDiag, d: &RadarDiag) {
+    total.nonfinite += d.nonfinite;
+    total.sweep += d.sweep;
+    total.behind += d.behind;
+    total.beyond += d.beyond;
+    total.outside_image += d.outside_image;
+    total.truncated += d.truncated;
+    total.voxel_range += d.voxel_range;
+    total.pillar_full += d.pillar_full;
+    total.pillar_overflow += d.pillar_overflow;
+    total.dummy += d.dummy;
+    total.kept += d.kept;
+    total.pillars += d.pillars;
+}
+
+fn check(got: usize, expected: usize) -> Result<()> {
+    if got == expected {
+        Ok(())
+    } else {
+        Err(Error::ShapeMismatch { expected, got })
+    }
+}
