@@ -2,6 +2,7 @@
 //! (written from CRN-SPEC.md, never calling crn-core kernels), synthetic scenes and weights,
 //! safetensors I/O, comparison metrics and the host weight converter.
 
+pub mod aligned;
 pub mod metrics;
 pub mod rng;
 pub mod tensor;

@@ -1,1 +1,463 @@
-fn main() {}
+//! `crn`: run CRN stages, print the memory plan, convert and synthesise weights.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Instant;
+
+use clap::{Parser, Subcommand};
+use crn_core::config::{self, ModelConfig};
+use crn_core::pipeline::{Engine, FrameInputs, Observer, Stage, StageRange, TensorName};
+use crn_core::plan::{plan, Plan};
+use crn_core::weights::blob;
+use crn_harness::aligned::AlignedBuf;
+use crn_harness::tensor::{read_safetensors, write_safetensors, Tensor, TensorMap};
+use crn_harness::{checkpoint, inputs, scene, synthetic_weights};
+use serde_json::json;
+
+#[derive(Parser)]
+#[command(name = "crn", version, about = "CRN (Camera Radar Net) inference engine: run, plan, convert")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Run stages of one frame and print a summary of every stage output.
+    Run(RunArgs),
+    /// Print the arena plan of a configuration.
+    Plan {
+        /// Configuration name (see `crn configs`).
+        #[arg(long, default_value = "crn-r18")]
+        config: String,
+        /// Print JSON instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Check a safetensors checkpoint (reference names), fold BN and write the engine blob.
+    Convert {
+        /// Configuration name.
+        #[arg(long, default_value = "crn-r18")]
+        config: String,
+        /// Input safetensors with the reference state_dict names.
+        #[arg(long)]
+        weights: PathBuf,
+        /// Output blob.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Write the built-in synthetic weights (reference names) and/or scene inputs to files.
+    Synth {
+        /// Configuration name.
+        #[arg(long, default_value = "crn-r18")]
+        config: String,
+        /// Seed of the weights and the scene.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Where to write the weights (safetensors, reference names, BN unfolded).
+        #[arg(long)]
+        weights_out: Option<PathBuf>,
+        /// Where to write the scene inputs (safetensors, README tensor names).
+        #[arg(long)]
+        inputs_out: Option<PathBuf>,
+    },
+    /// List the shipped configurations.
+    Configs,
+}
+
+#[derive(clap::Args)]
+struct RunArgs {
+    /// Configuration name.
+    #[arg(long, default_value = "crn-r18")]
+    config: String,
+    /// Weights: a safetensors checkpoint with reference names, or an engine blob. Default:
+    /// the built-in synthetic weights of `--seed`.
+    #[arg(long)]
+    weights: Option<PathBuf>,
+    /// Inputs safetensors (calibration, radar points, neck features or any stage tensor).
+    /// Default: the built-in synthetic scene of `--seed`.
+    #[arg(long)]
+    inputs: Option<PathBuf>,
+    /// Write every stage output produced to this safetensors file.
+    #[arg(long)]
+    dump: Option<PathBuf>,
+    /// First stage to run (a stage name, or a tensor name: start right after its producer).
+    #[arg(long)]
+    from: Option<String>,
+    /// Last stage to run (a stage name, or a tensor name: stop after its producer).
+    #[arg(long)]
+    to: Option<String>,
+    /// Seed of the built-in weights and scene.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Print a JSON summary instead of text.
+    #[arg(long)]
+    json: bool,
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let res = match cli.cmd {
+        Cmd::Run(a) => run(a),
+        Cmd::Plan { config, json } => cmd_plan(&config, json),
+        Cmd::Convert { config, weights, out } => convert(&config, &weights, &out),
+        Cmd::Synth { config, seed, weights_out, inputs_out } => synth(&config, seed, weights_out, inputs_out),
+        Cmd::Configs => {
+            for c in config::ALL_CONFIGS {
+                println!(
+                    "{:<14} cameras {} input {}x{} C {} D {} BEV {}x{} @ {} m (range {} m)",
+                    c.name, c.cameras, c.image_h, c.image_w, c.context_channels, c.depth_bins,
+                    c.bev_y, c.bev_x, c.bev_cell_m, c.range_m()
+                );
+            }
+            Ok(())
+        }
+    };
+    match res {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("crn: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+type Res<T> = Result<T, String>;
+
+fn config_by_name(name: &str) -> Res<&'static ModelConfig> {
+    config::by_name(name).ok_or_else(|| {
+        let names: Vec<_> = config::ALL_CONFIGS.iter().map(|c| c.name).collect();
+        format!("unknown configuration {name:?}; known: {}", names.join(", "))
+    })
+}
+
+fn step_name(s: crn_core::plan::Step) -> String {
+    format!("{s:?}")
+}
+
+fn plan_json(cfg: &ModelConfig, p: &Plan) -> serde_json::Value {
+    let buffers: Vec<_> = p
+        .buffers
+        .iter()
+        .map(|b| {
+            json!({
+                "name": b.spec.name,
+                "shape": &b.spec.shape[..b.spec.rank],
+                "dtype": b.spec.dtype.name(),
+                "bytes": b.spec.bytes(),
+                "reserved_bytes": b.bytes,
+                "offset": b.offset,
+                "first_step": step_name(b.spec.first),
+                "last_step": step_name(b.spec.last),
+            })
+        })
+        .collect();
+    json!({
+        "config": cfg.name,
+        "fingerprint": format!("{:016x}", cfg.fingerprint()),
+        "arena_bytes": p.arena_bytes,
+        "lower_bound_bytes": p.lower_bound,
+        "ratio": p.arena_bytes as f64 / p.lower_bound.max(1) as f64,
+        "buffers": buffers,
+    })
+}
+
+fn cmd_plan(name: &str, as_json: bool) -> Res<()> {
+    let cfg = config_by_name(name)?;
+    let p = plan(cfg);
+    if as_json {
+        println!("{}", serde_json::to_string_pretty(&plan_json(cfg, &p)).map_err(|e| e.to_string())?);
+        return Ok(());
+    }
+    println!("plan for {} (fingerprint {:016x})", cfg.name, cfg.fingerprint());
+    println!("{:<24} {:<20} {:>5} {:>12} {:>12}  lifetime", "buffer", "shape", "dtype", "bytes", "offset");
+    let mut order: Vec<_> = p.buffers.iter().collect();
+    order.sort_by_key(|b| (b.offset, b.spec.first));
+    for b in order {
+        let shape: Vec<String> = b.spec.shape[..b.spec.rank].iter().map(|d| d.to_string()).collect();
+        println!(
+            "{:<24} {:<20} {:>5} {:>12} {:>12}  {:?}..{:?}",
+            b.spec.name,
+            shape.join("x"),
+            b.spec.dtype.name(),
+            b.spec.bytes(),
+            b.offset,
+            b.spec.first,
+            b.spec.last
+        );
+    }
+    println!(
+        "arena {} bytes ({:.2} MiB), lower bound {} bytes, arena / lower bound = {:.4}",
+        p.arena_bytes,
+        p.arena_bytes as f64 / (1 << 20) as f64,
+        p.lower_bound,
+        p.arena_bytes as f64 / p.lower_bound.max(1) as f64
+    );
+    Ok(())
+}
+
+/// Loads weights as an engine blob: a file that starts with the blob magic is used as is,
+/// anything else is read as a safetensors checkpoint with reference names and converted.
+fn load_blob(cfg: &ModelConfig, path: Option<&PathBuf>, seed: u64) -> Res<AlignedBuf> {
+    let bytes = match path {
+        None => {
+            let sd = synthetic_weights::synthetic_state_dict(cfg, seed);
+            checkpoint::convert(cfg, &sd).map_err(|r| format!("synthetic weights: {r}"))?
+        }
+        Some(p) => {
+            let raw = std::fs::read(p).map_err(|e| format!("{}: {e}", p.display()))?;
+            if raw.starts_with(&blob::MAGIC) {
+                raw
+            } else {
+                let sd = crn_harness::tensor::read_safetensors_bytes(&raw)
+                    .map_err(|e| format!("{}: {e}", p.display()))?;
+                let report = checkpoint::check_state_dict(cfg, &sd);
+                if !report.unexpected.is_empty() {
+                    eprintln!(
+                        "note: {} tensors in {} are not used by this engine (first: {})",
+                        report.unexpected.len(),
+                        p.display(),
+                        report.unexpected[0]
+                    );
+                }
+                checkpoint::convert(cfg, &sd).map_err(|r| format!("{}: {r}", p.display()))?
+            }
+        }
+    };
+    Ok(AlignedBuf::from_bytes(&bytes))
+}
+
+fn parse_stage(s: &str, is_from: bool) -> Res<Stage> {
+    if let Some(st) = Stage::from_name(s) {
+        return Ok(st);
+    }
+    if let Some(t) = TensorName::from_name(s) {
+        let p = t.producer();
+        if !is_from {
+            return Ok(p);
+        }
+        let next = crn_core::pipeline::STAGES.iter().copied().find(|&x| x > p);
+        return next.ok_or_else(|| format!("nothing runs after {s} in this engine yet"));
+    }
+    Err(format!(
+        "unknown stage or tensor {s:?}; stages: camera, radar, rvt, pool; tensors: {}",
+        crn_core::pipeline::TENSORS.iter().map(|t| t.name()).collect::<Vec<_>>().join(", ")
+    ))
+}
+
+/// Collects per-camera stage outputs into full tensors and times stages.
+struct Collector {
+    cfg: ModelConfig,
+    tensors: BTreeMap<&'static str, Vec<f32>>,
+    last: Instant,
+    stage_ms: BTreeMap<&'static str, f64>,
+}
+
+impl Observer for Collector {
+    fn stage_output(&mut self, name: TensorName, camera: Option<usize>, data: &[f32]) {
+        let now = Instant::now();
+        let stage = name.producer().name();
+        // Time since the previous output is charged to the producing stage once per camera.
+        if name.producer().outputs().first() == Some(&name) {
+            *self.stage_ms.entry(stage).or_default() += (now - self.last).as_secs_f64() * 1e3;
+        }
+        self.last = now;
+        let full = self.tensors.entry(name.name()).or_insert_with(|| vec![0.0; name.len(&self.cfg)]);
+        let off = camera.unwrap_or(0) * name.per_camera_len(&self.cfg);
+        if let Some(dst) = full.get_mut(off..off + data.len()) {
+            dst.copy_from_slice(data);
+        }
+    }
+}
+
+fn crc32_f32(data: &[f32]) -> u32 {
+    let bytes: Vec<u8> = data.iter().flat_map(|v| v.to_le_bytes()).collect();
+    blob::crc32(&bytes)
+}
+
+fn run(a: RunArgs) -> Res<()> {
+    let cfg = config_by_name(&a.config)?;
+    let t0 = Instant::now();
+    let blob = load_blob(cfg, a.weights.as_ref(), a.seed)?;
+    let inputs_map: TensorMap = match &a.inputs {
+        Some(p) => read_safetensors(p).map_err(|e| format!("{}: {e}", p.display()))?,
+        None => inputs::scene_to_inputs(&scene::synthetic_scene(cfg, a.seed)),
+    };
+    let from = a.from.as_deref().map(|s| parse_stage(s, true)).transpose()?.unwrap_or(Stage::Camera);
+    let to = a.to.as_deref().map(|s| parse_stage(s, false)).transpose()?.unwrap_or(Stage::Pool);
+    let range = StageRange::new(from, to).map_err(|e| format!("--from/--to: {e}"))?;
+
+    let p = plan(cfg);
+    let mut arena = AlignedBuf::zeroed(p.arena_bytes);
+    let mut engine = Engine::new(cfg, blob.as_slice(), arena.as_mut_slice()).map_err(|e| format!("weights: {e}"))?;
+    let setup_ms = t0.elapsed().as_secs_f64() * 1e3;
+
+    let needs_calib = range.runs(Stage::Radar) || range.runs(Stage::Rvt) || range.runs(Stage::Pool);
+    let mut lut = None;
+    if needs_calib {
+        let calib = inputs::calib_from_inputs(cfg, &inputs_map).map_err(|e| e.to_string())?;
+        lut = Some(engine.set_calibration(&calib).map_err(|e| format!("calibration: {e}"))?);
+    }
+    let radar = if range.runs(Stage::Radar) {
+        Some(inputs::radar_from_inputs(&inputs_map).map_err(|e| e.to_string())?)
+    } else {
+        None
+    };
+    let get = |name: &str, t: Option<TensorName>| -> Res<Option<&[f32]>> {
+        match inputs_map.get(name) {
+            None => Ok(None),
+            Some(x) => {
+                if let Some(t) = t {
+                    let (s, r) = t.shape(cfg);
+                    let want: Vec<usize> = s[..r].to_vec();
+                    if x.shape != want {
+                        return Err(format!("input {name}: shape {:?}, expected {:?}", x.shape, want));
+                    }
+                }
+                Ok(Some(&x.data[..]))
+            }
+        }
+    };
+    let neck_shape = vec![cfg.cameras, cfg.neck_channels, cfg.feat_h(), cfg.feat_w()];
+    if range.runs(Stage::Camera) {
+        match inputs_map.get("camera.neck") {
+            Some(t) if t.shape != neck_shape => {
+                return Err(format!("input camera.neck: shape {:?}, expected {:?}", t.shape, neck_shape))
+            }
+            None => return Err("input camera.neck is missing".into()),
+            _ => {}
+        }
+    }
+    let frame = FrameInputs {
+        radar_points: radar.as_deref(),
+        camera_neck: get("camera.neck", None)?,
+        camera_context: get("camera.context", Some(TensorName::CameraContext))?,
+        camera_depth: get("camera.depth", Some(TensorName::CameraDepth))?,
+        radar_context: get("radar.context", Some(TensorName::RadarContext))?,
+        radar_occupancy: get("radar.occupancy", Some(TensorName::RadarOccupancy))?,
+        rvt_frustum: get("rvt.frustum", Some(TensorName::RvtFrustum))?,
+    };
+    let mut col = Collector { cfg: *cfg, tensors: BTreeMap::new(), last: Instant::now(), stage_ms: BTreeMap::new() };
+    let t1 = Instant::now();
+    let diag = engine.run(&frame, range, &mut col).map_err(|e| format!("run: {e}"))?;
+    let run_ms = t1.elapsed().as_secs_f64() * 1e3;
+
+    let mut outputs = TensorMap::new();
+    let mut summary = Vec::new();
+    for t in crn_core::pipeline::TENSORS {
+        let Some(data) = col.tensors.remove(t.name()) else { continue };
+        let (s, r) = t.shape(cfg);
+        let finite = data.iter().all(|v| v.is_finite());
+        let (mut lo, mut hi, mut sum) = (f32::INFINITY, f32::NEG_INFINITY, 0.0f64);
+        for &v in &data {
+            lo = lo.min(v);
+            hi = hi.max(v);
+            sum += v as f64;
+        }
+        let crc = crc32_f32(&data);
+        summary.push(json!({
+            "name": t.name(), "shape": &s[..r], "min": lo, "max": hi,
+            "mean": sum / data.len().max(1) as f64, "finite": finite, "crc32": format!("{crc:08x}"),
+        }));
+        outputs.insert(t.name().to_string(), Tensor { shape: s[..r].to_vec(), data });
+    }
+    let d = diag.radar;
+    let radar_json = json!({
+        "nonfinite": d.nonfinite, "sweep": d.sweep, "behind": d.behind, "beyond": d.beyond,
+        "outside_image": d.outside_image, "truncated": d.truncated, "voxel_range": d.voxel_range,
+        "pillar_full": d.pillar_full, "pillar_overflow": d.pillar_overflow, "dummy": d.dummy,
+        "kept": d.kept, "pillars": d.pillars,
+    });
+    if a.json {
+        let out = json!({
+            "config": cfg.name, "stages": summary, "radar": radar_json,
+            "arena_bytes": p.arena_bytes, "setup_ms": setup_ms, "run_ms": run_ms,
+            "stage_ms": col.stage_ms,
+            "lut": lut.map(|l| json!({"columns_in_grid": l.columns_in_grid, "columns_dropped": l.columns_dropped,
+                "valid_points": l.valid_points, "cells_hit": l.cells_hit})),
+        });
+        println!("{}", serde_json::to_string_pretty(&out).map_err(|e| e.to_string())?);
+    } else {
+        println!(
+            "crn {} on {} — stages {}..{}, arena {:.2} MiB",
+            env!("CARGO_PKG_VERSION"),
+            cfg.name,
+            range.from.name(),
+            range.to.name(),
+            p.arena_bytes as f64 / (1 << 20) as f64
+        );
+        if let Some(l) = lut {
+            println!(
+                "lookup tables: {} frustum columns in the grid, {} dropped, {} BEV cells hit",
+                l.columns_in_grid, l.columns_dropped, l.cells_hit
+            );
+        }
+        println!("{:<16} {:<18} {:>12} {:>12} {:>12}  crc32", "tensor", "shape", "min", "max", "mean");
+        for s in &summary {
+            let shape: Vec<String> =
+                s["shape"].as_array().into_iter().flatten().map(|v| v.to_string()).collect();
+            println!(
+                "{:<16} {:<18} {:>12.5} {:>12.5} {:>12.5}  {}{}",
+                s["name"].as_str().unwrap_or(""),
+                shape.join("x"),
+                s["min"].as_f64().unwrap_or(0.0),
+                s["max"].as_f64().unwrap_or(0.0),
+                s["mean"].as_f64().unwrap_or(0.0),
+                s["crc32"].as_str().unwrap_or(""),
+                if s["finite"].as_bool() == Some(true) { "" } else { "  NON-FINITE" }
+            );
+        }
+        if range.runs(Stage::Radar) {
+            println!(
+                "radar: {} kept, {} pillars; dropped: {} non-finite, {} sweep, {} behind, {} beyond, {} outside image, {} truncated, {} voxel range, {} pillar full, {} pillar overflow; {} dummy",
+                d.kept, d.pillars, d.nonfinite, d.sweep, d.behind, d.beyond, d.outside_image, d.truncated,
+                d.voxel_range, d.pillar_full, d.pillar_overflow, d.dummy
+            );
+        }
+        let stage_ms: Vec<String> = col.stage_ms.iter().map(|(k, v)| format!("{k} {v:.1} ms")).collect();
+        println!("time: setup {setup_ms:.1} ms, run {run_ms:.1} ms ({})", stage_ms.join(", "));
+    }
+    if let Some(path) = &a.dump {
+        write_safetensors(path, &outputs).map_err(|e| format!("{}: {e}", path.display()))?;
+        if !a.json {
+            println!("wrote {} tensors to {}", outputs.len(), path.display());
+        }
+    }
+    Ok(())
+}
+
+fn convert(name: &str, weights: &PathBuf, out: &PathBuf) -> Res<()> {
+    let cfg = config_by_name(name)?;
+    let sd = read_safetensors(weights).map_err(|e| format!("{}: {e}", weights.display()))?;
+    let report = checkpoint::check_state_dict(cfg, &sd);
+    print!("{report}");
+    let bytes = checkpoint::convert(cfg, &sd).map_err(|r| format!("{}: not converted:\n{r}", weights.display()))?;
+    std::fs::write(out, &bytes).map_err(|e| format!("{}: {e}", out.display()))?;
+    println!(
+        "wrote {} ({} bytes, config {}, fingerprint {:016x}, precision f32)",
+        out.display(),
+        bytes.len(),
+        cfg.name,
+        cfg.fingerprint()
+    );
+    Ok(())
+}
+
+fn synth(name: &str, seed: u64, weights_out: Option<PathBuf>, inputs_out: Option<PathBuf>) -> Res<()> {
+    let cfg = config_by_name(name)?;
+    if weights_out.is_none() && inputs_out.is_none() {
+        return Err("nothing to do: give --weights-out and/or --inputs-out".into());
+    }
+    if let Some(p) = weights_out {
+        let sd = synthetic_weights::synthetic_state_dict(cfg, seed);
+        write_safetensors(&p, &sd).map_err(|e| format!("{}: {e}", p.display()))?;
+        println!("wrote {} weight tensors (reference names) to {}", sd.len(), p.display());
+    }
+    if let Some(p) = inputs_out {
+        let m = inputs::scene_to_inputs(&scene::synthetic_scene(cfg, seed));
+        write_safetensors(&p, &m).map_err(|e| format!("{}: {e}", p.display()))?;
+        println!("wrote {} input tensors to {}", m.len(), p.display());
+    }
+    Ok(())
+}
