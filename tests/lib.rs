@@ -1,1 +1,89 @@
-//! Cross-crate integration tests live in the `[[test]]` targets of this package.
+//! Shared helpers of the cross-crate integration tests (`[[test]]` targets of this package).
+
+use std::collections::BTreeMap;
+
+use crn_core::config::ModelConfig;
+use crn_core::pipeline::{Engine, FrameDiagnostics, FrameInputs, Observer, StageRange, TensorName};
+use crn_core::plan::plan;
+use crn_harness::aligned::AlignedBuf;
+use crn_harness::metrics::{compare, Comparison};
+use crn_harness::scene::Scene;
+use crn_harness::{checkpoint, scene, synthetic_weights, TensorMap};
+
+/// Weights (reference names and converted blob) and a scene for one configuration.
+pub struct Setup {
+    /// Configuration.
+    pub cfg: ModelConfig,
+    /// State dict with reference names (BN unfolded) — what the reference reads.
+    pub state_dict: TensorMap,
+    /// The engine blob converted from it.
+    pub blob: AlignedBuf,
+    /// The synthetic scene.
+    pub scene: Scene,
+}
+
+impl Setup {
+    /// Synthetic weights and scene of `seed`.
+    pub fn new(cfg: &ModelConfig, seed: u64) -> Self {
+        let state_dict = synthetic_weights::synthetic_state_dict(cfg, seed);
+        let bytes = checkpoint::convert(cfg, &state_dict).expect("synthetic weights convert");
+        Setup { cfg: *cfg, state_dict, blob: AlignedBuf::from_bytes(&bytes), scene: scene::synthetic_scene(cfg, seed) }
+    }
+
+    /// Frame inputs from the scene (points and neck features).
+    pub fn inputs(&self) -> FrameInputs<'_> {
+        FrameInputs {
+            radar_points: Some(&self.scene.radar_points),
+            camera_neck: Some(&self.scene.neck.data),
+            ..FrameInputs::default()
+        }
+    }
+
+    /// Runs the engine over `inputs` for `range` and collects every stage output.
+    pub fn run(&self, inputs: &FrameInputs<'_>, range: StageRange) -> crn_core::Result<(Outputs, FrameDiagnostics)> {
+        let p = plan(&self.cfg);
+        let mut arena = AlignedBuf::zeroed(p.arena_bytes);
+        let mut engine = Engine::new(&self.cfg, self.blob.as_slice(), arena.as_mut_slice())?;
+        engine.set_calibration(&self.scene.calib)?;
+        let mut out = Outputs { cfg: self.cfg, tensors: BTreeMap::new() };
+        let diag = engine.run(inputs, range, &mut out)?;
+        Ok((out, diag))
+    }
+}
+
+/// Stage outputs collected into full tensors by name.
+pub struct Outputs {
+    cfg: ModelConfig,
+    /// Full tensors (all cameras) by dotted name.
+    pub tensors: BTreeMap<&'static str, Vec<f32>>,
+}
+
+impl Outputs {
+    /// A collected tensor; panics (test failure) if it was not produced.
+    pub fn get(&self, t: TensorName) -> &[f32] {
+        self.tensors.get(t.name()).unwrap_or_else(|| panic!("{} not produced", t.name()))
+    }
+}
+
+impl Observer for Outputs {
+    fn stage_output(&mut self, name: TensorName, camera: Option<usize>, data: &[f32]) {
+        let full = self.tensors.entry(name.name()).or_insert_with(|| vec![f32::NAN; name.len(&self.cfg)]);
+        let off = camera.unwrap_or(0) * name.per_camera_len(&self.cfg);
+        full[off..off + data.len()].copy_from_slice(data);
+    }
+}
+
+/// Widens f32 data for the reference.
+pub fn f64s(x: &[f32]) -> Vec<f64> {
+    x.iter().map(|&v| v as f64).collect()
+}
+
+/// Compares, prints the worst case, and asserts the relative L2 bound.
+pub fn assert_close(what: &str, candidate: &[f32], reference: &[f64], rel_l2_max: f64) -> Comparison {
+    let c = compare(candidate, reference);
+    println!("{what:<28} {c}");
+    assert!(candidate.iter().all(|v| v.is_finite()), "{what}: non-finite output");
+    assert!(c.rel_l2 <= rel_l2_max, "{what}: relative L2 {:.3e} > {rel_l2_max:.1e} ({c})", c.rel_l2);
+    assert!(c.ref_norm > 0.0, "{what}: reference is all zero, the comparison would prove nothing");
+    c
+}
