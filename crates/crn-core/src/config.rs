@@ -158,8 +158,8 @@ impl ModelConfig {
         let (mut h, mut w) = (self.radar_rows(), self.radar_cols());
         let mut i = 1;
         while i <= k {
-            h = (h + 1) / 2;
-            w = (w + 1) / 2;
+            h = h.div_ceil(2);
+            w = w.div_ceil(2);
             i += 1;
         }
         (h, w)
@@ -213,7 +213,9 @@ impl ModelConfig {
         {
             return Err(ConfigError::ImageSize);
         }
-        if !(self.depth_min_m > 0.0 && self.depth_step_m > 0.0 && self.pillar_depth_m > 0.0)
+        if !positive(self.depth_min_m)
+            || !positive(self.depth_step_m)
+            || !positive(self.pillar_depth_m)
             || self.depth_bins == 0
         {
             return Err(ConfigError::DepthRange);
@@ -250,7 +252,7 @@ impl ModelConfig {
         {
             return Err(ConfigError::Channels);
         }
-        if self.bev_x == 0 || self.bev_y == 0 || !(self.bev_cell_m > 0.0) {
+        if self.bev_x == 0 || self.bev_y == 0 || self.bev_cell_m.is_nan() || self.bev_cell_m <= 0.0 {
             return Err(ConfigError::BevGrid);
         }
         if self.radar_points_per_camera == 0
@@ -314,6 +316,11 @@ impl ModelConfig {
         h = h.f32(self.z_min_m).f32(self.z_max_m);
         h.0
     }
+}
+
+/// `v > 0` (false for NaN).
+const fn positive(v: f32) -> bool {
+    v > 0.0
 }
 
 /// FNV-1a 64 in `const fn` form.

@@ -2,11 +2,11 @@
 //!
 //! - Layout: input `[in_ch][in_h][in_w]`, weight `[out_ch][in_ch][k][k]` (OIHW), bias
 //!   `[out_ch]`, output `[out_ch][out_h][out_w]` with `out = (in + 2·pad − k) / stride + 1`.
-//! - Padding: [`Padding::Zeros`] skips taps outside the input (the term is not added, so the
-//!   sign of a zero result is defined); [`Padding::Reflect`] maps index −i to i and n−1+i to
-//!   n−1−i (PyTorch `reflect`, needs `pad < n`).
-//! - Accumulation: f32, starting from the bias, terms in increasing (ic, ky, kx); no fused
-//!   multiply-add. The activation is applied to the final sum.
+//! - Padding: [`Padding::Zeros`] reads 0.0 outside the input; [`Padding::Reflect`] maps index
+//!   −i to i and n−1+i to n−1−i (PyTorch `reflect`, needs `pad < n`).
+//! - Accumulation: f32, starting from the bias, every one of the in_ch·k·k terms `w·x` added in
+//!   increasing (ic, ky, kx) order — padded taps too (`w·0.0`) — with no fused multiply-add.
+//!   The activation is applied to the final sum.
 
 use super::{check_len, Activation, Padding};
 use crate::error::{Error, Result};
@@ -78,14 +78,17 @@ fn source(i: isize, n: usize, mode: Padding) -> Option<usize> {
     }
 }
 
+/// Input value at padded coordinates (`iy`, `ix`) of plane `plane`.
+#[inline(always)]
+fn value(p: &Conv2d, input: &[f32], plane: usize, iy: isize, ix: isize) -> f32 {
+    match (source(iy, p.in_h, p.mode), source(ix, p.in_w, p.mode)) {
+        (Some(y), Some(x)) => input[(plane * p.in_h + y) * p.in_w + x],
+        _ => 0.0,
+    }
+}
+
 /// The scalar specification: one output element at a time.
-pub fn conv2d_spec(
-    p: &Conv2d,
-    input: &[f32],
-    weight: &[f32],
-    bias: &[f32],
-    out: &mut [f32],
-) -> Result<()> {
+pub fn conv2d_spec(p: &Conv2d, input: &[f32], weight: &[f32], bias: &[f32], out: &mut [f32]) -> Result<()> {
     p.validate(input.len(), weight.len(), bias.len(), out.len())?;
     let (oh, ow) = p.out_hw();
     let (k, s, pad) = (p.k, p.stride as isize, p.pad as isize);
@@ -95,18 +98,9 @@ pub fn conv2d_spec(
                 let mut acc = bias[oc];
                 for ic in 0..p.in_ch {
                     for ky in 0..k {
-                        let Some(iy) = source(oy as isize * s + ky as isize - pad, p.in_h, p.mode)
-                        else {
-                            continue;
-                        };
                         for kx in 0..k {
-                            let Some(ix) =
-                                source(ox as isize * s + kx as isize - pad, p.in_w, p.mode)
-                            else {
-                                continue;
-                            };
-                            let wv = weight[((oc * p.in_ch + ic) * k + ky) * k + kx];
-                            acc += wv * input[(ic * p.in_h + iy) * p.in_w + ix];
+                            let x = value(p, input, ic, oy as isize * s + ky as isize - pad, ox as isize * s + kx as isize - pad);
+                            acc += weight[((oc * p.in_ch + ic) * k + ky) * k + kx] * x;
                         }
                     }
                 }
@@ -117,87 +111,106 @@ pub fn conv2d_spec(
     Ok(())
 }
 
-/// The engine's convolution: same terms in the same order per output element as
-/// [`conv2d_spec`], arranged so the innermost loop runs along contiguous output rows.
-pub fn conv2d(
-    p: &Conv2d,
-    input: &[f32],
-    weight: &[f32],
-    bias: &[f32],
-    out: &mut [f32],
-) -> Result<()> {
+/// Output channels per register tile.
+const TILE_OC: usize = 4;
+/// Output columns per register tile.
+const TILE_OX: usize = 8;
+
+/// The engine's convolution. Output channels are processed in blocks of [`TILE_OC`] and each
+/// output row in tiles of [`TILE_OX`] columns; a tile keeps its 4×8 sums in registers while it
+/// walks (ic, ky, kx) in the specification's order (a short last block of channels repeats its
+/// last channel and discards the copies; a row's last tile is shifted left to end at the row's
+/// end, recomputing a few identical values). Every output element therefore receives the same
+/// terms in the same order as [`conv2d_spec`]: the results are byte-identical (tested).
+pub fn conv2d(p: &Conv2d, input: &[f32], weight: &[f32], bias: &[f32], out: &mut [f32]) -> Result<()> {
     p.validate(input.len(), weight.len(), bias.len(), out.len())?;
     let (oh, ow) = p.out_hw();
-    let (k, s) = (p.k, p.stride);
+    let (k, s, pad) = (p.k, p.stride, p.pad);
+    if k > MAX_K {
+        return conv2d_spec(p, input, weight, bias, out);
+    }
     let plane_in = p.in_h * p.in_w;
     let plane_out = oh * ow;
-    // Columns ox whose tap kx reads inside the input without padding: [lo, hi).
-    let interior = |kx: usize| -> (usize, usize) {
-        // ix = ox·s + kx − pad ∈ [0, in_w)
-        let lo = if kx >= p.pad {
-            0
-        } else {
-            (p.pad - kx).div_ceil(s)
-        };
-        let hi_num = p.in_w + p.pad;
-        let hi = if hi_num > kx {
-            ((hi_num - kx - 1) / s + 1).min(ow)
-        } else {
-            0
-        };
-        (lo.min(ow), hi.max(lo.min(ow)))
-    };
-    for (oc, out_plane) in out.chunks_exact_mut(plane_out).enumerate() {
-        out_plane.fill(bias[oc]);
-        for ic in 0..p.in_ch {
-            let in_plane = &input[ic * plane_in..(ic + 1) * plane_in];
-            let w_base = (oc * p.in_ch + ic) * k * k;
-            for ky in 0..k {
-                for kx in 0..k {
-                    let wv = weight[w_base + ky * k + kx];
-                    let (lo, hi) = interior(kx);
-                    for oy in 0..oh {
-                        let Some(iy) =
-                            source((oy * s + ky) as isize - p.pad as isize, p.in_h, p.mode)
-                        else {
-                            continue;
-                        };
-                        let in_row = &in_plane[iy * p.in_w..(iy + 1) * p.in_w];
-                        let out_row = &mut out_plane[oy * ow..(oy + 1) * ow];
-                        if hi <= lo {
-                            // No interior column for this tap.
-                        } else if s == 1 {
-                            let start = lo + kx - p.pad;
-                            let src = &in_row[start..start + (hi - lo)];
-                            for (o, &x) in out_row[lo..hi].iter_mut().zip(src) {
-                                *o += wv * x;
+    let per_oc = p.in_ch * k * k;
+    let mut oc0 = 0;
+    while oc0 < p.out_ch {
+        let block = (p.out_ch - oc0).min(TILE_OC);
+        let mut ws: [&[f32]; TILE_OC] = [&[]; TILE_OC];
+        let mut bs = [0.0f32; TILE_OC];
+        for (o, (w, b)) in ws.iter_mut().zip(bs.iter_mut()).enumerate() {
+            let oc = oc0 + o.min(block - 1);
+            *w = &weight[oc * per_oc..(oc + 1) * per_oc];
+            *b = bias[oc];
+        }
+        for oy in 0..oh {
+            let mut rows = [None; MAX_K];
+            for (ky, r) in rows.iter_mut().enumerate().take(k) {
+                *r = source((oy * s + ky) as isize - pad as isize, p.in_h, p.mode);
+            }
+            let mut ox = 0;
+            while ox < ow {
+                let width = (ow - ox).min(TILE_OX);
+                if width < TILE_OX && ow >= TILE_OX {
+                    ox = ow - TILE_OX;
+                }
+                let width = width.max((ow - ox).min(TILE_OX));
+                // Every tap of the tile inside the row: contiguous (or strided) loads.
+                let interior = ox * s >= pad && (ox + TILE_OX - 1) * s + k <= p.in_w + pad;
+                let mut acc = [[0.0f32; TILE_OX]; TILE_OC];
+                for (a, &b) in acc.iter_mut().zip(&bs) {
+                    *a = [b; TILE_OX];
+                }
+                for ic in 0..p.in_ch {
+                    let in_plane = &input[ic * plane_in..(ic + 1) * plane_in];
+                    for (ky, row) in rows.iter().enumerate().take(k) {
+                        for kx in 0..k {
+                            let mut xs = [0.0f32; TILE_OX];
+                            if let Some(iy) = *row {
+                                let in_row = &in_plane[iy * p.in_w..(iy + 1) * p.in_w];
+                                if interior {
+                                    let base = ox * s + kx - pad;
+                                    if s == 1 {
+                                        xs.copy_from_slice(&in_row[base..base + TILE_OX]);
+                                    } else {
+                                        for (j, x) in xs.iter_mut().enumerate() {
+                                            *x = in_row[base + j * s];
+                                        }
+                                    }
+                                } else {
+                                    for (j, x) in xs.iter_mut().enumerate().take(width) {
+                                        let ix = ((ox + j) * s + kx) as isize - pad as isize;
+                                        if let Some(i) = source(ix, p.in_w, p.mode) {
+                                            *x = in_row[i];
+                                        }
+                                    }
+                                }
                             }
-                        } else {
-                            for (ox, o) in out_row.iter_mut().enumerate().take(hi).skip(lo) {
-                                *o += wv * in_row[ox * s + kx - p.pad];
-                            }
-                        }
-                        if p.mode == Padding::Reflect {
-                            for ox in (0..lo).chain(hi..ow) {
-                                if let Some(ix) =
-                                    source((ox * s + kx) as isize - p.pad as isize, p.in_w, p.mode)
-                                {
-                                    out_row[ox] += wv * in_row[ix];
+                            let t = (ic * k + ky) * k + kx;
+                            for (a, w) in acc.iter_mut().zip(&ws) {
+                                let wv = w[t];
+                                for j in 0..TILE_OX {
+                                    a[j] += wv * xs[j];
                                 }
                             }
                         }
                     }
                 }
+                for (o, a) in acc.iter().enumerate().take(block) {
+                    let dst = &mut out[(oc0 + o) * plane_out + oy * ow + ox..][..width];
+                    for (d, &v) in dst.iter_mut().zip(a) {
+                        *d = p.act.apply(v);
+                    }
+                }
+                ox += width;
             }
         }
-        if p.act == Activation::Relu {
-            for o in out_plane.iter_mut() {
-                *o = Activation::Relu.apply(*o);
-            }
-        }
+        oc0 += block;
     }
     Ok(())
 }
+
+/// Largest kernel the tiled path handles (larger kernels run the specification).
+const MAX_K: usize = 8;
 
 #[cfg(test)]
 mod tests {
@@ -251,6 +264,11 @@ mod tests {
             (2, 6, 8, 4, 2, 2, 0, Padding::Zeros),
             (5, 4, 4, 6, 1, 1, 0, Padding::Zeros),
             (2, 5, 5, 2, 7, 2, 3, Padding::Zeros),
+            (3, 5, 21, 9, 3, 1, 1, Padding::Zeros),
+            (3, 6, 21, 8, 3, 1, 1, Padding::Reflect),
+            (2, 9, 37, 5, 3, 2, 1, Padding::Reflect),
+            (4, 4, 19, 6, 1, 1, 0, Padding::Zeros),
+            (2, 8, 18, 4, 2, 2, 0, Padding::Zeros),
         ];
         for &(ic, h, w, oc, k, s, pad, mode) in &cases {
             for act in [Activation::None, Activation::Relu] {
