@@ -1297,10 +1297,56 @@ mod tests {
     }
 
     #[test]
+    fn counts_stay_in_band_over_seeds() {
+        for cfg in [&CRN_R18, &TINY] {
+            let (mut omin, mut omax, mut pmin, mut pmax) = (usize::MAX, 0, usize::MAX, 0);
+            for seed in 0..32 {
+                let s = synthetic_scene(cfg, seed);
+                omin = omin.min(s.objects.len());
+                omax = omax.max(s.objects.len());
+                pmin = pmin.min(s.radar_points.len());
+                pmax = pmax.max(s.radar_points.len());
+            }
+            let (objs, pts) = if cfg.name == "tiny" {
+                ((3, 12), (100, 300))
+            } else {
+                ((20, 40), (1000, 3000))
+            };
+            assert!(
+                omin >= objs.0 && omax <= objs.1,
+                "{}: objects {omin}..{omax}",
+                cfg.name
+            );
+            assert!(
+                pmin >= pts.0 && pmax <= pts.1,
+                "{}: points {pmin}..{pmax}",
+                cfg.name
+            );
+        }
+    }
+
+    #[test]
     fn print_seed0_counts() {
         for cfg in [&CRN_R18, &TINY] {
+            let t = std::time::Instant::now();
             let s = synthetic_scene(cfg, 0);
+            let dt = t.elapsed().as_secs_f64();
             let b = with_bad_points(&s);
+            let kept: Vec<usize> = s
+                .calib
+                .iter()
+                .map(|c| {
+                    s.radar_points
+                        .iter()
+                        .filter(|p| fate(cfg, c, p) == Fate::Kept)
+                        .count()
+                })
+                .collect();
+            println!(
+                "{}: generated in {:.1} ms, kept radar points per camera {kept:?}",
+                cfg.name,
+                dt * 1e3
+            );
             println!(
                 "{}: {} objects, {} radar points ({} with bad points)",
                 cfg.name,
