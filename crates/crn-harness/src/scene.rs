@@ -35,12 +35,14 @@ struct RigCamera {
 
 /// The nuScenes camera rig, in model order (see [`CAMERA_NAMES`]).
 ///
-/// Source: the `calibrated_sensor` records of the six cameras used by v1.0-mini scene-0061
-/// (log n015-2018-07-24-11-22-45+0800), i.e. `camera_intrinsic`, `translation` and `rotation`
-/// as they appear in `v1.0-mini/calibrated_sensor.json`. The numbers were taken from several
-/// independent public copies of those records (BEV-perception demo fixtures and nuScenes
-/// tooling on GitHub that embed the mini split's calibration); all copies agree digit for digit,
-/// and CAM_FRONT matches the values quoted in the task brief.
+/// Source: the `calibrated_sensor` records (`camera_intrinsic`, `translation`, `rotation`) of
+/// the six cameras of the n015 car in nuScenes v1.0-mini, the records scene-0061 uses, as they
+/// appear in `v1.0-mini/calibrated_sensor.json`. The digits were taken from several independent
+/// public copies of those records on GitHub (BEV-perception demos, nuScenes tooling and test
+/// fixtures that embed the mini split's calibration, one of them a table transcribed from
+/// `v1.0-mini/calibrated_sensor.json` of log n015); every copy agrees digit for digit, and
+/// CAM_FRONT matches the values quoted in the task brief. That scene-0061's log is
+/// n015-2018-07-24-11-22-45+0800 is from memory, not from those copies.
 const RIG: [RigCamera; 6] = [
     // CAM_FRONT_LEFT
     RigCamera {
