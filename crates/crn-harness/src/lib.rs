@@ -3,8 +3,10 @@
 //! safetensors I/O, comparison metrics and the host weight converter.
 
 pub mod aligned;
+pub mod inputs;
 pub mod metrics;
 pub mod rng;
+pub mod scene;
 pub mod tensor;
 
 pub use tensor::{Tensor, TensorMap};
