@@ -2,8 +2,10 @@
 //! (written from CRN-SPEC.md, never calling crn-core kernels), synthetic scenes and weights,
 //! safetensors I/O, comparison metrics and the host weight converter.
 
+pub mod checkpoint;
 pub mod metrics;
 pub mod rng;
+pub mod synthetic_weights;
 pub mod tensor;
 
 pub use tensor::{Tensor, TensorMap};
