@@ -220,6 +220,14 @@ fn out_channel(spec: &LayerSpec, i: usize) -> usize {
     }
 }
 
+fn lookup<'m>(sd: &'m TensorMap, module: &str, suffix: &str) -> Result<&'m Tensor, CheckReport> {
+    let name = format!("{module}.{suffix}");
+    sd.get(&name).ok_or_else(|| CheckReport {
+        missing: vec![(name, Vec::new())],
+        ..CheckReport::default()
+    })
+}
+
 /// Folds every layer's BN into its weight and bias. In f64, rounded once to f32:
 /// `s = γ / sqrt(var + eps)`, `w'[o, …] = w[o, …]·s[o]` (o on dim 1 for a transposed conv),
 /// `b' = (b − mean)·s + β` (b = 0 when the conv has no bias). A layer without BN keeps its
@@ -232,33 +240,22 @@ pub fn fold(cfg: &ModelConfig, sd: &TensorMap) -> Result<TensorMap, CheckReport>
     let mut out = TensorMap::new();
     for id in layer_ids(cfg) {
         let spec = layer_spec(cfg, id);
-        let get = |name: String| sd.get(&name).ok_or((name, Vec::new()));
-        let fetch = || -> Result<_, (String, Vec<usize>)> {
-            let w = get(format!("{}.weight", spec.name))?;
-            let b = if spec.has_bias {
-                Some(get(format!("{}.bias", spec.name))?)
-            } else {
-                None
-            };
-            let bn = match &spec.bn {
-                Some(bn) => Some((
-                    get(format!("{}.weight", bn.name))?,
-                    get(format!("{}.bias", bn.name))?,
-                    get(format!("{}.running_mean", bn.name))?,
-                    get(format!("{}.running_var", bn.name))?,
-                    reference_eps(bn.eps),
-                )),
-                None => None,
-            };
-            Ok((w, b, bn))
+        // check_state_dict has proven every tensor present; `lookup` only keeps this total.
+        let w = lookup(sd, &spec.name, "weight")?;
+        let b = if spec.has_bias {
+            Some(lookup(sd, &spec.name, "bias")?)
+        } else {
+            None
         };
-        // check_state_dict has proven every tensor present; this only keeps the code total.
-        let (w, b, bn) = match fetch() {
-            Ok(t) => t,
-            Err(missing) => {
-                report.missing.push(missing);
-                return Err(report);
-            }
+        let bn = match &spec.bn {
+            Some(bn) => Some((
+                lookup(sd, &bn.name, "weight")?,
+                lookup(sd, &bn.name, "bias")?,
+                lookup(sd, &bn.name, "running_mean")?,
+                lookup(sd, &bn.name, "running_var")?,
+                reference_eps(bn.eps),
+            )),
+            None => None,
         };
         let bias = |o: usize| b.map_or(0.0, |b| f64::from(b.data[o]));
         let (weight, bias): (Vec<f64>, Vec<f64>) = match bn {

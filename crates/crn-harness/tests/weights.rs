@@ -316,6 +316,32 @@ fn f32_lookup_errors() {
 }
 
 #[test]
+fn per_channel_quant_must_point_at_another_entry() {
+    let build = |params: usize| {
+        let mut w = BlobWriter::new(&TINY, Precision::Int8, Rounding::SingleTiesUp);
+        let q = Quant::PerChannel { axis: 0, params };
+        w.push("w", DType::I8, &[2, 3], q, vec![0; 6]).unwrap();
+        w.push("w.params", DType::I32, &[2, 2], Quant::None, vec![0; 16])
+            .unwrap();
+        AlignedBlob::new(&w.to_bytes().unwrap())
+    };
+    let ok = build(1);
+    let b = Blob::parse(ok.as_bytes(), &TINY).unwrap();
+    assert_eq!(
+        b.entry(0).unwrap().quant,
+        Quant::PerChannel { axis: 0, params: 1 }
+    );
+    assert_eq!(b.find("w.params").unwrap().dims(), &[2, 2]);
+    for bad in [0, 2] {
+        assert_eq!(
+            parse_err(build(bad).as_bytes(), &TINY),
+            Error::BlobMalformed,
+            "params {bad}"
+        );
+    }
+}
+
+#[test]
 fn write_blob_puts_manifest_tensors_first_then_the_rest_by_name() {
     let mut folded = fold(&TINY, &synthetic_state_dict(&TINY, 5)).unwrap();
     folded.insert("zz.extra".into(), Tensor::new(vec![], vec![1.0]).unwrap());

@@ -239,7 +239,7 @@ impl TensorEntry<'_> {
 }
 
 /// A validated weight blob borrowed in place.
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Copy)]
 pub struct Blob<'a> {
     /// Exactly `total_size` bytes (the CRC trailer included).
     bytes: &'a [u8],
@@ -248,6 +248,18 @@ pub struct Blob<'a> {
     fingerprint: u64,
     tensor_count: usize,
     table_offset: usize,
+}
+
+impl core::fmt::Debug for Blob<'_> {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.debug_struct("Blob")
+            .field("total_size", &self.bytes.len())
+            .field("precision", &self.precision)
+            .field("rounding", &self.rounding)
+            .field("fingerprint", &self.fingerprint)
+            .field("tensor_count", &self.tensor_count)
+            .finish()
+    }
 }
 
 /// CRC32 (IEEE 802.3, `CRC_32_ISO_HDLC`: reflected, polynomial 0x04C11DB7, init and xor-out
