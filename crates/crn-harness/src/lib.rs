@@ -3,10 +3,12 @@
 //! safetensors I/O, comparison metrics and the host weight converter.
 
 pub mod aligned;
+pub mod checkpoint;
 pub mod inputs;
 pub mod metrics;
 pub mod rng;
 pub mod scene;
+pub mod synthetic_weights;
 pub mod tensor;
 
 pub use tensor::{Tensor, TensorMap};
