@@ -751,6 +751,7 @@ mod tests {
         const P: Plan = plan(&TINY);
         static ARENA: [u8; P.arena_bytes] = [0; P.arena_bytes];
         assert_eq!(ARENA.len(), P.arena_bytes);
-        assert!(P.arena_bytes < 512 * 1024, "tiny arena {}", P.arena_bytes);
+        let bytes = std::hint::black_box(P.arena_bytes);
+        assert!(bytes < 512 * 1024, "tiny arena {bytes}");
     }
 }
