@@ -1,1 +1,195 @@
-//! Voxel pooling to BEV (CRN-SPEC §4).
+//! Voxel pooling to BEV (CRN-SPEC §4, docs/front-half-rules.md "Pooling"), f32.
+//!
+//! `pool.bev` (`Bev`, 2C × Y × X) holds the per-cell sums while the cameras run and the
+//! averages after [`finish`]. Each frustum column (n, d, w) whose `LutCell` entry is a cell adds
+//! its 2C channels `[rvt.frustum[·][d][w] | radar.context[·][d][w]]` to that cell. Every BEV
+//! value therefore receives its terms in the order camera 0..N, then d, then w (the channel
+//! loop inside a column touches distinct values and does not affect any sum). Columns with
+//! entry −1 (outside the grid) are skipped; they were counted as dropped when the tables were
+//! built. The average is the sum times the stored f32 reciprocal `1 / max(count, 1)`, so an
+//! empty cell stays 0.
+
+use crate::arena::{cast_mut, Arena};
+use crate::config::ModelConfig;
+use crate::error::{Error, Result};
+use crate::kernels::check_len;
+use crate::plan::BufferId;
+
+/// Zeroes the BEV sums (start of a frame).
+pub fn clear(cfg: &ModelConfig, arena: &mut Arena) -> Result<()> {
+    let bev = arena.f32(BufferId::Bev)?;
+    check_len(cfg.bev_channels() * cfg.bev_cells(), bev.len())?;
+    bev.fill(0.0);
+    Ok(())
+}
+
+/// [`Step::Pool`](crate::plan::Step::Pool): adds camera `cam`'s columns `[RvtFrustum |
+/// RadarContext]` (both C × D × W) to the BEV sums through `LutCell`.
+///
+/// Errors: `cam ≥ cameras` ([`Error::ShapeMismatch`]); a `LutCell` entry that is neither −1
+/// nor a cell index ([`Error::LutMissing`]: the tables were not built into this arena). The
+/// entries are validated before any sum is touched.
+pub fn accumulate(cfg: &ModelConfig, cam: usize, arena: &mut Arena) -> Result<()> {
+    if cam >= cfg.cameras {
+        return Err(Error::ShapeMismatch {
+            expected: cfg.cameras,
+            got: cam,
+        });
+    }
+    let (cn, dn, wn) = (cfg.context_channels, cfg.depth_bins, cfg.feat_w());
+    let columns = dn * wn;
+    let cells = cfg.bev_cells();
+    let [bev_b, cell_b, frustum_b, radar_b] = arena.views([
+        BufferId::Bev,
+        BufferId::LutCell,
+        BufferId::RvtFrustum,
+        BufferId::RadarContext,
+    ])?;
+    let bev: &mut [f32] = cast_mut(bev_b)?;
+    let cell_all: &[i32] = cast_mut(cell_b)?;
+    let frustum: &[f32] = cast_mut(frustum_b)?;
+    let radar: &[f32] = cast_mut(radar_b)?;
+    check_len(2 * cn * cells, bev.len())?;
+    check_len(cn * columns, frustum.len())?;
+    check_len(cn * columns, radar.len())?;
+    let lut = cell_all
+        .get(cam * columns..(cam + 1) * columns)
+        .ok_or(Error::LutMissing)?;
+    if lut.iter().any(|&c| c < -1 || c >= cells as i32) {
+        return Err(Error::LutMissing);
+    }
+    let (bev_img, bev_rad) = bev.split_at_mut(cn * cells);
+    // Column (d, w) is index d·W + w of both the table and the C × D × W feature planes.
+    for (column, &entry) in lut.iter().enumerate() {
+        let Ok(cell) = usize::try_from(entry) else {
+            continue;
+        };
+        for c in 0..cn {
+            bev_img[c * cells + cell] += frustum[c * columns + column];
+            bev_rad[c * cells + cell] += radar[c * columns + column];
+        }
+    }
+    Ok(())
+}
+
+/// [`Step::PoolFinish`](crate::plan::Step::PoolFinish): `Bev[c][cell] *= LutRecip[cell]`.
+pub fn finish(cfg: &ModelConfig, arena: &mut Arena) -> Result<()> {
+    let cells = cfg.bev_cells();
+    let [bev, recip] = arena.f32s([BufferId::Bev, BufferId::LutRecip])?;
+    check_len(cfg.bev_channels() * cells, bev.len())?;
+    check_len(cells, recip.len())?;
+    for plane in bev.chunks_exact_mut(cells) {
+        for (v, &r) in plane.iter_mut().zip(recip.iter()) {
+            *v *= r;
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::build_luts;
+    use crate::geometry::test_support::*;
+    use std::vec::Vec;
+
+    /// Feature value of (camera, half, channel, d, w): distinct, exactly representable.
+    fn feature(cam: usize, radar: bool, c: usize, d: usize, w: usize) -> f32 {
+        (1000 * cam + 500 * radar as usize + 100 * c + 10 * d + w) as f32 + 1.0
+    }
+
+    fn fill(cfg: &ModelConfig, arena: &mut Arena, cam: usize) {
+        let (cn, dn, wn) = (cfg.context_channels, cfg.depth_bins, cfg.feat_w());
+        let [f, r] = arena
+            .f32s([BufferId::RvtFrustum, BufferId::RadarContext])
+            .unwrap();
+        for c in 0..cn {
+            for d in 0..dn {
+                for w in 0..wn {
+                    f[(c * dn + d) * wn + w] = feature(cam, false, c, d, w);
+                    r[(c * dn + d) * wn + w] = feature(cam, true, c, d, w);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn averages_by_hand() {
+        // MICRO tables (geometry::tests::micro_tables_by_hand), cell = iy·4 + ix, [cam][d][w]:
+        // camera 0: d0 → 11, 11, 7; d1 → dropped ×3. camera 1: d0 → 8, 8, 4; d1 → 13, 9, 1.
+        let cfg = &MICRO;
+        let mut mem = AlignedBytes::for_config(cfg);
+        let mut arena = mem.arena(cfg);
+        build_luts(cfg, &micro_calib(), &mut arena).unwrap();
+        // Garbage in the sums must not survive `clear`.
+        arena.f32(BufferId::Bev).unwrap().fill(7.0);
+        clear(cfg, &mut arena).unwrap();
+        for cam in 0..2 {
+            fill(cfg, &mut arena, cam);
+            accumulate(cfg, cam, &mut arena).unwrap();
+        }
+        finish(cfg, &mut arena).unwrap();
+        let bev = arena.f32(BufferId::Bev).unwrap().to_vec();
+        let cells = cfg.bev_cells();
+        let cn = cfg.context_channels;
+        // (cell, [(cam, d, w)...]) of every hit cell.
+        let hits: [(usize, &[(usize, usize, usize)]); 7] = [
+            (11, &[(0, 0, 0), (0, 0, 1)]),
+            (7, &[(0, 0, 2)]),
+            (8, &[(1, 0, 0), (1, 0, 1)]),
+            (4, &[(1, 0, 2)]),
+            (13, &[(1, 1, 0)]),
+            (9, &[(1, 1, 1)]),
+            (1, &[(1, 1, 2)]),
+        ];
+        let mut want = std::vec![0.0f32; 2 * cn * cells];
+        for (cell, cols) in hits {
+            for half in 0..2 {
+                for c in 0..cn {
+                    let sum: f32 = cols
+                        .iter()
+                        .map(|&(n, d, w)| feature(n, half == 1, c, d, w))
+                        .sum();
+                    want[(half * cn + c) * cells + cell] = sum / cols.len() as f32;
+                }
+            }
+        }
+        assert_eq!(bev, want);
+        // E.g. cell 11, image channel 0: (f(0,0,0,0) + f(0,0,0,1)) / 2 = (1 + 2) / 2.
+        assert_eq!(bev[11], 1.5);
+        // Radar channel 2 of cell 8: camera 1, c = 2 at (0, 0) and (0, 1): (1701 + 1702) / 2.
+        assert_eq!(bev[(cn + 2) * cells + 8], 1701.5);
+        // Empty cells are 0 in every channel, and camera 0's dropped columns (d = 1, values
+        // 11..13 + 100c) appear nowhere.
+        for cell in [0, 2, 3, 5, 6, 10, 12, 14, 15] {
+            assert!((0..2 * cn).all(|c| bev[c * cells + cell] == 0.0));
+        }
+        let image_total: f32 = bev[..cells].iter().sum();
+        assert_eq!(
+            image_total,
+            1.5 + 3.0 + 1001.5 + 1003.0 + 1011.0 + 1012.0 + 1013.0
+        );
+    }
+
+    #[test]
+    fn bad_camera_or_table_is_an_error() {
+        let cfg = &MICRO;
+        let mut mem = AlignedBytes::for_config(cfg);
+        let mut arena = mem.arena(cfg);
+        build_luts(cfg, &micro_calib(), &mut arena).unwrap();
+        clear(cfg, &mut arena).unwrap();
+        assert!(matches!(
+            accumulate(cfg, 2, &mut arena),
+            Err(Error::ShapeMismatch { .. })
+        ));
+        {
+            let [cb] = arena.views([BufferId::LutCell]).unwrap();
+            let cells: &mut [i32] = cast_mut(cb).unwrap();
+            cells[4] = 16;
+        }
+        let before: Vec<f32> = arena.f32(BufferId::Bev).unwrap().to_vec();
+        assert_eq!(accumulate(cfg, 0, &mut arena), Err(Error::LutMissing));
+        assert_eq!(arena.f32(BufferId::Bev).unwrap().to_vec(), before);
+        assert!(accumulate(cfg, 1, &mut arena).is_ok());
+    }
+}
