@@ -3,8 +3,9 @@
 //! `pool.bev` (`Bev`, 2C × Y × X) holds the per-cell sums while the cameras run and the
 //! averages after [`finish`]. Each frustum column (n, d, w) whose `LutCell` entry is a cell adds
 //! its 2C channels `[rvt.frustum[·][d][w] | radar.context[·][d][w]]` to that cell. Every BEV
-//! value therefore receives its terms in the order camera 0..N, then d, then w (the channel
-//! loop inside a column touches distinct values and does not affect any sum). Columns with
+//! value therefore receives its terms in the order camera 0..N, then d, then w. (The loop runs
+//! channel by channel for locality; channels are independent sums, so this does not change any
+//! result bit.) Columns with
 //! entry −1 (outside the grid) are skipped; they were counted as dropped when the tables were
 //! built. The average is the sum times the stored f32 reciprocal `1 / max(count, 1)`, so an
 //! empty cell stays 0.
@@ -58,15 +59,20 @@ pub fn accumulate(cfg: &ModelConfig, cam: usize, arena: &mut Arena) -> Result<()
     if lut.iter().any(|&c| c < -1 || c >= cells as i32) {
         return Err(Error::LutMissing);
     }
-    let (bev_img, bev_rad) = bev.split_at_mut(cn * cells);
-    // Column (d, w) is index d·W + w of both the table and the C × D × W feature planes.
-    for (column, &entry) in lut.iter().enumerate() {
-        let Ok(cell) = usize::try_from(entry) else {
-            continue;
-        };
-        for c in 0..cn {
-            bev_img[c * cells + cell] += frustum[c * columns + column];
-            bev_rad[c * cells + cell] += radar[c * columns + column];
+    // Channel by channel (one BEV plane and one feature plane at a time, for locality); within
+    // a channel the columns run in table order d·W + w, which is the order every cell sees.
+    let planes = bev.chunks_exact_mut(cells).zip(
+        frustum
+            .chunks_exact(columns)
+            .chain(radar.chunks_exact(columns)),
+    );
+    for (bev_plane, features) in planes {
+        for (&entry, &value) in lut.iter().zip(features) {
+            if let Ok(cell) = usize::try_from(entry) {
+                if let Some(sum) = bev_plane.get_mut(cell) {
+                    *sum += value;
+                }
+            }
         }
     }
     Ok(())
@@ -133,7 +139,8 @@ mod tests {
         let cells = cfg.bev_cells();
         let cn = cfg.context_channels;
         // (cell, [(cam, d, w)...]) of every hit cell.
-        let hits: [(usize, &[(usize, usize, usize)]); 7] = [
+        type Column = (usize, usize, usize);
+        let hits: [(usize, &[Column]); 7] = [
             (11, &[(0, 0, 0), (0, 0, 1)]),
             (7, &[(0, 0, 2)]),
             (8, &[(1, 0, 0), (1, 0, 1)]),
