@@ -1,1 +1,0 @@
-//! Radar stream (CRN-SPEC §2).

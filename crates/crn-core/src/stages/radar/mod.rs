@@ -1,0 +1,143 @@
+//! Radar stream of one camera (CRN-SPEC §2, §13; `docs/front-half-rules.md`):
+//! ego-frame radar points → perspective-view points ([`project`]) → pillars ([`voxelize`]) →
+//! PillarFeatureNet ([`pfn`]) → canvas ([`scatter`]) → SECOND → SECONDFPN → context and
+//! occupancy heads ([`backbone_and_heads`]), writing `radar.context` and `radar.occupancy`.
+//!
+//! Every buffer is a planned arena buffer; each step borrows only the buffers alive at it
+//! (`plan.rs`), so buffers whose lifetimes do not overlap may share bytes.
+//!
+//! Counters ([`RadarDiag`]) account for every point:
+//! - frame level (counted only when `first_camera`): `nonfinite`, `sweep`;
+//! - projection: surviving points = `behind + beyond + outside_image + truncated + (n − dummy)`
+//!   where `n` is what [`project`] returns;
+//! - voxelization: `n = voxel_range + pillar_full + pillar_overflow + kept`, and `pillars` is
+//!   the number of pillars opened.
+//!
+//! Counters are added to (saturating), never reset, so a caller can keep one per camera or
+//! accumulate a frame total.
+
+mod backbone;
+mod pillars;
+mod project;
+
+pub use backbone::backbone_and_heads;
+pub use pillars::{pfn, scatter, voxelize};
+pub use project::{project, PV_FEATURES};
+
+use crate::arena::{cast, cast_mut, Arena};
+use crate::config::ModelConfig;
+use crate::error::Result;
+use crate::geometry::CameraProjection;
+use crate::input::RadarPoint;
+use crate::plan::BufferId;
+use crate::weights::model::ModelWeights;
+
+#[cfg(test)]
+mod tests;
+
+/// Per-camera drop/keep counters; frame-level counters counted only when `first_camera`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct RadarDiag {
+    /// Points with a non-finite field (frame level).
+    pub nonfinite: u32,
+    /// Points whose sweep index is not an integer in `[0, radar_sweeps)` (frame level).
+    pub sweep: u32,
+    /// Camera depth ≤ 0.1 m (offline f64 projection).
+    pub behind: u32,
+    /// Camera depth ≥ 100 m (offline) or ≥ `depth_max` (online, f32).
+    pub beyond: u32,
+    /// Outside the raw image (offline) or outside the network input after ida (online).
+    pub outside_image: u32,
+    /// Points after the first `radar_points_per_camera` in sweep order.
+    pub truncated: u32,
+    /// Perspective-view points outside the pillar grid.
+    pub voxel_range: u32,
+    /// Points whose pillar already holds `max_points_per_pillar` points.
+    pub pillar_full: u32,
+    /// Points that would open pillar number `max_pillars` or later.
+    pub pillar_overflow: u32,
+    /// 1 when the camera got the dummy point.
+    pub dummy: u32,
+    /// Points stored in a pillar slot (the dummy point included).
+    pub kept: u32,
+    /// Pillars opened.
+    pub pillars: u32,
+}
+
+/// Adds one to a counter without overflow.
+#[inline]
+fn bump(counter: &mut u32) {
+    *counter = counter.saturating_add(1);
+}
+
+/// Steps RadarProject..=RadarOccupancyHead for one camera; writes RadarContext and
+/// RadarOccupancy.
+pub fn run(
+    cfg: &ModelConfig,
+    w: &ModelWeights,
+    proj: &CameraProjection,
+    points: &[RadarPoint],
+    first_camera: bool,
+    arena: &mut Arena,
+    diag: &mut RadarDiag,
+) -> Result<()> {
+    use BufferId as B;
+    cfg.check()?;
+    // RadarProject.
+    let n = {
+        let [pv] = arena.f32s([B::RadarPv])?;
+        project(cfg, proj, points, first_camera, pv, diag)
+    };
+    // RadarVoxelize.
+    let pillars = {
+        let [pv, points, coords, counts, map] = arena.views([
+            B::RadarPv,
+            B::PillarPoints,
+            B::PillarCoords,
+            B::PillarCounts,
+            B::PillarMap,
+        ])?;
+        voxelize(
+            cfg,
+            cast::<f32>(pv)?,
+            n,
+            cast_mut::<f32>(points)?,
+            cast_mut::<u32>(coords)?,
+            cast_mut::<u8>(counts)?,
+            cast_mut::<u16>(map)?,
+            diag,
+        )
+    };
+    // RadarPfn.
+    {
+        let [points, counts, scratch, features] = arena.views([
+            B::PillarPoints,
+            B::PillarCounts,
+            B::PfnScratch,
+            B::PillarFeatures,
+        ])?;
+        pfn(
+            cfg,
+            w,
+            cast::<f32>(points)?,
+            cast::<u8>(counts)?,
+            pillars,
+            cast_mut::<f32>(scratch)?,
+            cast_mut::<f32>(features)?,
+        )?;
+    }
+    // RadarScatter.
+    {
+        let [features, coords, canvas] =
+            arena.views([B::PillarFeatures, B::PillarCoords, B::RadarCanvas])?;
+        scatter(
+            cfg,
+            cast::<f32>(features)?,
+            cast::<u32>(coords)?,
+            pillars,
+            cast_mut::<f32>(canvas)?,
+        )?;
+    }
+    // Second0..=RadarOccupancyHead.
+    backbone_and_heads(cfg, w, arena)
+}
