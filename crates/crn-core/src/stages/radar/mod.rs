@@ -8,10 +8,10 @@
 //!
 //! Counters ([`RadarDiag`]) account for every point:
 //! - frame level (counted only when `first_camera`): `nonfinite`, `sweep`;
-//! - projection: surviving points = `behind + beyond + outside_image + truncated + (n − dummy)`
-//!   where `n` is what [`project`] returns;
-//! - voxelization: `n = voxel_range + pillar_full + pillar_overflow + kept`, and `pillars` is
-//!   the number of pillars opened.
+//! - projection: points surviving the frame tests = `behind + beyond + outside_image +
+//!   truncated + kept`, and [`project`] returns `n = kept + dummy`;
+//! - voxelization: `n = voxel_range + pillar_full + pillar_overflow + Σ counts`, and `pillars`
+//!   is the number of pillars opened (the dummy point's included).
 //!
 //! Counters are added to (saturating), never reset, so a caller can keep one per camera or
 //! accumulate a frame total.
@@ -58,9 +58,10 @@ pub struct RadarDiag {
     pub pillar_overflow: u32,
     /// 1 when the camera got the dummy point.
     pub dummy: u32,
-    /// Points stored in a pillar slot (the dummy point included).
+    /// Real points written to the perspective-view buffer (after truncation; the dummy point
+    /// is not counted).
     pub kept: u32,
-    /// Pillars opened.
+    /// Pillars opened (the dummy point's included).
     pub pillars: u32,
 }
 

@@ -33,7 +33,7 @@ fn cell_of(cfg: &ModelConfig, point: &[f32]) -> (f32, f32, f32) {
 ///   `map`: canvas cell `iy·cols + ix` → pillar + 1 (0 = empty). All four are cleared first.
 /// - A point outside `[0, cols) × [0, rows) × [0, 1)` → `voxel_range`; into a full pillar →
 ///   `pillar_full`; opening pillar number `max_pillars` or later (or beyond the buffers'
-///   capacity) → `pillar_overflow`; otherwise it is stored (`kept`).
+///   capacity) → `pillar_overflow`; otherwise it is stored in its pillar's next slot.
 ///
 /// Returns the number of pillars (also added to `diag.pillars`).
 #[allow(clippy::too_many_arguments)]
@@ -62,9 +62,10 @@ pub fn voxelize(
     let mut pillars = 0usize;
     for point in pv.chunks_exact(PV_FEATURES).take(n) {
         let (ix, iy, iz) = cell_of(cfg, point);
-        // Negated so that NaN indices are out of range too.
-        let inside =
-            ix >= 0.0 && ix < cols as f32 && iy >= 0.0 && iy < rows as f32 && iz >= 0.0 && iz < 1.0;
+        // A NaN index is in no range.
+        let inside = (0.0..cols as f32).contains(&ix)
+            && (0.0..rows as f32).contains(&iy)
+            && (0.0..1.0).contains(&iz);
         if !inside {
             bump(&mut diag.voxel_range);
             continue;
@@ -112,7 +113,6 @@ pub fn voxelize(
         };
         dst.copy_from_slice(point);
         *count = next;
-        bump(&mut diag.kept);
     }
     diag.pillars = diag
         .pillars

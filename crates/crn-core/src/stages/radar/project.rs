@@ -54,8 +54,8 @@ fn camera_point(
     let ego = [p[f::X] as f64, p[f::Y] as f64, p[f::Z] as f64, 1.0];
     let cam = mul4v(&proj.ego_to_cam, ego);
     let depth = cam[2];
-    // Written so that a NaN (impossible for finite inputs) counts as behind.
-    if !(depth > 0.1) {
+    // A NaN (impossible for finite inputs) counts as behind.
+    if depth.is_nan() || depth <= 0.1 {
         return Err(CameraDrop::Behind);
     }
     if depth >= 100.0 {
@@ -88,7 +88,8 @@ fn camera_point(
 /// sweep index (sweep 0 in input order, then 1, …) without sorting: one pass over the points
 /// per sweep value. Keeps at most `min(radar_points_per_camera, pv.len() / 5)` points (the rest
 /// count as `truncated`); a camera without any kept point gets the dummy point
-/// `(0.1, depth_max − 1, 0.1, 0, 0)`. Returns the number of points written (dummy included).
+/// `(0.1, depth_max − 1, 0.1, 0, 0)`. Returns the number of points written (dummy included);
+/// `kept` counts the real ones.
 pub fn project(
     cfg: &ModelConfig,
     proj: &CameraProjection,
@@ -140,6 +141,7 @@ pub fn project(
             let speed = libm::sqrtf(vx * vx + vy * vy);
             let spd_n = (speed - cfg.speed_mean) / cfg.speed_std;
             row.copy_from_slice(&[u_in, depth, 1.0, rcs_n, spd_n]);
+            bump(&mut diag.kept);
             n += 1;
         }
     }

@@ -154,7 +154,13 @@ fn point_straight_ahead_has_hand_worked_features() {
     let p = [10.0, 0.0, 0.0, 12.359, 3.0, 4.0, 0.0];
     let (pv, n, d) = project_vec(&TINY, &camera(), &[p], true);
     assert_eq!(n, 1);
-    assert_eq!(d, RadarDiag::default());
+    assert_eq!(
+        d,
+        RadarDiag {
+            kept: 1,
+            ..Default::default()
+        }
+    );
     assert_eq!(pv[0], 88.0);
     assert_eq!(pv[1], 10.0);
     assert_eq!(pv[2], 1.0);
@@ -165,7 +171,11 @@ fn point_straight_ahead_has_hand_worked_features() {
 #[test]
 fn each_drop_reason_increments_exactly_its_counter() {
     let good = pt(10.0, 0.0, 0.0, 0.0);
-    let d0 = RadarDiag::default();
+    // The good point is kept in every case.
+    let d0 = RadarDiag {
+        kept: 1,
+        ..Default::default()
+    };
     let cases: [(&str, RadarPoint, RadarDiag); 13] = [
         (
             "nan rcs",
@@ -265,7 +275,17 @@ fn u_in_minus_one_to_zero_passes_projection_then_fails_voxel_range() {
     // ida u-offset −88.5: u' = 88 − 88.5 = −0.5, trunc → 0 passes; floor(−0.5/8) = −1.
     let proj = CameraProjection::new(&calib(-88.5), 0).unwrap();
     let (pv, n, d) = project_vec(&TINY, &proj, &[pt(10.0, 0.0, 0.0, 0.0)], true);
-    assert_eq!((n, pv[0], d), (1, -0.5, RadarDiag::default()));
+    assert_eq!(
+        (n, pv[0], d),
+        (
+            1,
+            -0.5,
+            RadarDiag {
+                kept: 1,
+                ..Default::default()
+            }
+        )
+    );
     let v = voxelize_vec(&TINY, &pv[..PV_FEATURES]);
     assert_eq!(v.n, 0);
     assert_eq!(
@@ -295,7 +315,16 @@ fn points_are_grouped_by_sweep_in_input_order() {
     // Sweeps [2, 0, 1, 0] → order p1, p3 (sweep 0), p2 (sweep 1), p0 (sweep 2).
     let points = row_of_points(&[2.0, 0.0, 1.0, 0.0]);
     let (pv, n, d) = project_vec(&TINY, &camera(), &points, true);
-    assert_eq!((n, d), (4, RadarDiag::default()));
+    assert_eq!(
+        (n, d),
+        (
+            4,
+            RadarDiag {
+                kept: 4,
+                ..Default::default()
+            }
+        )
+    );
     let expect = [89.76, 91.52, 90.64, 88.88];
     for (i, e) in expect.iter().enumerate() {
         assert!((pv[i * PV_FEATURES] - e).abs() < 1e-4, "{i}: {}", pv[i * 5]);
@@ -319,6 +348,7 @@ fn truncation_keeps_the_first_points_in_sweep_order() {
             3,
             RadarDiag {
                 truncated: 1,
+                kept: 3,
                 ..Default::default()
             }
         )
@@ -334,7 +364,7 @@ fn truncation_keeps_the_first_points_in_sweep_order() {
     let mut small = [0.0f32; 2 * PV_FEATURES + 3];
     let mut d = RadarDiag::default();
     let n = project(&cfg, &camera(), &points, true, &mut small, &mut d);
-    assert_eq!((n, d.truncated), (2, 2));
+    assert_eq!((n, d.truncated, d.kept), (2, 2, 2));
 }
 
 #[test]
@@ -342,13 +372,13 @@ fn empty_camera_gets_the_dummy_point() {
     // depth_max − 1 = 13.2 − 1 = 12.2.
     for points in [&[][..], &[pt(-1.0, 0.0, 0.0, 0.0)][..]] {
         let (pv, n, d) = project_vec(&TINY, &camera(), points, true);
-        assert_eq!((n, d.dummy), (1, 1));
+        assert_eq!((n, d.dummy, d.kept), (1, 1, 0));
         assert_eq!(pv[0], 0.1);
         assert!((pv[1] - 12.2).abs() < 1e-5);
         assert_eq!(&pv[2..5], &[0.1, 0.0, 0.0]);
         // It opens one real pillar: ix = floor(0.1/8) = 0, iy = floor(10.2/0.4) = 25.
         let v = voxelize_vec(&TINY, &pv[..n * PV_FEATURES]);
-        assert_eq!((v.n, v.diag.kept, v.diag.pillars), (1, 1, 1));
+        assert_eq!((v.n, v.counts[0], v.diag.pillars), (1, 1, 1));
         assert_eq!(&v.coords[..2], &[25, 0]);
     }
     // No room for even the dummy: nothing written, no panic.
@@ -369,7 +399,6 @@ fn nine_points_in_one_pillar_drop_one_as_full() {
         v.diag,
         RadarDiag {
             pillar_full: 1,
-            kept: 8,
             pillars: 1,
             ..Default::default()
         }
@@ -407,7 +436,6 @@ fn pillar_overflow_keeps_the_first_pillars() {
         v.diag,
         RadarDiag {
             pillar_overflow: 2,
-            kept: 129,
             pillars: 128,
             ..Default::default()
         }
@@ -601,8 +629,14 @@ fn reference_stream(
     diag.voxel_range += v.diag.voxel_range;
     diag.pillar_full += v.diag.pillar_full;
     diag.pillar_overflow += v.diag.pillar_overflow;
-    diag.kept += v.diag.kept;
     diag.pillars += v.diag.pillars;
+    // Voxelization ledger: every perspective-view point is dropped once or stored once.
+    let stored: u32 = v.counts[..v.n].iter().map(|&c| u32::from(c)).sum();
+    assert_eq!(
+        n as u32,
+        v.diag.voxel_range + v.diag.pillar_full + v.diag.pillar_overflow + stored
+    );
+    assert_eq!(n as u32, diag.kept + diag.dummy);
     let (c0, c1) = (cfg.pfn_channels[0], cfg.pfn_channels[1]);
     let slots = cfg.max_points_per_pillar;
     let mut scratch = vec![0.0; slots * (2 * c0 + c1)];
@@ -733,11 +767,11 @@ fn run_on_tiny_matches_the_unshared_composition() {
         assert!(context.iter().any(|&v| v != context[0]));
         // Every point is accounted for (rules: frame, camera, truncation, pillars).
         let frame_ok = points.len() as u32 - diag.nonfinite - diag.sweep;
-        let n = diag.voxel_range + diag.pillar_full + diag.pillar_overflow + diag.kept;
         assert_eq!(
             frame_ok,
-            diag.behind + diag.beyond + diag.outside_image + diag.truncated + n - diag.dummy
+            diag.behind + diag.beyond + diag.outside_image + diag.truncated + diag.kept
         );
+        assert_eq!(diag.kept as usize, cfg.radar_points_per_camera);
         assert!(diag.sweep > 0 && diag.behind > 0 && diag.beyond > 0 && diag.truncated > 0);
         assert!(diag.kept > 0 && diag.pillars > 1);
         // Deterministic: the same frame again gives the same bytes.
@@ -812,7 +846,7 @@ fn bad_inputs_never_panic() {
         assert!(occupancy.iter().all(|&v| v > 0.0 && v < 1.0), "{name}");
     }
     let (_, _, d) = run_arena(cfg, &w, &camera(), &nan);
-    assert_eq!((d.nonfinite, d.kept, d.pillars), (50, 1, 1));
+    assert_eq!((d.nonfinite, d.kept, d.pillars), (50, 0, 1));
     let (_, _, d) = run_arena(cfg, &w, &camera(), &huge);
     assert_eq!((d.beyond, d.behind, d.outside_image, d.sweep), (2, 2, 2, 1));
     // Huge velocities overflow speed² to +inf in f32 (the rules keep such a point); the
