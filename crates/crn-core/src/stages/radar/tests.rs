@@ -900,3 +900,30 @@ fn bad_inputs_never_panic() {
     };
     assert!(run(&bad, &w, &camera(), &[], true, &mut a, &mut d).is_err());
 }
+
+#[test]
+#[ignore = "full-size shapes, a few seconds: cargo test --release -- --ignored full_size"]
+fn full_size_shapes_run() {
+    use crate::config::{CRN_R18, CRN_R18_RANGE_77};
+    // The nuScenes-like ida of the full configs: scale 0.44, crop 140 rows.
+    let mut c = calib(0.0);
+    c.ida[0][0] = 0.44;
+    c.ida[1][1] = 0.44;
+    c.ida[1][3] = -140.0;
+    let proj = CameraProjection::new(&c, 0).unwrap();
+    for cfg in [&CRN_R18, &CRN_R18_RANGE_77] {
+        let cfg = &ModelConfig { cameras: 1, ..*cfg };
+        let store = random_store(cfg, 29);
+        let w = weights(cfg, &store);
+        let points = random_points(3000, 8);
+        let (context, occupancy, diag) = run_arena(cfg, &w, &proj, &points);
+        assert_eq!(context.len(), cfg.context_channels * cfg.depth_bins * 44);
+        assert!(context.iter().all(|v| v.is_finite()), "{}", cfg.name);
+        assert!(
+            occupancy.iter().all(|&v| v > 0.0 && v < 1.0),
+            "{}",
+            cfg.name
+        );
+        assert!(diag.pillars > 10, "{diag:?}");
+    }
+}
