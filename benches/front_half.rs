@@ -54,7 +54,9 @@ fn front_half(c: &mut Criterion) {
     });
     for stage in [Stage::Camera, Stage::Radar, Stage::Rvt, Stage::Pool] {
         let range = StageRange::new(stage, stage).expect("range");
-        g.bench_function(stage.name(), |b| b.iter(|| engine.run(&inputs, range, &mut NoObserver).expect("run")));
+        g.bench_function(stage.name(), |b| {
+            b.iter(|| engine.run(&inputs, range, &mut NoObserver).expect("run"))
+        });
     }
     g.bench_function("whole front half", |b| {
         b.iter(|| engine.run(&full_inputs, StageRange::ALL, &mut NoObserver).expect("run"))

@@ -65,7 +65,13 @@ fn capacity_overflow_is_truncated_deterministically_and_counted() {
         let d = diag.radar_per_camera[n];
         assert_eq!(
             (d.truncated, d.kept, d.pillars, d.pillar_full, d.pillar_overflow),
-            (rad.counts.truncated[n], rad.counts.kept[n], rad.counts.pillars[n], rad.counts.pillar_full[n], rad.counts.pillar_overflow[n]),
+            (
+                rad.counts.truncated[n],
+                rad.counts.kept[n],
+                rad.counts.pillars[n],
+                rad.counts.pillar_full[n],
+                rad.counts.pillar_overflow[n]
+            ),
             "camera {n}"
         );
     }
@@ -132,7 +138,10 @@ fn bad_calibration_is_an_error_when_tables_are_built() {
     assert!(matches!(e.set_calibration(&calib[..2]), Err(Error::ShapeMismatch { .. })));
     // Without valid tables nothing that needs them runs.
     let inputs = s.inputs();
-    assert_eq!(e.run(&inputs, StageRange::ALL, &mut crn_core::pipeline::NoObserver).err(), Some(Error::LutMissing));
+    assert_eq!(
+        e.run(&inputs, StageRange::ALL, &mut crn_core::pipeline::NoObserver).err(),
+        Some(Error::LutMissing)
+    );
 }
 
 #[test]

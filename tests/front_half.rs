@@ -25,8 +25,30 @@ fn check_all_stages(s: &Setup) {
     for n in 0..cfg.cameras {
         let d = &diag.radar_per_camera[n];
         let c = &rad.counts;
-        let got = [d.behind, d.beyond, d.outside_image, d.truncated, d.voxel_range, d.pillar_full, d.pillar_overflow, d.dummy, d.kept, d.pillars];
-        let want = [c.behind[n], c.beyond[n], c.outside_image[n], c.truncated[n], c.voxel_range[n], c.pillar_full[n], c.pillar_overflow[n], c.dummy[n], c.kept[n], c.pillars[n]];
+        let got = [
+            d.behind,
+            d.beyond,
+            d.outside_image,
+            d.truncated,
+            d.voxel_range,
+            d.pillar_full,
+            d.pillar_overflow,
+            d.dummy,
+            d.kept,
+            d.pillars,
+        ];
+        let want = [
+            c.behind[n],
+            c.beyond[n],
+            c.outside_image[n],
+            c.truncated[n],
+            c.voxel_range[n],
+            c.pillar_full[n],
+            c.pillar_overflow[n],
+            c.dummy[n],
+            c.kept[n],
+            c.pillars[n],
+        ];
         assert_eq!(got, want, "camera {n}: radar counters (behind, beyond, outside, truncated, voxel, full, overflow, dummy, kept, pillars)");
     }
     assert_eq!((diag.radar.nonfinite, diag.radar.sweep), (rad.counts.nonfinite, rad.counts.sweep));
@@ -47,7 +69,8 @@ fn check_all_stages(s: &Setup) {
     assert_close("pool.bev", out.get(T::PoolBev), &bev, TOL);
 
     // The whole chain in the reference (no engine tensors in between), reported and bounded.
-    let chain_frustum = r::rvt(cfg, &s.state_dict, &geom, &cam.context, &cam.depth, &rad.occupancy).expect("rvt");
+    let chain_frustum =
+        r::rvt(cfg, &s.state_dict, &geom, &cam.context, &cam.depth, &rad.occupancy).expect("rvt");
     let chain_bev = r::pool(cfg, &geom, &chain_frustum, &rad.context);
     assert_close("pool.bev (reference chain)", out.get(T::PoolBev), &chain_bev, TOL);
 }
@@ -75,7 +98,11 @@ fn crn_r18_six_camera_pooling_matches_the_reference_geometry() {
     let mut rng = Rng::new(11);
     let frustum: Vec<f32> = (0..T::RvtFrustum.len(cfg)).map(|_| rng.uniform(-1.0, 2.0) as f32).collect();
     let radar_ctx: Vec<f32> = (0..T::RadarContext.len(cfg)).map(|_| rng.uniform(-1.0, 2.0) as f32).collect();
-    let inputs = FrameInputs { rvt_frustum: Some(&frustum), radar_context: Some(&radar_ctx), ..FrameInputs::default() };
+    let inputs = FrameInputs {
+        rvt_frustum: Some(&frustum),
+        radar_context: Some(&radar_ctx),
+        ..FrameInputs::default()
+    };
     let (out, _) = s.run(&inputs, StageRange::new(Stage::Pool, Stage::Pool).unwrap()).expect("pool");
     let geom = r::geometry(cfg, &s.scene.calib).expect("geometry");
     let bev = r::pool(cfg, &geom, &f64s(&frustum), &f64s(&radar_ctx));

@@ -27,7 +27,12 @@ impl Setup {
     pub fn new(cfg: &ModelConfig, seed: u64) -> Self {
         let state_dict = synthetic_weights::synthetic_state_dict(cfg, seed);
         let bytes = checkpoint::convert(cfg, &state_dict).expect("synthetic weights convert");
-        Setup { cfg: *cfg, state_dict, blob: AlignedBuf::from_bytes(&bytes), scene: scene::synthetic_scene(cfg, seed) }
+        Setup {
+            cfg: *cfg,
+            state_dict,
+            blob: AlignedBuf::from_bytes(&bytes),
+            scene: scene::synthetic_scene(cfg, seed),
+        }
     }
 
     /// Frame inputs from the scene (points and neck features).
@@ -40,7 +45,11 @@ impl Setup {
     }
 
     /// Runs the engine over `inputs` for `range` and collects every stage output.
-    pub fn run(&self, inputs: &FrameInputs<'_>, range: StageRange) -> crn_core::Result<(Outputs, FrameDiagnostics)> {
+    pub fn run(
+        &self,
+        inputs: &FrameInputs<'_>,
+        range: StageRange,
+    ) -> crn_core::Result<(Outputs, FrameDiagnostics)> {
         let p = plan(&self.cfg);
         let mut arena = AlignedBuf::zeroed(p.arena_bytes);
         let mut engine = Engine::new(&self.cfg, self.blob.as_slice(), arena.as_mut_slice())?;

@@ -54,7 +54,10 @@ fn a_skipped_stage_needs_its_outputs_as_inputs() {
     let s = Setup::new(&TINY, 9);
     let missing = FrameInputs::default();
     let err = s.run(&missing, StageRange::new(Stage::Pool, Stage::Pool).unwrap()).err();
-    assert!(matches!(err, Some(Error::MissingInput(InputName::RadarContext | InputName::RvtFrustum))), "{err:?}");
+    assert!(
+        matches!(err, Some(Error::MissingInput(InputName::RadarContext | InputName::RvtFrustum))),
+        "{err:?}"
+    );
     assert_eq!(StageRange::new(Stage::Pool, Stage::Camera).err(), Some(Error::StageRange));
 }
 

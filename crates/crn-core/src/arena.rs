@@ -13,10 +13,7 @@ impl<'a> Arena<'a> {
     /// Wraps `bytes` (at least `plan.arena_bytes`, start aligned to [`ALIGN`]).
     pub fn new(bytes: &'a mut [u8], plan: Plan) -> Result<Self> {
         if bytes.len() < plan.arena_bytes {
-            return Err(Error::ArenaTooSmall {
-                needed: plan.arena_bytes,
-                given: bytes.len(),
-            });
+            return Err(Error::ArenaTooSmall { needed: plan.arena_bytes, given: bytes.len() });
         }
         if (bytes.as_ptr() as usize) % ALIGN != 0 {
             return Err(Error::ArenaMisaligned);
@@ -49,10 +46,7 @@ impl<'a> Arena<'a> {
             let tail = core::mem::take(&mut rest);
             let (_, tail) = tail.split_at_mut(p.offset - consumed);
             if tail.len() < len {
-                return Err(Error::ArenaTooSmall {
-                    needed: p.offset + len,
-                    given: consumed,
-                });
+                return Err(Error::ArenaTooSmall { needed: p.offset + len, given: consumed });
             }
             let (mine, tail) = tail.split_at_mut(len);
             rest = tail;
@@ -114,15 +108,9 @@ mod tests {
     fn small_or_misaligned_arenas_are_errors() {
         let p = plan(&TINY);
         let mut mem = Aligned([0; 1 << 20]);
-        assert!(matches!(
-            Arena::new(&mut mem.0[..100], p),
-            Err(Error::ArenaTooSmall { .. })
-        ));
+        assert!(matches!(Arena::new(&mut mem.0[..100], p), Err(Error::ArenaTooSmall { .. })));
         let n = p.arena_bytes;
-        assert_eq!(
-            Arena::new(&mut mem.0[1..n + 1], p).err(),
-            Some(Error::ArenaMisaligned)
-        );
+        assert_eq!(Arena::new(&mut mem.0[1..n + 1], p).err(), Some(Error::ArenaMisaligned));
     }
 
     #[test]
@@ -130,9 +118,6 @@ mod tests {
         let p = plan(&TINY);
         let mut mem = Aligned([0; 1 << 20]);
         let mut arena = Arena::new(&mut mem.0[..], p).unwrap();
-        assert_eq!(
-            arena.views([BufferId::CamA, BufferId::CamA]).err(),
-            Some(Error::BufferOverlap)
-        );
+        assert_eq!(arena.views([BufferId::CamA, BufferId::CamA]).err(), Some(Error::BufferOverlap));
     }
 }

@@ -220,10 +220,7 @@ impl ModelConfig {
         {
             return Err(ConfigError::DepthRange);
         }
-        if self.pillar_width_px == 0
-            || self.image_w % self.pillar_width_px != 0
-            || self.radar_rows() == 0
-        {
+        if self.pillar_width_px == 0 || self.image_w % self.pillar_width_px != 0 || self.radar_rows() == 0 {
             return Err(ConfigError::RadarCanvas);
         }
         // The stride-2 deblock of SECOND stage 2 doubles its input; for an odd stage-1 size
@@ -276,43 +273,23 @@ impl ModelConfig {
     /// of the configuration it was converted for; the engine refuses any other.
     pub const fn fingerprint(&self) -> u64 {
         let mut h = Fnv::new();
-        h = h
-            .usize(self.cameras)
-            .usize(self.raw_image_w)
-            .usize(self.raw_image_h);
-        h = h
-            .usize(self.image_h)
-            .usize(self.image_w)
-            .usize(self.feature_stride);
+        h = h.usize(self.cameras).usize(self.raw_image_w).usize(self.raw_image_h);
+        h = h.usize(self.image_h).usize(self.image_w).usize(self.feature_stride);
         h = h.usize(self.neck_channels).usize(self.depth_mid_channels);
         h = h.usize(self.context_channels).usize(self.depth_bins);
         h = h.f32(self.depth_min_m).f32(self.depth_step_m);
-        h = h
-            .usize(self.radar_points_per_camera)
-            .usize(self.radar_sweeps);
+        h = h.usize(self.radar_points_per_camera).usize(self.radar_sweeps);
         h = h.usize(self.pillar_width_px).f32(self.pillar_depth_m);
         h = h.usize(self.max_points_per_pillar).usize(self.max_pillars);
         h = h.usize(self.pfn_channels[0]).usize(self.pfn_channels[1]);
         let mut k = 0;
         while k < 3 {
-            h = h
-                .usize(self.second_channels[k])
-                .usize(self.second_layers[k]);
+            h = h.usize(self.second_channels[k]).usize(self.second_layers[k]);
             k += 1;
         }
-        h = h
-            .usize(self.radar_fpn_channels)
-            .usize(self.radar_head_mid_channels);
-        h = h
-            .f32(self.rcs_mean)
-            .f32(self.rcs_std)
-            .f32(self.speed_mean)
-            .f32(self.speed_std);
-        h = h
-            .usize(self.bev_x)
-            .usize(self.bev_y)
-            .f32(self.bev_cell_m)
-            .f32(self.bev_min_m);
+        h = h.usize(self.radar_fpn_channels).usize(self.radar_head_mid_channels);
+        h = h.f32(self.rcs_mean).f32(self.rcs_std).f32(self.speed_mean).f32(self.speed_std);
+        h = h.usize(self.bev_x).usize(self.bev_y).f32(self.bev_cell_m).f32(self.bev_min_m);
         h = h.f32(self.z_min_m).f32(self.z_max_m);
         h.0
     }
@@ -394,14 +371,7 @@ pub const CRN_R18: ModelConfig = ModelConfig {
 pub const fn range_config(name: &'static str, range_m: f32) -> ModelConfig {
     let cells = (2.0 * range_m / 0.8 + 0.5) as usize;
     let depth_bins = (70.0 * range_m / 51.2 + 0.5) as usize;
-    ModelConfig {
-        name,
-        depth_bins,
-        bev_x: cells,
-        bev_y: cells,
-        bev_min_m: -range_m,
-        ..CRN_R18
-    }
+    ModelConfig { name, depth_bins, bev_x: cells, bev_y: cells, bev_min_m: -range_m, ..CRN_R18 }
 }
 
 /// 51.2 m: identical dimensions to [`CRN_R18`] (128×128, D = 70).
@@ -510,12 +480,7 @@ mod tests {
             &CRN_R18_RANGE_205,
         ];
         for (c, (cells, d)) in got.iter().zip(expect) {
-            assert_eq!(
-                (c.bev_x, c.bev_y, c.depth_bins),
-                (cells, cells, d),
-                "{}",
-                c.name
-            );
+            assert_eq!((c.bev_x, c.bev_y, c.depth_bins), (cells, cells, d), "{}", c.name);
             assert_eq!(c.radar_rows(), 2 * d);
             assert!(c.check().is_ok());
         }
@@ -525,33 +490,15 @@ mod tests {
 
     #[test]
     fn inconsistent_configs_are_rejected() {
-        let bad = ModelConfig {
-            depth_bins: 71,
-            ..CRN_R18
-        };
-        assert!(
-            bad.check().is_ok(),
-            "odd D: the deblock output is cropped by one row"
-        );
-        let bad = ModelConfig {
-            image_w: 700,
-            ..CRN_R18
-        };
+        let bad = ModelConfig { depth_bins: 71, ..CRN_R18 };
+        assert!(bad.check().is_ok(), "odd D: the deblock output is cropped by one row");
+        let bad = ModelConfig { image_w: 700, ..CRN_R18 };
         assert_eq!(bad.check(), Err(ConfigError::ImageSize));
-        let bad = ModelConfig {
-            cameras: 0,
-            ..CRN_R18
-        };
+        let bad = ModelConfig { cameras: 0, ..CRN_R18 };
         assert_eq!(bad.check(), Err(ConfigError::CameraCount));
-        let bad = ModelConfig {
-            pillar_width_px: 16,
-            ..CRN_R18
-        };
+        let bad = ModelConfig { pillar_width_px: 16, ..CRN_R18 };
         assert_eq!(bad.check(), Err(ConfigError::RadarCanvas));
-        let bad = ModelConfig {
-            max_pillars: 70_000,
-            ..CRN_R18
-        };
+        let bad = ModelConfig { max_pillars: 70_000, ..CRN_R18 };
         assert_eq!(bad.check(), Err(ConfigError::Capacity));
     }
 

@@ -120,10 +120,9 @@ impl CameraProjection {
         if !calib.is_finite() {
             return Err(Error::CalibrationNonFinite { camera: cam });
         }
-        let ego_to_cam = invert4(&widen4(&calib.cam_to_ego))
-            .ok_or(Error::CalibrationSingular { camera: cam })?;
-        invert4(&pad_intrinsics(&calib.intrinsics))
-            .ok_or(Error::CalibrationSingular { camera: cam })?;
+        let ego_to_cam =
+            invert4(&widen4(&calib.cam_to_ego)).ok_or(Error::CalibrationSingular { camera: cam })?;
+        invert4(&pad_intrinsics(&calib.intrinsics)).ok_or(Error::CalibrationSingular { camera: cam })?;
         invert4(&widen4(&calib.ida)).ok_or(Error::CalibrationSingular { camera: cam })?;
         let mut k = [[0.0; 3]; 3];
         for (row, src) in k.iter_mut().zip(&calib.intrinsics) {
@@ -131,11 +130,7 @@ impl CameraProjection {
                 *v = s as f64;
             }
         }
-        Ok(CameraProjection {
-            ego_to_cam,
-            intrinsics: k,
-            ida: calib.ida,
-        })
+        Ok(CameraProjection { ego_to_cam, intrinsics: k, ida: calib.ida })
     }
 }
 
@@ -152,19 +147,14 @@ impl FrustumGeometry {
     fn new(calib: &CameraCalib, camera: usize) -> Result<Self> {
         // Same validation as the radar projection: non-finite first, then each inverse.
         CameraProjection::new(calib, camera)?;
-        let singular = Error::CalibrationSingular {
-            camera: camera as u8,
-        };
+        let singular = Error::CalibrationSingular { camera: camera as u8 };
         let ida_inv = invert4(&widen4(&calib.ida)).ok_or(singular)?;
         let k_inv = invert4(&pad_intrinsics(&calib.intrinsics)).ok_or(singular)?;
         let cam_ray_to_ego = mul4(&widen4(&calib.cam_to_ego), &k_inv);
         if !cam_ray_to_ego.iter().flatten().all(|v| v.is_finite()) {
             return Err(singular);
         }
-        Ok(FrustumGeometry {
-            ida_inv,
-            cam_ray_to_ego,
-        })
+        Ok(FrustumGeometry { ida_inv, cam_ray_to_ego })
     }
 
     /// Ego point of the network-input pixel `(u, v)` at depth `depth` (docs/front-half-rules.md):
@@ -219,10 +209,7 @@ pub fn frustum_point(
 ) -> Result<[f64; 3]> {
     for (index, bound) in [(d, cfg.depth_bins), (h, cfg.feat_h()), (w, cfg.feat_w())] {
         if index >= bound {
-            return Err(Error::ShapeMismatch {
-                expected: bound,
-                got: index,
-            });
+            return Err(Error::ShapeMismatch { expected: bound, got: index });
         }
     }
     let g = FrustumGeometry::new(calib, 0)?;
@@ -255,9 +242,7 @@ fn truncated_index(f: f64, n: usize) -> Option<usize> {
 /// index lies beyond the mask.
 #[inline]
 pub fn v_bit(mask_words: &[u32], index: usize) -> bool {
-    mask_words
-        .get(index / 32)
-        .is_some_and(|w| (w >> (index % 32)) & 1 == 1)
+    mask_words.get(index / 32).is_some_and(|w| (w >> (index % 32)) & 1 == 1)
 }
 
 #[inline]
@@ -333,10 +318,7 @@ pub fn build_luts(cfg: &ModelConfig, calib: &[CameraCalib], arena: &mut Arena) -
         .zip(geometry.iter());
     for (((cam_cells, cam_v), cam_a), g) in per_cam {
         let Some(g) = g else {
-            return Err(Error::ShapeMismatch {
-                expected: n,
-                got: calib.len(),
-            });
+            return Err(Error::ShapeMismatch { expected: n, got: calib.len() });
         };
         for d in 0..dn {
             let depth = depth_bin(cfg, d);
@@ -402,21 +384,13 @@ pub(crate) mod test_support {
         pub fn new(len: usize) -> Self {
             let storage = std::vec![0u8; len + ALIGN];
             let offset = (ALIGN - storage.as_ptr() as usize % ALIGN) % ALIGN;
-            AlignedBytes {
-                storage,
-                offset,
-                len,
-            }
+            AlignedBytes { storage, offset, len }
         }
         pub fn for_config(cfg: &ModelConfig) -> Self {
             Self::new(plan(cfg).arena_bytes)
         }
         pub fn arena(&mut self, cfg: &ModelConfig) -> Arena<'_> {
-            Arena::new(
-                &mut self.storage[self.offset..self.offset + self.len],
-                plan(cfg),
-            )
-            .unwrap()
+            Arena::new(&mut self.storage[self.offset..self.offset + self.len], plan(cfg)).unwrap()
         }
     }
 
@@ -425,10 +399,7 @@ pub(crate) mod test_support {
 
     impl Lcg {
         pub fn next(&mut self) -> f32 {
-            self.0 = self
-                .0
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
+            self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
             ((self.0 >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
         }
         pub fn vec(&mut self, n: usize, scale: f32) -> Vec<f32> {
@@ -476,12 +447,7 @@ pub(crate) mod test_support {
                 [0.0, -1.0, 0.0, t[2]],
                 [0.0, 0.0, 0.0, 1.0],
             ],
-            ida: [
-                [0.5, 0.0, 0.0, 0.0],
-                [0.0, 0.5, 0.0, -10.0],
-                [0.0, 0.0, 1.0, 0.0],
-                [0.0, 0.0, 0.0, 1.0],
-            ],
+            ida: [[0.5, 0.0, 0.0, 0.0], [0.0, 0.5, 0.0, -10.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]],
         }
     }
 
@@ -506,10 +472,7 @@ pub(crate) mod test_support {
     /// the rows). Camera 0 at t = (−1, 0, 2.4), camera 1 at t = (−3, 0, 2.6); see
     /// `geometry::tests::micro_tables_by_hand` for the tables they give.
     pub fn micro_calib() -> [CameraCalib; 2] {
-        [
-            level_camera(47.0, 51.0, [-1.0, 0.0, 2.4]),
-            level_camera(47.0, 51.0, [-3.0, 0.0, 2.6]),
-        ]
+        [level_camera(47.0, 51.0, [-1.0, 0.0, 2.4]), level_camera(47.0, 51.0, [-3.0, 0.0, 2.6])]
     }
 }
 
@@ -522,10 +485,7 @@ mod tests {
 
     fn assert_point(got: [f64; 3], want: [f64; 3]) {
         for k in 0..3 {
-            assert!(
-                (got[k] - want[k]).abs() < 1e-12,
-                "got {got:?}, want {want:?}"
-            );
+            assert!((got[k] - want[k]).abs() < 1e-12, "got {got:?}, want {want:?}");
         }
     }
 
@@ -611,12 +571,7 @@ mod tests {
         assert!(!z_inside(&TINY, f64::NAN));
         // Through the tables: cy = 20 puts row h = 0 at v0 = 20 = cy, so its points have
         // z = t_z exactly (ego z = −(v0 − cy)·d/128 + t_z).
-        let strict = [
-            (3.0f32, false),
-            (2.999_999_8, true),
-            (-5.0, false),
-            (-4.999_999_5, true),
-        ];
+        let strict = [(3.0f32, false), (2.999_999_8, true), (-5.0, false), (-4.999_999_5, true)];
         for (tz, inside) in strict {
             let calib = [level_camera(87.5, 20.0, [0.0, 0.0, tz]); 6];
             for d in [0, 7, 13] {
@@ -626,9 +581,7 @@ mod tests {
             let mut mem = AlignedBytes::for_config(&TINY);
             let mut arena = mem.arena(&TINY);
             build_luts(&TINY, &calib, &mut arena).unwrap();
-            let [vb, ab] = arena
-                .views([BufferId::LutVMask, BufferId::LutAMask])
-                .unwrap();
+            let [vb, ab] = arena.views([BufferId::LutVMask, BufferId::LutAMask]).unwrap();
             let (v, a): (&mut [u32], &mut [u32]) = (cast_mut(vb).unwrap(), cast_mut(ab).unwrap());
             let (h, w) = (TINY.feat_h(), TINY.feat_w());
             for d in 0..TINY.depth_bins {
@@ -688,14 +641,7 @@ mod tests {
         let mut mem = AlignedBytes::for_config(cfg);
         let mut arena = mem.arena(cfg);
         let stats = build_luts(cfg, &micro_calib(), &mut arena).unwrap();
-        assert_eq!(
-            (
-                stats.columns_in_grid,
-                stats.columns_dropped,
-                stats.cells_hit
-            ),
-            (9, 3, 7)
-        );
+        assert_eq!((stats.columns_in_grid, stats.columns_dropped, stats.cells_hit), (9, 3, 7));
         let [cb, vb, ab, nb, rb] = arena
             .views([
                 BufferId::LutCell,
@@ -737,47 +683,26 @@ mod tests {
         let mut arena = mem.arena(&TINY);
         let mut calib = [good; 6];
         calib[4].intrinsics[0][2] = f32::NAN;
-        assert_eq!(
-            build_luts(&TINY, &calib, &mut arena),
-            Err(Error::CalibrationNonFinite { camera: 4 })
-        );
+        assert_eq!(build_luts(&TINY, &calib, &mut arena), Err(Error::CalibrationNonFinite { camera: 4 }));
         let mut calib = [good; 6];
         calib[2].cam_to_ego[3][2] = f32::INFINITY;
-        assert_eq!(
-            build_luts(&TINY, &calib, &mut arena),
-            Err(Error::CalibrationNonFinite { camera: 2 })
-        );
+        assert_eq!(build_luts(&TINY, &calib, &mut arena), Err(Error::CalibrationNonFinite { camera: 2 }));
         let mut calib = [good; 6];
         calib[3].intrinsics[1] = [0.0; 3];
-        assert_eq!(
-            build_luts(&TINY, &calib, &mut arena),
-            Err(Error::CalibrationSingular { camera: 3 })
-        );
+        assert_eq!(build_luts(&TINY, &calib, &mut arena), Err(Error::CalibrationSingular { camera: 3 }));
         let mut calib = [good; 6];
         calib[1].ida[0][0] = 0.0;
-        assert_eq!(
-            build_luts(&TINY, &calib, &mut arena),
-            Err(Error::CalibrationSingular { camera: 1 })
-        );
+        assert_eq!(build_luts(&TINY, &calib, &mut arena), Err(Error::CalibrationSingular { camera: 1 }));
         let mut calib = [good; 6];
         calib[5].cam_to_ego[0] = [0.0; 4];
-        assert_eq!(
-            build_luts(&TINY, &calib, &mut arena),
-            Err(Error::CalibrationSingular { camera: 5 })
-        );
+        assert_eq!(build_luts(&TINY, &calib, &mut arena), Err(Error::CalibrationSingular { camera: 5 }));
         // A near-singular matrix (|det| < 1e-12) is singular too.
         let mut calib = [good; 6];
         calib[0].ida[0][0] = 1e-13;
-        assert_eq!(
-            build_luts(&TINY, &calib, &mut arena),
-            Err(Error::CalibrationSingular { camera: 0 })
-        );
+        assert_eq!(build_luts(&TINY, &calib, &mut arena), Err(Error::CalibrationSingular { camera: 0 }));
         assert_eq!(
             build_luts(&TINY, &[good; 5], &mut arena),
-            Err(Error::ShapeMismatch {
-                expected: 6,
-                got: 5
-            })
+            Err(Error::ShapeMismatch { expected: 6, got: 5 })
         );
         assert!(build_luts(&TINY, &[good; 6], &mut arena).is_ok());
     }
@@ -795,19 +720,10 @@ mod tests {
     #[test]
     fn inverse_of_a_rigid_transform() {
         // Rotation of 90° about z plus a translation: inverse is Rᵀ, −Rᵀt.
-        let m = [
-            [0.0, -1.0, 0.0, 1.0],
-            [1.0, 0.0, 0.0, 2.0],
-            [0.0, 0.0, 1.0, 3.0],
-            [0.0, 0.0, 0.0, 1.0],
-        ];
+        let m = [[0.0, -1.0, 0.0, 1.0], [1.0, 0.0, 0.0, 2.0], [0.0, 0.0, 1.0, 3.0], [0.0, 0.0, 0.0, 1.0]];
         let inv = invert4(&m).unwrap();
-        let expect = [
-            [0.0, 1.0, 0.0, -2.0],
-            [-1.0, 0.0, 0.0, 1.0],
-            [0.0, 0.0, 1.0, -3.0],
-            [0.0, 0.0, 0.0, 1.0],
-        ];
+        let expect =
+            [[0.0, 1.0, 0.0, -2.0], [-1.0, 0.0, 0.0, 1.0], [0.0, 0.0, 1.0, -3.0], [0.0, 0.0, 0.0, 1.0]];
         for r in 0..4 {
             for c in 0..4 {
                 assert!((inv[r][c] - expect[r][c]).abs() < 1e-15);

@@ -122,8 +122,7 @@ impl TensorName {
     }
     /// Full shape including the camera dimension; rank in `.1`.
     pub const fn shape(self, cfg: &ModelConfig) -> ([usize; 4], usize) {
-        let (n, c, d, h, w) =
-            (cfg.cameras, cfg.context_channels, cfg.depth_bins, cfg.feat_h(), cfg.feat_w());
+        let (n, c, d, h, w) = (cfg.cameras, cfg.context_channels, cfg.depth_bins, cfg.feat_h(), cfg.feat_w());
         match self {
             TensorName::CameraContext => ([n, c, h, w], 4),
             TensorName::CameraDepth => ([n, d, h, w], 4),
@@ -421,10 +420,9 @@ impl<'w, 'a> Engine<'w, 'a> {
             }
             let len = t.per_camera_len(&cfg);
             let src = inputs.tensor(t).ok_or(Error::MissingInput(t.input_name()))?;
-            let src = src.get(cam * len..(cam + 1) * len).ok_or(Error::ShapeMismatch {
-                expected: t.len(&cfg),
-                got: src.len(),
-            })?;
+            let src = src
+                .get(cam * len..(cam + 1) * len)
+                .ok_or(Error::ShapeMismatch { expected: t.len(&cfg), got: src.len() })?;
             let dst = self.arena.f32(t.buffer())?;
             check(dst.len(), len)?;
             dst.copy_from_slice(src);

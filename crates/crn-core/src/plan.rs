@@ -261,15 +261,7 @@ const fn spec(
     first: Step,
     last: Step,
 ) -> BufferSpec {
-    BufferSpec {
-        id,
-        name,
-        dtype,
-        shape,
-        rank,
-        first,
-        last,
-    }
+    BufferSpec { id, name, dtype, shape, rank, first, last }
 }
 
 /// Number of u32 words holding `bits` bits.
@@ -297,60 +289,12 @@ pub const fn buffers(cfg: &ModelConfig) -> [BufferSpec; BUFFER_COUNT] {
     let (h2, w2) = cfg.second_hw(2);
     let (by, bx) = (cfg.bev_y, cfg.bev_x);
     [
-        spec(
-            B::LutCell,
-            "lut.cell",
-            I32,
-            [n, d, w, 1],
-            3,
-            S::Lut,
-            S::PoolFinish,
-        ),
-        spec(
-            B::LutVMask,
-            "lut.v_mask",
-            U32,
-            [n, mask_words(d * h * w), 1, 1],
-            2,
-            S::Lut,
-            S::PoolFinish,
-        ),
-        spec(
-            B::LutAMask,
-            "lut.a_mask",
-            U32,
-            [n, mask_words(h * w), 1, 1],
-            2,
-            S::Lut,
-            S::PoolFinish,
-        ),
-        spec(
-            B::LutCount,
-            "lut.count",
-            U32,
-            [by, bx, 1, 1],
-            2,
-            S::Lut,
-            S::PoolFinish,
-        ),
-        spec(
-            B::LutRecip,
-            "lut.recip",
-            F32,
-            [by, bx, 1, 1],
-            2,
-            S::Lut,
-            S::PoolFinish,
-        ),
-        spec(
-            B::Bev,
-            "pool.bev",
-            F32,
-            [c2, by, bx, 1],
-            3,
-            S::CamReduce,
-            S::PoolFinish,
-        ),
+        spec(B::LutCell, "lut.cell", I32, [n, d, w, 1], 3, S::Lut, S::PoolFinish),
+        spec(B::LutVMask, "lut.v_mask", U32, [n, mask_words(d * h * w), 1, 1], 2, S::Lut, S::PoolFinish),
+        spec(B::LutAMask, "lut.a_mask", U32, [n, mask_words(h * w), 1, 1], 2, S::Lut, S::PoolFinish),
+        spec(B::LutCount, "lut.count", U32, [by, bx, 1, 1], 2, S::Lut, S::PoolFinish),
+        spec(B::LutRecip, "lut.recip", F32, [by, bx, 1, 1], 2, S::Lut, S::PoolFinish),
+        spec(B::Bev, "pool.bev", F32, [c2, by, bx, 1], 3, S::CamReduce, S::PoolFinish),
         spec(
             B::RadarPv,
             "radar.pv",
@@ -360,42 +304,10 @@ pub const fn buffers(cfg: &ModelConfig) -> [BufferSpec; BUFFER_COUNT] {
             S::RadarProject,
             S::RadarVoxelize,
         ),
-        spec(
-            B::PillarPoints,
-            "radar.pillar_points",
-            F32,
-            [p, slots, 5, 1],
-            3,
-            S::RadarVoxelize,
-            S::RadarPfn,
-        ),
-        spec(
-            B::PillarCoords,
-            "radar.pillar_coords",
-            U32,
-            [p, 2, 1, 1],
-            2,
-            S::RadarVoxelize,
-            S::RadarScatter,
-        ),
-        spec(
-            B::PillarCounts,
-            "radar.pillar_counts",
-            U8,
-            [p, 1, 1, 1],
-            1,
-            S::RadarVoxelize,
-            S::RadarPfn,
-        ),
-        spec(
-            B::PillarMap,
-            "radar.pillar_map",
-            U16,
-            [rr, rc, 1, 1],
-            2,
-            S::RadarVoxelize,
-            S::RadarVoxelize,
-        ),
+        spec(B::PillarPoints, "radar.pillar_points", F32, [p, slots, 5, 1], 3, S::RadarVoxelize, S::RadarPfn),
+        spec(B::PillarCoords, "radar.pillar_coords", U32, [p, 2, 1, 1], 2, S::RadarVoxelize, S::RadarScatter),
+        spec(B::PillarCounts, "radar.pillar_counts", U8, [p, 1, 1, 1], 1, S::RadarVoxelize, S::RadarPfn),
+        spec(B::PillarMap, "radar.pillar_map", U16, [rr, rc, 1, 1], 2, S::RadarVoxelize, S::RadarVoxelize),
         spec(
             B::PillarFeatures,
             "radar.pillar_features",
@@ -414,69 +326,13 @@ pub const fn buffers(cfg: &ModelConfig) -> [BufferSpec; BUFFER_COUNT] {
             S::RadarPfn,
             S::RadarPfn,
         ),
-        spec(
-            B::RadarCanvas,
-            "radar.canvas",
-            F32,
-            [pf1, rr, rc, 1],
-            3,
-            S::RadarScatter,
-            S::Second0,
-        ),
-        spec(
-            B::Second0Out,
-            "radar.second0",
-            F32,
-            [sc[0], h0, w0, 1],
-            3,
-            S::Second0,
-            S::Second1,
-        ),
-        spec(
-            B::Second0Tmp,
-            "radar.second0_tmp",
-            F32,
-            [sc[0], h0, w0, 1],
-            3,
-            S::Second0,
-            S::Second0,
-        ),
-        spec(
-            B::Second1Out,
-            "radar.second1",
-            F32,
-            [sc[1], h1, w1, 1],
-            3,
-            S::Second1,
-            S::Second2,
-        ),
-        spec(
-            B::Second1Tmp,
-            "radar.second1_tmp",
-            F32,
-            [sc[1], h1, w1, 1],
-            3,
-            S::Second1,
-            S::Second1,
-        ),
-        spec(
-            B::Second2Out,
-            "radar.second2",
-            F32,
-            [sc[2], h2, w2, 1],
-            3,
-            S::Second2,
-            S::Fpn2,
-        ),
-        spec(
-            B::Second2Tmp,
-            "radar.second2_tmp",
-            F32,
-            [sc[2], h2, w2, 1],
-            3,
-            S::Second2,
-            S::Second2,
-        ),
+        spec(B::RadarCanvas, "radar.canvas", F32, [pf1, rr, rc, 1], 3, S::RadarScatter, S::Second0),
+        spec(B::Second0Out, "radar.second0", F32, [sc[0], h0, w0, 1], 3, S::Second0, S::Second1),
+        spec(B::Second0Tmp, "radar.second0_tmp", F32, [sc[0], h0, w0, 1], 3, S::Second0, S::Second0),
+        spec(B::Second1Out, "radar.second1", F32, [sc[1], h1, w1, 1], 3, S::Second1, S::Second2),
+        spec(B::Second1Tmp, "radar.second1_tmp", F32, [sc[1], h1, w1, 1], 3, S::Second1, S::Second1),
+        spec(B::Second2Out, "radar.second2", F32, [sc[2], h2, w2, 1], 3, S::Second2, S::Fpn2),
+        spec(B::Second2Tmp, "radar.second2_tmp", F32, [sc[2], h2, w2, 1], 3, S::Second2, S::Second2),
         spec(
             B::RadarFpn,
             "radar.fpn",
@@ -495,115 +351,27 @@ pub const fn buffers(cfg: &ModelConfig) -> [BufferSpec; BUFFER_COUNT] {
             S::RadarContextHead,
             S::RadarOccupancyHead,
         ),
-        spec(
-            B::RadarContext,
-            "radar.context",
-            F32,
-            [c, d, w, 1],
-            3,
-            S::RadarContextHead,
-            S::Pool,
-        ),
-        spec(
-            B::RadarOccupancy,
-            "radar.occupancy",
-            F32,
-            [1, d, w, 1],
-            3,
-            S::RadarOccupancyHead,
-            S::RvtBuild,
-        ),
-        spec(
-            B::CamA,
-            "camera.act_a",
-            F32,
-            [mid, h, w, 1],
-            3,
-            S::CamReduce,
-            S::CamDepth,
-        ),
-        spec(
-            B::CamB,
-            "camera.act_b",
-            F32,
-            [mid, h, w, 1],
-            3,
-            S::CamContext,
-            S::CamDepth,
-        ),
-        spec(
-            B::CamC,
-            "camera.act_c",
-            F32,
-            [mid, h, w, 1],
-            3,
-            S::CamDepth,
-            S::CamDepth,
-        ),
-        spec(
-            B::CameraContext,
-            "camera.context",
-            F32,
-            [c, h, w, 1],
-            3,
-            S::CamContext,
-            S::RvtBuild,
-        ),
-        spec(
-            B::CameraDepth,
-            "camera.depth",
-            F32,
-            [d, h, w, 1],
-            3,
-            S::CamDepth,
-            S::RvtBuild,
-        ),
-        spec(
-            B::RvtIn,
-            "rvt.agg_in",
-            F32,
-            [c2, w, d, 1],
-            3,
-            S::RvtBuild,
-            S::ViewAgg,
-        ),
-        spec(
-            B::RvtTmp,
-            "rvt.agg_tmp",
-            F32,
-            [c2, w, d, 1],
-            3,
-            S::ViewAgg,
-            S::ViewAgg,
-        ),
-        spec(
-            B::RvtFrustum,
-            "rvt.frustum",
-            F32,
-            [c, d, w, 1],
-            3,
-            S::ViewAgg,
-            S::Pool,
-        ),
+        spec(B::RadarContext, "radar.context", F32, [c, d, w, 1], 3, S::RadarContextHead, S::Pool),
+        spec(B::RadarOccupancy, "radar.occupancy", F32, [1, d, w, 1], 3, S::RadarOccupancyHead, S::RvtBuild),
+        spec(B::CamA, "camera.act_a", F32, [mid, h, w, 1], 3, S::CamReduce, S::CamDepth),
+        spec(B::CamB, "camera.act_b", F32, [mid, h, w, 1], 3, S::CamContext, S::CamDepth),
+        spec(B::CamC, "camera.act_c", F32, [mid, h, w, 1], 3, S::CamDepth, S::CamDepth),
+        spec(B::CameraContext, "camera.context", F32, [c, h, w, 1], 3, S::CamContext, S::RvtBuild),
+        spec(B::CameraDepth, "camera.depth", F32, [d, h, w, 1], 3, S::CamDepth, S::RvtBuild),
+        spec(B::RvtIn, "rvt.agg_in", F32, [c2, w, d, 1], 3, S::RvtBuild, S::ViewAgg),
+        spec(B::RvtTmp, "rvt.agg_tmp", F32, [c2, w, d, 1], 3, S::ViewAgg, S::ViewAgg),
+        spec(B::RvtFrustum, "rvt.frustum", F32, [c, d, w, 1], 3, S::ViewAgg, S::Pool),
     ]
 }
 
 /// Places every buffer of `cfg` (greedy by size over lifetimes) and computes the lower bound.
 pub const fn plan(cfg: &ModelConfig) -> Plan {
     let specs = buffers(cfg);
-    let empty = Placement {
-        spec: specs[0],
-        offset: 0,
-        bytes: 0,
-    };
+    let empty = Placement { spec: specs[0], offset: 0, bytes: 0 };
     let mut placed = [empty; BUFFER_COUNT];
     let mut i = 0;
     while i < BUFFER_COUNT {
-        placed[i] = Placement {
-            spec: specs[i],
-            offset: 0,
-            bytes: align_up(specs[i].bytes()),
-        };
+        placed[i] = Placement { spec: specs[i], offset: 0, bytes: align_up(specs[i].bytes()) };
         i += 1;
     }
     // Order: largest first, ties by id (deterministic).
@@ -687,11 +455,7 @@ pub const fn plan(cfg: &ModelConfig) -> Plan {
         }
         s += 1;
     }
-    Plan {
-        buffers: placed,
-        arena_bytes: arena,
-        lower_bound: lower,
-    }
+    Plan { buffers: placed, arena_bytes: arena, lower_bound: lower }
 }
 
 #[cfg(test)]
@@ -720,11 +484,7 @@ mod tests {
                         continue;
                     }
                     let disjoint = a.offset + a.bytes <= b.offset || b.offset + b.bytes <= a.offset;
-                    assert!(
-                        disjoint,
-                        "{}: {} and {} overlap",
-                        cfg.name, a.spec.name, b.spec.name
-                    );
+                    assert!(disjoint, "{}: {} and {} overlap", cfg.name, a.spec.name, b.spec.name);
                 }
             }
         }

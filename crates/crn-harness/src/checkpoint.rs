@@ -4,8 +4,8 @@
 
 use crate::tensor::{Tensor, TensorMap};
 use crn_core::weights::blob::{
-    self, DType, Precision, Quant, Rounding, CRC_LEN, DATA_ALIGN, ENTRY_LEN, HEADER_LEN, MAGIC,
-    MAX_RANK, VERSION,
+    self, DType, Precision, Quant, Rounding, CRC_LEN, DATA_ALIGN, ENTRY_LEN, HEADER_LEN, MAGIC, MAX_RANK,
+    VERSION,
 };
 use crn_core::weights::manifest::{layer_ids, layer_spec, LayerKind, LayerSpec, NAME_LEN};
 use crn_core::ModelConfig;
@@ -50,40 +50,19 @@ pub fn expected_tensors(cfg: &ModelConfig) -> Vec<ExpectedTensor> {
         let spec = layer_spec(cfg, id);
         let (shape, rank) = spec.weight_shape();
         let mut push = |name: String, shape: Vec<usize>, role| {
-            out.push(ExpectedTensor {
-                name,
-                shape,
-                role,
-                layer: spec.clone(),
-            });
+            out.push(ExpectedTensor { name, shape, role, layer: spec.clone() });
         };
-        push(
-            format!("{}.weight", spec.name),
-            shape[..rank].to_vec(),
-            Role::Weight,
-        );
+        push(format!("{}.weight", spec.name), shape[..rank].to_vec(), Role::Weight);
         if spec.has_bias {
             push(format!("{}.bias", spec.name), vec![spec.out_ch], Role::Bias);
         }
         if let Some(bn) = &spec.bn {
             let out_ch = vec![spec.out_ch];
-            push(
-                format!("{}.weight", bn.name),
-                out_ch.clone(),
-                Role::BnWeight,
-            );
+            push(format!("{}.weight", bn.name), out_ch.clone(), Role::BnWeight);
             push(format!("{}.bias", bn.name), out_ch.clone(), Role::BnBias);
-            push(
-                format!("{}.running_mean", bn.name),
-                out_ch.clone(),
-                Role::BnMean,
-            );
+            push(format!("{}.running_mean", bn.name), out_ch.clone(), Role::BnMean);
             push(format!("{}.running_var", bn.name), out_ch, Role::BnVar);
-            push(
-                format!("{}.num_batches_tracked", bn.name),
-                vec![],
-                Role::BnCount,
-            );
+            push(format!("{}.num_batches_tracked", bn.name), vec![], Role::BnCount);
         }
     }
     out
@@ -91,10 +70,7 @@ pub fn expected_tensors(cfg: &ModelConfig) -> Vec<ExpectedTensor> {
 
 /// Names and shapes of [`expected_tensors`].
 pub fn expected_state_dict(cfg: &ModelConfig) -> Vec<(String, Vec<usize>)> {
-    expected_tensors(cfg)
-        .into_iter()
-        .map(|t| (t.name, t.shape))
-        .collect()
+    expected_tensors(cfg).into_iter().map(|t| (t.name, t.shape)).collect()
 }
 
 /// Result of checking a state_dict against the manifest.
@@ -137,12 +113,7 @@ impl fmt::Display for CheckReport {
             writeln!(f, "  missing     {n} {}", dims(s))?;
         }
         for (n, e, g) in &self.misshaped {
-            writeln!(
-                f,
-                "  mis-shaped  {n}: expected {}, got {}",
-                dims(e),
-                dims(g)
-            )?;
+            writeln!(f, "  mis-shaped  {n}: expected {}, got {}", dims(e), dims(g))?;
         }
         for (n, why) in &self.invalid {
             writeln!(f, "  invalid     {n}: {why}")?;
@@ -174,9 +145,7 @@ pub fn check_state_dict(cfg: &ModelConfig, sd: &TensorMap) -> CheckReport {
             _ => got.shape == t.shape,
         };
         if !shape_ok {
-            report
-                .misshaped
-                .push((t.name.clone(), t.shape.clone(), got.shape.clone()));
+            report.misshaped.push((t.name.clone(), t.shape.clone(), got.shape.clone()));
             continue;
         }
         if t.role == Role::BnCount {
@@ -184,22 +153,13 @@ pub fn check_state_dict(cfg: &ModelConfig, sd: &TensorMap) -> CheckReport {
         }
         let bad = got.data.iter().filter(|v| !v.is_finite()).count();
         if bad > 0 {
-            report
-                .invalid
-                .push((t.name.clone(), format!("{bad} non-finite values")));
+            report.invalid.push((t.name.clone(), format!("{bad} non-finite values")));
         } else if t.role == Role::BnVar && got.data.iter().any(|&v| v < 0.0) {
-            report
-                .invalid
-                .push((t.name.clone(), "negative running variance".into()));
+            report.invalid.push((t.name.clone(), "negative running variance".into()));
         }
     }
-    let known: std::collections::BTreeSet<&str> =
-        expected.iter().map(|t| t.name.as_str()).collect();
-    report.unexpected = sd
-        .keys()
-        .filter(|k| !known.contains(k.as_str()))
-        .cloned()
-        .collect();
+    let known: std::collections::BTreeSet<&str> = expected.iter().map(|t| t.name.as_str()).collect();
+    report.unexpected = sd.keys().filter(|k| !known.contains(k.as_str())).cloned().collect();
     report
 }
 
@@ -222,10 +182,7 @@ fn out_channel(spec: &LayerSpec, i: usize) -> usize {
 
 fn lookup<'m>(sd: &'m TensorMap, module: &str, suffix: &str) -> Result<&'m Tensor, CheckReport> {
     let name = format!("{module}.{suffix}");
-    sd.get(&name).ok_or_else(|| CheckReport {
-        missing: vec![(name, Vec::new())],
-        ..CheckReport::default()
-    })
+    sd.get(&name).ok_or_else(|| CheckReport { missing: vec![(name, Vec::new())], ..CheckReport::default() })
 }
 
 /// Folds every layer's BN into its weight and bias. In f64, rounded once to f32:
@@ -242,11 +199,7 @@ pub fn fold(cfg: &ModelConfig, sd: &TensorMap) -> Result<TensorMap, CheckReport>
         let spec = layer_spec(cfg, id);
         // check_state_dict has proven every tensor present; `lookup` only keeps this total.
         let w = lookup(sd, &spec.name, "weight")?;
-        let b = if spec.has_bias {
-            Some(lookup(sd, &spec.name, "bias")?)
-        } else {
-            None
-        };
+        let b = if spec.has_bias { Some(lookup(sd, &spec.name, "bias")?) } else { None };
         let bn = match &spec.bn {
             Some(bn) => Some((
                 lookup(sd, &bn.name, "weight")?,
@@ -276,16 +229,13 @@ pub fn fold(cfg: &ModelConfig, sd: &TensorMap) -> Result<TensorMap, CheckReport>
                 (weight, bias)
             }
         };
-        for (suffix, shape, values) in [
-            ("weight", w.shape.clone(), weight),
-            ("bias", vec![spec.out_ch], bias),
-        ] {
+        for (suffix, shape, values) in
+            [("weight", w.shape.clone(), weight), ("bias", vec![spec.out_ch], bias)]
+        {
             let name = format!("{}.{suffix}", spec.name);
             let data: Vec<f32> = values.iter().map(|&v| v as f32).collect();
             if data.iter().any(|v| !v.is_finite()) {
-                report
-                    .invalid
-                    .push((name.clone(), "folded value not finite in f32".into()));
+                report.invalid.push((name.clone(), "folded value not finite in f32".into()));
             }
             out.insert(name, Tensor { shape, data });
         }
@@ -348,10 +298,7 @@ pub struct BlobWriter {
 }
 
 fn err(name: &str, reason: impl Into<String>) -> BlobWriteError {
-    BlobWriteError {
-        name: name.to_string(),
-        reason: reason.into(),
-    }
+    BlobWriteError { name: name.to_string(), reason: reason.into() }
 }
 
 fn u32_field(name: &str, v: usize, what: &str) -> Result<u32, BlobWriteError> {
@@ -385,33 +332,19 @@ impl BlobWriter {
         data: Vec<u8>,
     ) -> Result<(), BlobWriteError> {
         if name.is_empty() || name.len() > NAME_LEN || name.contains('\0') {
-            return Err(err(
-                name,
-                format!("name must be 1..={NAME_LEN} bytes without NUL"),
-            ));
+            return Err(err(name, format!("name must be 1..={NAME_LEN} bytes without NUL")));
         }
         if shape.len() > MAX_RANK {
             return Err(err(name, format!("rank {} above {MAX_RANK}", shape.len())));
         }
-        let want = shape
-            .iter()
-            .try_fold(dtype.size(), |n, &d| n.checked_mul(d));
+        let want = shape.iter().try_fold(dtype.size(), |n, &d| n.checked_mul(d));
         if want != Some(data.len()) {
-            return Err(err(
-                name,
-                format!("{} data bytes for shape {}", data.len(), dims(shape)),
-            ));
+            return Err(err(name, format!("{} data bytes for shape {}", data.len(), dims(shape))));
         }
         for &d in shape {
             u32_field(name, d, "dimension")?;
         }
-        self.entries.push(WriterEntry {
-            name: name.to_string(),
-            dtype,
-            shape: shape.to_vec(),
-            quant,
-            data,
-        });
+        self.entries.push(WriterEntry { name: name.to_string(), dtype, shape: shape.to_vec(), quant, data });
         Ok(())
     }
 
@@ -436,47 +369,18 @@ impl BlobWriter {
         u32_field("(blob)", total, "total size")?;
         u32_field("(blob)", self.entries.len(), "tensor count")?;
         let mut b = vec![0u8; total];
-        let put =
-            |b: &mut [u8], at: usize, bytes: &[u8]| b[at..at + bytes.len()].copy_from_slice(bytes);
+        let put = |b: &mut [u8], at: usize, bytes: &[u8]| b[at..at + bytes.len()].copy_from_slice(bytes);
         put(&mut b, blob::header::MAGIC, &self.magic);
         put(&mut b, blob::header::VERSION, &self.version.to_le_bytes());
-        put(
-            &mut b,
-            blob::header::HEADER_LEN,
-            &(HEADER_LEN as u32).to_le_bytes(),
-        );
-        put(
-            &mut b,
-            blob::header::FINGERPRINT,
-            &self.fingerprint.to_le_bytes(),
-        );
+        put(&mut b, blob::header::HEADER_LEN, &(HEADER_LEN as u32).to_le_bytes());
+        put(&mut b, blob::header::FINGERPRINT, &self.fingerprint.to_le_bytes());
         b[blob::header::PRECISION] = self.precision;
         b[blob::header::ROUNDING] = self.rounding;
-        put(
-            &mut b,
-            blob::header::TENSOR_COUNT,
-            &(self.entries.len() as u32).to_le_bytes(),
-        );
-        put(
-            &mut b,
-            blob::header::TABLE_OFFSET,
-            &(HEADER_LEN as u32).to_le_bytes(),
-        );
-        put(
-            &mut b,
-            blob::header::ENTRY_LEN,
-            &(ENTRY_LEN as u32).to_le_bytes(),
-        );
-        put(
-            &mut b,
-            blob::header::DATA_OFFSET,
-            &(data_offset as u32).to_le_bytes(),
-        );
-        put(
-            &mut b,
-            blob::header::TOTAL_SIZE,
-            &(total as u32).to_le_bytes(),
-        );
+        put(&mut b, blob::header::TENSOR_COUNT, &(self.entries.len() as u32).to_le_bytes());
+        put(&mut b, blob::header::TABLE_OFFSET, &(HEADER_LEN as u32).to_le_bytes());
+        put(&mut b, blob::header::ENTRY_LEN, &(ENTRY_LEN as u32).to_le_bytes());
+        put(&mut b, blob::header::DATA_OFFSET, &(data_offset as u32).to_le_bytes());
+        put(&mut b, blob::header::TOTAL_SIZE, &(total as u32).to_le_bytes());
         for (i, (e, &at)) in self.entries.iter().zip(&offsets).enumerate() {
             use blob::entry as f;
             let base = HEADER_LEN + i * ENTRY_LEN;
@@ -487,11 +391,7 @@ impl BlobWriter {
                 put(&mut b, base + f::SHAPE + 4 * d, &(dim as u32).to_le_bytes());
             }
             put(&mut b, base + f::DATA_OFFSET, &(at as u32).to_le_bytes());
-            put(
-                &mut b,
-                base + f::BYTE_LEN,
-                &(e.data.len() as u32).to_le_bytes(),
-            );
+            put(&mut b, base + f::BYTE_LEN, &(e.data.len() as u32).to_le_bytes());
             match e.quant {
                 Quant::None => {}
                 Quant::PerTensor { scale, zero_point } => {
@@ -501,13 +401,8 @@ impl BlobWriter {
                 }
                 Quant::PerChannel { axis, params } => {
                     b[base + f::QUANT] = 2;
-                    b[base + f::QUANT_AXIS] =
-                        u8::try_from(axis).map_err(|_| err(&e.name, "axis"))?;
-                    put(
-                        &mut b,
-                        base + f::PARAMS,
-                        &u32_field(&e.name, params, "params")?.to_le_bytes(),
-                    );
+                    b[base + f::QUANT_AXIS] = u8::try_from(axis).map_err(|_| err(&e.name, "axis"))?;
+                    put(&mut b, base + f::PARAMS, &u32_field(&e.name, params, "params")?.to_le_bytes());
                 }
             }
             put(&mut b, at, &e.data);
@@ -521,9 +416,7 @@ impl BlobWriter {
 /// that forge fields after writing. Does nothing when the header's total size does not fit.
 pub fn reseal(bytes: &mut [u8]) {
     let at = blob::header::TOTAL_SIZE;
-    let Some(total) = bytes
-        .get(at..at + 4)
-        .map(|s| u32::from_le_bytes([s[0], s[1], s[2], s[3]]) as usize)
+    let Some(total) = bytes.get(at..at + 4).map(|s| u32::from_le_bytes([s[0], s[1], s[2], s[3]]) as usize)
     else {
         return;
     };
@@ -566,10 +459,8 @@ pub fn write_blob(
 /// Check, fold and write an F32 blob (rounding field: [`Rounding::SingleTiesUp`]).
 pub fn convert(cfg: &ModelConfig, sd: &TensorMap) -> Result<Vec<u8>, CheckReport> {
     let folded = fold(cfg, sd)?;
-    write_blob(cfg, Precision::F32, Rounding::SingleTiesUp, &folded).map_err(|e| CheckReport {
-        invalid: vec![(e.name, e.reason)],
-        ..CheckReport::default()
-    })
+    write_blob(cfg, Precision::F32, Rounding::SingleTiesUp, &folded)
+        .map_err(|e| CheckReport { invalid: vec![(e.name, e.reason)], ..CheckReport::default() })
 }
 
 /// Blob bytes at an address that is a multiple of 64 (or, for tests, 64·k + `shift`), so
@@ -594,11 +485,7 @@ impl AlignedBlob {
         let mut buf = vec![0u8; bytes.len() + A + shift];
         let start = (A - buf.as_ptr() as usize % A) % A + shift;
         buf[start..start + bytes.len()].copy_from_slice(bytes);
-        AlignedBlob {
-            buf,
-            start,
-            len: bytes.len(),
-        }
+        AlignedBlob { buf, start, len: bytes.len() }
     }
 
     /// The bytes.

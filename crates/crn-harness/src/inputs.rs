@@ -53,16 +53,8 @@ impl std::fmt::Display for InputError {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
             InputError::Missing { name } => write!(f, "input tensor `{name}` is missing"),
-            InputError::Shape {
-                name,
-                expected,
-                got,
-            } => {
-                write!(
-                    f,
-                    "input tensor `{name}`: expected shape {expected}, got {}",
-                    shape_text(got)
-                )
+            InputError::Shape { name, expected, got } => {
+                write!(f, "input tensor `{name}`: expected shape {expected}, got {}", shape_text(got))
             }
         }
     }
@@ -76,9 +68,7 @@ fn shape_text(s: &[usize]) -> String {
 }
 
 fn get<'a>(map: &'a TensorMap, name: &str) -> Result<&'a Tensor, InputError> {
-    map.get(name).ok_or_else(|| InputError::Missing {
-        name: name.to_string(),
-    })
+    map.get(name).ok_or_else(|| InputError::Missing { name: name.to_string() })
 }
 
 /// The tensor `name` with exactly `expected_shape`; errors name the tensor and both shapes.
@@ -112,34 +102,10 @@ pub fn scene_to_inputs(scene: &Scene) -> TensorMap {
     let p = scene.radar_points.len();
     let pts: Vec<f32> = scene.radar_points.iter().flatten().copied().collect();
     let mut m = TensorMap::new();
-    m.insert(
-        CALIB_INTRINSICS.into(),
-        Tensor {
-            shape: vec![n, 3, 3],
-            data: k,
-        },
-    );
-    m.insert(
-        CALIB_CAM_TO_EGO.into(),
-        Tensor {
-            shape: vec![n, 4, 4],
-            data: e,
-        },
-    );
-    m.insert(
-        CALIB_IDA.into(),
-        Tensor {
-            shape: vec![n, 4, 4],
-            data: a,
-        },
-    );
-    m.insert(
-        RADAR_POINTS.into(),
-        Tensor {
-            shape: vec![p, radar_field::COUNT],
-            data: pts,
-        },
-    );
+    m.insert(CALIB_INTRINSICS.into(), Tensor { shape: vec![n, 3, 3], data: k });
+    m.insert(CALIB_CAM_TO_EGO.into(), Tensor { shape: vec![n, 4, 4], data: e });
+    m.insert(CALIB_IDA.into(), Tensor { shape: vec![n, 4, 4], data: a });
+    m.insert(RADAR_POINTS.into(), Tensor { shape: vec![p, radar_field::COUNT], data: pts });
     m.insert(CAMERA_NECK.into(), scene.neck.clone());
     m
 }
@@ -147,21 +113,14 @@ pub fn scene_to_inputs(scene: &Scene) -> TensorMap {
 /// The calibration of `cfg.cameras` cameras from `calib.intrinsics`, `calib.cam_to_ego` and
 /// `calib.ida`. Values are returned as stored (no finiteness or rigidity check: the engine
 /// reports those).
-pub fn calib_from_inputs(
-    cfg: &ModelConfig,
-    map: &TensorMap,
-) -> Result<Vec<CameraCalib>, InputError> {
+pub fn calib_from_inputs(cfg: &ModelConfig, map: &TensorMap) -> Result<Vec<CameraCalib>, InputError> {
     let n = cfg.cameras;
     let k = tensor_checked(map, CALIB_INTRINSICS, &[n, 3, 3])?;
     let e = tensor_checked(map, CALIB_CAM_TO_EGO, &[n, 4, 4])?;
     let a = tensor_checked(map, CALIB_IDA, &[n, 4, 4])?;
     let mut out = Vec::with_capacity(n);
     for cam in 0..n {
-        let mut c = CameraCalib {
-            intrinsics: [[0.0; 3]; 3],
-            cam_to_ego: [[0.0; 4]; 4],
-            ida: [[0.0; 4]; 4],
-        };
+        let mut c = CameraCalib { intrinsics: [[0.0; 3]; 3], cam_to_ego: [[0.0; 4]; 4], ida: [[0.0; 4]; 4] };
         for r in 0..3 {
             for q in 0..3 {
                 c.intrinsics[r][q] = k.data[cam * 9 + r * 3 + q];
@@ -207,15 +166,8 @@ pub fn radar_from_inputs(map: &TensorMap) -> Result<Vec<RadarPoint>, InputError>
 }
 
 /// The camera neck features `camera.neck` (N, neck_channels, H, W) of `cfg`.
-pub fn neck_from_inputs<'a>(
-    cfg: &ModelConfig,
-    map: &'a TensorMap,
-) -> Result<&'a Tensor, InputError> {
-    tensor_checked(
-        map,
-        CAMERA_NECK,
-        &[cfg.cameras, cfg.neck_channels, cfg.feat_h(), cfg.feat_w()],
-    )
+pub fn neck_from_inputs<'a>(cfg: &ModelConfig, map: &'a TensorMap) -> Result<&'a Tensor, InputError> {
+    tensor_checked(map, CAMERA_NECK, &[cfg.cameras, cfg.neck_channels, cfg.feat_h(), cfg.feat_w()])
 }
 
 #[cfg(test)]
@@ -262,30 +214,19 @@ mod tests {
         let mut m = scene_to_inputs(&scene);
         m.remove(CALIB_IDA);
         let e = calib_from_inputs(&TINY, &m).unwrap_err();
-        assert_eq!(
-            e,
-            InputError::Missing {
-                name: CALIB_IDA.into()
-            }
-        );
+        assert_eq!(e, InputError::Missing { name: CALIB_IDA.into() });
         assert!(e.to_string().contains("calib.ida"), "{e}");
 
         let mut m = scene_to_inputs(&scene);
         m.insert(CALIB_INTRINSICS.into(), Tensor::zeros(vec![5, 3, 3]));
         let e = calib_from_inputs(&TINY, &m).unwrap_err();
         let s = e.to_string();
-        assert!(
-            s.contains("calib.intrinsics") && s.contains("(6, 3, 3)") && s.contains("(5, 3, 3)"),
-            "{s}"
-        );
+        assert!(s.contains("calib.intrinsics") && s.contains("(6, 3, 3)") && s.contains("(5, 3, 3)"), "{s}");
 
         let mut m = scene_to_inputs(&scene);
         m.insert(RADAR_POINTS.into(), Tensor::zeros(vec![4, 6]));
         let s = radar_from_inputs(&m).unwrap_err().to_string();
-        assert!(
-            s.contains("radar.points") && s.contains("(P, 7)") && s.contains("(4, 6)"),
-            "{s}"
-        );
+        assert!(s.contains("radar.points") && s.contains("(P, 7)") && s.contains("(4, 6)"), "{s}");
         m.remove(RADAR_POINTS);
         let s = radar_from_inputs(&m).unwrap_err().to_string();
         assert!(s.contains("radar.points") && s.contains("missing"), "{s}");
@@ -293,19 +234,12 @@ mod tests {
         let mut m = scene_to_inputs(&scene);
         m.insert("camera.depth".into(), Tensor::zeros(vec![6, 14, 4, 11]));
         assert!(tensor_checked(&m, "camera.depth", &[6, 14, 4, 11]).is_ok());
-        let s = tensor_checked(&m, "camera.depth", &[6, 14, 4, 12])
-            .unwrap_err()
-            .to_string();
+        let s = tensor_checked(&m, "camera.depth", &[6, 14, 4, 12]).unwrap_err().to_string();
         assert!(
-            s.contains("camera.depth")
-                && s.contains("(6, 14, 4, 12)")
-                && s.contains("(6, 14, 4, 11)"),
+            s.contains("camera.depth") && s.contains("(6, 14, 4, 12)") && s.contains("(6, 14, 4, 11)"),
             "{s}"
         );
         let s = neck_from_inputs(&CRN_R18, &m).unwrap_err().to_string();
-        assert!(
-            s.contains("camera.neck") && s.contains("(6, 256, 16, 44)"),
-            "{s}"
-        );
+        assert!(s.contains("camera.neck") && s.contains("(6, 256, 16, 44)"), "{s}");
     }
 }

@@ -34,24 +34,9 @@ pub fn compare(candidate: &[f32], reference: &[f64]) -> Comparison {
             argmax = i;
         }
     }
-    let rel_l2 = if den > 0.0 {
-        (num / den).sqrt()
-    } else {
-        num.sqrt()
-    };
-    let cosine = if na == 0.0 && den == 0.0 {
-        1.0
-    } else {
-        dot / (na.sqrt() * den.sqrt())
-    };
-    Comparison {
-        rel_l2,
-        max_abs,
-        argmax,
-        cosine,
-        ref_norm: den.sqrt(),
-        len: candidate.len(),
-    }
+    let rel_l2 = if den > 0.0 { (num / den).sqrt() } else { num.sqrt() };
+    let cosine = if na == 0.0 && den == 0.0 { 1.0 } else { dot / (na.sqrt() * den.sqrt()) };
+    Comparison { rel_l2, max_abs, argmax, cosine, ref_norm: den.sqrt(), len: candidate.len() }
 }
 
 impl std::fmt::Display for Comparison {

@@ -14,14 +14,8 @@ use crate::rng::Rng;
 use crate::tensor::Tensor;
 
 /// nuScenes channel names in model input order.
-pub const CAMERA_NAMES: [&str; 6] = [
-    "CAM_FRONT_LEFT",
-    "CAM_FRONT",
-    "CAM_FRONT_RIGHT",
-    "CAM_BACK_LEFT",
-    "CAM_BACK",
-    "CAM_BACK_RIGHT",
-];
+pub const CAMERA_NAMES: [&str; 6] =
+    ["CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"];
 
 /// One camera of the rig as nuScenes stores it in `calibrated_sensor.json`.
 struct RigCamera {
@@ -48,67 +42,37 @@ const RIG: [RigCamera; 6] = [
     RigCamera {
         k: [1272.5979470598488, 826.6154927353808, 479.75165386361925],
         t: [1.52387798135, 0.494631336551, 1.50932822144],
-        q: [
-            0.6757265034669446,
-            -0.6736266522251881,
-            0.21214015046209478,
-            -0.21122827103904068,
-        ],
+        q: [0.6757265034669446, -0.6736266522251881, 0.21214015046209478, -0.21122827103904068],
     },
     // CAM_FRONT
     RigCamera {
         k: [1266.417203046554, 816.2670197447984, 491.50706579294757],
         t: [1.70079118954, 0.0159456324149, 1.51095763913],
-        q: [
-            0.4998015430569128,
-            -0.5030316162024876,
-            0.4997798114386805,
-            -0.49737083824542755,
-        ],
+        q: [0.4998015430569128, -0.5030316162024876, 0.4997798114386805, -0.49737083824542755],
     },
     // CAM_FRONT_RIGHT
     RigCamera {
         k: [1260.8474446004698, 807.968244525554, 495.3344268742088],
         t: [1.5508477543, -0.493404796419, 1.49574800619],
-        q: [
-            0.2060347966337182,
-            -0.2026940577919598,
-            0.6824507824531167,
-            -0.6713610884174485,
-        ],
+        q: [0.2060347966337182, -0.2026940577919598, 0.6824507824531167, -0.6713610884174485],
     },
     // CAM_BACK_LEFT
     RigCamera {
         k: [1256.7414812095406, 792.1125740759628, 492.7757465151356],
         t: [1.03569100218, 0.484795032713, 1.59097014818],
-        q: [
-            0.6924185592174665,
-            -0.7031619420114925,
-            -0.11648342771943819,
-            0.11203317912370753,
-        ],
+        q: [0.6924185592174665, -0.7031619420114925, -0.11648342771943819, 0.11203317912370753],
     },
     // CAM_BACK
     RigCamera {
         k: [809.2209905677063, 829.2196003259838, 481.77842384512485],
         t: [0.0283260309358, 0.00345136761476, 1.57910346144],
-        q: [
-            0.5037872666382278,
-            -0.49740249788611096,
-            -0.4941850223835201,
-            0.5045496097725578,
-        ],
+        q: [0.5037872666382278, -0.49740249788611096, -0.4941850223835201, 0.5045496097725578],
     },
     // CAM_BACK_RIGHT
     RigCamera {
         k: [1259.5137405846733, 807.2529053838625, 501.19579884916527],
         t: [1.0148780988, -0.480568219723, 1.56239545128],
-        q: [
-            0.12280980120078765,
-            -0.132400842670559,
-            -0.7004305821388234,
-            0.690496031265798,
-        ],
+        q: [0.12280980120078765, -0.132400842670559, -0.7004305821388234, 0.690496031265798],
     },
 ];
 
@@ -118,21 +82,9 @@ pub fn quat_to_rotation(q: [f64; 4]) -> [[f64; 3]; 3] {
     let n = (q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]).sqrt();
     let (w, x, y, z) = (q[0] / n, q[1] / n, q[2] / n, q[3] / n);
     [
-        [
-            1.0 - 2.0 * (y * y + z * z),
-            2.0 * (x * y - z * w),
-            2.0 * (x * z + y * w),
-        ],
-        [
-            2.0 * (x * y + z * w),
-            1.0 - 2.0 * (x * x + z * z),
-            2.0 * (y * z - x * w),
-        ],
-        [
-            2.0 * (x * z - y * w),
-            2.0 * (y * z + x * w),
-            1.0 - 2.0 * (x * x + y * y),
-        ],
+        [1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - z * w), 2.0 * (x * z + y * w)],
+        [2.0 * (x * y + z * w), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - x * w)],
+        [2.0 * (x * z - y * w), 2.0 * (y * z + x * w), 1.0 - 2.0 * (x * x + y * y)],
     ]
 }
 
@@ -215,8 +167,7 @@ pub fn sees(cfg: &ModelConfig, calib: &CameraCalib, p: [f64; 3]) -> Option<[f64;
         return None;
     }
     let (ui, vi) = raw_to_input(calib, u, v);
-    (ui >= 0.0 && ui < cfg.image_w as f64 && vi >= 0.0 && vi < cfg.image_h as f64)
-        .then_some([ui, vi, d])
+    (ui >= 0.0 && ui < cfg.image_w as f64 && vi >= 0.0 && vi < cfg.image_h as f64).then_some([ui, vi, d])
 }
 
 /// Why the nuScenes rig cannot serve a configuration.
@@ -233,10 +184,7 @@ impl std::fmt::Display for RigError {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
             RigError::TooManyCameras { requested } => {
-                write!(
-                    f,
-                    "the nuScenes rig has 6 cameras, the configuration asks for {requested}"
-                )
+                write!(f, "the nuScenes rig has 6 cameras, the configuration asks for {requested}")
             }
         }
     }
@@ -249,21 +197,14 @@ impl std::error::Error for RigError {}
 pub fn eval_ida(cfg: &ModelConfig) -> [[f32; 4]; 4] {
     let s = cfg.ida_scale();
     let crop = cfg.ida_crop_top();
-    [
-        [s, 0.0, 0.0, 0.0],
-        [0.0, s, 0.0, -crop],
-        [0.0, 0.0, 1.0, 0.0],
-        [0.0, 0.0, 0.0, 1.0],
-    ]
+    [[s, 0.0, 0.0, 0.0], [0.0, s, 0.0, -crop], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
 }
 
 /// The first `cfg.cameras` cameras of the nuScenes rig (model order, [`CAMERA_NAMES`]) with the
 /// eval ida of `cfg`; an error for more than 6 cameras.
 pub fn try_nuscenes_rig(cfg: &ModelConfig) -> Result<Vec<CameraCalib>, RigError> {
     if cfg.cameras > RIG.len() {
-        return Err(RigError::TooManyCameras {
-            requested: cfg.cameras,
-        });
+        return Err(RigError::TooManyCameras { requested: cfg.cameras });
     }
     let ida = eval_ida(cfg);
     Ok(RIG[..cfg.cameras]
@@ -280,11 +221,7 @@ pub fn try_nuscenes_rig(cfg: &ModelConfig) -> Result<Vec<CameraCalib>, RigError>
             }
             e[3][3] = 1.0;
             CameraCalib {
-                intrinsics: [
-                    [f as f32, 0.0, cx as f32],
-                    [0.0, f as f32, cy as f32],
-                    [0.0, 0.0, 1.0],
-                ],
+                intrinsics: [[f as f32, 0.0, cx as f32], [0.0, f as f32, cy as f32], [0.0, 0.0, 1.0]],
                 cam_to_ego: e,
                 ida,
             }
@@ -345,10 +282,7 @@ impl ObjectClass {
 
     /// Index in [`ObjectClass::ALL`].
     pub fn index(self) -> usize {
-        ObjectClass::ALL
-            .iter()
-            .position(|&c| c == self)
-            .unwrap_or(0)
+        ObjectClass::ALL.iter().position(|&c| c == self).unwrap_or(0)
     }
 
     /// nuScenes name.
@@ -477,13 +411,7 @@ pub fn synthetic_scene(cfg: &ModelConfig, seed: u64) -> Scene {
     let mut radar_points = object_returns(cfg, &objects, &mut root.fork(2));
     radar_points.extend(clutter(cfg, &mut root.fork(3)));
     let neck = neck_features(cfg, &calib, &objects, &mut root.fork(4));
-    Scene {
-        cfg: *cfg,
-        calib,
-        radar_points,
-        neck,
-        objects,
-    }
+    Scene { cfg: *cfg, calib, radar_points, neck, objects }
 }
 
 fn range_scale(cfg: &ModelConfig) -> f64 {
@@ -545,11 +473,7 @@ fn gen_objects(cfg: &ModelConfig, rng: &mut Rng) -> Vec<SceneObject> {
         }
         let lane = rng.unit() < 0.7 && !matches!(class, ObjectClass::Pedestrian);
         let yaw = if lane {
-            let base = if rng.unit() < 0.5 {
-                0.0
-            } else {
-                std::f64::consts::PI
-            };
+            let base = if rng.unit() < 0.5 { 0.0 } else { std::f64::consts::PI };
             base + 0.1 * rng.normal()
         } else {
             rng.uniform(-std::f64::consts::PI, std::f64::consts::PI)
@@ -571,11 +495,7 @@ fn gen_objects(cfg: &ModelConfig, rng: &mut Rng) -> Vec<SceneObject> {
 fn object_returns(cfg: &ModelConfig, objects: &[SceneObject], rng: &mut Rng) -> Vec<RadarPoint> {
     let mut pts = Vec::new();
     for o in objects {
-        let (c, s, yaw) = (
-            o.center.map(|v| v as f64),
-            o.size.map(|v| v as f64),
-            o.yaw as f64,
-        );
+        let (c, s, yaw) = (o.center.map(|v| v as f64), o.size.map(|v| v as f64), o.yaw as f64);
         let vel = [o.velocity[0] as f64, o.velocity[1] as f64];
         let moving = vel[0] != 0.0 || vel[1] != 0.0;
         let hd = [yaw.cos(), yaw.sin()];
@@ -624,15 +544,7 @@ fn object_returns(cfg: &ModelConfig, objects: &[SceneObject], rng: &mut Rng) -> 
                 let vn = if moving { 0.1 } else { 0.03 };
                 let vx = vel[0] + vn * rng.normal();
                 let vy = vel[1] + vn * rng.normal();
-                pts.push([
-                    x as f32,
-                    y as f32,
-                    z as f32,
-                    rcs as f32,
-                    vx as f32,
-                    vy as f32,
-                    sweep as f32,
-                ]);
+                pts.push([x as f32, y as f32, z as f32, rcs as f32, vx as f32, vy as f32, sweep as f32]);
             }
         }
     }
@@ -649,15 +561,7 @@ fn clutter(cfg: &ModelConfig, rng: &mut Rng) -> Vec<RadarPoint> {
         let rcs = (2.0 + 6.0 * rng.normal()).clamp(-15.0, 30.0);
         let vx = 0.08 * rng.normal();
         let vy = 0.08 * rng.normal();
-        [
-            x as f32,
-            y as f32,
-            z as f32,
-            rcs as f32,
-            vx as f32,
-            vy as f32,
-            sweep as f32,
-        ]
+        [x as f32, y as f32, z as f32, rcs as f32, vx as f32, vy as f32, sweep as f32]
     };
     let ring = |rng: &mut Rng, lo: f64, hi: f64| {
         let r = rng.uniform(lo, hi);
@@ -672,11 +576,7 @@ fn clutter(cfg: &ModelConfig, rng: &mut Rng) -> Vec<RadarPoint> {
     }
     // Under / behind the ego (behind most cameras, some under the ground).
     for _ in 0..(n / 80).max(3) {
-        let (x, y, z) = (
-            rng.uniform(-1.0, 2.5),
-            rng.uniform(-0.9, 0.9),
-            rng.uniform(-0.4, 0.6),
-        );
+        let (x, y, z) = (rng.uniform(-1.0, 2.5), rng.uniform(-0.9, 0.9), rng.uniform(-0.4, 0.6));
         let s = rng.below(sweeps);
         pts.push(point(rng, x, y, z, s));
     }
@@ -719,12 +619,7 @@ fn class_signature(class: ObjectClass, channels: usize) -> Vec<f64> {
         .collect()
 }
 
-fn neck_features(
-    cfg: &ModelConfig,
-    calib: &[CameraCalib],
-    objects: &[SceneObject],
-    rng: &mut Rng,
-) -> Tensor {
+fn neck_features(cfg: &ModelConfig, calib: &[CameraCalib], objects: &[SceneObject], rng: &mut Rng) -> Tensor {
     let (n, ch, fh, fw) = (cfg.cameras, cfg.neck_channels, cfg.feat_h(), cfg.feat_w());
     let mut data = vec![0.0f32; n * ch * fh * fw];
     struct Chan {
@@ -762,10 +657,7 @@ fn neck_features(
         }
     }
     let stride = cfg.feature_stride as f64;
-    let sigs: Vec<Vec<f64>> = ObjectClass::ALL
-        .iter()
-        .map(|&k| class_signature(k, ch))
-        .collect();
+    let sigs: Vec<Vec<f64>> = ObjectClass::ALL.iter().map(|&k| class_signature(k, ch)).collect();
     for o in objects {
         let sig = &sigs[o.class.index()];
         let centre = o.center.map(|v| v as f64);
@@ -804,18 +696,12 @@ fn neck_features(
             }
         }
     }
-    Tensor {
-        shape: vec![n, ch, fh, fw],
-        data,
-    }
+    Tensor { shape: vec![n, ch, fh, fw], data }
 }
 
 /// The scene without any radar point (every camera gets the engine's dummy point).
 pub fn without_radar(scene: &Scene) -> Scene {
-    Scene {
-        radar_points: Vec::new(),
-        ..scene.clone()
-    }
+    Scene { radar_points: Vec::new(), ..scene.clone() }
 }
 
 /// True when `p` projects into the raw image of `calib` (with a 2 px margin) in front of it.
@@ -833,16 +719,9 @@ fn projects_into(cfg: &ModelConfig, calib: &CameraCalib, p: &RadarPoint) -> bool
 /// When `cam` is not a camera of the scene.
 pub fn camera_without_radar(scene: &Scene, cam: usize) -> Scene {
     let cal = &scene.calib[cam];
-    let radar_points = scene
-        .radar_points
-        .iter()
-        .filter(|p| !projects_into(&scene.cfg, cal, p))
-        .copied()
-        .collect();
-    Scene {
-        radar_points,
-        ..scene.clone()
-    }
+    let radar_points =
+        scene.radar_points.iter().filter(|p| !projects_into(&scene.cfg, cal, p)).copied().collect();
+    Scene { radar_points, ..scene.clone() }
 }
 
 /// The scene with all neck features of camera `cam` set to zero.
@@ -954,11 +833,7 @@ mod tests {
         if d >= 100.0 {
             return Fate::BeyondOffline;
         }
-        if !(u > 1.0
-            && u < cfg.raw_image_w as f64 - 1.0
-            && v > 1.0
-            && v < cfg.raw_image_h as f64 - 1.0)
-        {
+        if !(u > 1.0 && u < cfg.raw_image_w as f64 - 1.0 && v > 1.0 && v < cfg.raw_image_h as f64 - 1.0) {
             return Fate::OutsideRaw;
         }
         let (u, v, d) = (u as f32, v as f32, d as f32);
@@ -976,11 +851,7 @@ mod tests {
 
     fn rot(c: &CameraCalib) -> [[f64; 3]; 3] {
         let e = widen4(&c.cam_to_ego);
-        [
-            [e[0][0], e[0][1], e[0][2]],
-            [e[1][0], e[1][1], e[1][2]],
-            [e[2][0], e[2][1], e[2][2]],
-        ]
+        [[e[0][0], e[0][1], e[0][2]], [e[1][0], e[1][1], e[1][2]], [e[2][0], e[2][1], e[2][2]]]
     }
 
     #[test]
@@ -1029,10 +900,7 @@ mod tests {
             assert!((u - cfg.raw_image_w as f64 / 2.0).abs() < 40.0, "u {u}");
             assert!((v - 491.5).abs() < 10.0, "v {v}");
             let [ui, vi, _] = sees(cfg, &rig[1], [10.0, 0.0, cam_h]).expect("in image");
-            assert!(
-                (ui - cfg.image_w as f64 / 2.0).abs() < 0.03 * cfg.image_w as f64,
-                "u' {ui}"
-            );
+            assert!((ui - cfg.image_w as f64 / 2.0).abs() < 0.03 * cfg.image_w as f64, "u' {ui}");
             assert!(vi > 0.0 && vi < cfg.image_h as f64);
             // The eval ida.
             assert_eq!(rig[1].ida[0][0], cfg.ida_scale());
@@ -1050,12 +918,7 @@ mod tests {
                 let a = (step as f64 * 0.5).to_radians();
                 let p = [20.0 * a.cos(), 20.0 * a.sin(), 1.0];
                 let n = rig.iter().filter(|c| sees(cfg, c, p).is_some()).count();
-                assert!(
-                    n >= 1,
-                    "{}: azimuth {}° unseen",
-                    cfg.name,
-                    step as f64 * 0.5
-                );
+                assert!(n >= 1, "{}: azimuth {}° unseen", cfg.name, step as f64 * 0.5);
             }
         }
     }
@@ -1067,10 +930,7 @@ mod tests {
         assert_eq!(r.len(), 3);
         assert_eq!(r[..], nuscenes_rig(&TINY)[..3]);
         let seven = ModelConfig { cameras: 7, ..TINY };
-        assert_eq!(
-            try_nuscenes_rig(&seven),
-            Err(RigError::TooManyCameras { requested: 7 })
-        );
+        assert_eq!(try_nuscenes_rig(&seven), Err(RigError::TooManyCameras { requested: 7 }));
         let scene = synthetic_scene(&three, 0);
         assert_eq!(scene.neck.shape[0], 3);
     }
@@ -1088,30 +948,16 @@ mod tests {
 
     #[test]
     fn scene_shapes_counts_and_ranges() {
-        for (cfg, objs, pts) in [
-            (&CRN_R18, (20, 40), (1000, 3000)),
-            (&TINY, (3, 10), (100, 300)),
-        ] {
+        for (cfg, objs, pts) in [(&CRN_R18, (20, 40), (1000, 3000)), (&TINY, (3, 10), (100, 300))] {
             for seed in 0..4 {
                 let s = synthetic_scene(cfg, seed);
                 assert_eq!(s.calib.len(), cfg.cameras);
-                assert_eq!(
-                    s.neck.shape,
-                    vec![cfg.cameras, cfg.neck_channels, cfg.feat_h(), cfg.feat_w()]
-                );
+                assert_eq!(s.neck.shape, vec![cfg.cameras, cfg.neck_channels, cfg.feat_h(), cfg.feat_w()]);
                 assert_eq!(s.neck.data.len(), s.neck.shape.iter().product::<usize>());
                 let n = s.objects.len();
-                assert!(
-                    (objs.0..=objs.1).contains(&n),
-                    "{} seed {seed}: {n} objects",
-                    cfg.name
-                );
+                assert!((objs.0..=objs.1).contains(&n), "{} seed {seed}: {n} objects", cfg.name);
                 let p = s.radar_points.len();
-                assert!(
-                    (pts.0..=pts.1).contains(&p),
-                    "{} seed {seed}: {p} points",
-                    cfg.name
-                );
+                assert!((pts.0..=pts.1).contains(&p), "{} seed {seed}: {p} points", cfg.name);
                 let r = cfg.range_m();
                 for o in &s.objects {
                     assert!(o.center[0].abs() < r && o.center[1].abs() < r, "{o:?}");
@@ -1125,10 +971,7 @@ mod tests {
                 assert!(mean > 0.1 && mean < 2.0, "mean {mean}");
                 assert!(max > 1.0 && max < 10.0, "max {max}");
                 assert!(d.contains(&0.0));
-                assert!(s
-                    .radar_points
-                    .iter()
-                    .all(|p| p.iter().all(|v| v.is_finite())));
+                assert!(s.radar_points.iter().all(|p| p.iter().all(|v| v.is_finite())));
             }
         }
     }
@@ -1137,19 +980,10 @@ mod tests {
     fn objects_leave_blobs_in_the_neck() {
         let cfg = &TINY;
         let s = synthetic_scene(cfg, 0);
-        let plain = Scene {
-            objects: Vec::new(),
-            ..s.clone()
-        };
+        let plain = Scene { objects: Vec::new(), ..s.clone() };
         let bare = neck_features(cfg, &plain.calib, &[], &mut Rng::new(0).fork(4));
         assert_eq!(s.neck.shape, bare.shape);
-        let diff = s
-            .neck
-            .data
-            .iter()
-            .zip(&bare.data)
-            .filter(|(a, b)| a != b)
-            .count();
+        let diff = s.neck.data.iter().zip(&bare.data).filter(|(a, b)| a != b).count();
         assert!(diff > 0, "no object blob in any camera");
     }
 
@@ -1176,13 +1010,7 @@ mod tests {
             }
             // Every camera keeps some points.
             for cal in &s.calib {
-                assert!(
-                    s.radar_points
-                        .iter()
-                        .filter(|p| fate(cfg, cal, p) == Fate::Kept)
-                        .count()
-                        >= 5
-                );
+                assert!(s.radar_points.iter().filter(|p| fate(cfg, cal, p) == Fate::Kept).count() >= 5);
             }
             // Object returns carry the class RCS and velocity.
             let moving = s.objects.iter().any(|o| o.velocity != [0.0, 0.0]);
@@ -1217,23 +1045,15 @@ mod tests {
                 assert!(seen.contains(&f), "{}: no bad point hits {f:?}", cfg.name);
             }
             // Point behind every camera.
-            assert!(added
-                .iter()
-                .any(|p| s.calib.iter().all(|c| fate(cfg, c, p) == Fate::Behind)));
+            assert!(added.iter().any(|p| s.calib.iter().all(|c| fate(cfg, c, p) == Fate::Behind)));
             // NaN and infinity both present, and sweep 7.
             assert!(added.iter().any(|p| p.iter().any(|v| v.is_nan())));
             assert!(added.iter().any(|p| p.iter().any(|v| v.is_infinite())));
             assert!(added.iter().any(|p| p[radar_field::SWEEP] == 7.0));
-            assert_eq!(
-                s.radar_points[..base.radar_points.len()],
-                base.radar_points[..]
-            );
+            assert_eq!(s.radar_points[..base.radar_points.len()], base.radar_points[..]);
         }
         // At 204.8 m the online depth limit exceeds 100 m; builders still work.
-        let far = ModelConfig {
-            neck_channels: 8,
-            ..CRN_R18_RANGE_205
-        };
+        let far = ModelConfig { neck_channels: 8, ..CRN_R18_RANGE_205 };
         let s = with_bad_points(&synthetic_scene(&far, 0));
         assert!(s.radar_points.len() > 1000);
     }
@@ -1251,24 +1071,12 @@ mod tests {
                         && (0.0..=cfg.raw_image_w as f64).contains(&u)
                         && (0.0..=cfg.raw_image_h as f64).contains(&v)
                 };
-                assert!(
-                    s.radar_points.iter().any(inside),
-                    "camera {cam} had no point to drop"
-                );
-                assert!(
-                    !t.radar_points.iter().any(inside),
-                    "camera {cam} still sees a point"
-                );
-                assert!(t
-                    .radar_points
-                    .iter()
-                    .all(|p| fate(cfg, cal, p) != Fate::Kept));
+                assert!(s.radar_points.iter().any(inside), "camera {cam} had no point to drop");
+                assert!(!t.radar_points.iter().any(inside), "camera {cam} still sees a point");
+                assert!(t.radar_points.iter().all(|p| fate(cfg, cal, p) != Fate::Kept));
                 // The opposite camera keeps its points.
                 let opp = &t.calib[(cam + 3) % cfg.cameras];
-                assert!(t
-                    .radar_points
-                    .iter()
-                    .any(|p| fate(cfg, opp, p) == Fate::Kept));
+                assert!(t.radar_points.iter().any(|p| fate(cfg, opp, p) == Fate::Kept));
                 assert_eq!(t.neck, s.neck);
             }
         }
@@ -1309,21 +1117,10 @@ mod tests {
                 pmin = pmin.min(s.radar_points.len());
                 pmax = pmax.max(s.radar_points.len());
             }
-            let (objs, pts) = if cfg.name == "tiny" {
-                ((3, 12), (100, 300))
-            } else {
-                ((20, 40), (1000, 3000))
-            };
-            assert!(
-                omin >= objs.0 && omax <= objs.1,
-                "{}: objects {omin}..{omax}",
-                cfg.name
-            );
-            assert!(
-                pmin >= pts.0 && pmax <= pts.1,
-                "{}: points {pmin}..{pmax}",
-                cfg.name
-            );
+            let (objs, pts) =
+                if cfg.name == "tiny" { ((3, 12), (100, 300)) } else { ((20, 40), (1000, 3000)) };
+            assert!(omin >= objs.0 && omax <= objs.1, "{}: objects {omin}..{omax}", cfg.name);
+            assert!(pmin >= pts.0 && pmax <= pts.1, "{}: points {pmin}..{pmax}", cfg.name);
         }
     }
 
@@ -1337,18 +1134,9 @@ mod tests {
             let kept: Vec<usize> = s
                 .calib
                 .iter()
-                .map(|c| {
-                    s.radar_points
-                        .iter()
-                        .filter(|p| fate(cfg, c, p) == Fate::Kept)
-                        .count()
-                })
+                .map(|c| s.radar_points.iter().filter(|p| fate(cfg, c, p) == Fate::Kept).count())
                 .collect();
-            println!(
-                "{}: generated in {:.1} ms, kept radar points per camera {kept:?}",
-                cfg.name,
-                dt * 1e3
-            );
+            println!("{}: generated in {:.1} ms, kept radar points per camera {kept:?}", cfg.name, dt * 1e3);
             println!(
                 "{}: {} objects, {} radar points ({} with bad points)",
                 cfg.name,

@@ -23,9 +23,7 @@ use crn_core::ModelConfig;
 
 /// FNV-1a 64 of a tensor name (the stream label).
 fn fnv1a(name: &str) -> u64 {
-    name.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| {
-        (h ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01b3)
-    })
+    name.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| (h ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01b3))
 }
 
 /// A full synthetic state_dict for `cfg` (every tensor of `expected_state_dict`, including
@@ -45,11 +43,7 @@ pub fn synthetic_state_dict(cfg: &ModelConfig, seed: u64) -> TensorMap {
                     LayerKind::Conv2d { k, .. } => l.in_ch * k * k,
                     LayerKind::ConvTranspose2d { .. } | LayerKind::Linear => l.in_ch,
                 };
-                let gain = if l.bn.is_some() {
-                    std::f64::consts::SQRT_2
-                } else {
-                    1.0
-                };
+                let gain = if l.bn.is_some() { std::f64::consts::SQRT_2 } else { 1.0 };
                 let bound = (3.0 / fan_in.max(1) as f64).sqrt() * gain;
                 uniform(-bound, bound)
             }
@@ -59,13 +53,7 @@ pub fn synthetic_state_dict(cfg: &ModelConfig, seed: u64) -> TensorMap {
             Role::BnVar => uniform(0.5, 1.5),
             Role::BnCount => vec![(1 + rng.below(100_000)) as f32],
         };
-        out.insert(
-            t.name,
-            Tensor {
-                shape: t.shape,
-                data,
-            },
-        );
+        out.insert(t.name, Tensor { shape: t.shape, data });
     }
     out
 }

@@ -20,10 +20,7 @@ impl Tensor {
     /// A zero tensor.
     pub fn zeros(shape: Vec<usize>) -> Self {
         let n = shape.iter().product();
-        Tensor {
-            shape,
-            data: vec![0.0; n],
-        }
+        Tensor { shape, data: vec![0.0; n] }
     }
     /// Elements.
     pub fn len(&self) -> usize {
@@ -85,44 +82,29 @@ pub fn read_safetensors_bytes(bytes: &[u8]) -> Result<TensorMap, IoError> {
     for (name, view) in st.tensors() {
         let raw = view.data();
         let data: Vec<f32> = match view.dtype() {
-            Dtype::F32 => raw
-                .chunks_exact(4)
-                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                .collect(),
+            Dtype::F32 => raw.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
             Dtype::F64 => raw
                 .chunks_exact(8)
                 .map(|c| f64::from_le_bytes(c.try_into().unwrap_or([0; 8])) as f32)
                 .collect(),
-            Dtype::F16 => raw
-                .chunks_exact(2)
-                .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())
-                .collect(),
-            Dtype::BF16 => raw
-                .chunks_exact(2)
-                .map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32())
-                .collect(),
+            Dtype::F16 => {
+                raw.chunks_exact(2).map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32()).collect()
+            }
+            Dtype::BF16 => {
+                raw.chunks_exact(2).map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32()).collect()
+            }
             Dtype::I64 => raw
                 .chunks_exact(8)
                 .map(|c| i64::from_le_bytes(c.try_into().unwrap_or([0; 8])) as f32)
                 .collect(),
-            Dtype::I32 => raw
-                .chunks_exact(4)
-                .map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]) as f32)
-                .collect(),
+            Dtype::I32 => {
+                raw.chunks_exact(4).map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]) as f32).collect()
+            }
             other => {
-                return Err(IoError::Dtype {
-                    name,
-                    dtype: format!("{other:?}"),
-                });
+                return Err(IoError::Dtype { name, dtype: format!("{other:?}") });
             }
         };
-        out.insert(
-            name,
-            Tensor {
-                shape: view.shape().to_vec(),
-                data,
-            },
-        );
+        out.insert(name, Tensor { shape: view.shape().to_vec(), data });
     }
     Ok(out)
 }
@@ -138,13 +120,7 @@ pub fn write_safetensors_bytes(tensors: &TensorMap) -> Result<Vec<u8>, IoError> 
     use safetensors::tensor::TensorView;
     let bytes: Vec<(String, Vec<u8>, Vec<usize>)> = tensors
         .iter()
-        .map(|(n, t)| {
-            (
-                n.clone(),
-                t.data.iter().flat_map(|v| v.to_le_bytes()).collect(),
-                t.shape.clone(),
-            )
-        })
+        .map(|(n, t)| (n.clone(), t.data.iter().flat_map(|v| v.to_le_bytes()).collect(), t.shape.clone()))
         .collect();
     let mut views = Vec::with_capacity(bytes.len());
     for (n, b, s) in &bytes {
@@ -169,10 +145,7 @@ mod tests {
     #[test]
     fn roundtrip() {
         let mut m = TensorMap::new();
-        m.insert(
-            "a.b".into(),
-            Tensor::new(vec![2, 3], (0..6).map(|i| i as f32 * 0.5).collect()).unwrap(),
-        );
+        m.insert("a.b".into(), Tensor::new(vec![2, 3], (0..6).map(|i| i as f32 * 0.5).collect()).unwrap());
         m.insert("c".into(), Tensor::new(vec![1], vec![-1.25]).unwrap());
         let bytes = write_safetensors_bytes(&m).unwrap();
         assert_eq!(read_safetensors_bytes(&bytes).unwrap(), m);

@@ -7,8 +7,7 @@ use crn_core::weights::blob::{self, Blob, DType, Precision, Quant, Rounding, HEA
 use crn_core::weights::manifest::{layer_ids, layer_spec, LayerId};
 use crn_core::{Error, ModelConfig};
 use crn_harness::checkpoint::{
-    check_state_dict, convert, expected_state_dict, fold, reseal, write_blob, AlignedBlob,
-    BlobWriter,
+    check_state_dict, convert, expected_state_dict, fold, reseal, write_blob, AlignedBlob, BlobWriter,
 };
 use crn_harness::synthetic_weights::synthetic_state_dict;
 use crn_harness::tensor::{read_safetensors_bytes, write_safetensors_bytes};
@@ -92,11 +91,7 @@ fn truncated() {
     let len = blob.len();
     for cut in [0, 1, 8, 12, 63, 64, 65, 200, len / 2, len - 4, len - 1] {
         let part = AlignedBlob::new(&blob.as_bytes()[..cut]);
-        assert_eq!(
-            parse_err(part.as_bytes(), &TINY),
-            Error::BlobTruncated,
-            "cut at {cut}"
-        );
+        assert_eq!(parse_err(part.as_bytes(), &TINY), Error::BlobTruncated, "cut at {cut}");
     }
 }
 
@@ -108,23 +103,16 @@ fn bad_magic() {
     assert_eq!(parse_err(blob.as_bytes(), &TINY), Error::BlobBadMagic);
     let mut w = BlobWriter::new(&TINY, Precision::F32, Rounding::SingleTiesUp);
     w.magic = *b"GGUF\0\0\0\0";
-    assert_eq!(
-        parse_err(AlignedBlob::new(&w.to_bytes().unwrap()).as_bytes(), &TINY),
-        Error::BlobBadMagic
-    );
+    assert_eq!(parse_err(AlignedBlob::new(&w.to_bytes().unwrap()).as_bytes(), &TINY), Error::BlobBadMagic);
 }
 
 #[test]
 fn version_2() {
     let mut w = BlobWriter::new(&TINY, Precision::F32, Rounding::SingleTiesUp);
-    w.push_f32("a", &Tensor::new(vec![2], vec![1.0, 2.0]).unwrap())
-        .unwrap();
+    w.push_f32("a", &Tensor::new(vec![2], vec![1.0, 2.0]).unwrap()).unwrap();
     w.version = 2;
     let b = AlignedBlob::new(&w.to_bytes().unwrap());
-    assert_eq!(
-        parse_err(b.as_bytes(), &TINY),
-        Error::BlobVersion { found: 2 }
-    );
+    assert_eq!(parse_err(b.as_bytes(), &TINY), Error::BlobVersion { found: 2 });
 }
 
 #[test]
@@ -145,13 +133,8 @@ fn unknown_precision() {
 fn flipped_bytes_fail_the_crc() {
     let blob = tiny_blob();
     let data_offset = u32_at(blob.as_bytes(), blob::header::DATA_OFFSET);
-    for at in [
-        data_offset + 5,
-        blob.len() - 5,
-        entry_field(3, 10),
-        entry_field(0, blob::entry::BYTE_LEN),
-        30,
-    ] {
+    for at in [data_offset + 5, blob.len() - 5, entry_field(3, 10), entry_field(0, blob::entry::BYTE_LEN), 30]
+    {
         let mut b = blob.clone();
         b.as_bytes_mut()[at] ^= 0x10;
         assert_eq!(parse_err(b.as_bytes(), &TINY), Error::BlobCrc, "byte {at}");
@@ -159,22 +142,14 @@ fn flipped_bytes_fail_the_crc() {
     let mut b = blob.clone();
     let last = b.len() - 1;
     b.as_bytes_mut()[last] ^= 1;
-    assert_eq!(
-        parse_err(b.as_bytes(), &TINY),
-        Error::BlobCrc,
-        "the CRC itself"
-    );
+    assert_eq!(parse_err(b.as_bytes(), &TINY), Error::BlobCrc, "the CRC itself");
 }
 
 #[test]
 fn forged_entry_offset_past_the_end() {
     let mut blob = tiny_blob();
     let past = blob.len().div_ceil(64) * 64;
-    put_u32(
-        blob.as_bytes_mut(),
-        entry_field(0, blob::entry::DATA_OFFSET),
-        past,
-    );
+    put_u32(blob.as_bytes_mut(), entry_field(0, blob::entry::DATA_OFFSET), past);
     reseal(blob.as_bytes_mut());
     assert_eq!(parse_err(blob.as_bytes(), &TINY), Error::BlobMalformed);
 }
@@ -196,42 +171,18 @@ fn forged_fields_are_malformed() {
         parse_err(b.as_bytes(), &TINY)
     };
     let len = u32_at(blob.as_bytes(), entry_field(0, blob::entry::BYTE_LEN));
-    assert_eq!(
-        forge(entry_field(0, blob::entry::BYTE_LEN), len + 4),
-        Error::BlobMalformed
-    );
-    assert_eq!(
-        forge(entry_field(0, blob::entry::SHAPE), 7),
-        Error::BlobMalformed
-    );
-    assert_eq!(
-        forge_byte(entry_field(0, blob::entry::DTYPE), 9),
-        Error::BlobMalformed
-    );
-    assert_eq!(
-        forge_byte(entry_field(last, blob::entry::RANK), 5),
-        Error::BlobMalformed
-    );
-    assert_eq!(
-        forge(blob::header::TENSOR_COUNT, 1 << 20),
-        Error::BlobMalformed
-    );
+    assert_eq!(forge(entry_field(0, blob::entry::BYTE_LEN), len + 4), Error::BlobMalformed);
+    assert_eq!(forge(entry_field(0, blob::entry::SHAPE), 7), Error::BlobMalformed);
+    assert_eq!(forge_byte(entry_field(0, blob::entry::DTYPE), 9), Error::BlobMalformed);
+    assert_eq!(forge_byte(entry_field(last, blob::entry::RANK), 5), Error::BlobMalformed);
+    assert_eq!(forge(blob::header::TENSOR_COUNT, 1 << 20), Error::BlobMalformed);
     assert_eq!(forge(blob::header::ENTRY_LEN, 128), Error::BlobMalformed);
     assert_eq!(forge_byte(blob::header::ROUNDING, 2), Error::BlobMalformed);
     // Entry 1's data moved onto entry 0's: overlap.
     let first = u32_at(blob.as_bytes(), entry_field(0, blob::entry::DATA_OFFSET));
-    assert_eq!(
-        forge(entry_field(1, blob::entry::DATA_OFFSET), first),
-        Error::BlobMalformed
-    );
-    assert_eq!(
-        forge_byte(entry_field(0, blob::entry::QUANT), 3),
-        Error::BlobMalformed
-    );
-    assert_eq!(
-        forge_byte(entry_field(0, blob::entry::RESERVED + 5), 1),
-        Error::BlobMalformed
-    );
+    assert_eq!(forge(entry_field(1, blob::entry::DATA_OFFSET), first), Error::BlobMalformed);
+    assert_eq!(forge_byte(entry_field(0, blob::entry::QUANT), 3), Error::BlobMalformed);
+    assert_eq!(forge_byte(entry_field(0, blob::entry::RESERVED + 5), 1), Error::BlobMalformed);
     // A name that is not UTF-8, an empty name, a name with garbage after its NUL.
     assert_eq!(forge_byte(entry_field(0, 2), 0xff), Error::BlobMalformed);
     assert_eq!(forge_byte(entry_field(0, 0), 0), Error::BlobMalformed);
@@ -243,18 +194,10 @@ fn misaligned() {
     let blob = tiny_blob();
     for shift in [1, 4, 8] {
         let b = AlignedBlob::with_shift(blob.as_bytes(), shift);
-        assert_eq!(
-            parse_err(b.as_bytes(), &TINY),
-            Error::BlobMisaligned,
-            "shift {shift}"
-        );
+        assert_eq!(parse_err(b.as_bytes(), &TINY), Error::BlobMisaligned, "shift {shift}");
     }
     // 16-aligned is enough for the blob start.
-    assert!(Blob::parse(
-        AlignedBlob::with_shift(blob.as_bytes(), 16).as_bytes(),
-        &TINY
-    )
-    .is_ok());
+    assert!(Blob::parse(AlignedBlob::with_shift(blob.as_bytes(), 16).as_bytes(), &TINY).is_ok());
     // A tensor offset off its 64-byte grid.
     let mut b = blob.clone();
     let at = entry_field(0, blob::entry::DATA_OFFSET);
@@ -272,46 +215,18 @@ fn f32_lookup_errors() {
     let name = format!("{}.weight", spec.name);
     let (shape, rank) = spec.weight_shape();
     assert!(b.f32(&name, &shape[..rank]).is_ok());
-    assert_eq!(
-        b.f32("model.nothing.weight", &shape[..rank]),
-        Err(Error::WeightMissing)
-    );
+    assert_eq!(b.f32("model.nothing.weight", &shape[..rank]), Err(Error::WeightMissing));
     assert_eq!(b.f32(&name, &[shape[0], shape[1]]), Err(Error::WeightShape));
-    assert_eq!(
-        b.f32(&name, &[shape[0] + 1, shape[1], 1, 1]),
-        Err(Error::WeightShape)
-    );
+    assert_eq!(b.f32(&name, &[shape[0] + 1, shape[1], 1, 1]), Err(Error::WeightShape));
 
     let mut w = BlobWriter::new(&TINY, Precision::Int8, Rounding::Double);
-    w.push(
-        "q",
-        DType::I8,
-        &[4],
-        Quant::PerTensor {
-            scale: 0.5,
-            zero_point: -3,
-        },
-        vec![1, 2, 3, 4],
-    )
-    .unwrap();
+    w.push("q", DType::I8, &[4], Quant::PerTensor { scale: 0.5, zero_point: -3 }, vec![1, 2, 3, 4]).unwrap();
     let bytes = AlignedBlob::new(&w.to_bytes().unwrap());
     let b = Blob::parse(bytes.as_bytes(), &TINY).unwrap();
-    assert_eq!(
-        (b.precision(), b.rounding()),
-        (Precision::Int8, Rounding::Double)
-    );
+    assert_eq!((b.precision(), b.rounding()), (Precision::Int8, Rounding::Double));
     let e = b.find("q").unwrap();
-    assert_eq!(
-        (e.dtype, e.dims(), e.data),
-        (DType::I8, &[4][..], &[1u8, 2, 3, 4][..])
-    );
-    assert_eq!(
-        e.quant,
-        Quant::PerTensor {
-            scale: 0.5,
-            zero_point: -3
-        }
-    );
+    assert_eq!((e.dtype, e.dims(), e.data), (DType::I8, &[4][..], &[1u8, 2, 3, 4][..]));
+    assert_eq!(e.quant, Quant::PerTensor { scale: 0.5, zero_point: -3 });
     assert_eq!(b.f32("q", &[4]), Err(Error::WeightShape));
 }
 
@@ -321,23 +236,15 @@ fn per_channel_quant_must_point_at_another_entry() {
         let mut w = BlobWriter::new(&TINY, Precision::Int8, Rounding::SingleTiesUp);
         let q = Quant::PerChannel { axis: 0, params };
         w.push("w", DType::I8, &[2, 3], q, vec![0; 6]).unwrap();
-        w.push("w.params", DType::I32, &[2, 2], Quant::None, vec![0; 16])
-            .unwrap();
+        w.push("w.params", DType::I32, &[2, 2], Quant::None, vec![0; 16]).unwrap();
         AlignedBlob::new(&w.to_bytes().unwrap())
     };
     let ok = build(1);
     let b = Blob::parse(ok.as_bytes(), &TINY).unwrap();
-    assert_eq!(
-        b.entry(0).unwrap().quant,
-        Quant::PerChannel { axis: 0, params: 1 }
-    );
+    assert_eq!(b.entry(0).unwrap().quant, Quant::PerChannel { axis: 0, params: 1 });
     assert_eq!(b.find("w.params").unwrap().dims(), &[2, 2]);
     for bad in [0, 2] {
-        assert_eq!(
-            parse_err(build(bad).as_bytes(), &TINY),
-            Error::BlobMalformed,
-            "params {bad}"
-        );
+        assert_eq!(parse_err(build(bad).as_bytes(), &TINY), Error::BlobMalformed, "params {bad}");
     }
 }
 
@@ -345,10 +252,7 @@ fn per_channel_quant_must_point_at_another_entry() {
 fn write_blob_puts_manifest_tensors_first_then_the_rest_by_name() {
     let mut folded = fold(&TINY, &synthetic_state_dict(&TINY, 5)).unwrap();
     folded.insert("zz.extra".into(), Tensor::new(vec![], vec![1.0]).unwrap());
-    folded.insert(
-        "aa.extra".into(),
-        Tensor::new(vec![3], vec![1.0, 2.0, 3.0]).unwrap(),
-    );
+    folded.insert("aa.extra".into(), Tensor::new(vec![3], vec![1.0, 2.0, 3.0]).unwrap());
     let bytes = write_blob(&TINY, Precision::F32, Rounding::SingleTiesUp, &folded).unwrap();
     let bytes = AlignedBlob::new(&bytes);
     let b = Blob::parse(bytes.as_bytes(), &TINY).unwrap();
@@ -376,8 +280,7 @@ fn checker_names_exactly_the_broken_tensors() {
     let reshaped = "model.backbone_pts.pts_neck.deblocks.1.1.running_var".to_string();
     sd.insert(reshaped.clone(), Tensor::zeros(vec![9]));
     // num_batches_tracked is optional.
-    sd.remove("model.backbone_pts.pts_neck.deblocks.0.1.num_batches_tracked")
-        .unwrap();
+    sd.remove("model.backbone_pts.pts_neck.deblocks.0.1.num_batches_tracked").unwrap();
 
     let r = check_state_dict(&TINY, &sd);
     assert!(!r.is_ok());
@@ -407,11 +310,7 @@ fn checker_rejects_nonfinite_and_negative_variance() {
     sd.get_mut(v).unwrap().data[0] = -1.0;
     let r = check_state_dict(&TINY, &sd);
     let names: Vec<&str> = r.invalid.iter().map(|(n, _)| n.as_str()).collect();
-    assert_eq!(
-        names,
-        vec![v, w],
-        "manifest order: pred_context.1 (BN) before .3"
-    );
+    assert_eq!(names, vec![v, w], "manifest order: pred_context.1 (BN) before .3");
     assert!(fold(&TINY, &sd).is_err());
 }
 
@@ -419,30 +318,13 @@ fn checker_rejects_nonfinite_and_negative_variance() {
 fn expected_state_dict_follows_section_9() {
     let e = expected_state_dict(&CRN_R18);
     let has = |n: &str, s: &[usize]| e.iter().any(|(en, es)| en == n && es == s);
-    assert!(has(
-        "model.backbone_pts.pts_voxel_encoder.pfn_layers.0.linear.weight",
-        &[16, 8]
-    ));
-    assert!(has(
-        "model.backbone_pts.pts_voxel_encoder.pfn_layers.1.norm.running_var",
-        &[64]
-    ));
-    assert!(has(
-        "model.backbone_img.depth_net.depth_conv.3.weight",
-        &[70, 256, 1, 1]
-    ));
+    assert!(has("model.backbone_pts.pts_voxel_encoder.pfn_layers.0.linear.weight", &[16, 8]));
+    assert!(has("model.backbone_pts.pts_voxel_encoder.pfn_layers.1.norm.running_var", &[64]));
+    assert!(has("model.backbone_img.depth_net.depth_conv.3.weight", &[70, 256, 1, 1]));
     assert!(has("model.backbone_img.depth_net.depth_conv.3.bias", &[70]));
-    assert!(has(
-        "model.backbone_img.depth_net.depth_conv.0.bn2.num_batches_tracked",
-        &[]
-    ));
-    assert!(has(
-        "model.backbone_pts.pts_neck.deblocks.2.0.weight",
-        &[256, 64, 2, 2]
-    ));
-    assert!(!e
-        .iter()
-        .any(|(n, _)| n == "model.backbone_pts.pts_neck.deblocks.2.0.bias"));
+    assert!(has("model.backbone_img.depth_net.depth_conv.0.bn2.num_batches_tracked", &[]));
+    assert!(has("model.backbone_pts.pts_neck.deblocks.2.0.weight", &[256, 64, 2, 2]));
+    assert!(!e.iter().any(|(n, _)| n == "model.backbone_pts.pts_neck.deblocks.2.0.bias"));
 }
 
 /// A configuration whose radar FPN branch 1 is a 1-channel 1×1 conv and whose DepthNet reduce
@@ -488,11 +370,7 @@ fn fold_hand_worked_3x3_with_bias() {
     // b' = (0.75 − 0.25)·s − 0.125 = 0.37499937500117…
     let mut sd = synthetic_state_dict(&ONE, 0);
     let p = "model.backbone_img.depth_net.reduce_conv";
-    set(
-        &mut sd,
-        &format!("{p}.0.weight"),
-        (-4..=4).map(|v| v as f32).collect(),
-    );
+    set(&mut sd, &format!("{p}.0.weight"), (-4..=4).map(|v| v as f32).collect());
     set(&mut sd, &format!("{p}.0.bias"), vec![0.75]);
     set(&mut sd, &format!("{p}.1.weight"), vec![2.0]);
     set(&mut sd, &format!("{p}.1.bias"), vec![-0.125]);
@@ -502,10 +380,7 @@ fn fold_hand_worked_3x3_with_bias() {
     let s = 0.999_998_750_002_343_7_f64;
     let want: Vec<f32> = (-4..=4).map(|v| (v as f64 * s) as f32).collect();
     assert_eq!(f[&format!("{p}.0.weight")].data, want);
-    assert_eq!(
-        f[&format!("{p}.0.bias")].data,
-        vec![0.374_999_375_001_171_86_f64 as f32]
-    );
+    assert_eq!(f[&format!("{p}.0.bias")].data, vec![0.374_999_375_001_171_86_f64 as f32]);
 }
 
 #[test]
@@ -515,11 +390,7 @@ fn fold_transposed_conv_scales_dim_1() {
     let mut sd = synthetic_state_dict(&TINY, 0);
     let p = "model.backbone_pts.pts_neck.deblocks.2";
     set(&mut sd, &format!("{p}.0.weight"), vec![1.0; 64 * 8 * 4]);
-    set(
-        &mut sd,
-        &format!("{p}.1.weight"),
-        (1..=8).map(|v| v as f32).collect(),
-    );
+    set(&mut sd, &format!("{p}.1.weight"), (1..=8).map(|v| v as f32).collect());
     set(&mut sd, &format!("{p}.1.bias"), vec![0.0; 8]);
     set(&mut sd, &format!("{p}.1.running_mean"), vec![0.0; 8]);
     set(&mut sd, &format!("{p}.1.running_var"), vec![1.0; 8]);
@@ -542,10 +413,7 @@ fn fold_transposed_conv_scales_dim_1() {
 fn layers_without_bn_keep_their_tensors() {
     let sd = synthetic_state_dict(&TINY, 4);
     let f = fold(&TINY, &sd).unwrap();
-    for n in [
-        "model.backbone_img.depth_net.depth_conv.3",
-        "model.backbone_pts.pred_occupancy.3",
-    ] {
+    for n in ["model.backbone_img.depth_net.depth_conv.3", "model.backbone_pts.pred_occupancy.3"] {
         for s in ["weight", "bias"] {
             let k = format!("{n}.{s}");
             assert_eq!(f[&k], sd[&k], "{k}");

@@ -107,8 +107,16 @@ fn main() -> ExitCode {
             for c in config::ALL_CONFIGS {
                 println!(
                     "{:<14} cameras {} input {}x{} C {} D {} BEV {}x{} @ {} m (range {} m)",
-                    c.name, c.cameras, c.image_h, c.image_w, c.context_channels, c.depth_bins,
-                    c.bev_y, c.bev_x, c.bev_cell_m, c.range_m()
+                    c.name,
+                    c.cameras,
+                    c.image_h,
+                    c.image_w,
+                    c.context_channels,
+                    c.depth_bins,
+                    c.bev_y,
+                    c.bev_x,
+                    c.bev_cell_m,
+                    c.range_m()
                 );
             }
             Ok(())
@@ -290,7 +298,8 @@ fn run(a: RunArgs) -> Res<()> {
 
     let p = plan(cfg);
     let mut arena = AlignedBuf::zeroed(p.arena_bytes);
-    let mut engine = Engine::new(cfg, blob.as_slice(), arena.as_mut_slice()).map_err(|e| format!("weights: {e}"))?;
+    let mut engine =
+        Engine::new(cfg, blob.as_slice(), arena.as_mut_slice()).map_err(|e| format!("weights: {e}"))?;
     let setup_ms = t0.elapsed().as_secs_f64() * 1e3;
 
     let needs_calib = range.runs(Stage::Radar) || range.runs(Stage::Rvt) || range.runs(Stage::Pool);
@@ -338,7 +347,8 @@ fn run(a: RunArgs) -> Res<()> {
         radar_occupancy: get("radar.occupancy", Some(TensorName::RadarOccupancy))?,
         rvt_frustum: get("rvt.frustum", Some(TensorName::RvtFrustum))?,
     };
-    let mut col = Collector { cfg: *cfg, tensors: BTreeMap::new(), last: Instant::now(), stage_ms: BTreeMap::new() };
+    let mut col =
+        Collector { cfg: *cfg, tensors: BTreeMap::new(), last: Instant::now(), stage_ms: BTreeMap::new() };
     let t1 = Instant::now();
     let diag = engine.run(&frame, range, &mut col).map_err(|e| format!("run: {e}"))?;
     let run_ms = t1.elapsed().as_secs_f64() * 1e3;
@@ -432,7 +442,8 @@ fn convert(name: &str, weights: &PathBuf, out: &PathBuf) -> Res<()> {
     let sd = read_safetensors(weights).map_err(|e| format!("{}: {e}", weights.display()))?;
     let report = checkpoint::check_state_dict(cfg, &sd);
     print!("{report}");
-    let bytes = checkpoint::convert(cfg, &sd).map_err(|r| format!("{}: not converted:\n{r}", weights.display()))?;
+    let bytes =
+        checkpoint::convert(cfg, &sd).map_err(|r| format!("{}: not converted:\n{r}", weights.display()))?;
     std::fs::write(out, &bytes).map_err(|e| format!("{}: {e}", out.display()))?;
     println!(
         "wrote {} ({} bytes, config {}, fingerprint {:016x}, precision f32)",

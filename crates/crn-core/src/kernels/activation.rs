@@ -56,9 +56,7 @@ mod tests {
         let mut x = [0.0, 5.0, 2f32.ln(), 5.0, 3f32.ln(), 5.0];
         softmax_channels_inplace(&mut x, 3, 2).unwrap();
         assert!(
-            (x[0] - 1.0 / 6.0).abs() < 1e-7
-                && (x[2] - 2.0 / 6.0).abs() < 1e-7
-                && (x[4] - 0.5).abs() < 1e-7
+            (x[0] - 1.0 / 6.0).abs() < 1e-7 && (x[2] - 2.0 / 6.0).abs() < 1e-7 && (x[4] - 0.5).abs() < 1e-7
         );
         assert!((x[1] - 1.0 / 3.0).abs() < 1e-7);
         // Large logits do not overflow thanks to the max subtraction.

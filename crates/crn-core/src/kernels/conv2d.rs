@@ -49,10 +49,7 @@ impl Conv2d {
             || self.in_w + 2 * self.pad < self.k
             || (self.mode == Padding::Reflect && (self.pad >= self.in_h || self.pad >= self.in_w))
         {
-            return Err(Error::ShapeMismatch {
-                expected: self.k,
-                got: self.in_h.min(self.in_w),
-            });
+            return Err(Error::ShapeMismatch { expected: self.k, got: self.in_h.min(self.in_w) });
         }
         let (oh, ow) = self.out_hw();
         check_len(self.in_ch * self.in_h * self.in_w, input)?;
@@ -99,7 +96,13 @@ pub fn conv2d_spec(p: &Conv2d, input: &[f32], weight: &[f32], bias: &[f32], out:
                 for ic in 0..p.in_ch {
                     for ky in 0..k {
                         for kx in 0..k {
-                            let x = value(p, input, ic, oy as isize * s + ky as isize - pad, ox as isize * s + kx as isize - pad);
+                            let x = value(
+                                p,
+                                input,
+                                ic,
+                                oy as isize * s + ky as isize - pad,
+                                ox as isize * s + kx as isize - pad,
+                            );
                             acc += weight[((oc * p.in_ch + ic) * k + ky) * k + kx] * x;
                         }
                     }
@@ -217,9 +220,7 @@ mod tests {
     use super::*;
 
     fn lcg(seed: &mut u64) -> f32 {
-        *seed = seed
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
+        *seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
         ((*seed >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
     }
 
@@ -272,17 +273,7 @@ mod tests {
         ];
         for &(ic, h, w, oc, k, s, pad, mode) in &cases {
             for act in [Activation::None, Activation::Relu] {
-                let p = Conv2d {
-                    in_ch: ic,
-                    in_h: h,
-                    in_w: w,
-                    out_ch: oc,
-                    k,
-                    stride: s,
-                    pad,
-                    mode,
-                    act,
-                };
+                let p = Conv2d { in_ch: ic, in_h: h, in_w: w, out_ch: oc, k, stride: s, pad, mode, act };
                 let (oh, ow) = p.out_hw();
                 let input: std::vec::Vec<f32> = (0..ic * h * w).map(|_| lcg(&mut seed)).collect();
                 let wt: std::vec::Vec<f32> = (0..oc * ic * k * k).map(|_| lcg(&mut seed)).collect();
@@ -313,11 +304,7 @@ mod tests {
         };
         let mut out = [0.0; 4];
         assert!(conv2d(&p, &[0.0; 4], &[0.0; 9], &[0.0], &mut out).is_err());
-        let p = Conv2d {
-            in_h: 2,
-            mode: Padding::Zeros,
-            ..p
-        };
+        let p = Conv2d { in_h: 2, mode: Padding::Zeros, ..p };
         assert!(conv2d(&p, &[0.0; 7], &[0.0; 9], &[0.0], &mut [0.0; 8]).is_err());
     }
 }

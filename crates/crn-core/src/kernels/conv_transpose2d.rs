@@ -35,10 +35,7 @@ pub struct ConvTranspose2d {
 impl ConvTranspose2d {
     fn validate(&self, input: usize, weight: usize, bias: usize, out: usize) -> Result<()> {
         if self.k == 0 || self.out_h > self.in_h * self.k || self.out_w > self.in_w * self.k {
-            return Err(Error::ShapeMismatch {
-                expected: self.in_h * self.k,
-                got: self.out_h,
-            });
+            return Err(Error::ShapeMismatch { expected: self.in_h * self.k, got: self.out_h });
         }
         check_len(self.in_ch * self.in_h * self.in_w, input)?;
         check_len(self.in_ch * self.out_ch * self.k * self.k, weight)?;
@@ -63,8 +60,8 @@ pub fn conv_transpose2d_spec(
                 let (y, a, x, b) = (oy / k, oy % k, ox / k, ox % k);
                 let mut acc = bias[o];
                 for i in 0..p.in_ch {
-                    acc += input[(i * p.in_h + y) * p.in_w + x]
-                        * weight[((i * p.out_ch + o) * k + a) * k + b];
+                    acc +=
+                        input[(i * p.in_h + y) * p.in_w + x] * weight[((i * p.out_ch + o) * k + a) * k + b];
                 }
                 out[(o * p.out_h + oy) * p.out_w + ox] = p.act.apply(acc);
             }
@@ -139,9 +136,7 @@ mod tests {
     fn fast_equals_spec_bytes() {
         let mut seed = 3u64;
         let mut r = || {
-            seed = seed
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
+            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
             ((seed >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
         };
         let p = ConvTranspose2d {
@@ -162,8 +157,6 @@ mod tests {
         conv_transpose2d(&p, &input, &w, &b, &mut a).unwrap();
         conv_transpose2d_spec(&p, &input, &w, &b, &mut s).unwrap();
         assert!(a.iter().zip(&s).all(|(x, y)| x.to_bits() == y.to_bits()));
-        assert!(
-            conv_transpose2d(&ConvTranspose2d { out_h: 7, ..p }, &input, &w, &b, &mut a).is_err()
-        );
+        assert!(conv_transpose2d(&ConvTranspose2d { out_h: 7, ..p }, &input, &w, &b, &mut a).is_err());
     }
 }

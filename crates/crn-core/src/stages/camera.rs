@@ -32,38 +32,42 @@ pub fn run(cfg: &ModelConfig, w: &ModelWeights, neck: &[f32], arena: &mut Arena)
     // CamReduce.
     {
         let [a] = arena.f32s([BufferId::CamA])?;
-        w.layer(LayerId::DepthReduce)?
-            .run_conv(neck, h, wd, Activation::Relu, a, hw)?;
+        w.layer(LayerId::DepthReduce)?.run_conv(neck, h, wd, Activation::Relu, a, hw)?;
     }
     // CamContext.
     {
         let [a, b, ctx] = arena.f32s([BufferId::CamA, BufferId::CamB, BufferId::CameraContext])?;
-        w.layer(LayerId::DepthContextConv)?
-            .run_conv(a, h, wd, Activation::Relu, b, hw)?;
-        w.layer(LayerId::DepthContextOut)?
-            .run_conv(b, h, wd, Activation::None, ctx, hw)?;
+        w.layer(LayerId::DepthContextConv)?.run_conv(a, h, wd, Activation::Relu, b, hw)?;
+        w.layer(LayerId::DepthContextOut)?.run_conv(b, h, wd, Activation::None, ctx, hw)?;
     }
     // CamDepth. Block k reads x, writes conv1 into `t`, conv2 into `y`, then y = relu(y + x);
     // the next block's input is y. Buffers rotate (A→B→C), (C→B→A), (A→B→C): output in C.
     {
-        let [a, b, c, depth] = arena.f32s([
-            BufferId::CamA,
-            BufferId::CamB,
-            BufferId::CamC,
-            BufferId::CameraDepth,
-        ])?;
+        let [a, b, c, depth] =
+            arena.f32s([BufferId::CamA, BufferId::CamB, BufferId::CamC, BufferId::CameraDepth])?;
         let block = |k: u8, x: &[f32], t: &mut [f32], y: &mut [f32]| -> Result<()> {
-            w.layer(LayerId::DepthBlock { block: k, conv: 0 })?
-                .run_conv(x, h, wd, Activation::Relu, t, hw)?;
-            w.layer(LayerId::DepthBlock { block: k, conv: 1 })?
-                .run_conv(t, h, wd, Activation::None, y, hw)?;
+            w.layer(LayerId::DepthBlock { block: k, conv: 0 })?.run_conv(
+                x,
+                h,
+                wd,
+                Activation::Relu,
+                t,
+                hw,
+            )?;
+            w.layer(LayerId::DepthBlock { block: k, conv: 1 })?.run_conv(
+                t,
+                h,
+                wd,
+                Activation::None,
+                y,
+                hw,
+            )?;
             add_relu_inplace(y, x)
         };
         block(0, a, b, c)?;
         block(1, c, b, a)?;
         block(2, a, b, c)?;
-        w.layer(LayerId::DepthOut)?
-            .run_conv(c, h, wd, Activation::None, depth, hw)?;
+        w.layer(LayerId::DepthOut)?.run_conv(c, h, wd, Activation::None, depth, hw)?;
         softmax_channels_inplace(depth, cfg.depth_bins, h * wd)?;
     }
     Ok(())
@@ -84,11 +88,7 @@ mod tests {
         let (h, wd) = (cfg.feat_h(), cfg.feat_w());
         let conv = |id: LayerId, x: &[f32], act: Activation| -> Vec<f32> {
             let l = w.layer(id).unwrap();
-            let k = if matches!(id, LayerId::DepthContextOut | LayerId::DepthOut) {
-                1
-            } else {
-                3
-            };
+            let k = if matches!(id, LayerId::DepthContextOut | LayerId::DepthOut) { 1 } else { 3 };
             let p = Conv2d {
                 in_ch: l.in_ch,
                 in_h: h,
@@ -126,9 +126,7 @@ mod tests {
         let d = cfg.depth_bins;
         let mut p = std::vec![0.0f32; d * px];
         for i in 0..px {
-            let m = (0..d)
-                .map(|k| logits[k * px + i])
-                .fold(f32::NEG_INFINITY, f32::max);
+            let m = (0..d).map(|k| logits[k * px + i]).fold(f32::NEG_INFINITY, f32::max);
             let mut s = 0.0f32;
             for k in 0..d {
                 p[k * px + i] = libm::expf(logits[k * px + i] - m);
@@ -142,9 +140,7 @@ mod tests {
     }
 
     fn outputs(arena: &mut Arena) -> (Vec<f32>, Vec<f32>) {
-        let [ctx, depth] = arena
-            .f32s([BufferId::CameraContext, BufferId::CameraDepth])
-            .unwrap();
+        let [ctx, depth] = arena.f32s([BufferId::CameraContext, BufferId::CameraDepth]).unwrap();
         (ctx.to_vec(), depth.to_vec())
     }
 
@@ -172,10 +168,7 @@ mod tests {
         let store = weight_storage(cfg, 11);
         let w = weights(cfg, &store);
         let px = cfg.feat_pixels();
-        let inputs = [
-            Lcg(5).vec(cfg.neck_channels * px, 4.0),
-            std::vec![0.0; cfg.neck_channels * px],
-        ];
+        let inputs = [Lcg(5).vec(cfg.neck_channels * px, 4.0), std::vec![0.0; cfg.neck_channels * px]];
         for neck in &inputs {
             let mut mem = AlignedBytes::for_config(cfg);
             let mut arena = mem.arena(cfg);
@@ -205,12 +198,6 @@ mod tests {
         let mut arena = mem.arena(cfg);
         let n = cfg.neck_channels * cfg.feat_pixels();
         let neck = std::vec![0.0; n - 1];
-        assert_eq!(
-            run(cfg, &w, &neck, &mut arena),
-            Err(Error::ShapeMismatch {
-                expected: n,
-                got: n - 1
-            })
-        );
+        assert_eq!(run(cfg, &w, &neck, &mut arena), Err(Error::ShapeMismatch { expected: n, got: n - 1 }));
     }
 }

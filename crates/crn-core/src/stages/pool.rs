@@ -32,20 +32,13 @@ pub fn clear(cfg: &ModelConfig, arena: &mut Arena) -> Result<()> {
 /// entries are validated before any sum is touched.
 pub fn accumulate(cfg: &ModelConfig, cam: usize, arena: &mut Arena) -> Result<()> {
     if cam >= cfg.cameras {
-        return Err(Error::ShapeMismatch {
-            expected: cfg.cameras,
-            got: cam,
-        });
+        return Err(Error::ShapeMismatch { expected: cfg.cameras, got: cam });
     }
     let (cn, dn, wn) = (cfg.context_channels, cfg.depth_bins, cfg.feat_w());
     let columns = dn * wn;
     let cells = cfg.bev_cells();
-    let [bev_b, cell_b, frustum_b, radar_b] = arena.views([
-        BufferId::Bev,
-        BufferId::LutCell,
-        BufferId::RvtFrustum,
-        BufferId::RadarContext,
-    ])?;
+    let [bev_b, cell_b, frustum_b, radar_b] =
+        arena.views([BufferId::Bev, BufferId::LutCell, BufferId::RvtFrustum, BufferId::RadarContext])?;
     let bev: &mut [f32] = cast_mut(bev_b)?;
     let cell_all: &[i32] = cast_mut(cell_b)?;
     let frustum: &[f32] = cast_mut(frustum_b)?;
@@ -53,19 +46,14 @@ pub fn accumulate(cfg: &ModelConfig, cam: usize, arena: &mut Arena) -> Result<()
     check_len(2 * cn * cells, bev.len())?;
     check_len(cn * columns, frustum.len())?;
     check_len(cn * columns, radar.len())?;
-    let lut = cell_all
-        .get(cam * columns..(cam + 1) * columns)
-        .ok_or(Error::LutMissing)?;
+    let lut = cell_all.get(cam * columns..(cam + 1) * columns).ok_or(Error::LutMissing)?;
     if lut.iter().any(|&c| c < -1 || c >= cells as i32) {
         return Err(Error::LutMissing);
     }
     // Channel by channel (one BEV plane and one feature plane at a time, for locality); within
     // a channel the columns run in table order d·W + w, which is the order every cell sees.
-    let planes = bev.chunks_exact_mut(cells).zip(
-        frustum
-            .chunks_exact(columns)
-            .chain(radar.chunks_exact(columns)),
-    );
+    let planes =
+        bev.chunks_exact_mut(cells).zip(frustum.chunks_exact(columns).chain(radar.chunks_exact(columns)));
     for (bev_plane, features) in planes {
         for (&entry, &value) in lut.iter().zip(features) {
             if let Ok(cell) = usize::try_from(entry) {
@@ -106,9 +94,7 @@ mod tests {
 
     fn fill(cfg: &ModelConfig, arena: &mut Arena, cam: usize) {
         let (cn, dn, wn) = (cfg.context_channels, cfg.depth_bins, cfg.feat_w());
-        let [f, r] = arena
-            .f32s([BufferId::RvtFrustum, BufferId::RadarContext])
-            .unwrap();
+        let [f, r] = arena.f32s([BufferId::RvtFrustum, BufferId::RadarContext]).unwrap();
         for c in 0..cn {
             for d in 0..dn {
                 for w in 0..wn {
@@ -153,10 +139,7 @@ mod tests {
         for (cell, cols) in hits {
             for half in 0..2 {
                 for c in 0..cn {
-                    let sum: f32 = cols
-                        .iter()
-                        .map(|&(n, d, w)| feature(n, half == 1, c, d, w))
-                        .sum();
+                    let sum: f32 = cols.iter().map(|&(n, d, w)| feature(n, half == 1, c, d, w)).sum();
                     want[(half * cn + c) * cells + cell] = sum / cols.len() as f32;
                 }
             }
@@ -172,10 +155,7 @@ mod tests {
             assert!((0..2 * cn).all(|c| bev[c * cells + cell] == 0.0));
         }
         let image_total: f32 = bev[..cells].iter().sum();
-        assert_eq!(
-            image_total,
-            1.5 + 3.0 + 1001.5 + 1003.0 + 1011.0 + 1012.0 + 1013.0
-        );
+        assert_eq!(image_total, 1.5 + 3.0 + 1001.5 + 1003.0 + 1011.0 + 1012.0 + 1013.0);
     }
 
     #[test]
@@ -185,10 +165,7 @@ mod tests {
         let mut arena = mem.arena(cfg);
         build_luts(cfg, &micro_calib(), &mut arena).unwrap();
         clear(cfg, &mut arena).unwrap();
-        assert!(matches!(
-            accumulate(cfg, 2, &mut arena),
-            Err(Error::ShapeMismatch { .. })
-        ));
+        assert!(matches!(accumulate(cfg, 2, &mut arena), Err(Error::ShapeMismatch { .. })));
         {
             let [cb] = arena.views([BufferId::LutCell]).unwrap();
             let cells: &mut [i32] = cast_mut(cb).unwrap();

@@ -37,17 +37,9 @@ pub fn run(cfg: &ModelConfig, w: &ModelWeights, cam: usize, arena: &mut Arena) -
 /// O_R = `RadarOccupancy` and the camera's V and A masks.
 pub fn build_input(cfg: &ModelConfig, cam: usize, arena: &mut Arena) -> Result<()> {
     if cam >= cfg.cameras {
-        return Err(Error::ShapeMismatch {
-            expected: cfg.cameras,
-            got: cam,
-        });
+        return Err(Error::ShapeMismatch { expected: cfg.cameras, got: cam });
     }
-    let (cn, dn, hn, wn) = (
-        cfg.context_channels,
-        cfg.depth_bins,
-        cfg.feat_h(),
-        cfg.feat_w(),
-    );
+    let (cn, dn, hn, wn) = (cfg.context_channels, cfg.depth_bins, cfg.feat_h(), cfg.feat_w());
     let [ctx_b, depth_b, occ_b, v_b, a_b, out_b] = arena.views([
         BufferId::CameraContext,
         BufferId::CameraDepth,
@@ -67,12 +59,8 @@ pub fn build_input(cfg: &ModelConfig, cam: usize, arena: &mut Arena) -> Result<(
     check_len(dn * wn, occupancy.len())?;
     check_len(2 * cn * wn * dn, out.len())?;
     let (vw, aw) = (mask_words(dn * hn * wn), mask_words(hn * wn));
-    let v_mask = v_all
-        .get(cam * vw..(cam + 1) * vw)
-        .ok_or(Error::LutMissing)?;
-    let a_mask = a_all
-        .get(cam * aw..(cam + 1) * aw)
-        .ok_or(Error::LutMissing)?;
+    let v_mask = v_all.get(cam * vw..(cam + 1) * vw).ok_or(Error::LutMissing)?;
+    let a_mask = a_all.get(cam * aw..(cam + 1) * aw).ok_or(Error::LutMissing)?;
     let (dep, rad) = out.split_at_mut(cn * wn * dn);
 
     // Depth path. Loops (w, d, h, c): each output element (c, w, d) receives its terms in
@@ -115,20 +103,15 @@ pub fn build_input(cfg: &ModelConfig, cam: usize, arena: &mut Arena) -> Result<(
 pub fn view_aggregation(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena) -> Result<()> {
     let (cn, dn, wn) = (cfg.context_channels, cfg.depth_bins, cfg.feat_w());
     let hw = (wn, dn);
-    let [input, tmp, frustum] =
-        arena.f32s([BufferId::RvtIn, BufferId::RvtTmp, BufferId::RvtFrustum])?;
+    let [input, tmp, frustum] = arena.f32s([BufferId::RvtIn, BufferId::RvtTmp, BufferId::RvtFrustum])?;
     check_len(2 * cn * wn * dn, input.len())?;
     check_len(cn * dn * wn, frustum.len())?;
-    w.layer(LayerId::ViewAggReduce)?
-        .run_conv(input, wn, dn, Activation::Relu, tmp, hw)?;
-    w.layer(LayerId::ViewAggConv { i: 0 })?
-        .run_conv(tmp, wn, dn, Activation::Relu, input, hw)?;
-    w.layer(LayerId::ViewAggConv { i: 1 })?
-        .run_conv(input, wn, dn, Activation::Relu, tmp, hw)?;
+    w.layer(LayerId::ViewAggReduce)?.run_conv(input, wn, dn, Activation::Relu, tmp, hw)?;
+    w.layer(LayerId::ViewAggConv { i: 0 })?.run_conv(tmp, wn, dn, Activation::Relu, input, hw)?;
+    w.layer(LayerId::ViewAggConv { i: 1 })?.run_conv(input, wn, dn, Activation::Relu, tmp, hw)?;
     // out_conv writes its C channels into the front of RvtIn (free again after conv 0).
     let out = &mut input[..cn * wn * dn];
-    w.layer(LayerId::ViewAggOut)?
-        .run_conv(tmp, wn, dn, Activation::None, out, hw)?;
+    w.layer(LayerId::ViewAggOut)?.run_conv(tmp, wn, dn, Activation::None, out, hw)?;
     for c in 0..cn {
         for d in 0..dn {
             for x in 0..wn {
@@ -162,19 +145,10 @@ mod tests {
         let inputs = Inputs {
             context: rng.vec(c * px, 2.0),
             depth: rng.vec(d * px, 1.0).iter().map(|v| v.abs()).collect(),
-            occupancy: rng
-                .vec(d * cfg.feat_w(), 1.0)
-                .iter()
-                .map(|v| v.abs())
-                .collect(),
+            occupancy: rng.vec(d * cfg.feat_w(), 1.0).iter().map(|v| v.abs()).collect(),
         };
-        let [f, p, o] = arena
-            .f32s([
-                BufferId::CameraContext,
-                BufferId::CameraDepth,
-                BufferId::RadarOccupancy,
-            ])
-            .unwrap();
+        let [f, p, o] =
+            arena.f32s([BufferId::CameraContext, BufferId::CameraDepth, BufferId::RadarOccupancy]).unwrap();
         f.copy_from_slice(&inputs.context);
         p.copy_from_slice(&inputs.depth);
         o.copy_from_slice(&inputs.occupancy);
@@ -190,12 +164,7 @@ mod tests {
         v: impl Fn(usize, usize, usize) -> bool,
         a: impl Fn(usize, usize) -> bool,
     ) -> (Vec<Vec<Vec<f32>>>, Vec<Vec<Vec<f32>>>) {
-        let (cn, dn, hn, wn) = (
-            cfg.context_channels,
-            cfg.depth_bins,
-            cfg.feat_h(),
-            cfg.feat_w(),
-        );
+        let (cn, dn, hn, wn) = (cfg.context_channels, cfg.depth_bins, cfg.feat_h(), cfg.feat_w());
         let f = |c: usize, h: usize, w: usize| x.context[(c * hn + h) * wn + w];
         let p = |d: usize, h: usize, w: usize| x.depth[(d * hn + h) * wn + w];
         let one = |b: bool| if b { 1.0f32 } else { 0.0 };
@@ -245,10 +214,8 @@ mod tests {
         let mut mem = AlignedBytes::for_config(cfg);
         let mut arena = mem.arena(cfg);
         build_luts(cfg, &micro_calib(), &mut arena).unwrap();
-        let hand_v = [
-            |d: usize, h: usize, _w: usize| !(d == 1 && h == 0),
-            |_d: usize, h: usize, _w: usize| h == 1,
-        ];
+        let hand_v =
+            [|d: usize, h: usize, _w: usize| !(d == 1 && h == 0), |_d: usize, h: usize, _w: usize| h == 1];
         let hand_a = [|_h: usize, _w: usize| true, |h: usize, _w: usize| h == 1];
         for cam in 0..2 {
             let x = fill_inputs(cfg, &mut arena, 100 + cam as u64);
@@ -326,10 +293,7 @@ mod tests {
         for c in 0..cn {
             for d in 0..dn {
                 for x in 0..wn {
-                    assert_eq!(
-                        frustum[(c * dn + d) * wn + x].to_bits(),
-                        y[(c * wn + x) * dn + d].to_bits()
-                    );
+                    assert_eq!(frustum[(c * dn + d) * wn + x].to_bits(), y[(c * wn + x) * dn + d].to_bits());
                 }
             }
         }
@@ -340,9 +304,6 @@ mod tests {
         fill_inputs(cfg, &mut arena, 4);
         run(cfg, &w, 0, &mut arena).unwrap();
         let again = arena.f32(BufferId::RvtFrustum).unwrap().to_vec();
-        assert!(
-            again == frustum,
-            "run differs from build_input + view_aggregation"
-        );
+        assert!(again == frustum, "run differs from build_input + view_aggregation");
     }
 }

@@ -271,9 +271,7 @@ pub fn crc32(bytes: &[u8]) -> u32 {
 
 fn field<const N: usize>(b: &[u8], at: usize) -> Result<[u8; N]> {
     let end = at.checked_add(N).ok_or(Error::BlobMalformed)?;
-    b.get(at..end)
-        .and_then(|s| s.try_into().ok())
-        .ok_or(Error::BlobTruncated)
+    b.get(at..end).and_then(|s| s.try_into().ok()).ok_or(Error::BlobTruncated)
 }
 
 fn u32_at(b: &[u8], at: usize) -> Result<u32> {
@@ -328,13 +326,11 @@ impl<'a> Blob<'a> {
         if fingerprint != cfg.fingerprint() {
             return Err(Error::BlobFingerprint);
         }
-        let precision =
-            Precision::from_u8(byte_at(bytes, header::PRECISION)?).ok_or(Error::BlobPrecision)?;
+        let precision = Precision::from_u8(byte_at(bytes, header::PRECISION)?).ok_or(Error::BlobPrecision)?;
         if (bytes.as_ptr() as usize) % BLOB_ALIGN != 0 {
             return Err(Error::BlobMisaligned);
         }
-        let rounding =
-            Rounding::from_u8(byte_at(bytes, header::ROUNDING)?).ok_or(Error::BlobMalformed)?;
+        let rounding = Rounding::from_u8(byte_at(bytes, header::ROUNDING)?).ok_or(Error::BlobMalformed)?;
         if usize_at(bytes, header::HEADER_LEN)? != HEADER_LEN
             || usize_at(bytes, header::ENTRY_LEN)? != ENTRY_LEN
             || field::<2>(bytes, header::RESERVED0)? != [0; 2]
@@ -355,14 +351,7 @@ impl<'a> Blob<'a> {
         if data_offset % DATA_ALIGN != 0 {
             return Err(Error::BlobMisaligned);
         }
-        let blob = Blob {
-            bytes,
-            precision,
-            rounding,
-            fingerprint,
-            tensor_count,
-            table_offset,
-        };
+        let blob = Blob { bytes, precision, rounding, fingerprint, tensor_count, table_offset };
         let mut prev_end = data_offset;
         for i in 0..tensor_count {
             let e = blob.raw_entry(i)?;
@@ -418,9 +407,7 @@ impl<'a> Blob<'a> {
             return Err(Error::WeightMissing);
         }
         let e = self.raw_entry(i)?;
-        let name_field = e
-            .get(entry::NAME..entry::DTYPE)
-            .ok_or(Error::BlobMalformed)?;
+        let name_field = e.get(entry::NAME..entry::DTYPE).ok_or(Error::BlobMalformed)?;
         let name_len = name_field.iter().position(|&b| b == 0).unwrap_or(NAME_LEN);
         let (name, padding) = name_field.split_at(name_len);
         if name.is_empty() || !all_zero(padding) {
@@ -452,20 +439,10 @@ impl<'a> Blob<'a> {
         let end = start.checked_add(len).ok_or(Error::BlobMalformed)?;
         let data = self.bytes.get(start..end).ok_or(Error::BlobMalformed)?;
         let quant = self.quant(e, i, rank)?;
-        if !all_zero(
-            e.get(entry::RESERVED..entry::END)
-                .ok_or(Error::BlobMalformed)?,
-        ) {
+        if !all_zero(e.get(entry::RESERVED..entry::END).ok_or(Error::BlobMalformed)?) {
             return Err(Error::BlobMalformed);
         }
-        Ok(TensorEntry {
-            name,
-            dtype,
-            shape,
-            rank,
-            quant,
-            data,
-        })
+        Ok(TensorEntry { name, dtype, shape, rank, quant, data })
     }
 
     fn quant(&self, e: &[u8], index: usize, rank: usize) -> Result<Quant> {
@@ -497,9 +474,7 @@ impl<'a> Blob<'a> {
 
     /// The first tensor called `name`.
     pub fn find(&self, name: &str) -> Option<TensorEntry<'a>> {
-        (0..self.tensor_count)
-            .filter_map(|i| self.entry(i).ok())
-            .find(|e| e.name == name)
+        (0..self.tensor_count).filter_map(|i| self.entry(i).ok()).find(|e| e.name == name)
     }
 
     /// The f32 tensor `name` with exactly `shape` (rank = `shape.len()`), viewed in place.
@@ -515,11 +490,7 @@ impl<'a> Blob<'a> {
 }
 
 #[cfg(test)]
-#[allow(
-    clippy::indexing_slicing,
-    clippy::unwrap_used,
-    clippy::arithmetic_side_effects
-)]
+#[allow(clippy::indexing_slicing, clippy::unwrap_used, clippy::arithmetic_side_effects)]
 mod tests {
     use super::*;
     use crate::config::TINY;

@@ -201,12 +201,7 @@ const IMG: &str = "model.backbone_img";
 const PTS: &str = "model.backbone_pts";
 
 fn conv(k: usize, stride: usize, mode: Padding) -> LayerKind {
-    LayerKind::Conv2d {
-        k,
-        stride,
-        pad: k / 2,
-        mode,
-    }
+    LayerKind::Conv2d { k, stride, pad: k / 2, mode }
 }
 
 /// The full description of one layer.
@@ -250,10 +245,7 @@ pub fn layer_spec(cfg: &ModelConfig, id: LayerId) -> LayerSpec {
             mid,
             mid,
             false,
-            bn5(name(format_args!(
-                "{IMG}.{dn}.depth_conv.{block}.bn{}",
-                c + 1
-            ))),
+            bn5(name(format_args!("{IMG}.{dn}.depth_conv.{block}.bn{}", c + 1))),
         ),
         DepthOut => (
             name(format_args!("{IMG}.{dn}.depth_conv.3")),
@@ -288,16 +280,12 @@ pub fn layer_spec(cfg: &ModelConfig, id: LayerId) -> LayerSpec {
             None,
         ),
         Pfn { i } => (
-            name(format_args!(
-                "{PTS}.pts_voxel_encoder.pfn_layers.{i}.linear"
-            )),
+            name(format_args!("{PTS}.pts_voxel_encoder.pfn_layers.{i}.linear")),
             LayerKind::Linear,
             if i == 0 { 8 } else { 2 * cfg.pfn_channels[0] },
             cfg.pfn_channels[i as usize & 1],
             false,
-            bn3(name(format_args!(
-                "{PTS}.pts_voxel_encoder.pfn_layers.{i}.norm"
-            ))),
+            bn3(name(format_args!("{PTS}.pts_voxel_encoder.pfn_layers.{i}.norm"))),
         ),
         Second { stage, conv: c } => {
             let s = stage as usize % 3;
@@ -308,35 +296,19 @@ pub fn layer_spec(cfg: &ModelConfig, id: LayerId) -> LayerSpec {
             };
             let stride = if c == 0 && s > 0 { 2 } else { 1 };
             (
-                name(format_args!(
-                    "{PTS}.pts_backbone.blocks.{stage}.{}",
-                    3 * c as usize
-                )),
+                name(format_args!("{PTS}.pts_backbone.blocks.{stage}.{}", 3 * c as usize)),
                 conv(3, stride, Reflect),
                 in_ch,
                 cfg.second_channels[s],
                 true,
-                bn3(name(format_args!(
-                    "{PTS}.pts_backbone.blocks.{stage}.{}",
-                    3 * c as usize + 1
-                ))),
+                bn3(name(format_args!("{PTS}.pts_backbone.blocks.{stage}.{}", 3 * c as usize + 1))),
             )
         }
         RadarFpn { branch } => {
             let b = branch as usize % 3;
             let kind = match b {
-                0 => LayerKind::Conv2d {
-                    k: 2,
-                    stride: 2,
-                    pad: 0,
-                    mode: Zeros,
-                },
-                1 => LayerKind::Conv2d {
-                    k: 1,
-                    stride: 1,
-                    pad: 0,
-                    mode: Zeros,
-                },
+                0 => LayerKind::Conv2d { k: 2, stride: 2, pad: 0, mode: Zeros },
+                1 => LayerKind::Conv2d { k: 1, stride: 1, pad: 0, mode: Zeros },
                 _ => LayerKind::ConvTranspose2d { k: 2 },
             };
             (
@@ -349,11 +321,7 @@ pub fn layer_spec(cfg: &ModelConfig, id: LayerId) -> LayerSpec {
             )
         }
         RadarContextConv | RadarOccupancyConv => {
-            let head = if id == RadarContextConv {
-                "pred_context"
-            } else {
-                "pred_occupancy"
-            };
+            let head = if id == RadarContextConv { "pred_context" } else { "pred_occupancy" };
             (
                 name(format_args!("{PTS}.{head}.0")),
                 conv(3, 1, Reflect),
@@ -380,15 +348,7 @@ pub fn layer_spec(cfg: &ModelConfig, id: LayerId) -> LayerSpec {
             None,
         ),
     };
-    LayerSpec {
-        id,
-        name: nm,
-        kind,
-        in_ch,
-        out_ch,
-        has_bias,
-        bn,
-    }
+    LayerSpec { id, name: nm, kind, in_ch, out_ch, has_bias, bn }
 }
 
 /// Position of `id` in [`layer_ids`] (the blob's layer order), if the configuration has it.
@@ -427,21 +387,12 @@ mod tests {
         assert_eq!(s.name.as_str(), "model.backbone_img.depth_net.depth_conv.3");
         assert_eq!(s.weight_shape(), ([70, 256, 1, 1], 4));
         let s = layer_spec(&CRN_R18, LayerId::Second { stage: 2, conv: 3 });
-        assert_eq!(
-            s.name.as_str(),
-            "model.backbone_pts.pts_backbone.blocks.2.9"
-        );
-        assert_eq!(
-            s.bn.unwrap().name.as_str(),
-            "model.backbone_pts.pts_backbone.blocks.2.10"
-        );
+        assert_eq!(s.name.as_str(), "model.backbone_pts.pts_backbone.blocks.2.9");
+        assert_eq!(s.bn.unwrap().name.as_str(), "model.backbone_pts.pts_backbone.blocks.2.10");
         let s = layer_spec(&CRN_R18, LayerId::RadarFpn { branch: 2 });
         assert_eq!(s.weight_shape(), ([256, 64, 2, 2], 4));
         let s = layer_spec(&CRN_R18, LayerId::ViewAggConv { i: 1 });
-        assert_eq!(
-            s.name.as_str(),
-            "model.backbone_img.view_aggregation_net.conv.3"
-        );
+        assert_eq!(s.name.as_str(), "model.backbone_img.view_aggregation_net.conv.3");
         assert_eq!(layer_ids(&CRN_R18).len(), 10 + 4 + 2 + 11 + 3 + 4);
     }
 }

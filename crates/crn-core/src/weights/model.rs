@@ -38,28 +38,11 @@ impl LayerW<'_> {
         out_hw: (usize, usize),
     ) -> Result<()> {
         match self.kind {
-            LayerKind::Conv2d {
-                k,
-                stride,
-                pad,
-                mode,
-            } => {
-                let p = Conv2d {
-                    in_ch: self.in_ch,
-                    in_h,
-                    in_w,
-                    out_ch: self.out_ch,
-                    k,
-                    stride,
-                    pad,
-                    mode,
-                    act,
-                };
+            LayerKind::Conv2d { k, stride, pad, mode } => {
+                let p =
+                    Conv2d { in_ch: self.in_ch, in_h, in_w, out_ch: self.out_ch, k, stride, pad, mode, act };
                 if p.out_hw() != out_hw {
-                    return Err(Error::ShapeMismatch {
-                        expected: p.out_hw().0,
-                        got: out_hw.0,
-                    });
+                    return Err(Error::ShapeMismatch { expected: p.out_hw().0, got: out_hw.0 });
                 }
                 conv2d(&p, input, self.weight, self.bias, out)
             }
@@ -83,12 +66,7 @@ impl LayerW<'_> {
     /// Output size of a conv layer on `in_h × in_w` (transposed: `k·in`).
     pub fn out_hw(&self, in_h: usize, in_w: usize) -> (usize, usize) {
         match self.kind {
-            LayerKind::Conv2d {
-                k,
-                stride,
-                pad,
-                mode,
-            } => Conv2d {
+            LayerKind::Conv2d { k, stride, pad, mode } => Conv2d {
                 in_ch: self.in_ch,
                 in_h,
                 in_w,
@@ -134,14 +112,7 @@ impl<'a> ModelWeights<'a> {
             if weight.len() != spec.weight_len() || bias.len() != spec.out_ch {
                 return Err(Error::WeightShape);
             }
-            let l = LayerW {
-                id,
-                kind: spec.kind,
-                in_ch: spec.in_ch,
-                out_ch: spec.out_ch,
-                weight,
-                bias,
-            };
+            let l = LayerW { id, kind: spec.kind, in_ch: spec.in_ch, out_ch: spec.out_ch, weight, bias };
             layers.push(l).map_err(|_| Error::WeightShape)?;
         }
         Ok(ModelWeights { ids, layers })
@@ -149,11 +120,7 @@ impl<'a> ModelWeights<'a> {
 
     /// The layer `id`.
     pub fn layer(&self, id: LayerId) -> Result<&LayerW<'a>> {
-        self.ids
-            .iter()
-            .position(|&l| l == id)
-            .and_then(|i| self.layers.get(i))
-            .ok_or(Error::WeightMissing)
+        self.ids.iter().position(|&l| l == id).and_then(|i| self.layers.get(i)).ok_or(Error::WeightMissing)
     }
 
     /// Number of layers.

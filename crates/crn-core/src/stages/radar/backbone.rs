@@ -61,12 +61,8 @@ fn fpn_branch(
     let grid = (cfg.depth_bins, cfg.feat_w());
     let part = cfg.radar_fpn_channels * grid.0 * grid.1;
     let start = usize::from(branch) * part;
-    let dst = fpn
-        .get_mut(start..start + part)
-        .ok_or(Error::ShapeMismatch {
-            expected: start + part,
-            got: 0,
-        })?;
+    let dst =
+        fpn.get_mut(start..start + part).ok_or(Error::ShapeMismatch { expected: start + part, got: 0 })?;
     let layer = w.layer(LayerId::RadarFpn { branch })?;
     layer.run_conv(input, in_h, in_w, Activation::Relu, dst, grid)
 }
@@ -82,10 +78,8 @@ fn head(
 ) -> Result<()> {
     let [fpn, mid, out] = arena.f32s([BufferId::RadarFpn, BufferId::RadarHeadMid, out])?;
     let grid = (cfg.depth_bins, cfg.feat_w());
-    w.layer(trunk)?
-        .run_conv(fpn, grid.0, grid.1, Activation::Relu, mid, grid)?;
-    w.layer(last)?
-        .run_conv(mid, grid.0, grid.1, Activation::None, out, grid)
+    w.layer(trunk)?.run_conv(fpn, grid.0, grid.1, Activation::Relu, mid, grid)?;
+    w.layer(last)?.run_conv(mid, grid.0, grid.1, Activation::None, out, grid)
 }
 
 /// Steps `Second0..=RadarOccupancyHead`: from `RadarCanvas` (already in the arena) to
@@ -103,57 +97,16 @@ pub fn backbone_and_heads(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena
             && (Step::RadarContextHead as u8) < (Step::RadarOccupancyHead as u8)
     );
     let canvas_hw = (cfg.radar_rows(), cfg.radar_cols());
-    second_stage(
-        cfg,
-        w,
-        arena,
-        0,
-        B::RadarCanvas,
-        canvas_hw,
-        B::Second0Out,
-        B::Second0Tmp,
-    )?;
+    second_stage(cfg, w, arena, 0, B::RadarCanvas, canvas_hw, B::Second0Out, B::Second0Tmp)?;
     fpn_branch(cfg, w, arena, 0, B::Second0Out)?;
     let hw0 = cfg.second_hw(0);
-    second_stage(
-        cfg,
-        w,
-        arena,
-        1,
-        B::Second0Out,
-        hw0,
-        B::Second1Out,
-        B::Second1Tmp,
-    )?;
+    second_stage(cfg, w, arena, 1, B::Second0Out, hw0, B::Second1Out, B::Second1Tmp)?;
     fpn_branch(cfg, w, arena, 1, B::Second1Out)?;
     let hw1 = cfg.second_hw(1);
-    second_stage(
-        cfg,
-        w,
-        arena,
-        2,
-        B::Second1Out,
-        hw1,
-        B::Second2Out,
-        B::Second2Tmp,
-    )?;
+    second_stage(cfg, w, arena, 2, B::Second1Out, hw1, B::Second2Out, B::Second2Tmp)?;
     fpn_branch(cfg, w, arena, 2, B::Second2Out)?;
-    head(
-        cfg,
-        w,
-        arena,
-        LayerId::RadarContextConv,
-        LayerId::RadarContextOut,
-        B::RadarContext,
-    )?;
-    head(
-        cfg,
-        w,
-        arena,
-        LayerId::RadarOccupancyConv,
-        LayerId::RadarOccupancyOut,
-        B::RadarOccupancy,
-    )?;
+    head(cfg, w, arena, LayerId::RadarContextConv, LayerId::RadarContextOut, B::RadarContext)?;
+    head(cfg, w, arena, LayerId::RadarOccupancyConv, LayerId::RadarOccupancyOut, B::RadarOccupancy)?;
     sigmoid_inplace(arena.f32(B::RadarOccupancy)?);
     Ok(())
 }

@@ -91,13 +91,8 @@ pub fn run(
     };
     // RadarVoxelize.
     let pillars = {
-        let [pv, points, coords, counts, map] = arena.views([
-            B::RadarPv,
-            B::PillarPoints,
-            B::PillarCoords,
-            B::PillarCounts,
-            B::PillarMap,
-        ])?;
+        let [pv, points, coords, counts, map] =
+            arena.views([B::RadarPv, B::PillarPoints, B::PillarCoords, B::PillarCounts, B::PillarMap])?;
         voxelize(
             cfg,
             cast::<f32>(pv)?,
@@ -111,12 +106,8 @@ pub fn run(
     };
     // RadarPfn.
     {
-        let [points, counts, scratch, features] = arena.views([
-            B::PillarPoints,
-            B::PillarCounts,
-            B::PfnScratch,
-            B::PillarFeatures,
-        ])?;
+        let [points, counts, scratch, features] =
+            arena.views([B::PillarPoints, B::PillarCounts, B::PfnScratch, B::PillarFeatures])?;
         pfn(
             cfg,
             w,
@@ -129,15 +120,8 @@ pub fn run(
     }
     // RadarScatter.
     {
-        let [features, coords, canvas] =
-            arena.views([B::PillarFeatures, B::PillarCoords, B::RadarCanvas])?;
-        scatter(
-            cfg,
-            cast::<f32>(features)?,
-            cast::<u32>(coords)?,
-            pillars,
-            cast_mut::<f32>(canvas)?,
-        )?;
+        let [features, coords, canvas] = arena.views([B::PillarFeatures, B::PillarCoords, B::RadarCanvas])?;
+        scatter(cfg, cast::<f32>(features)?, cast::<u32>(coords)?, pillars, cast_mut::<f32>(canvas)?)?;
     }
     // Second0..=RadarOccupancyHead.
     backbone_and_heads(cfg, w, arena)

@@ -63,9 +63,8 @@ pub fn voxelize(
     for point in pv.chunks_exact(PV_FEATURES).take(n) {
         let (ix, iy, iz) = cell_of(cfg, point);
         // A NaN index is in no range.
-        let inside = (0.0..cols as f32).contains(&ix)
-            && (0.0..rows as f32).contains(&iy)
-            && (0.0..1.0).contains(&iz);
+        let inside =
+            (0.0..cols as f32).contains(&ix) && (0.0..rows as f32).contains(&iy) && (0.0..1.0).contains(&iz);
         if !inside {
             bump(&mut diag.voxel_range);
             continue;
@@ -81,10 +80,9 @@ pub fn voxelize(
                 bump(&mut diag.pillar_overflow);
                 continue;
             };
-            let (Some(c), Some(count)) = (
-                coords.get_mut(2 * pillars..2 * pillars + 2),
-                counts.get_mut(pillars),
-            ) else {
+            let (Some(c), Some(count)) =
+                (coords.get_mut(2 * pillars..2 * pillars + 2), counts.get_mut(pillars))
+            else {
                 bump(&mut diag.pillar_overflow);
                 continue;
             };
@@ -103,20 +101,16 @@ pub fn voxelize(
         };
         let slot = usize::from(*count);
         let start = pillar * pillar_len + slot * PV_FEATURES;
-        let (true, Ok(next), Some(dst)) = (
-            slot < slots,
-            u8::try_from(slot + 1),
-            pillar_points.get_mut(start..start + PV_FEATURES),
-        ) else {
+        let (true, Ok(next), Some(dst)) =
+            (slot < slots, u8::try_from(slot + 1), pillar_points.get_mut(start..start + PV_FEATURES))
+        else {
             bump(&mut diag.pillar_full);
             continue;
         };
         dst.copy_from_slice(point);
         *count = next;
     }
-    diag.pillars = diag
-        .pillars
-        .saturating_add(u32::try_from(pillars).unwrap_or(u32::MAX));
+    diag.pillars = diag.pillars.saturating_add(u32::try_from(pillars).unwrap_or(u32::MAX));
     pillars
 }
 
@@ -176,10 +170,7 @@ pub fn pfn(
     let row = 2 * c0 + c1;
     let pillar_len = slots * PV_FEATURES;
     if slots == 0 || c0 == 0 || c1 == 0 {
-        return Err(Error::ShapeMismatch {
-            expected: 1,
-            got: 0,
-        });
+        return Err(Error::ShapeMismatch { expected: 1, got: 0 });
     }
     check_len(slots * row, scratch.len())?;
     let need = |n: usize, got: usize| {
@@ -234,10 +225,7 @@ pub fn scatter(
     let (rows, cols) = (cfg.radar_rows(), cfg.radar_cols());
     let cells = rows * cols;
     if c1 == 0 {
-        return Err(Error::ShapeMismatch {
-            expected: 1,
-            got: 0,
-        });
+        return Err(Error::ShapeMismatch { expected: 1, got: 0 });
     }
     check_len(c1 * cells, canvas.len())?;
     if features.len() < pillars * c1 || coords.len() < 2 * pillars {
@@ -247,11 +235,7 @@ pub fn scatter(
         });
     }
     canvas.fill(0.0);
-    for (feature, rc) in features
-        .chunks_exact(c1)
-        .zip(coords.chunks_exact(2))
-        .take(pillars)
-    {
+    for (feature, rc) in features.chunks_exact(c1).zip(coords.chunks_exact(2)).take(pillars) {
         let (row, col) = (rc[0] as usize, rc[1] as usize);
         if row >= rows || col >= cols {
             return Err(Error::ShapeMismatch {

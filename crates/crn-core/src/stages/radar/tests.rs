@@ -23,10 +23,7 @@ struct Lcg(u64);
 impl Lcg {
     /// Uniform in [−1, 1).
     fn next(&mut self) -> f32 {
-        self.0 = self
-            .0
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
+        self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
         ((self.0 >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
     }
 }
@@ -57,10 +54,7 @@ fn random_store(cfg: &ModelConfig, seed: u64) -> Store {
 
 fn weights<'a>(cfg: &ModelConfig, store: &'a Store) -> ModelWeights<'a> {
     ModelWeights::from_lookup(cfg, |name, _shape| {
-        store
-            .get(name)
-            .map(|v| v.as_slice())
-            .ok_or(Error::WeightMissing)
+        store.get(name).map(|v| v.as_slice()).ok_or(Error::WeightMissing)
     })
     .unwrap()
 }
@@ -154,13 +148,7 @@ fn point_straight_ahead_has_hand_worked_features() {
     let p = [10.0, 0.0, 0.0, 12.359, 3.0, 4.0, 0.0];
     let (pv, n, d) = project_vec(&TINY, &camera(), &[p], true);
     assert_eq!(n, 1);
-    assert_eq!(
-        d,
-        RadarDiag {
-            kept: 1,
-            ..Default::default()
-        }
-    );
+    assert_eq!(d, RadarDiag { kept: 1, ..Default::default() });
     assert_eq!(pv[0], 88.0);
     assert_eq!(pv[1], 10.0);
     assert_eq!(pv[2], 1.0);
@@ -172,88 +160,27 @@ fn point_straight_ahead_has_hand_worked_features() {
 fn each_drop_reason_increments_exactly_its_counter() {
     let good = pt(10.0, 0.0, 0.0, 0.0);
     // The good point is kept in every case.
-    let d0 = RadarDiag {
-        kept: 1,
-        ..Default::default()
-    };
+    let d0 = RadarDiag { kept: 1, ..Default::default() };
     let cases: [(&str, RadarPoint, RadarDiag); 13] = [
-        (
-            "nan rcs",
-            [10.0, 0.0, 0.0, f32::NAN, 0.0, 0.0, 0.0],
-            RadarDiag { nonfinite: 1, ..d0 },
-        ),
-        (
-            "inf x",
-            [f32::INFINITY, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0],
-            RadarDiag { nonfinite: 1, ..d0 },
-        ),
+        ("nan rcs", [10.0, 0.0, 0.0, f32::NAN, 0.0, 0.0, 0.0], RadarDiag { nonfinite: 1, ..d0 }),
+        ("inf x", [f32::INFINITY, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0], RadarDiag { nonfinite: 1, ..d0 }),
         // NaN sweep is a non-finite field: rule 1 comes before rule 2.
-        (
-            "nan sweep",
-            pt(10.0, 0.0, 0.0, f32::NAN),
-            RadarDiag { nonfinite: 1, ..d0 },
-        ),
-        (
-            "sweep 6",
-            pt(10.0, 0.0, 0.0, 6.0),
-            RadarDiag { sweep: 1, ..d0 },
-        ),
-        (
-            "sweep 2.5",
-            pt(10.0, 0.0, 0.0, 2.5),
-            RadarDiag { sweep: 1, ..d0 },
-        ),
-        (
-            "sweep -1",
-            pt(10.0, 0.0, 0.0, -1.0),
-            RadarDiag { sweep: 1, ..d0 },
-        ),
+        ("nan sweep", pt(10.0, 0.0, 0.0, f32::NAN), RadarDiag { nonfinite: 1, ..d0 }),
+        ("sweep 6", pt(10.0, 0.0, 0.0, 6.0), RadarDiag { sweep: 1, ..d0 }),
+        ("sweep 2.5", pt(10.0, 0.0, 0.0, 2.5), RadarDiag { sweep: 1, ..d0 }),
+        ("sweep -1", pt(10.0, 0.0, 0.0, -1.0), RadarDiag { sweep: 1, ..d0 }),
         // depth −5 and 0.05 ≤ 0.1.
-        (
-            "behind",
-            pt(-5.0, 0.0, 0.0, 0.0),
-            RadarDiag { behind: 1, ..d0 },
-        ),
-        (
-            "behind 0.05",
-            pt(0.05, 0.0, 0.0, 0.0),
-            RadarDiag { behind: 1, ..d0 },
-        ),
+        ("behind", pt(-5.0, 0.0, 0.0, 0.0), RadarDiag { behind: 1, ..d0 }),
+        ("behind 0.05", pt(0.05, 0.0, 0.0, 0.0), RadarDiag { behind: 1, ..d0 }),
         // depth 100 ≥ 100 (offline); depth 20 ≥ 13.2 = TINY depth_max (online).
-        (
-            "beyond 100",
-            pt(100.0, 0.0, 0.0, 0.0),
-            RadarDiag { beyond: 1, ..d0 },
-        ),
-        (
-            "beyond max",
-            pt(20.0, 0.0, 0.0, 0.0),
-            RadarDiag { beyond: 1, ..d0 },
-        ),
+        ("beyond 100", pt(100.0, 0.0, 0.0, 0.0), RadarDiag { beyond: 1, ..d0 }),
+        ("beyond max", pt(20.0, 0.0, 0.0, 0.0), RadarDiag { beyond: 1, ..d0 }),
         // y = 20: u = 800 − 800·20/10 = −800, outside the raw image.
-        (
-            "outside raw",
-            pt(10.0, 20.0, 0.0, 0.0),
-            RadarDiag {
-                outside_image: 1,
-                ..d0
-            },
-        ),
+        ("outside raw", pt(10.0, 20.0, 0.0, 0.0), RadarDiag { outside_image: 1, ..d0 }),
         // z = 4.375: v = 450 − 350 = 100 (inside raw), v' = 11 − 35 = −24 → outside.
-        (
-            "outside ida",
-            pt(10.0, 0.0, 4.375, 0.0),
-            RadarDiag {
-                outside_image: 1,
-                ..d0
-            },
-        ),
+        ("outside ida", pt(10.0, 0.0, 4.375, 0.0), RadarDiag { outside_image: 1, ..d0 }),
         // Both tests fail at once: behind is tested first.
-        (
-            "behind first",
-            pt(-10.0, 20.0, 0.0, 0.0),
-            RadarDiag { behind: 1, ..d0 },
-        ),
+        ("behind first", pt(-10.0, 20.0, 0.0, 0.0), RadarDiag { behind: 1, ..d0 }),
     ];
     for (name, bad, expect) in cases {
         let (pv, n, d) = project_vec(&TINY, &camera(), &[good, bad], true);
@@ -275,26 +202,10 @@ fn u_in_minus_one_to_zero_passes_projection_then_fails_voxel_range() {
     // ida u-offset −88.5: u' = 88 − 88.5 = −0.5, trunc → 0 passes; floor(−0.5/8) = −1.
     let proj = CameraProjection::new(&calib(-88.5), 0).unwrap();
     let (pv, n, d) = project_vec(&TINY, &proj, &[pt(10.0, 0.0, 0.0, 0.0)], true);
-    assert_eq!(
-        (n, pv[0], d),
-        (
-            1,
-            -0.5,
-            RadarDiag {
-                kept: 1,
-                ..Default::default()
-            }
-        )
-    );
+    assert_eq!((n, pv[0], d), (1, -0.5, RadarDiag { kept: 1, ..Default::default() }));
     let v = voxelize_vec(&TINY, &pv[..PV_FEATURES]);
     assert_eq!(v.n, 0);
-    assert_eq!(
-        v.diag,
-        RadarDiag {
-            voxel_range: 1,
-            ..Default::default()
-        }
-    );
+    assert_eq!(v.diag, RadarDiag { voxel_range: 1, ..Default::default() });
     // Offset −89.5: u' = −1.5, trunc → −1 fails the image test.
     let proj = CameraProjection::new(&calib(-89.5), 0).unwrap();
     let (_, n, d) = project_vec(&TINY, &proj, &[pt(10.0, 0.0, 0.0, 0.0)], true);
@@ -303,11 +214,7 @@ fn u_in_minus_one_to_zero_passes_projection_then_fails_voxel_range() {
 
 /// Points at ego (10, −0.1·(i+1), 0): u = 800 + 8·(i+1), u' = 88 + 0.88·(i+1).
 fn row_of_points(sweeps: &[f32]) -> Vec<RadarPoint> {
-    sweeps
-        .iter()
-        .enumerate()
-        .map(|(i, &s)| pt(10.0, -0.1 * (i + 1) as f32, 0.0, s))
-        .collect()
+    sweeps.iter().enumerate().map(|(i, &s)| pt(10.0, -0.1 * (i + 1) as f32, 0.0, s)).collect()
 }
 
 #[test]
@@ -315,16 +222,7 @@ fn points_are_grouped_by_sweep_in_input_order() {
     // Sweeps [2, 0, 1, 0] → order p1, p3 (sweep 0), p2 (sweep 1), p0 (sweep 2).
     let points = row_of_points(&[2.0, 0.0, 1.0, 0.0]);
     let (pv, n, d) = project_vec(&TINY, &camera(), &points, true);
-    assert_eq!(
-        (n, d),
-        (
-            4,
-            RadarDiag {
-                kept: 4,
-                ..Default::default()
-            }
-        )
-    );
+    assert_eq!((n, d), (4, RadarDiag { kept: 4, ..Default::default() }));
     let expect = [89.76, 91.52, 90.64, 88.88];
     for (i, e) in expect.iter().enumerate() {
         assert!((pv[i * PV_FEATURES] - e).abs() < 1e-4, "{i}: {}", pv[i * 5]);
@@ -333,33 +231,17 @@ fn points_are_grouped_by_sweep_in_input_order() {
 
 #[test]
 fn truncation_keeps_the_first_points_in_sweep_order() {
-    let cfg = ModelConfig {
-        radar_points_per_camera: 3,
-        ..TINY
-    };
+    let cfg = ModelConfig { radar_points_per_camera: 3, ..TINY };
     // Sweeps [1, 0, 1, 0]: sweep order p1, p3, p0, p2 → p2 is truncated.
     let points = row_of_points(&[1.0, 0.0, 1.0, 0.0]);
     let mut pv = vec![f32::NAN; 10 * PV_FEATURES];
     let mut d = RadarDiag::default();
     let n = project(&cfg, &camera(), &points, true, &mut pv, &mut d);
-    assert_eq!(
-        (n, d),
-        (
-            3,
-            RadarDiag {
-                truncated: 1,
-                kept: 3,
-                ..Default::default()
-            }
-        )
-    );
+    assert_eq!((n, d), (3, RadarDiag { truncated: 1, kept: 3, ..Default::default() }));
     for (i, e) in [89.76, 91.52, 88.88].iter().enumerate() {
         assert!((pv[i * PV_FEATURES] - e).abs() < 1e-4, "{i}");
     }
-    assert!(
-        pv[3 * PV_FEATURES].is_nan(),
-        "nothing written past capacity"
-    );
+    assert!(pv[3 * PV_FEATURES].is_nan(), "nothing written past capacity");
     // A pv buffer smaller than the configured cap is the cap: 2 points kept, 2 truncated.
     let mut small = [0.0f32; 2 * PV_FEATURES + 3];
     let mut d = RadarDiag::default();
@@ -391,26 +273,14 @@ fn empty_camera_gets_the_dummy_point() {
 #[test]
 fn nine_points_in_one_pillar_drop_one_as_full() {
     // u = 12.0..12.8 → ix = 1; depth 3.0 → iy = floor(1/0.4) = 2. rcs_n field = i.
-    let pv: Vec<f32> = (0..9)
-        .flat_map(|i| [12.0 + 0.1 * i as f32, 3.0, 1.0, i as f32, 0.0])
-        .collect();
+    let pv: Vec<f32> = (0..9).flat_map(|i| [12.0 + 0.1 * i as f32, 3.0, 1.0, i as f32, 0.0]).collect();
     let v = voxelize_vec(&TINY, &pv);
-    assert_eq!(
-        v.diag,
-        RadarDiag {
-            pillar_full: 1,
-            pillars: 1,
-            ..Default::default()
-        }
-    );
+    assert_eq!(v.diag, RadarDiag { pillar_full: 1, pillars: 1, ..Default::default() });
     assert_eq!((v.n, v.counts[0], &v.coords[..2]), (1, 8, &[2, 1][..]));
     assert_eq!(v.map[2 * 22 + 1], 1);
     assert_eq!(v.map.iter().filter(|&&m| m != 0).count(), 1);
     assert_eq!(&v.points[7 * 5..8 * 5], &pv[7 * 5..8 * 5]);
-    assert!(
-        v.points[8 * 5..].iter().all(|&x| x == 0.0),
-        "empty slots zero"
-    );
+    assert!(v.points[8 * 5..].iter().all(|&x| x == 0.0), "empty slots zero");
     assert!(v.counts[1..].iter().all(|&c| c == 0));
 }
 
@@ -419,33 +289,17 @@ fn pillar_overflow_keeps_the_first_pillars() {
     // Point k sits in cell (row k / 22, col k % 22): u = 8·col + 4, depth = 2.2 + 0.4·row.
     let cell_point = |k: usize| {
         let (row, col) = (k / 22, k % 22);
-        [
-            8.0 * col as f32 + 4.0,
-            2.2 + 0.4 * row as f32,
-            1.0,
-            0.0,
-            0.0,
-        ]
+        [8.0 * col as f32 + 4.0, 2.2 + 0.4 * row as f32, 1.0, 0.0, 0.0]
     };
     let mut pv: Vec<f32> = (0..=TINY.max_pillars).flat_map(cell_point).collect();
     // Then one more point into pillar 0 (kept) and one into the refused cell 128 (overflow).
     pv.extend(cell_point(0));
     pv.extend(cell_point(TINY.max_pillars));
     let v = voxelize_vec(&TINY, &pv);
-    assert_eq!(
-        v.diag,
-        RadarDiag {
-            pillar_overflow: 2,
-            pillars: 128,
-            ..Default::default()
-        }
-    );
+    assert_eq!(v.diag, RadarDiag { pillar_overflow: 2, pillars: 128, ..Default::default() });
     assert_eq!(v.n, 128);
     for k in 0..128 {
-        assert_eq!(
-            (v.coords[2 * k], v.coords[2 * k + 1]),
-            ((k / 22) as u32, (k % 22) as u32)
-        );
+        assert_eq!((v.coords[2 * k], v.coords[2 * k + 1]), ((k / 22) as u32, (k % 22) as u32));
         assert_eq!(v.map[k], k as u16 + 1);
     }
     assert_eq!((v.counts[0], v.counts[1]), (2, 1));
@@ -465,17 +319,7 @@ fn voxel_range_drops() {
     ];
     for c in cases {
         let v = voxelize_vec(&TINY, &c);
-        assert_eq!(
-            (v.n, v.diag),
-            (
-                0,
-                RadarDiag {
-                    voxel_range: 1,
-                    ..Default::default()
-                }
-            ),
-            "{c:?}"
-        );
+        assert_eq!((v.n, v.diag), (0, RadarDiag { voxel_range: 1, ..Default::default() }), "{c:?}");
     }
 }
 
@@ -538,65 +382,25 @@ fn pfn_padded_slots_take_part_in_the_max() {
     assert_eq!(v.n, 2);
     let mut scratch = vec![f32::NAN; 8 * (2 * 8 + 16)];
     let mut features = vec![f32::NAN; cfg.max_pillars * 16];
-    pfn(
-        cfg,
-        &w,
-        &v.points,
-        &v.counts,
-        v.n,
-        &mut scratch,
-        &mut features,
-    )
-    .unwrap();
+    pfn(cfg, &w, &v.points, &v.counts, v.n, &mut scratch, &mut features).unwrap();
     let expect0 = [1.0, 2.0, 1.0, 0.5, 0.1, 1.0, 2.0, 2.0];
     let expect1 = [0.0, 0.0, 2.0, 0.5, 0.0, 4.0, 4.0, 0.0];
     for c in 0..16 {
-        let (e0, e1) = (
-            expect0.get(c).copied().unwrap_or(0.0),
-            expect1.get(c).copied().unwrap_or(0.0),
-        );
-        assert!(
-            (features[c] - e0).abs() < 1e-6,
-            "pillar 0 ch {c}: {}",
-            features[c]
-        );
-        assert!(
-            (features[16 + c] - e1).abs() < 1e-6,
-            "pillar 1 ch {c}: {}",
-            features[16 + c]
-        );
+        let (e0, e1) = (expect0.get(c).copied().unwrap_or(0.0), expect1.get(c).copied().unwrap_or(0.0));
+        assert!((features[c] - e0).abs() < 1e-6, "pillar 0 ch {c}: {}", features[c]);
+        assert!((features[16 + c] - e1).abs() < 1e-6, "pillar 1 ch {c}: {}", features[16 + c]);
     }
     assert!(features[32].is_nan(), "only the pillars given are written");
     // Wrong scratch size is an error, not a panic.
-    assert!(pfn(
-        cfg,
-        &w,
-        &v.points,
-        &v.counts,
-        v.n,
-        &mut scratch[1..],
-        &mut features
-    )
-    .is_err());
-    assert!(pfn(
-        cfg,
-        &w,
-        &v.points,
-        &v.counts,
-        1000,
-        &mut scratch,
-        &mut features
-    )
-    .is_err());
+    assert!(pfn(cfg, &w, &v.points, &v.counts, v.n, &mut scratch[1..], &mut features).is_err());
+    assert!(pfn(cfg, &w, &v.points, &v.counts, 1000, &mut scratch, &mut features).is_err());
 }
 
 #[test]
 fn scatter_places_features_at_their_cells() {
     let cfg = &TINY;
     let (c1, cells) = (16, 28 * 22);
-    let features: Vec<f32> = (0..2)
-        .flat_map(|p| (0..c1).map(move |c| (100 * p + c + 1) as f32))
-        .collect();
+    let features: Vec<f32> = (0..2).flat_map(|p| (0..c1).map(move |c| (100 * p + c + 1) as f32)).collect();
     let coords = [3u32, 5, 0, 21];
     let mut canvas = vec![f32::NAN; c1 * cells];
     scatter(cfg, &features, &coords, 2, &mut canvas).unwrap();
@@ -632,32 +436,19 @@ fn reference_stream(
     diag.pillars += v.diag.pillars;
     // Voxelization ledger: every perspective-view point is dropped once or stored once.
     let stored: u32 = v.counts[..v.n].iter().map(|&c| u32::from(c)).sum();
-    assert_eq!(
-        n as u32,
-        v.diag.voxel_range + v.diag.pillar_full + v.diag.pillar_overflow + stored
-    );
+    assert_eq!(n as u32, v.diag.voxel_range + v.diag.pillar_full + v.diag.pillar_overflow + stored);
     assert_eq!(n as u32, diag.kept + diag.dummy);
     let (c0, c1) = (cfg.pfn_channels[0], cfg.pfn_channels[1]);
     let slots = cfg.max_points_per_pillar;
     let mut scratch = vec![0.0; slots * (2 * c0 + c1)];
     let mut features = vec![0.0; cfg.max_pillars * c1];
-    pfn(
-        cfg,
-        w,
-        &v.points,
-        &v.counts,
-        v.n,
-        &mut scratch,
-        &mut features,
-    )
-    .unwrap();
+    pfn(cfg, w, &v.points, &v.counts, v.n, &mut scratch, &mut features).unwrap();
     let mut canvas = vec![0.0; c1 * cfg.radar_cells()];
     scatter(cfg, &features, &v.coords, v.n, &mut canvas).unwrap();
     let conv = |id, x: &[f32], in_hw: (usize, usize), act, out_hw: (usize, usize)| {
         let l = w.layer(id).unwrap();
         let mut o = vec![0.0; l.out_ch * out_hw.0 * out_hw.1];
-        l.run_conv(x, in_hw.0, in_hw.1, act, &mut o, out_hw)
-            .unwrap();
+        l.run_conv(x, in_hw.0, in_hw.1, act, &mut o, out_hw).unwrap();
         o
     };
     let relu = Activation::Relu;
@@ -667,10 +458,7 @@ fn reference_stream(
     for stage in 0..3u8 {
         let out_hw = cfg.second_hw(stage as usize);
         for conv_i in 0..=cfg.second_layers[stage as usize] as u8 {
-            let id = LayerId::Second {
-                stage,
-                conv: conv_i,
-            };
+            let id = LayerId::Second { stage, conv: conv_i };
             x = conv(id, &x, if conv_i == 0 { hw } else { out_hw }, relu, out_hw);
         }
         hw = out_hw;
@@ -680,24 +468,12 @@ fn reference_stream(
     let mut fpn = Vec::new();
     for branch in 0..3u8 {
         let in_hw = cfg.second_hw(branch as usize);
-        fpn.extend(conv(
-            LayerId::RadarFpn { branch },
-            &stages[branch as usize],
-            in_hw,
-            relu,
-            grid,
-        ));
+        fpn.extend(conv(LayerId::RadarFpn { branch }, &stages[branch as usize], in_hw, relu, grid));
     }
     let mid = conv(LayerId::RadarContextConv, &fpn, grid, relu, grid);
     let context = conv(LayerId::RadarContextOut, &mid, grid, Activation::None, grid);
     let mid = conv(LayerId::RadarOccupancyConv, &fpn, grid, relu, grid);
-    let mut occupancy = conv(
-        LayerId::RadarOccupancyOut,
-        &mid,
-        grid,
-        Activation::None,
-        grid,
-    );
+    let mut occupancy = conv(LayerId::RadarOccupancyOut, &mid, grid, Activation::None, grid);
     sigmoid_inplace(&mut occupancy);
     (context, occupancy, diag)
 }
@@ -710,15 +486,7 @@ fn random_points(n: usize, seed: u64) -> Vec<RadarPoint> {
             let y = 6.0 * r.next();
             let z = 1.5 * r.next();
             let sweep = ((r.next() + 1.0) * 3.5) as u32 as f32; // 0..=6, 6 invalid
-            [
-                x,
-                y,
-                z,
-                10.0 * r.next(),
-                3.0 * r.next(),
-                3.0 * r.next(),
-                sweep,
-            ]
+            [x, y, z, 10.0 * r.next(), 3.0 * r.next(), 3.0 * r.next(), sweep]
         })
         .collect()
 }
@@ -747,10 +515,7 @@ fn bits(v: &[f32]) -> Vec<u32> {
 fn run_on_tiny_matches_the_unshared_composition() {
     // TINY (D = 14, W = 11: the transposed branch crops 12 → 11 columns) and an odd-D variant
     // (D = 15: stage 2 is 8 rows, the transposed branch crops 16 → 15 rows).
-    let odd = ModelConfig {
-        depth_bins: 15,
-        ..TINY
-    };
+    let odd = ModelConfig { depth_bins: 15, ..TINY };
     for cfg in [&TINY, &odd] {
         assert!(cfg.check().is_ok());
         let store = random_store(cfg, 11);
@@ -767,19 +532,13 @@ fn run_on_tiny_matches_the_unshared_composition() {
         assert!(context.iter().any(|&v| v != context[0]));
         // Every point is accounted for (rules: frame, camera, truncation, pillars).
         let frame_ok = points.len() as u32 - diag.nonfinite - diag.sweep;
-        assert_eq!(
-            frame_ok,
-            diag.behind + diag.beyond + diag.outside_image + diag.truncated + diag.kept
-        );
+        assert_eq!(frame_ok, diag.behind + diag.beyond + diag.outside_image + diag.truncated + diag.kept);
         assert_eq!(diag.kept as usize, cfg.radar_points_per_camera);
         assert!(diag.sweep > 0 && diag.behind > 0 && diag.beyond > 0 && diag.truncated > 0);
         assert!(diag.kept > 0 && diag.pillars > 1);
         // Deterministic: the same frame again gives the same bytes.
         let (c2, o2, d2) = run_arena(cfg, &w, &camera(), &points);
-        assert_eq!(
-            (bits(&c2), bits(&o2), d2),
-            (bits(&context), bits(&occupancy), diag)
-        );
+        assert_eq!((bits(&c2), bits(&o2), d2), (bits(&context), bits(&occupancy), diag));
     }
 }
 
@@ -807,15 +566,10 @@ fn backbone_starts_from_a_canvas_in_the_arena() {
         c
     };
     a.f32(BufferId::RadarContext).unwrap().fill(f32::NAN);
-    a.f32(BufferId::RadarCanvas)
-        .unwrap()
-        .copy_from_slice(&canvas);
+    a.f32(BufferId::RadarCanvas).unwrap().copy_from_slice(&canvas);
     backbone_and_heads(cfg, &w, &mut a).unwrap();
     assert_eq!(bits(a.f32(BufferId::RadarContext).unwrap()), bits(&context));
-    assert_eq!(
-        bits(a.f32(BufferId::RadarOccupancy).unwrap()),
-        bits(&occupancy)
-    );
+    assert_eq!(bits(a.f32(BufferId::RadarOccupancy).unwrap()), bits(&occupancy));
 }
 
 #[test]
@@ -835,11 +589,7 @@ fn bad_inputs_never_panic() {
         [10.0, 0.0, 0.0, big, 0.0, 0.0, 1e9],
     ];
     let empty: [RadarPoint; 0] = [];
-    for (name, points) in [
-        ("empty", &empty[..]),
-        ("nan", &nan[..]),
-        ("huge", &huge[..]),
-    ] {
+    for (name, points) in [("empty", &empty[..]), ("nan", &nan[..]), ("huge", &huge[..])] {
         let (context, occupancy, diag) = run_arena(cfg, &w, &camera(), points);
         assert_eq!(diag.dummy, 1, "{name}");
         assert!(context.iter().all(|v| v.is_finite()), "{name}");
@@ -851,53 +601,27 @@ fn bad_inputs_never_panic() {
     assert_eq!((d.beyond, d.behind, d.outside_image, d.sweep), (2, 2, 2, 1));
     // Huge velocities overflow speed² to +inf in f32 (the rules keep such a point); the
     // outputs may then be non-finite, but nothing panics.
-    let fast = [
-        [10.0, 0.0, 0.0, 1.0, big, big, 0.0],
-        [10.0, 0.1, 0.0, big, 0.0, 0.0, 0.0],
-    ];
+    let fast = [[10.0, 0.0, 0.0, 1.0, big, big, 0.0], [10.0, 0.1, 0.0, big, 0.0, 0.0, 0.0]];
     let _ = run_arena(cfg, &w, &camera(), &fast);
     // Sub-steps with undersized or inconsistent buffers.
     let mut d = RadarDiag::default();
     // Two in-range points (ix 1, iy 2) and two stray floats; no pillar capacity, short map.
-    let pv = [
-        10.0f32, 3.0, 1.0, 0.0, 0.0, 10.0, 3.0, 1.0, 0.0, 0.0, 1.0, 1.0,
-    ];
+    let pv = [10.0f32, 3.0, 1.0, 0.0, 0.0, 10.0, 3.0, 1.0, 0.0, 0.0, 1.0, 1.0];
     let (mut pp, mut co, mut cn, mut mp) = ([0.0f32; 7], [0u32; 1], [0u8; 0], [0u16; 50]);
-    assert_eq!(
-        voxelize(cfg, &pv, 99, &mut pp, &mut co, &mut cn, &mut mp, &mut d),
-        0
-    );
+    assert_eq!(voxelize(cfg, &pv, 99, &mut pp, &mut co, &mut cn, &mut mp, &mut d), 0);
     assert_eq!((d.pillar_overflow, d.voxel_range), (2, 0));
     let mut short_map = [0u16; 3];
-    assert_eq!(
-        voxelize(
-            cfg,
-            &pv,
-            2,
-            &mut pp,
-            &mut co,
-            &mut cn,
-            &mut short_map,
-            &mut d
-        ),
-        0
-    );
+    assert_eq!(voxelize(cfg, &pv, 2, &mut pp, &mut co, &mut cn, &mut short_map, &mut d), 0);
     assert_eq!(d.voxel_range, 2);
     // An arena for another configuration is an error, not a panic.
-    let other = ModelConfig {
-        depth_bins: 15,
-        ..TINY
-    };
+    let other = ModelConfig { depth_bins: 15, ..TINY };
     let p = plan(&TINY);
     let mut mem = arena_bytes(&p);
     let mut a = arena(&mut mem, p);
     let store15 = random_store(&other, 1);
     let w15 = weights(&other, &store15);
     assert!(run(&other, &w15, &camera(), &[], true, &mut a, &mut d).is_err());
-    let bad = ModelConfig {
-        max_pillars: 0,
-        ..TINY
-    };
+    let bad = ModelConfig { max_pillars: 0, ..TINY };
     assert!(run(&bad, &w, &camera(), &[], true, &mut a, &mut d).is_err());
 }
 
@@ -919,11 +643,7 @@ fn full_size_shapes_run() {
         let (context, occupancy, diag) = run_arena(cfg, &w, &proj, &points);
         assert_eq!(context.len(), cfg.context_channels * cfg.depth_bins * 44);
         assert!(context.iter().all(|v| v.is_finite()), "{}", cfg.name);
-        assert!(
-            occupancy.iter().all(|&v| v > 0.0 && v < 1.0),
-            "{}",
-            cfg.name
-        );
+        assert!(occupancy.iter().all(|&v| v > 0.0 && v < 1.0), "{}", cfg.name);
         assert!(diag.pillars > 10, "{diag:?}");
     }
 }
