@@ -3,6 +3,7 @@
 //! safetensors I/O, comparison metrics and the host weight converter.
 
 pub mod metrics;
+pub mod reference;
 pub mod rng;
 pub mod tensor;
 
