@@ -19,9 +19,9 @@ pub mod rvt;
 pub use camera::{camera, CameraOut};
 pub use geometry::{geometry, Geometry};
 pub use nn::{batch_norm, conv2d, conv_transpose2d, linear, relu, sigmoid, softmax_channels};
-//TMP pub use pool::pool;
+pub use pool::pool;
 pub use radar::{radar, radar_from_canvas, RadarCounts, RadarOut};
-//TMP pub use rvt::rvt;
+pub use rvt::rvt;
 
 use crate::tensor::TensorMap;
 
