@@ -317,3 +317,94 @@ pub(crate) mod test_weights {
         );
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::Rng;
+    use crn_core::config::{ModelConfig, CRN_R18, TINY};
+    use crn_core::input::CameraCalib;
+
+    /// A level camera yawed by `yaw` (camera z forward → ego (cos, sin, 0)), nuScenes-like K and
+    /// the eval ida (scale `s`, crop `top`).
+    fn camera_rig(cfg: &ModelConfig, yaw: f64) -> CameraCalib {
+        let (c, s) = (yaw.cos() as f32, yaw.sin() as f32);
+        let scale = cfg.ida_scale();
+        CameraCalib {
+            intrinsics: [[1266.4, 0.0, 816.3], [0.0, 1266.4, 491.5], [0.0, 0.0, 1.0]],
+            // columns: camera x → ego (sin, −cos, 0), camera y → (0, 0, −1), camera z → (cos, sin, 0)
+            cam_to_ego: [
+                [s, 0.0, c, 1.5],
+                [-c, 0.0, s, 0.0],
+                [0.0, -1.0, 0.0, 1.6],
+                [0.0, 0.0, 0.0, 1.0],
+            ],
+            ida: [
+                [scale, 0.0, 0.0, 0.0],
+                [0.0, scale, 0.0, -cfg.ida_crop_top()],
+                [0.0, 0.0, 1.0, 0.0],
+                [0.0, 0.0, 0.0, 1.0],
+            ],
+        }
+    }
+
+    fn run_front_half(cfg: &ModelConfig) -> Vec<f64> {
+        let w = test_weights::front_half(cfg, 42);
+        let calib: Vec<CameraCalib> = (0..cfg.cameras)
+            .map(|n| camera_rig(cfg, n as f64 * std::f64::consts::TAU / cfg.cameras as f64))
+            .collect();
+        let mut rng = Rng::new(7);
+        let neck: Vec<f64> = (0..cfg.cameras * cfg.neck_channels * cfg.feat_pixels())
+            .map(|_| rng.normal().max(0.0))
+            .collect();
+        let points: Vec<crn_core::input::RadarPoint> = (0..600)
+            .map(|_| {
+                let (r, a) = (rng.uniform(2.0, 70.0), rng.uniform(-3.2, 3.2));
+                let sweep = rng.below(7) as f32;
+                [
+                    (r * a.cos()) as f32,
+                    (r * a.sin()) as f32,
+                    0.5,
+                    rng.uniform(-10.0, 30.0) as f32,
+                    1.0,
+                    -2.0,
+                    sweep,
+                ]
+            })
+            .collect();
+        let t = std::time::Instant::now();
+        let geom = geometry(cfg, &calib).unwrap();
+        let cam = camera(cfg, &w, &neck).unwrap();
+        let t_cam = t.elapsed();
+        let rad = radar(cfg, &w, &points, &calib).unwrap();
+        let t_rad = t.elapsed();
+        let frustum = rvt(cfg, &w, &geom, &cam.context, &cam.depth, &rad.occupancy).unwrap();
+        let bev = pool(cfg, &geom, &frustum, &rad.context);
+        eprintln!(
+            "{}: camera {:?}, radar {:?}, total {:?}; kept {:?}, pillars {:?}",
+            cfg.name,
+            t_cam,
+            t_rad - t_cam,
+            t.elapsed(),
+            rad.counts.kept,
+            rad.counts.pillars
+        );
+        assert_eq!(bev.len(), cfg.bev_channels() * cfg.bev_cells());
+        assert!(bev.iter().all(|v| v.is_finite()));
+        bev
+    }
+
+    #[test]
+    fn tiny_front_half_end_to_end() {
+        let bev = run_front_half(&TINY);
+        assert!(bev.iter().any(|&v| v != 0.0));
+        assert_eq!(bev, run_front_half(&TINY), "deterministic");
+    }
+
+    /// Full CRN-R18 front half (tens of seconds): `cargo test -p crn-harness -- --ignored`.
+    #[test]
+    #[ignore]
+    fn r18_front_half_end_to_end() {
+        run_front_half(&CRN_R18);
+    }
+}
