@@ -6,6 +6,7 @@ pub mod aligned;
 pub mod checkpoint;
 pub mod inputs;
 pub mod metrics;
+pub mod reference;
 pub mod rng;
 pub mod scene;
 pub mod synthetic_weights;
