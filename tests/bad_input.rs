@@ -20,7 +20,7 @@ fn all_finite(out: &crn_tests::Outputs) {
 #[test]
 fn bad_points_are_dropped_and_counted_like_the_reference() {
     let mut s = Setup::new(&TINY, 2);
-    s.scene = scene::with_bad_points(s.scene.clone());
+    s.scene = scene::with_bad_points(&s.scene);
     let (out, diag) = s.run(&s.inputs(), StageRange::ALL).unwrap();
     all_finite(&out);
     let d = diag.radar;
@@ -96,7 +96,7 @@ fn capacity_overflow_is_truncated_deterministically_and_counted() {
 fn sensor_failures_run_and_give_finite_output() {
     // A camera with no radar points: the dummy point, as the reference inserts it.
     let mut s = Setup::new(&TINY, 6);
-    s.scene = scene::camera_without_radar(s.scene.clone(), 4);
+    s.scene = scene::camera_without_radar(&s.scene, 4);
     let (out, diag) = s.run(&s.inputs(), StageRange::ALL).unwrap();
     all_finite(&out);
     assert_eq!(diag.radar_per_camera[4].dummy, 1);
@@ -106,14 +106,14 @@ fn sensor_failures_run_and_give_finite_output() {
 
     // No radar at all.
     let mut s = Setup::new(&TINY, 6);
-    s.scene = scene::without_radar(s.scene.clone());
+    s.scene = scene::without_radar(&s.scene);
     let (out, diag) = s.run(&s.inputs(), StageRange::ALL).unwrap();
     all_finite(&out);
     assert_eq!(diag.radar.dummy as usize, s.cfg.cameras);
 
     // A camera whose features are all zero.
     let mut s = Setup::new(&TINY, 6);
-    s.scene = scene::zero_camera_features(s.scene.clone(), 2);
+    s.scene = scene::zero_camera_features(&s.scene, 2);
     let (out, _) = s.run(&s.inputs(), StageRange::ALL).unwrap();
     all_finite(&out);
     let cam = r::camera(&s.cfg, &s.state_dict, &crn_tests::f64s(&s.scene.neck.data)).unwrap();

@@ -1,7 +1,7 @@
 //! `crn`: run CRN stages, print the memory plan, convert and synthesise weights.
 
 use std::collections::BTreeMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Instant;
 
@@ -437,7 +437,7 @@ fn run(a: RunArgs) -> Res<()> {
     Ok(())
 }
 
-fn convert(name: &str, weights: &PathBuf, out: &PathBuf) -> Res<()> {
+fn convert(name: &str, weights: &Path, out: &Path) -> Res<()> {
     let cfg = config_by_name(name)?;
     let sd = read_safetensors(weights).map_err(|e| format!("{}: {e}", weights.display()))?;
     let report = checkpoint::check_state_dict(cfg, &sd);

@@ -115,11 +115,7 @@ pub(crate) struct CalibF64 {
 /// and widens it. Errors name the camera and the matrix.
 pub(crate) fn calib_f64(cfg: &ModelConfig, calib: &[CameraCalib]) -> Result<Vec<CalibF64>, String> {
     if calib.len() != cfg.cameras {
-        return Err(format!(
-            "calibration: {} cameras, expected {}",
-            calib.len(),
-            cfg.cameras
-        ));
+        return Err(format!("calibration: {} cameras, expected {}", calib.len(), cfg.cameras));
     }
     calib
         .iter()
@@ -140,13 +136,7 @@ pub(crate) fn calib_f64(cfg: &ModelConfig, calib: &[CameraCalib]) -> Result<Vec<
             let k4_inv = invert4(&k4).ok_or_else(|| singular("intrinsics"))?;
             let ego_to_cam = invert4(&cam_to_ego).ok_or_else(|| singular("cam_to_ego"))?;
             let ida_inv = invert4(&ida).ok_or_else(|| singular("ida"))?;
-            Ok(CalibF64 {
-                k4,
-                k4_inv,
-                cam_to_ego,
-                ego_to_cam,
-                ida_inv,
-            })
+            Ok(CalibF64 { k4, k4_inv, cam_to_ego, ego_to_cam, ida_inv })
         })
         .collect()
 }
@@ -156,11 +146,7 @@ pub(crate) fn frustum_constants(cfg: &ModelConfig) -> (Vec<f64>, Vec<f64>, Vec<f
     let linspace = |n: usize, extent: usize| -> Vec<f64> {
         (0..n)
             .map(|i| {
-                let v = if n > 1 {
-                    i as f64 * (extent as f64 - 1.0) / (n as f64 - 1.0)
-                } else {
-                    0.0
-                };
+                let v = if n > 1 { i as f64 * (extent as f64 - 1.0) / (n as f64 - 1.0) } else { 0.0 };
                 v as f32 as f64
             })
             .collect()
@@ -244,24 +230,13 @@ pub(crate) mod tests {
                 [0.0, -1.0, 0.0, t[2]],
                 [0.0, 0.0, 0.0, 1.0],
             ],
-            ida: [
-                [0.5, 0.0, 0.0, -8.0],
-                [0.0, 0.5, 0.0, -20.0],
-                [0.0, 0.0, 1.0, 0.0],
-                [0.0, 0.0, 0.0, 1.0],
-            ],
+            ida: [[0.5, 0.0, 0.0, -8.0], [0.0, 0.5, 0.0, -20.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]],
         }
     }
 
     /// TINY frustum (D = 14, H = 4, W = 11; u_w = 17.5w, v_h = 21h) on a ±51.2 m, 128×128 grid.
     fn cfg(cameras: usize) -> ModelConfig {
-        ModelConfig {
-            cameras,
-            bev_x: 128,
-            bev_y: 128,
-            bev_min_m: -51.2,
-            ..TINY
-        }
+        ModelConfig { cameras, bev_x: 128, bev_y: 128, bev_min_m: -51.2, ..TINY }
     }
 
     fn idx(c: &ModelConfig, n: usize, d: usize, h: usize, w: usize) -> usize {
@@ -327,10 +302,7 @@ pub(crate) mod tests {
         // (d = 3.6, w = 2) of camera 1 (x = −50.5, y = 3.48).
         assert_eq!(g.count[68 * 128], 4);
         for (cell, &n) in g.count.iter().enumerate() {
-            assert_eq!(
-                n as usize,
-                g.cell.iter().filter(|&&c| c == cell as i64).count()
-            );
+            assert_eq!(n as usize, g.cell.iter().filter(|&&c| c == cell as i64).count());
         }
     }
 

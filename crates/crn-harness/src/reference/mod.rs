@@ -45,31 +45,16 @@ pub(crate) struct Bn {
 impl Bn {
     /// Applies the BN in place to a (channels, plane) tensor.
     pub fn apply(&self, x: &mut [f64], plane: usize) {
-        batch_norm(
-            x,
-            self.gamma.len(),
-            plane,
-            &self.gamma,
-            &self.beta,
-            &self.mean,
-            &self.var,
-            self.eps,
-        );
+        batch_norm(x, self.gamma.len(), plane, &self.gamma, &self.beta, &self.mean, &self.var, self.eps);
     }
 }
 
 impl Weights<'_> {
     /// The tensor `name` widened to f64; an error naming it when missing or mis-shaped.
     pub fn get(&self, name: &str, shape: &[usize]) -> Result<Vec<f64>, String> {
-        let t = self
-            .0
-            .get(name)
-            .ok_or_else(|| format!("missing weight tensor {name}"))?;
+        let t = self.0.get(name).ok_or_else(|| format!("missing weight tensor {name}"))?;
         if t.shape != shape {
-            return Err(format!(
-                "weight tensor {name}: shape {:?}, expected {:?}",
-                t.shape, shape
-            ));
+            return Err(format!("weight tensor {name}: shape {:?}, expected {:?}", t.shape, shape));
         }
         Ok(t.to_f64())
     }
@@ -108,26 +93,17 @@ pub(crate) mod test_weights {
         let std = (2.0 / fan_in.max(1) as f64).sqrt();
         let n: usize = shape.iter().product();
         let data = (0..n).map(|_| (rng.normal() * std) as f32).collect();
-        m.insert(
-            format!("{name}.weight"),
-            Tensor::new(shape.to_vec(), data).expect("shape"),
-        );
+        m.insert(format!("{name}.weight"), Tensor::new(shape.to_vec(), data).expect("shape"));
         if bias {
             let data = (0..shape[0]).map(|_| (rng.normal() * 0.1) as f32).collect();
-            m.insert(
-                format!("{name}.bias"),
-                Tensor::new(vec![shape[0]], data).expect("shape"),
-            );
+            m.insert(format!("{name}.bias"), Tensor::new(vec![shape[0]], data).expect("shape"));
         }
     }
 
     fn bn(m: &mut TensorMap, rng: &mut Rng, name: &str, c: usize) {
         let mut put = |suffix: &str, f: &mut dyn FnMut() -> f64| {
             let data = (0..c).map(|_| f() as f32).collect();
-            m.insert(
-                format!("{name}.{suffix}"),
-                Tensor::new(vec![c], data).expect("shape"),
-            );
+            m.insert(format!("{name}.{suffix}"), Tensor::new(vec![c], data).expect("shape"));
         };
         let mut r = rng.fork(1);
         put("weight", &mut || r.uniform(0.5, 1.5));
@@ -145,71 +121,25 @@ pub(crate) mod test_weights {
         let mut m = TensorMap::new();
         let mut rng = Rng::new(seed);
         let r = &mut rng;
-        let (mid, c, d, neck) = (
-            cfg.depth_mid_channels,
-            cfg.context_channels,
-            cfg.depth_bins,
-            cfg.neck_channels,
-        );
+        let (mid, c, d, neck) =
+            (cfg.depth_mid_channels, cfg.context_channels, cfg.depth_bins, cfg.neck_channels);
         let p = "model.backbone_img.depth_net";
-        conv(
-            &mut m,
-            r,
-            &format!("{p}.reduce_conv.0"),
-            &[mid, neck, 3, 3],
-            true,
-        );
+        conv(&mut m, r, &format!("{p}.reduce_conv.0"), &[mid, neck, 3, 3], true);
         bn(&mut m, r, &format!("{p}.reduce_conv.1"), mid);
-        conv(
-            &mut m,
-            r,
-            &format!("{p}.context_conv.0"),
-            &[mid, mid, 3, 3],
-            true,
-        );
+        conv(&mut m, r, &format!("{p}.context_conv.0"), &[mid, mid, 3, 3], true);
         bn(&mut m, r, &format!("{p}.context_conv.1"), mid);
-        conv(
-            &mut m,
-            r,
-            &format!("{p}.context_conv.3"),
-            &[c, mid, 1, 1],
-            true,
-        );
+        conv(&mut m, r, &format!("{p}.context_conv.3"), &[c, mid, 1, 1], true);
         for b in 0..3 {
-            conv(
-                &mut m,
-                r,
-                &format!("{p}.depth_conv.{b}.conv1"),
-                &[mid, mid, 3, 3],
-                false,
-            );
+            conv(&mut m, r, &format!("{p}.depth_conv.{b}.conv1"), &[mid, mid, 3, 3], false);
             bn(&mut m, r, &format!("{p}.depth_conv.{b}.bn1"), mid);
-            conv(
-                &mut m,
-                r,
-                &format!("{p}.depth_conv.{b}.conv2"),
-                &[mid, mid, 3, 3],
-                false,
-            );
+            conv(&mut m, r, &format!("{p}.depth_conv.{b}.conv2"), &[mid, mid, 3, 3], false);
             bn(&mut m, r, &format!("{p}.depth_conv.{b}.bn2"), mid);
         }
-        conv(
-            &mut m,
-            r,
-            &format!("{p}.depth_conv.3"),
-            &[d, mid, 1, 1],
-            true,
-        );
+        conv(&mut m, r, &format!("{p}.depth_conv.3"), &[d, mid, 1, 1], true);
 
         let p = "model.backbone_img.view_aggregation_net";
         let c2 = 2 * c;
-        conv(
-            &mut m,
-            r,
-            &format!("{p}.reduce_conv.0"),
-            &[c2, c2, 3, 3],
-            false,
-        );
+        conv(&mut m, r, &format!("{p}.reduce_conv.0"), &[c2, c2, 3, 3], false);
         bn(&mut m, r, &format!("{p}.reduce_conv.1"), c2);
         conv(&mut m, r, &format!("{p}.conv.0"), &[c2, c2, 3, 3], false);
         bn(&mut m, r, &format!("{p}.conv.1"), c2);
@@ -222,87 +152,30 @@ pub(crate) mod test_weights {
         let lin = |m: &mut TensorMap, r: &mut Rng, name: &str, o: usize, i: usize| {
             conv(m, r, name, &[o, i], false);
         };
-        lin(
-            &mut m,
-            r,
-            &format!("{p}.pts_voxel_encoder.pfn_layers.0.linear"),
-            p0,
-            8,
-        );
-        bn(
-            &mut m,
-            r,
-            &format!("{p}.pts_voxel_encoder.pfn_layers.0.norm"),
-            p0,
-        );
-        lin(
-            &mut m,
-            r,
-            &format!("{p}.pts_voxel_encoder.pfn_layers.1.linear"),
-            p1,
-            2 * p0,
-        );
-        bn(
-            &mut m,
-            r,
-            &format!("{p}.pts_voxel_encoder.pfn_layers.1.norm"),
-            p1,
-        );
+        lin(&mut m, r, &format!("{p}.pts_voxel_encoder.pfn_layers.0.linear"), p0, 8);
+        bn(&mut m, r, &format!("{p}.pts_voxel_encoder.pfn_layers.0.norm"), p0);
+        lin(&mut m, r, &format!("{p}.pts_voxel_encoder.pfn_layers.1.linear"), p1, 2 * p0);
+        bn(&mut m, r, &format!("{p}.pts_voxel_encoder.pfn_layers.1.norm"), p1);
         let mut cin = p1;
         for s in 0..3 {
             let cs = cfg.second_channels[s];
             for k in 0..=cfg.second_layers[s] {
-                conv(
-                    &mut m,
-                    r,
-                    &format!("{p}.pts_backbone.blocks.{s}.{}", 3 * k),
-                    &[cs, cin, 3, 3],
-                    true,
-                );
-                bn(
-                    &mut m,
-                    r,
-                    &format!("{p}.pts_backbone.blocks.{s}.{}", 3 * k + 1),
-                    cs,
-                );
+                conv(&mut m, r, &format!("{p}.pts_backbone.blocks.{s}.{}", 3 * k), &[cs, cin, 3, 3], true);
+                bn(&mut m, r, &format!("{p}.pts_backbone.blocks.{s}.{}", 3 * k + 1), cs);
                 cin = cs;
             }
         }
         let f = cfg.radar_fpn_channels;
         let sc = cfg.second_channels;
-        conv(
-            &mut m,
-            r,
-            &format!("{p}.pts_neck.deblocks.0.0"),
-            &[f, sc[0], 2, 2],
-            false,
-        );
-        conv(
-            &mut m,
-            r,
-            &format!("{p}.pts_neck.deblocks.1.0"),
-            &[f, sc[1], 1, 1],
-            false,
-        );
-        conv(
-            &mut m,
-            r,
-            &format!("{p}.pts_neck.deblocks.2.0"),
-            &[sc[2], f, 2, 2],
-            false,
-        );
+        conv(&mut m, r, &format!("{p}.pts_neck.deblocks.0.0"), &[f, sc[0], 2, 2], false);
+        conv(&mut m, r, &format!("{p}.pts_neck.deblocks.1.0"), &[f, sc[1], 1, 1], false);
+        conv(&mut m, r, &format!("{p}.pts_neck.deblocks.2.0"), &[sc[2], f, 2, 2], false);
         for b in 0..3 {
             bn(&mut m, r, &format!("{p}.pts_neck.deblocks.{b}.1"), f);
         }
         let hm = cfg.radar_head_mid_channels;
         for (head, out) in [("pred_context", c), ("pred_occupancy", 1)] {
-            conv(
-                &mut m,
-                r,
-                &format!("{p}.{head}.0"),
-                &[hm, 3 * f, 3, 3],
-                true,
-            );
+            conv(&mut m, r, &format!("{p}.{head}.0"), &[hm, 3 * f, 3, 3], true);
             bn(&mut m, r, &format!("{p}.{head}.1"), hm);
             conv(&mut m, r, &format!("{p}.{head}.3"), &[out, hm, 1, 1], true);
         }
@@ -311,10 +184,7 @@ pub(crate) mod test_weights {
 
     /// Overwrites (or inserts) a tensor.
     pub fn set(m: &mut TensorMap, name: &str, shape: &[usize], data: Vec<f32>) {
-        m.insert(
-            name.to_string(),
-            Tensor::new(shape.to_vec(), data).expect("shape"),
-        );
+        m.insert(name.to_string(), Tensor::new(shape.to_vec(), data).expect("shape"));
     }
 }
 
@@ -333,12 +203,7 @@ mod tests {
         CameraCalib {
             intrinsics: [[1266.4, 0.0, 816.3], [0.0, 1266.4, 491.5], [0.0, 0.0, 1.0]],
             // columns: camera x → ego (sin, −cos, 0), camera y → (0, 0, −1), camera z → (cos, sin, 0)
-            cam_to_ego: [
-                [s, 0.0, c, 1.5],
-                [-c, 0.0, s, 0.0],
-                [0.0, -1.0, 0.0, 1.6],
-                [0.0, 0.0, 0.0, 1.0],
-            ],
+            cam_to_ego: [[s, 0.0, c, 1.5], [-c, 0.0, s, 0.0], [0.0, -1.0, 0.0, 1.6], [0.0, 0.0, 0.0, 1.0]],
             ida: [
                 [scale, 0.0, 0.0, 0.0],
                 [0.0, scale, 0.0, -cfg.ida_crop_top()],
@@ -354,9 +219,8 @@ mod tests {
             .map(|n| camera_rig(cfg, n as f64 * std::f64::consts::TAU / cfg.cameras as f64))
             .collect();
         let mut rng = Rng::new(7);
-        let neck: Vec<f64> = (0..cfg.cameras * cfg.neck_channels * cfg.feat_pixels())
-            .map(|_| rng.normal().max(0.0))
-            .collect();
+        let neck: Vec<f64> =
+            (0..cfg.cameras * cfg.neck_channels * cfg.feat_pixels()).map(|_| rng.normal().max(0.0)).collect();
         let points: Vec<crn_core::input::RadarPoint> = (0..600)
             .map(|_| {
                 let (r, a) = (rng.uniform(2.0, 70.0), rng.uniform(-3.2, 3.2));

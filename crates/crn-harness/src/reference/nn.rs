@@ -39,15 +39,9 @@ pub fn conv2d(
     assert_eq!(weight.len(), c_out * c_in * k * k, "conv2d: weight size");
     assert!(stride > 0 && k > 0, "conv2d: zero stride or kernel");
     let (hp, wp) = (h + 2 * pad, w + 2 * pad);
-    assert!(
-        hp >= k && wp >= k,
-        "conv2d: kernel larger than padded input"
-    );
+    assert!(hp >= k && wp >= k, "conv2d: kernel larger than padded input");
     if reflect {
-        assert!(
-            pad < h && pad < w,
-            "conv2d: reflect padding needs pad < size"
-        );
+        assert!(pad < h && pad < w, "conv2d: reflect padding needs pad < size");
     }
     let mut padded = vec![0.0; c_in * hp * wp];
     for i in 0..c_in {
@@ -120,22 +114,13 @@ pub fn conv_transpose2d(
     stride: usize,
 ) -> (Vec<f64>, usize, usize) {
     assert_eq!(input.len(), c_in * h * w, "conv_transpose2d: input size");
-    assert_eq!(
-        weight.len(),
-        c_in * c_out * k * k,
-        "conv_transpose2d: weight size"
-    );
-    assert!(
-        h > 0 && w > 0 && k > 0 && stride > 0,
-        "conv_transpose2d: empty shape"
-    );
+    assert_eq!(weight.len(), c_in * c_out * k * k, "conv_transpose2d: weight size");
+    assert!(h > 0 && w > 0 && k > 0 && stride > 0, "conv_transpose2d: empty shape");
     let (oh, ow) = ((h - 1) * stride + k, (w - 1) * stride + k);
     let mut out = vec![0.0; c_out * oh * ow];
     if let Some(b) = bias {
         for o in 0..c_out {
-            out[o * oh * ow..(o + 1) * oh * ow]
-                .iter_mut()
-                .for_each(|v| *v = b[o]);
+            out[o * oh * ow..(o + 1) * oh * ow].iter_mut().for_each(|v| *v = b[o]);
         }
     }
     for i in 0..c_in {
@@ -197,9 +182,7 @@ pub fn sigmoid(x: &mut [f64]) {
 pub fn softmax_channels(x: &mut [f64], channels: usize, plane: usize) {
     assert_eq!(x.len(), channels * plane, "softmax_channels: size");
     for p in 0..plane {
-        let max = (0..channels)
-            .map(|c| x[c * plane + p])
-            .fold(f64::NEG_INFINITY, f64::max);
+        let max = (0..channels).map(|c| x[c * plane + p]).fold(f64::NEG_INFINITY, f64::max);
         let mut sum = 0.0;
         for c in 0..channels {
             let e = (x[c * plane + p] - max).exp();
@@ -219,11 +202,7 @@ pub fn linear(input: &[f64], weight: &[f64], bias: Option<&[f64]>, out: usize) -
     (0..out)
         .map(|o| {
             let b = bias.map_or(0.0, |b| b[o]);
-            b + weight[o * n..(o + 1) * n]
-                .iter()
-                .zip(input)
-                .map(|(w, x)| w * x)
-                .sum::<f64>()
+            b + weight[o * n..(o + 1) * n].iter().zip(input).map(|(w, x)| w * x).sum::<f64>()
         })
         .collect()
 }
@@ -283,19 +262,8 @@ mod tests {
         assert_eq!(out, vec![1.0, 3.0, 5.0]);
         // Two input channels, two output channels, 1×1 kernel.
         let input = [1.0, 2.0, 10.0, 20.0];
-        let (out, _, _) = conv2d(
-            &input,
-            2,
-            1,
-            2,
-            &[1.0, 2.0, -1.0, 0.5],
-            Some(&[0.0, 1.0]),
-            2,
-            1,
-            1,
-            0,
-            false,
-        );
+        let (out, _, _) =
+            conv2d(&input, 2, 1, 2, &[1.0, 2.0, -1.0, 0.5], Some(&[0.0, 1.0]), 2, 1, 1, 0, false);
         assert_eq!(out, vec![21.0, 42.0, 5.0, 9.0]);
     }
 
@@ -316,16 +284,7 @@ mod tests {
     #[test]
     fn bn_softmax_sigmoid_by_hand() {
         let mut x = vec![1.0, 3.0, -2.0, 0.0];
-        batch_norm(
-            &mut x,
-            2,
-            2,
-            &[2.0, 1.0],
-            &[0.5, -1.0],
-            &[1.0, 0.0],
-            &[3.0, 0.0],
-            1.0,
-        );
+        batch_norm(&mut x, 2, 2, &[2.0, 1.0], &[0.5, -1.0], &[1.0, 0.0], &[3.0, 0.0], 1.0);
         // ch0: (x − 1)/2·2 + 0.5; ch1: x/1·1 − 1.
         assert_eq!(x, vec![0.5, 2.5, -3.0, -1.0]);
         relu(&mut x);
@@ -338,9 +297,6 @@ mod tests {
         sigmoid(&mut g);
         assert_eq!(g[0], 0.5);
         assert!((g[1] - 0.01).abs() < 1e-15);
-        assert_eq!(
-            linear(&[1.0, 2.0], &[1.0, 1.0, 3.0, -1.0], Some(&[0.0, 1.0]), 2),
-            vec![3.0, 2.0]
-        );
+        assert_eq!(linear(&[1.0, 2.0], &[1.0, 1.0, 3.0, -1.0], Some(&[0.0, 1.0]), 2), vec![3.0, 2.0]);
     }
 }

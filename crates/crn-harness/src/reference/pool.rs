@@ -7,26 +7,12 @@ use crn_core::config::ModelConfig;
 
 /// Pools all cameras: returns `pool.bev` (2C, Y, X), channels [frustum | radar context].
 /// Panics when an input has the wrong length (test-harness use).
-pub fn pool(
-    cfg: &ModelConfig,
-    geom: &Geometry,
-    frustum: &[f64],
-    radar_context: &[f64],
-) -> Vec<f64> {
-    let (n_cam, c_n, d_n, w_n) = (
-        cfg.cameras,
-        cfg.context_channels,
-        cfg.depth_bins,
-        cfg.feat_w(),
-    );
+pub fn pool(cfg: &ModelConfig, geom: &Geometry, frustum: &[f64], radar_context: &[f64]) -> Vec<f64> {
+    let (n_cam, c_n, d_n, w_n) = (cfg.cameras, cfg.context_channels, cfg.depth_bins, cfg.feat_w());
     let cells = cfg.bev_cells();
     let cols = d_n * w_n;
     assert_eq!(frustum.len(), n_cam * c_n * cols, "pool: frustum size");
-    assert_eq!(
-        radar_context.len(),
-        n_cam * c_n * cols,
-        "pool: radar context size"
-    );
+    assert_eq!(radar_context.len(), n_cam * c_n * cols, "pool: radar context size");
     assert_eq!(geom.cell.len(), n_cam * cols, "pool: geometry size");
     assert_eq!(geom.count.len(), cells, "pool: count size");
     let mut bev = vec![0.0; 2 * c_n * cells];
@@ -86,11 +72,8 @@ mod tests {
     #[test]
     fn pools_a_real_geometry() {
         let c = ModelConfig { cameras: 1, ..TINY };
-        let geom = crate::reference::geometry(
-            &c,
-            &[crate::reference::geometry::tests::rig([0.0, 0.0, 1.6])],
-        )
-        .unwrap();
+        let geom = crate::reference::geometry(&c, &[crate::reference::geometry::tests::rig([0.0, 0.0, 1.6])])
+            .unwrap();
         let n = c.context_channels * c.frustum_columns();
         let ones = vec![1.0; n];
         let twos = vec![2.0; n];

@@ -106,12 +106,7 @@ fn voxelize(cfg: &ModelConfig, points: &[[f32; 5]], counts: &mut VoxelCounts) ->
                     counts.pillar_overflow += 1;
                 } else {
                     index.insert(key, pillars.len());
-                    pillars.push(Pillar {
-                        ix: key.2,
-                        iy: key.1,
-                        iz: key.0,
-                        points: vec![*p],
-                    });
+                    pillars.push(Pillar { ix: key.2, iy: key.1, iz: key.0, points: vec![*p] });
                 }
             }
         }
@@ -247,10 +242,7 @@ pub fn radar(
         let mut cam: Vec<(usize, [f32; 5])> = Vec::new();
         for p in &frame_points {
             // Offline script: numpy float64.
-            let pc = apply4(
-                &m.ego_to_cam,
-                [p[rf::X] as f64, p[rf::Y] as f64, p[rf::Z] as f64, 1.0],
-            );
+            let pc = apply4(&m.ego_to_cam, [p[rf::X] as f64, p[rf::Y] as f64, p[rf::Z] as f64, 1.0]);
             let depth = pc[2];
             if depth <= 0.1 {
                 counts.behind[n] += 1;
@@ -314,13 +306,7 @@ pub fn radar(
         pv_all.push(pv.iter().map(|p| p.map(|v| v as f64)).collect());
     }
     let (context, occupancy) = radar_from_canvas(cfg, w, &canvas)?;
-    Ok(RadarOut {
-        pv: pv_all,
-        canvas,
-        context,
-        occupancy,
-        counts,
-    })
+    Ok(RadarOut { pv: pv_all, canvas, context, occupancy, counts })
 }
 
 /// A 3×3 or k×k convolution layer with its BN.
@@ -344,23 +330,9 @@ impl ConvBn {
         eps: f64,
     ) -> Result<Self, String> {
         let weight = w.get(&format!("{conv}.weight"), &shape)?;
-        let (c_in, c_out) = if transposed {
-            (shape[0], shape[1])
-        } else {
-            (shape[1], shape[0])
-        };
-        let bias = if bias {
-            Some(w.get(&format!("{conv}.bias"), &[c_out])?)
-        } else {
-            None
-        };
-        Ok(ConvBn {
-            weight,
-            bias,
-            bn: w.bn(bn, c_out, eps)?,
-            c_in,
-            c_out,
-        })
+        let (c_in, c_out) = if transposed { (shape[0], shape[1]) } else { (shape[1], shape[0]) };
+        let bias = if bias { Some(w.get(&format!("{conv}.bias"), &[c_out])?) } else { None };
+        Ok(ConvBn { weight, bias, bn: w.bn(bn, c_out, eps)?, c_in, c_out })
     }
 
     /// Conv (k, stride, pad, reflect) + BN + ReLU.
@@ -437,10 +409,7 @@ pub fn radar_from_canvas(
             let conv = format!("{PREFIX}.pts_backbone.blocks.{s}.{}", 3 * k);
             let bn = format!("{PREFIX}.pts_backbone.blocks.{s}.{}", 3 * k + 1);
             let stride = if k == 0 && s > 0 { 2 } else { 1 };
-            layers.push((
-                ConvBn::load(&wt, &conv, &bn, [cs, cin, 3, 3], true, false, BN_EPS_NECK)?,
-                stride,
-            ));
+            layers.push((ConvBn::load(&wt, &conv, &bn, [cs, cin, 3, 3], true, false, BN_EPS_NECK)?, stride));
             cin = cs;
         }
         stages.push(layers);
@@ -449,15 +418,7 @@ pub fn radar_from_canvas(
     let sc = cfg.second_channels;
     let deb = |b: usize, shape: [usize; 4], transposed: bool| {
         let p = format!("{PREFIX}.pts_neck.deblocks.{b}");
-        ConvBn::load(
-            &wt,
-            &format!("{p}.0"),
-            &format!("{p}.1"),
-            shape,
-            false,
-            transposed,
-            BN_EPS_NECK,
-        )
+        ConvBn::load(&wt, &format!("{p}.0"), &format!("{p}.1"), shape, false, transposed, BN_EPS_NECK)
     };
     let deblock0 = deb(0, [f, sc[0], 2, 2], false)?;
     let deblock1 = deb(1, [f, sc[1], 1, 1], false)?;
@@ -499,17 +460,13 @@ pub fn radar_from_canvas(
         let (b0, h0, w0) = deblock0.conv(&outs[0].0, outs[0].1, outs[0].2, 2, 2, 0, false)?;
         let (b1, h1, w1) = deblock1.conv(&outs[1].0, outs[1].1, outs[1].2, 1, 1, 0, false)?;
         if (h0, w0) != (d_n, w_n) || (h1, w1) != (d_n, w_n) {
-            return Err(format!(
-                "radar FPN: branch sizes {h0}×{w0}, {h1}×{w1}, expected {d_n}×{w_n}"
-            ));
+            return Err(format!("radar FPN: branch sizes {h0}×{w0}, {h1}×{w1}, expected {d_n}×{w_n}"));
         }
         let (s2, h2, w2) = &outs[2];
         let (mut b2, oh2, ow2) =
             conv_transpose2d(s2, deblock2.c_in, *h2, *w2, &deblock2.weight, None, f, 2, 2);
         if oh2 < d_n || ow2 < w_n || oh2 - d_n > 1 || ow2 - w_n > 1 {
-            return Err(format!(
-                "radar FPN: transposed branch {oh2}×{ow2}, expected {d_n}×{w_n}"
-            ));
+            return Err(format!("radar FPN: transposed branch {oh2}×{ow2}, expected {d_n}×{w_n}"));
         }
         if (oh2, ow2) != (d_n, w_n) {
             b2 = crop(&b2, f, oh2, ow2, d_n, w_n);
@@ -519,22 +476,7 @@ pub fn radar_from_canvas(
         let fpn: Vec<f64> = b0.into_iter().chain(b1).chain(b2).collect();
 
         let (t, _, _) = ctx_trunk.conv(&fpn, d_n, w_n, 3, 1, 1, true)?;
-        context.extend(
-            conv2d(
-                &t,
-                hm,
-                d_n,
-                w_n,
-                &ctx_w,
-                Some(&ctx_b),
-                c_ctx,
-                1,
-                1,
-                0,
-                false,
-            )
-            .0,
-        );
+        context.extend(conv2d(&t, hm, d_n, w_n, &ctx_w, Some(&ctx_b), c_ctx, 1, 1, 0, false).0);
         let (t, _, _) = occ_trunk.conv(&fpn, d_n, w_n, 3, 1, 1, true)?;
         let mut o = conv2d(&t, hm, d_n, w_n, &occ_w, Some(&occ_b), 1, 1, 1, 0, false).0;
         sigmoid(&mut o);
@@ -578,13 +520,7 @@ mod tests {
 
     /// Radar point at pixel (u, v) of the raw image and depth d (camera frame of [`rig`]).
     fn at_pixel(u: f32, v: f32, d: f32, rcs: f32, sweep: f32) -> RadarPoint {
-        at(
-            (u - 800.0) * d / 800.0,
-            (v - 450.0) * d / 800.0,
-            d,
-            rcs,
-            sweep,
-        )
+        at((u - 800.0) * d / 800.0, (v - 450.0) * d / 800.0, d, rcs, sweep)
     }
 
     fn cfg1() -> ModelConfig {
@@ -600,14 +536,14 @@ mod tests {
             // Camera point (1.3125, 0, 10.5): u = 800 + 800·0.125 = 900, v = 450; u' = 112.5,
             // v' = 56.25 − 48 = 8.25, depth 10.5. Speed |(3, 4)| = 5.
             at(1.3125, 0.0, 10.5, rcs, 0.0),
-            at(0.0, 0.0, 0.05, 0.0, 0.0),  // depth 0.05 ≤ 0.1 → behind
-            at(0.0, 0.0, -6.5, 0.0, 0.0),  // behind the camera
-            at(0.0, 0.0, 150.0, 0.0, 0.0), // ≥ 100 m → beyond (offline)
-            at(0.0, 0.0, 20.0, 0.0, 0.0),  // ≥ depth_max 13.2 → beyond (online)
+            at(0.0, 0.0, 0.05, 0.0, 0.0),            // depth 0.05 ≤ 0.1 → behind
+            at(0.0, 0.0, -6.5, 0.0, 0.0),            // behind the camera
+            at(0.0, 0.0, 150.0, 0.0, 0.0),           // ≥ 100 m → beyond (offline)
+            at(0.0, 0.0, 20.0, 0.0, 0.0),            // ≥ depth_max 13.2 → beyond (online)
             at(0.0, 0.0, c.depth_max_m(), 0.0, 0.0), // exactly depth_max → beyond
-            at(10.0, 0.0, 10.0, 0.0, 0.0), // u = 1600 ≥ 1599 → outside (offline)
-            at(8.0, 0.0, 10.0, 0.0, 0.0),  // u = 1440 → u' = 180 ≥ 176 → outside (online)
-            at(0.0, 4.0, 10.0, 0.0, 0.0),  // v = 770 → v' = 48.25 kept
+            at(10.0, 0.0, 10.0, 0.0, 0.0),           // u = 1600 ≥ 1599 → outside (offline)
+            at(8.0, 0.0, 10.0, 0.0, 0.0),            // u = 1440 → u' = 180 ≥ 176 → outside (online)
+            at(0.0, 4.0, 10.0, 0.0, 0.0),            // v = 770 → v' = 48.25 kept
             // v = 380 → v' = 47.5 − 48 = −0.5: int16 truncation gives 0, kept (v' is not used
             // by the voxelizer: the third feature is the constant 1).
             at(0.0, -0.875, 10.0, 0.0, 0.0),
@@ -621,10 +557,7 @@ mod tests {
         assert_eq!((k.nonfinite, k.sweep), (1, 3));
         assert_eq!((k.behind[0], k.beyond[0], k.outside_image[0]), (2, 3, 2));
         assert_eq!((k.kept[0], k.truncated[0], k.dummy[0]), (3, 0, 0));
-        assert_eq!(
-            (k.voxel_range[0], k.pillar_full[0], k.pillar_overflow[0]),
-            (0, 0, 0)
-        );
+        assert_eq!((k.voxel_range[0], k.pillar_full[0], k.pillar_overflow[0]), (0, 0, 0));
         // Pillars: (u' 112.5 → ix 14, d 10.5 → iy floor(8.5/0.4) = 21); the two u' = 100
         // points share ix 12, iy 20.
         assert_eq!(k.pillars[0], 2);
@@ -636,15 +569,9 @@ mod tests {
         assert_eq!(out.pv[0][1][0], 100.0);
         assert_eq!(out.pv[0].len(), 3);
         let (rows, cols, p1) = (c.radar_rows(), c.radar_cols(), c.pfn_channels[1]);
-        let nonzero: Vec<usize> = (0..rows * cols)
-            .filter(|&i| (0..p1).any(|ch| out.canvas[ch * rows * cols + i] != 0.0))
-            .collect();
-        assert!(
-            nonzero
-                .iter()
-                .all(|&i| i == 21 * cols + 14 || i == 20 * cols + 12),
-            "{nonzero:?}"
-        );
+        let nonzero: Vec<usize> =
+            (0..rows * cols).filter(|&i| (0..p1).any(|ch| out.canvas[ch * rows * cols + i] != 0.0)).collect();
+        assert!(nonzero.iter().all(|&i| i == 21 * cols + 14 || i == 20 * cols + 12), "{nonzero:?}");
         assert_eq!(out.context.len(), c.context_channels * c.frustum_columns());
         assert_eq!(out.occupancy.len(), c.frustum_columns());
         assert!(out.occupancy.iter().all(|&o| o > 0.0 && o < 1.0));
@@ -655,22 +582,10 @@ mod tests {
         // ida u' = 0.125u − 1: u = 4 → u' = −0.5, trunc → 0 passes, floor(−0.5/8) = −1 → voxel_range.
         let c = cfg1();
         let w = front_half(&c, 1);
-        let out = radar(
-            &c,
-            &w,
-            &[at_pixel(4.0, 500.0, 10.0, 0.0, 0.0)],
-            &[rig(-1.0)],
-        )
-        .unwrap();
+        let out = radar(&c, &w, &[at_pixel(4.0, 500.0, 10.0, 0.0, 0.0)], &[rig(-1.0)]).unwrap();
         let k = &out.counts;
         assert_eq!(
-            (
-                k.outside_image[0],
-                k.kept[0],
-                k.voxel_range[0],
-                k.pillars[0],
-                k.dummy[0]
-            ),
+            (k.outside_image[0], k.kept[0], k.voxel_range[0], k.pillars[0], k.dummy[0]),
             (0, 1, 1, 0, 0)
         );
         assert!(out.pv[0][0][0] < 0.0 && out.pv[0][0][0] > -1.0);
@@ -679,29 +594,19 @@ mod tests {
         let out = radar(
             &c,
             &w,
-            &[
-                at_pixel(12.0, 500.0, 10.0, 0.0, 0.0),
-                at_pixel(0.5, 500.0, 10.0, 0.0, 0.0),
-            ],
+            &[at_pixel(12.0, 500.0, 10.0, 0.0, 0.0), at_pixel(0.5, 500.0, 10.0, 0.0, 0.0)],
             &[rig(-1.0)],
         )
         .unwrap();
         assert_eq!(
-            (
-                out.counts.voxel_range[0],
-                out.counts.pillars[0],
-                out.counts.outside_image[0]
-            ),
+            (out.counts.voxel_range[0], out.counts.pillars[0], out.counts.outside_image[0]),
             (0, 1, 1)
         );
     }
 
     #[test]
     fn sweep_grouping_and_truncation() {
-        let c = ModelConfig {
-            radar_points_per_camera: 3,
-            ..cfg1()
-        };
+        let c = ModelConfig { radar_points_per_camera: 3, ..cfg1() };
         let w = front_half(&c, 2);
         // Distinct pillars (u' = 10, 30, 50, 70) with sweeps 2, 0, 1, 0 in input order.
         let pts: Vec<RadarPoint> = [(80.0, 2.0), (240.0, 0.0), (400.0, 1.0), (560.0, 0.0)]
@@ -712,14 +617,7 @@ mod tests {
         let us: Vec<f64> = out.pv[0].iter().map(|p| p[0]).collect();
         // Sweep 0 in input order (30, 70), then sweep 1 (50); the sweep-2 point is truncated.
         assert_eq!(us, vec![30.0, 70.0, 50.0]);
-        assert_eq!(
-            (
-                out.counts.truncated[0],
-                out.counts.kept[0],
-                out.counts.pillars[0]
-            ),
-            (1, 3, 3)
-        );
+        assert_eq!((out.counts.truncated[0], out.counts.kept[0], out.counts.pillars[0]), (1, 3, 3));
     }
 
     #[test]
@@ -730,24 +628,12 @@ mod tests {
         let mut back = rig(0.0);
         back.cam_to_ego[0] = [0.0, 0.0, -1.0, 1.5];
         back.cam_to_ego[1] = [1.0, 0.0, 0.0, 0.0];
-        let out = radar(
-            &c,
-            &w,
-            &[at_pixel(400.0, 500.0, 10.0, 0.0, 0.0)],
-            &[rig(0.0), back],
-        )
-        .unwrap();
+        let out = radar(&c, &w, &[at_pixel(400.0, 500.0, 10.0, 0.0, 0.0)], &[rig(0.0), back]).unwrap();
         let k = &out.counts;
-        assert_eq!(
-            (k.dummy.clone(), k.kept.clone(), k.behind.clone()),
-            (vec![0, 1], vec![1, 0], vec![0, 1])
-        );
+        assert_eq!((k.dummy.clone(), k.kept.clone(), k.behind.clone()), (vec![0, 1], vec![1, 0], vec![0, 1]));
         // Dummy (0.1, depth_max − 1 = 12.2, 0.1, 0, 0): pillar ix 0, iy floor(10.2/0.4) = 25.
         let dummy_depth = (c.depth_max_m() - 1.0) as f64;
-        assert_eq!(
-            out.pv[1],
-            vec![[0.1f32 as f64, dummy_depth, 0.1f32 as f64, 0.0, 0.0]]
-        );
+        assert_eq!(out.pv[1], vec![[0.1f32 as f64, dummy_depth, 0.1f32 as f64, 0.0, 0.0]]);
         assert_eq!(k.pillars, vec![1, 1]);
         let (rows, cols, p1) = (c.radar_rows(), c.radar_cols(), c.pfn_channels[1]);
         let cam1 = &out.canvas[p1 * rows * cols..];
@@ -760,44 +646,24 @@ mod tests {
 
     #[test]
     fn pillar_caps() {
-        let c = ModelConfig {
-            max_pillars: 4,
-            ..cfg1()
-        };
+        let c = ModelConfig { max_pillars: 4, ..cfg1() };
         let w = front_half(&c, 4);
         // Nine points in one pillar: the ninth is dropped.
-        let nine: Vec<RadarPoint> = (0..9)
-            .map(|i| at_pixel(400.0 + i as f32, 500.0, 10.5, 0.0, 0.0))
-            .collect();
+        let nine: Vec<RadarPoint> =
+            (0..9).map(|i| at_pixel(400.0 + i as f32, 500.0, 10.5, 0.0, 0.0)).collect();
         let out = radar(&c, &w, &nine, &[rig(0.0)]).unwrap();
-        assert_eq!(
-            (
-                out.counts.pillar_full[0],
-                out.counts.pillars[0],
-                out.counts.kept[0]
-            ),
-            (1, 1, 9)
-        );
+        assert_eq!((out.counts.pillar_full[0], out.counts.pillars[0], out.counts.kept[0]), (1, 1, 9));
         // max_pillars + 1 distinct pillars: the fifth is dropped; a later point of pillar 0 is
         // still accepted.
-        let mut five: Vec<RadarPoint> = (0..5)
-            .map(|i| at_pixel(80.0 + 128.0 * i as f32, 500.0, 10.5, 0.0, 0.0))
-            .collect();
+        let mut five: Vec<RadarPoint> =
+            (0..5).map(|i| at_pixel(80.0 + 128.0 * i as f32, 500.0, 10.5, 0.0, 0.0)).collect();
         five.push(at_pixel(81.0, 500.0, 10.5, 0.0, 0.0));
         let out = radar(&c, &w, &five, &[rig(0.0)]).unwrap();
         let k = &out.counts;
-        assert_eq!(
-            (k.pillar_overflow[0], k.pillar_full[0], k.pillars[0]),
-            (1, 0, 4)
-        );
+        assert_eq!((k.pillar_overflow[0], k.pillar_full[0], k.pillars[0]), (1, 0, 4));
         let (rows, cols) = (c.radar_rows(), c.radar_cols());
         let occupied = (0..rows * cols)
-            .filter(|&i| {
-                out.canvas[i..]
-                    .iter()
-                    .step_by(rows * cols)
-                    .any(|&v| v != 0.0)
-            })
+            .filter(|&i| out.canvas[i..].iter().step_by(rows * cols).any(|&v| v != 0.0))
             .count();
         assert!(occupied <= 4);
     }
@@ -807,12 +673,7 @@ mod tests {
         let c = cfg1();
         // u' = 112.5, d = 10.5 in pillar (ix 14, iy 21): centre u = 14·8 + 4 = 116,
         // d = 21·0.4 + 2.2 = 10.6 → du = −3.5, dd = −0.1, dz = 1 − 1 = 0.
-        let pillar = Pillar {
-            ix: 14,
-            iy: 21,
-            iz: 0,
-            points: vec![[112.5, 10.5, 1.0, 2.0, -0.25]],
-        };
+        let pillar = Pillar { ix: 14, iy: 21, iz: 0, points: vec![[112.5, 10.5, 1.0, 2.0, -0.25]] };
         let f = point_features(&c, &pillar)[0];
         assert_eq!(f[0], -3.5);
         assert!((f[1] + 0.1).abs() < 1e-5);
@@ -820,12 +681,7 @@ mod tests {
         assert_eq!((f[3], f[4]), (2.0, -0.25));
         assert_eq!((f[5], f[6], f[7]), (f[0], f[1], f[2]));
         // Dummy point: dz = 0.1 − 1 = −0.9.
-        let pillar = Pillar {
-            ix: 0,
-            iy: 25,
-            iz: 0,
-            points: vec![[0.1, 12.2, 0.1, 0.0, 0.0]],
-        };
+        let pillar = Pillar { ix: 0, iy: 25, iz: 0, points: vec![[0.1, 12.2, 0.1, 0.0, 0.0]] };
         assert!((point_features(&c, &pillar)[0][2] + 0.9).abs() < 1e-6);
     }
 
@@ -843,30 +699,10 @@ mod tests {
             (0..p0).for_each(|o| w1[o * 8 + 3] = -1.0);
             set(&mut w, &format!("{pre}.0.linear.weight"), &[p0, 8], w1);
             for (l, ch, beta) in [(0, p0, 0.5), (1, p1, 0.0)] {
-                set(
-                    &mut w,
-                    &format!("{pre}.{l}.norm.weight"),
-                    &[ch],
-                    vec![1.0; ch],
-                );
-                set(
-                    &mut w,
-                    &format!("{pre}.{l}.norm.bias"),
-                    &[ch],
-                    vec![beta; ch],
-                );
-                set(
-                    &mut w,
-                    &format!("{pre}.{l}.norm.running_mean"),
-                    &[ch],
-                    vec![0.0; ch],
-                );
-                set(
-                    &mut w,
-                    &format!("{pre}.{l}.norm.running_var"),
-                    &[ch],
-                    vec![1.0; ch],
-                );
+                set(&mut w, &format!("{pre}.{l}.norm.weight"), &[ch], vec![1.0; ch]);
+                set(&mut w, &format!("{pre}.{l}.norm.bias"), &[ch], vec![beta; ch]);
+                set(&mut w, &format!("{pre}.{l}.norm.running_mean"), &[ch], vec![0.0; ch]);
+                set(&mut w, &format!("{pre}.{l}.norm.running_var"), &[ch], vec![1.0; ch]);
             }
             w
         };
@@ -892,20 +728,12 @@ mod tests {
 
     #[test]
     fn backbone_shapes_odd_depth_and_errors() {
-        for c in [
-            ModelConfig { cameras: 1, ..TINY },
-            ModelConfig {
-                cameras: 1,
-                depth_bins: 15,
-                ..TINY
-            },
-        ] {
+        for c in [ModelConfig { cameras: 1, ..TINY }, ModelConfig { cameras: 1, depth_bins: 15, ..TINY }] {
             assert!(c.check().is_ok());
             let w = front_half(&c, 6);
             let mut rng = crate::rng::Rng::new(1);
-            let canvas: Vec<f64> = (0..c.pfn_channels[1] * c.radar_cells())
-                .map(|_| rng.normal().max(0.0))
-                .collect();
+            let canvas: Vec<f64> =
+                (0..c.pfn_channels[1] * c.radar_cells()).map(|_| rng.normal().max(0.0)).collect();
             let (ctx, occ) = radar_from_canvas(&c, &w, &canvas).unwrap();
             assert_eq!(ctx.len(), c.context_channels * c.frustum_columns());
             assert_eq!(occ.len(), c.frustum_columns());
@@ -918,12 +746,7 @@ mod tests {
         w.remove("model.backbone_pts.pts_neck.deblocks.2.1.running_mean");
         let e = radar_from_canvas(&c, &w, &canvas).unwrap_err();
         assert!(e.contains("pts_neck.deblocks.2.1.running_mean"), "{e}");
-        set(
-            &mut w,
-            "model.backbone_pts.pts_backbone.blocks.1.3.weight",
-            &[3],
-            vec![0.0; 3],
-        );
+        set(&mut w, "model.backbone_pts.pts_backbone.blocks.1.3.weight", &[3], vec![0.0; 3]);
         let e = radar_from_canvas(&c, &w, &canvas).unwrap_err();
         assert!(e.contains("blocks.1.3.weight"), "{e}");
     }

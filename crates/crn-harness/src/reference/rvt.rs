@@ -22,12 +22,7 @@ pub(crate) fn lift(
     depth: &[f64],
     occupancy: &[f64],
 ) -> Vec<f64> {
-    let (c_n, d_n, h_n, w_n) = (
-        cfg.context_channels,
-        cfg.depth_bins,
-        cfg.feat_h(),
-        cfg.feat_w(),
-    );
+    let (c_n, d_n, h_n, w_n) = (cfg.context_channels, cfg.depth_bins, cfg.feat_h(), cfg.feat_w());
     let f = &context[n * c_n * h_n * w_n..(n + 1) * c_n * h_n * w_n];
     let p = &depth[n * d_n * h_n * w_n..(n + 1) * d_n * h_n * w_n];
     let v = &geom.v_mask[n * d_n * h_n * w_n..(n + 1) * d_n * h_n * w_n];
@@ -36,10 +31,7 @@ pub(crate) fn lift(
     let mut out = vec![0.0; 2 * c_n * w_n * d_n];
     for c in 0..c_n {
         for w in 0..w_n {
-            let fc: f64 = (0..h_n)
-                .filter(|&h| a[h * w_n + w])
-                .map(|h| f[(c * h_n + h) * w_n + w])
-                .sum();
+            let fc: f64 = (0..h_n).filter(|&h| a[h * w_n + w]).map(|h| f[(c * h_n + h) * w_n + w]).sum();
             for d in 0..d_n {
                 let mut dep = 0.0;
                 for h in 0..h_n {
@@ -67,27 +59,15 @@ pub fn rvt(
 ) -> Result<Vec<f64>, String> {
     let (n_cam, c_n, d_n) = (cfg.cameras, cfg.context_channels, cfg.depth_bins);
     let (h_n, w_n) = (cfg.feat_h(), cfg.feat_w());
-    check_len(
-        "camera context",
-        camera_context.len(),
-        n_cam * c_n * h_n * w_n,
-    )?;
+    check_len("camera context", camera_context.len(), n_cam * c_n * h_n * w_n)?;
     check_len("camera depth", camera_depth.len(), n_cam * d_n * h_n * w_n)?;
     check_len("radar occupancy", radar_occupancy.len(), n_cam * d_n * w_n)?;
-    check_len(
-        "geometry V mask",
-        geom.v_mask.len(),
-        n_cam * d_n * h_n * w_n,
-    )?;
+    check_len("geometry V mask", geom.v_mask.len(), n_cam * d_n * h_n * w_n)?;
     check_len("geometry A mask", geom.a_mask.len(), n_cam * h_n * w_n)?;
     let wt = Weights(w);
     let c2 = 2 * c_n;
     let mut layers = Vec::new();
-    for (conv, bn) in [
-        ("reduce_conv.0", "reduce_conv.1"),
-        ("conv.0", "conv.1"),
-        ("conv.3", "conv.4"),
-    ] {
+    for (conv, bn) in [("reduce_conv.0", "reduce_conv.1"), ("conv.0", "conv.1"), ("conv.3", "conv.4")] {
         let weight = wt.get(&format!("{PREFIX}.{conv}.weight"), &[c2, c2, 3, 3])?;
         layers.push((weight, wt.bn(&format!("{PREFIX}.{bn}"), c2, BN_EPS_HEAD)?));
     }
@@ -126,14 +106,7 @@ mod tests {
 
     /// One camera, C = 1, D = 3, H = 2, W = 2.
     fn cfg() -> ModelConfig {
-        ModelConfig {
-            cameras: 1,
-            context_channels: 1,
-            depth_bins: 3,
-            image_h: 32,
-            image_w: 32,
-            ..TINY
-        }
+        ModelConfig { cameras: 1, context_channels: 1, depth_bins: 3, image_h: 32, image_w: 32, ..TINY }
     }
 
     /// F[h][w] = [[1, 2], [3, 4]]; P[d][h][w] = 0.1·(d + 1) + 0.01·h + 0.001·w;
@@ -152,9 +125,8 @@ mod tests {
             }
         }
         let a = vec![true, true, true, false];
-        let o: Vec<f64> = (0..3)
-            .flat_map(|d| (0..2).map(move |w| 0.5 + 0.1 * d as f64 + 0.01 * w as f64))
-            .collect();
+        let o: Vec<f64> =
+            (0..3).flat_map(|d| (0..2).map(move |w| 0.5 + 0.1 * d as f64 + 0.01 * w as f64)).collect();
         let geom = Geometry {
             cell: vec![0; 6],
             v_mask: v,
@@ -196,53 +168,19 @@ mod tests {
         let mut eye = vec![0.0; 2 * 2 * 9];
         eye[4] = 1.0; // out 0 ← in 0, centre
         eye[2 * 9 + 9 + 4] = 1.0; // out 1 ← in 1, centre
-        for (conv, bn) in [
-            ("reduce_conv.0", "reduce_conv.1"),
-            ("conv.0", "conv.1"),
-            ("conv.3", "conv.4"),
-        ] {
-            set(
-                &mut wts,
-                &format!("{PREFIX}.{conv}.weight"),
-                &[2, 2, 3, 3],
-                eye.clone(),
-            );
-            set(
-                &mut wts,
-                &format!("{PREFIX}.{bn}.weight"),
-                &[2],
-                vec![1.0; 2],
-            );
+        for (conv, bn) in [("reduce_conv.0", "reduce_conv.1"), ("conv.0", "conv.1"), ("conv.3", "conv.4")] {
+            set(&mut wts, &format!("{PREFIX}.{conv}.weight"), &[2, 2, 3, 3], eye.clone());
+            set(&mut wts, &format!("{PREFIX}.{bn}.weight"), &[2], vec![1.0; 2]);
             set(&mut wts, &format!("{PREFIX}.{bn}.bias"), &[2], vec![0.0; 2]);
-            set(
-                &mut wts,
-                &format!("{PREFIX}.{bn}.running_mean"),
-                &[2],
-                vec![0.0; 2],
-            );
-            set(
-                &mut wts,
-                &format!("{PREFIX}.{bn}.running_var"),
-                &[2],
-                vec![1.0 - 1e-5; 2],
-            );
+            set(&mut wts, &format!("{PREFIX}.{bn}.running_mean"), &[2], vec![0.0; 2]);
+            set(&mut wts, &format!("{PREFIX}.{bn}.running_var"), &[2], vec![1.0 - 1e-5; 2]);
         }
         // out_conv: in 0 centre (ky 1, kx 1) + in 1 at (ky 1, kx 0) = column d − 1; bias 0.25.
         let mut ow = vec![0.0; 2 * 9];
         ow[4] = 1.0;
         ow[9 + 3] = 1.0;
-        set(
-            &mut wts,
-            &format!("{PREFIX}.out_conv.0.weight"),
-            &[1, 2, 3, 3],
-            ow,
-        );
-        set(
-            &mut wts,
-            &format!("{PREFIX}.out_conv.0.bias"),
-            &[1],
-            vec![0.25],
-        );
+        set(&mut wts, &format!("{PREFIX}.out_conv.0.weight"), &[1, 2, 3, 3], ow);
+        set(&mut wts, &format!("{PREFIX}.out_conv.0.bias"), &[1], vec![0.25]);
         let out = rvt(&c, &wts, &geom, &f, &p, &o).unwrap();
         let x = lift(&c, &geom, 0, &f, &p, &o);
         let s = 1.0 / ((1.0f64 - 1e-5) as f32 as f64 + 1e-5).sqrt();
@@ -253,10 +191,7 @@ mod tests {
                 let rad = if d == 0 { 0.0 } else { x[(2 + w) * 3 + d - 1] };
                 let expect = (dep + rad) * s3 + 0.25;
                 let got = out[d * 2 + w];
-                assert!(
-                    (got - expect).abs() < 1e-12,
-                    "(d {d}, w {w}): {got} vs {expect}"
-                );
+                assert!((got - expect).abs() < 1e-12, "(d {d}, w {w}): {got} vs {expect}");
             }
         }
     }
@@ -266,31 +201,19 @@ mod tests {
         let c = TINY;
         let w = front_half(&c, 2);
         let mut rng = Rng::new(3);
-        let geom = crate::reference::geometry(
-            &c,
-            &[crate::reference::geometry::tests::rig([0.0, 0.0, 1.6]); 6],
-        )
-        .unwrap();
-        let ctx: Vec<f64> = (0..c.cameras * c.context_channels * c.feat_pixels())
-            .map(|_| rng.normal())
-            .collect();
-        let dep: Vec<f64> = (0..c.cameras * c.depth_bins * c.feat_pixels())
-            .map(|_| rng.unit())
-            .collect();
-        let occ: Vec<f64> = (0..c.cameras * c.frustum_columns())
-            .map(|_| rng.unit())
-            .collect();
+        let geom =
+            crate::reference::geometry(&c, &[crate::reference::geometry::tests::rig([0.0, 0.0, 1.6]); 6])
+                .unwrap();
+        let ctx: Vec<f64> =
+            (0..c.cameras * c.context_channels * c.feat_pixels()).map(|_| rng.normal()).collect();
+        let dep: Vec<f64> = (0..c.cameras * c.depth_bins * c.feat_pixels()).map(|_| rng.unit()).collect();
+        let occ: Vec<f64> = (0..c.cameras * c.frustum_columns()).map(|_| rng.unit()).collect();
         let out = rvt(&c, &w, &geom, &ctx, &dep, &occ).unwrap();
-        assert_eq!(
-            out.len(),
-            c.cameras * c.context_channels * c.frustum_columns()
-        );
+        assert_eq!(out.len(), c.cameras * c.context_channels * c.frustum_columns());
         assert!(out.iter().all(|v| v.is_finite()));
         assert!(rvt(&c, &w, &geom, &ctx, &dep, &occ[1..]).is_err());
         let mut bad = w.clone();
         bad.remove(&format!("{PREFIX}.out_conv.0.bias"));
-        assert!(rvt(&c, &bad, &geom, &ctx, &dep, &occ)
-            .unwrap_err()
-            .contains("out_conv.0.bias"));
+        assert!(rvt(&c, &bad, &geom, &ctx, &dep, &occ).unwrap_err().contains("out_conv.0.bias"));
     }
 }
