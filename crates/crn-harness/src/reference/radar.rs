@@ -221,7 +221,12 @@ pub fn radar(
 
     let mut frame_points: Vec<&RadarPoint> = Vec::with_capacity(points.len());
     for p in points {
-        if !p.iter().all(|v| v.is_finite()) {
+        // Rule 1: a non-finite field, or a derived feature that is not finite in f32
+        // (a huge velocity whose square overflows), drops the point.
+        let rcs_n = (p[rf::RCS] - cfg.rcs_mean) / cfg.rcs_std;
+        let speed = (p[rf::VX] * p[rf::VX] + p[rf::VY] * p[rf::VY]).sqrt();
+        let spd_n = (speed - cfg.speed_mean) / cfg.speed_std;
+        if !p.iter().all(|v| v.is_finite()) || !rcs_n.is_finite() || !spd_n.is_finite() {
             counts.nonfinite += 1;
             continue;
         }

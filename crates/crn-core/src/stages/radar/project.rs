@@ -24,7 +24,10 @@ enum CameraDrop {
 
 /// The sweep index of a point, or the frame-level reason to drop it (rules 1, 2, in order).
 fn frame_sweep(cfg: &ModelConfig, p: &RadarPoint) -> Result<usize, FrameDrop> {
-    if !p.iter().all(|v| v.is_finite()) {
+    // A finite velocity whose square overflows f32 gives an infinite speed feature: it is as
+    // unusable as a non-finite field and is dropped with them.
+    let (rcs_n, spd_n) = features(cfg, p);
+    if !p.iter().all(|v| v.is_finite()) || !rcs_n.is_finite() || !spd_n.is_finite() {
         return Err(FrameDrop::NonFinite);
     }
     let s = p[f::SWEEP];
@@ -34,6 +37,15 @@ fn frame_sweep(cfg: &ModelConfig, p: &RadarPoint) -> Result<usize, FrameDrop> {
     } else {
         Err(FrameDrop::Sweep)
     }
+}
+
+/// The normalised RCS and speed features of a point, f32:
+/// `rcs_n = (rcs − mean) / std`, `spd_n = (sqrt(vx² + vy²) − mean) / std`.
+fn features(cfg: &ModelConfig, p: &RadarPoint) -> (f32, f32) {
+    let rcs_n = (p[f::RCS] - cfg.rcs_mean) / cfg.rcs_std;
+    let (vx, vy) = (p[f::VX], p[f::VY]);
+    let speed = libm::sqrtf(vx * vx + vy * vy);
+    (rcs_n, (speed - cfg.speed_mean) / cfg.speed_std)
 }
 
 /// `trunc(x)` (toward zero) lies in `[0, n)`. Values in (−1, 0) truncate to 0 and pass, as the
@@ -136,10 +148,7 @@ pub fn project(
                 bump(&mut diag.truncated);
                 continue;
             };
-            let rcs_n = (p[f::RCS] - cfg.rcs_mean) / cfg.rcs_std;
-            let (vx, vy) = (p[f::VX], p[f::VY]);
-            let speed = libm::sqrtf(vx * vx + vy * vy);
-            let spd_n = (speed - cfg.speed_mean) / cfg.speed_std;
+            let (rcs_n, spd_n) = features(cfg, p);
             row.copy_from_slice(&[u_in, depth, 1.0, rcs_n, spd_n]);
             bump(&mut diag.kept);
             n += 1;

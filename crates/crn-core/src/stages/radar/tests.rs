@@ -599,9 +599,12 @@ fn bad_inputs_never_panic() {
     assert_eq!((d.nonfinite, d.kept, d.pillars), (50, 0, 1));
     let (_, _, d) = run_arena(cfg, &w, &camera(), &huge);
     assert_eq!((d.beyond, d.behind, d.outside_image, d.sweep), (2, 2, 2, 1));
-    // Huge velocities overflow speed² to +inf in f32 (the rules keep such a point); the
-    // outputs may then be non-finite, but nothing panics.
+    // A finite velocity whose square overflows f32 makes spd_n infinite: dropped as
+    // non-finite (rule 1). A huge but finite RCS stays (nothing panics).
     let fast = [[10.0, 0.0, 0.0, 1.0, big, big, 0.0], [10.0, 0.1, 0.0, big, 0.0, 0.0, 0.0]];
+    let (context, _, d) = run_arena(cfg, &w, &camera(), &fast[..1]);
+    assert_eq!((d.nonfinite, d.kept, d.dummy), (1, 0, 1));
+    assert!(context.iter().all(|v| v.is_finite()));
     let _ = run_arena(cfg, &w, &camera(), &fast);
     // Sub-steps with undersized or inconsistent buffers.
     let mut d = RadarDiag::default();
