@@ -429,9 +429,13 @@ fn run(a: RunArgs) -> Res<()> {
         println!("time: setup {setup_ms:.1} ms, run {run_ms:.1} ms ({})", stage_ms.join(", "));
     }
     if let Some(path) = &a.dump {
+        // The dump holds the inputs the run read as well, so it can be fed back with --from.
+        for (name, t) in &inputs_map {
+            outputs.entry(name.clone()).or_insert_with(|| t.clone());
+        }
         write_safetensors(path, &outputs).map_err(|e| format!("{}: {e}", path.display()))?;
         if !a.json {
-            println!("wrote {} tensors to {}", outputs.len(), path.display());
+            println!("wrote {} tensors (inputs and stage outputs) to {}", outputs.len(), path.display());
         }
     }
     Ok(())

@@ -1,0 +1,159 @@
+//! The `crn` command line, end to end: plan, synth, convert, run from files and from a named
+//! stage, and the error messages users see.
+
+use std::path::PathBuf;
+use std::process::Command;
+
+use crn_harness::tensor::{read_safetensors, write_safetensors};
+
+fn crn(args: &[&str]) -> (bool, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_crn")).args(args).output().expect("run crn");
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into(),
+        String::from_utf8_lossy(&out.stderr).into(),
+    )
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("crn-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir.join(name)
+}
+
+#[test]
+fn plan_json_lists_every_buffer_within_the_bound() {
+    for cfg in ["crn-r18", "tiny", "crn-r18-205m"] {
+        let (ok, out, err) = crn(&["plan", "--config", cfg, "--json"]);
+        assert!(ok, "{err}");
+        let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+        let bufs = v["buffers"].as_array().unwrap();
+        assert_eq!(bufs.len(), crn_core::plan::BUFFER_COUNT);
+        let arena = v["arena_bytes"].as_u64().unwrap();
+        for b in bufs {
+            let end = b["offset"].as_u64().unwrap() + b["bytes"].as_u64().unwrap();
+            assert!(end <= arena, "{b}");
+            assert!(b["first_step"].is_string() && b["dtype"].is_string());
+        }
+        assert!(v["ratio"].as_f64().unwrap() <= 1.10);
+        assert!(bufs.iter().any(|b| b["name"] == "pool.bev"));
+    }
+    let (ok, out, _) = crn(&["plan", "--config", "crn-r18"]);
+    assert!(ok && out.contains("arena / lower bound"), "{out}");
+}
+
+#[test]
+fn synth_convert_and_run_from_files_and_from_a_stage() {
+    let (w, x, blob, dump, dump2) = (
+        tmp("w.safetensors"),
+        tmp("x.safetensors"),
+        tmp("w.crnw"),
+        tmp("d.safetensors"),
+        tmp("d2.safetensors"),
+    );
+    let s = |p: &PathBuf| p.to_str().unwrap().to_string();
+    let (ok, _, err) =
+        crn(&["synth", "--config", "tiny", "--seed", "3", "--weights-out", &s(&w), "--inputs-out", &s(&x)]);
+    assert!(ok, "{err}");
+    let (ok, out, err) = crn(&["convert", "--config", "tiny", "--weights", &s(&w), "--out", &s(&blob)]);
+    assert!(ok, "{err}");
+    assert!(out.contains("wrote"), "{out}");
+
+    // Safetensors weights (converted on the fly) and the blob give the same bytes.
+    let (ok, _, err) =
+        crn(&["run", "--config", "tiny", "--weights", &s(&w), "--inputs", &s(&x), "--dump", &s(&dump)]);
+    assert!(ok, "{err}");
+    let (ok, _, err) =
+        crn(&["run", "--config", "tiny", "--weights", &s(&blob), "--inputs", &s(&x), "--dump", &s(&dump2)]);
+    assert!(ok, "{err}");
+    let a = read_safetensors(&dump).unwrap();
+    let b = read_safetensors(&dump2).unwrap();
+    assert_eq!(a, b);
+    for name in
+        ["camera.context", "camera.depth", "radar.context", "radar.occupancy", "rvt.frustum", "pool.bev"]
+    {
+        assert!(a.contains_key(name), "{name} missing from the dump");
+    }
+    assert_eq!(a["pool.bev"].shape, vec![32, 32, 32]);
+
+    // From rvt, reading the dump (it holds the calibration too): same frustum and BEV bytes.
+    let (ok, _, err) = crn(&[
+        "run",
+        "--config",
+        "tiny",
+        "--weights",
+        &s(&blob),
+        "--inputs",
+        &s(&dump),
+        "--from",
+        "rvt",
+        "--dump",
+        &s(&dump2),
+    ]);
+    assert!(ok, "{err}");
+    let c = read_safetensors(&dump2).unwrap();
+    assert_eq!(c["rvt.frustum"], a["rvt.frustum"]);
+    assert_eq!(c["pool.bev"], a["pool.bev"]);
+
+    // From a tensor name: start after its producer.
+    let (ok, out, err) = crn(&[
+        "run",
+        "--config",
+        "tiny",
+        "--weights",
+        &s(&blob),
+        "--inputs",
+        &s(&dump),
+        "--from",
+        "rvt.frustum",
+        "--json",
+    ]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let names: Vec<_> =
+        v["stages"].as_array().unwrap().iter().map(|s| s["name"].as_str().unwrap().to_string()).collect();
+    assert_eq!(names, vec!["pool.bev"]);
+
+    // Weights for another configuration: a typed error, not a crash.
+    let (ok, _, err) = crn(&["run", "--config", "crn-r18", "--weights", &s(&blob), "--to", "camera"]);
+    assert!(!ok && err.contains("another configuration"), "{err}");
+}
+
+#[test]
+fn convert_names_missing_unexpected_and_misshaped_tensors() {
+    let w = tmp("bad.safetensors");
+    let mut sd = crn_harness::synthetic_weights::synthetic_state_dict(&crn_core::config::TINY, 0);
+    sd.remove("model.backbone_img.depth_net.depth_conv.3.weight");
+    sd.insert("model.something.else".into(), crn_harness::Tensor::zeros(vec![2]));
+    let t = sd.get_mut("model.backbone_pts.pred_context.3.bias").unwrap();
+    *t = crn_harness::Tensor::zeros(vec![t.len() + 1]);
+    write_safetensors(&w, &sd).unwrap();
+    let (ok, out, err) = crn(&[
+        "convert",
+        "--config",
+        "tiny",
+        "--weights",
+        w.to_str().unwrap(),
+        "--out",
+        tmp("x.crnw").to_str().unwrap(),
+    ]);
+    assert!(!ok);
+    let all = format!("{out}{err}");
+    for name in [
+        "model.backbone_img.depth_net.depth_conv.3.weight",
+        "model.something.else",
+        "model.backbone_pts.pred_context.3.bias",
+    ] {
+        assert!(all.contains(name), "{name} not reported:\n{all}");
+    }
+}
+
+#[test]
+fn unknown_names_are_reported() {
+    let (ok, _, err) = crn(&["plan", "--config", "nope"]);
+    assert!(!ok && err.contains("crn-r18"), "{err}");
+    let (ok, _, err) = crn(&["run", "--config", "tiny", "--from", "mfa"]);
+    assert!(!ok && err.contains("unknown stage"), "{err}");
+    let (ok, _, err) = crn(&["run", "--config", "tiny", "--from", "pool", "--to", "camera"]);
+    assert!(!ok, "{err}");
+}
