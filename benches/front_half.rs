@@ -25,10 +25,10 @@ impl Observer for Keep {
 fn front_half(c: &mut Criterion) {
     let cfg = CRN_R18;
     let sd = synthetic_weights::synthetic_state_dict(&cfg, 0);
-    let blob = AlignedBuf::from_bytes(&checkpoint::convert(&cfg, &sd).expect("convert"));
+    let blob = AlignedBuf::new(&checkpoint::convert(&cfg, &sd).expect("convert"));
     let sc = scene::synthetic_scene(&cfg, 0);
     let mut arena = AlignedBuf::zeroed(plan(&cfg).arena_bytes);
-    let mut engine = Engine::new(&cfg, blob.as_slice(), arena.as_mut_slice()).expect("engine");
+    let mut engine = Engine::new(&cfg, blob.as_bytes(), arena.as_bytes_mut()).expect("engine");
     engine.set_calibration(&sc.calib).expect("calibration");
     let full_inputs = FrameInputs {
         radar_points: Some(&sc.radar_points),

@@ -125,7 +125,7 @@ fn bad_calibration_is_an_error_when_tables_are_built() {
     let s = Setup::new(&TINY, 0);
     let p = plan(&s.cfg);
     let mut arena = AlignedBuf::zeroed(p.arena_bytes);
-    let mut e = crn_core::pipeline::Engine::new(&s.cfg, s.blob.as_slice(), arena.as_mut_slice()).unwrap();
+    let mut e = crn_core::pipeline::Engine::new(&s.cfg, s.blob.as_bytes(), arena.as_bytes_mut()).unwrap();
     let mut calib = s.scene.calib.clone();
     calib[3].intrinsics[0][0] = f32::NAN;
     assert_eq!(e.set_calibration(&calib), Err(Error::CalibrationNonFinite { camera: 3 }));

@@ -30,7 +30,7 @@ impl Setup {
         Setup {
             cfg: *cfg,
             state_dict,
-            blob: AlignedBuf::from_bytes(&bytes),
+            blob: AlignedBuf::new(&bytes),
             scene: scene::synthetic_scene(cfg, seed),
         }
     }
@@ -52,7 +52,7 @@ impl Setup {
     ) -> crn_core::Result<(Outputs, FrameDiagnostics)> {
         let p = plan(&self.cfg);
         let mut arena = AlignedBuf::zeroed(p.arena_bytes);
-        let mut engine = Engine::new(&self.cfg, self.blob.as_slice(), arena.as_mut_slice())?;
+        let mut engine = Engine::new(&self.cfg, self.blob.as_bytes(), arena.as_bytes_mut())?;
         engine.set_calibration(&self.scene.calib)?;
         let mut out = Outputs { cfg: self.cfg, tensors: BTreeMap::new() };
         let diag = engine.run(inputs, range, &mut out)?;

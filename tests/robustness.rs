@@ -62,7 +62,7 @@ proptest! {
             _ => calib[cam].ida[row][col] = value,
         }
         let mut arena = AlignedBuf::zeroed(plan(&TINY).arena_bytes);
-        let mut e = Engine::new(&TINY, s.blob.as_slice(), arena.as_mut_slice()).unwrap();
+        let mut e = Engine::new(&TINY, s.blob.as_bytes(), arena.as_bytes_mut()).unwrap();
         match e.set_calibration(&calib) {
             Ok(_) => {
                 let inputs = s.inputs();

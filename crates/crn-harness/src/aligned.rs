@@ -4,7 +4,9 @@
 /// Alignment of every [`AlignedBuf`] (the arena's [`crn_core::plan::ALIGN`]).
 pub const BUF_ALIGN: usize = crn_core::plan::ALIGN;
 
-/// A byte buffer whose slice starts on a [`BUF_ALIGN`] boundary.
+/// A byte buffer whose slice starts on a [`BUF_ALIGN`] boundary (or a chosen number of bytes
+/// past one, to test misalignment). The vector never grows, so the window never moves.
+#[derive(Debug)]
 pub struct AlignedBuf {
     storage: Vec<u8>,
     start: usize,
@@ -14,22 +16,30 @@ pub struct AlignedBuf {
 impl AlignedBuf {
     /// `len` zero bytes.
     pub fn zeroed(len: usize) -> Self {
-        let storage = vec![0u8; len + BUF_ALIGN];
-        let start = storage.as_ptr().align_offset(BUF_ALIGN).min(BUF_ALIGN);
+        Self::zeroed_with_shift(len, 0)
+    }
+    /// `len` zero bytes starting `shift` bytes past an aligned address.
+    pub fn zeroed_with_shift(len: usize, shift: usize) -> Self {
+        let storage = vec![0u8; len + BUF_ALIGN + shift];
+        let start = storage.as_ptr().align_offset(BUF_ALIGN).min(BUF_ALIGN) + shift;
         AlignedBuf { storage, start, len }
     }
-    /// A copy of `bytes`.
-    pub fn from_bytes(bytes: &[u8]) -> Self {
-        let mut b = Self::zeroed(bytes.len());
-        b.as_mut_slice().copy_from_slice(bytes);
+    /// An aligned copy of `bytes`.
+    pub fn new(bytes: &[u8]) -> Self {
+        Self::with_shift(bytes, 0)
+    }
+    /// A copy of `bytes` starting `shift` bytes past an aligned address.
+    pub fn with_shift(bytes: &[u8], shift: usize) -> Self {
+        let mut b = Self::zeroed_with_shift(bytes.len(), shift);
+        b.as_bytes_mut().copy_from_slice(bytes);
         b
     }
-    /// The aligned bytes.
-    pub fn as_slice(&self) -> &[u8] {
+    /// The bytes.
+    pub fn as_bytes(&self) -> &[u8] {
         &self.storage[self.start..self.start + self.len]
     }
-    /// The aligned bytes, mutable.
-    pub fn as_mut_slice(&mut self) -> &mut [u8] {
+    /// The bytes, mutable (length fixed).
+    pub fn as_bytes_mut(&mut self) -> &mut [u8] {
         &mut self.storage[self.start..self.start + self.len]
     }
     /// Length in bytes.
@@ -42,6 +52,12 @@ impl AlignedBuf {
     }
 }
 
+impl Clone for AlignedBuf {
+    fn clone(&self) -> Self {
+        Self::with_shift(self.as_bytes(), self.as_bytes().as_ptr() as usize % BUF_ALIGN)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -49,10 +65,13 @@ mod tests {
     #[test]
     fn aligned_and_sized() {
         for n in [0usize, 1, 63, 64, 1000] {
-            let b = AlignedBuf::from_bytes(&vec![7u8; n]);
-            assert_eq!(b.as_slice().as_ptr() as usize % BUF_ALIGN, 0);
+            let b = AlignedBuf::new(&vec![7u8; n]);
+            assert_eq!(b.as_bytes().as_ptr() as usize % BUF_ALIGN, 0);
             assert_eq!(b.len(), n);
-            assert!(b.as_slice().iter().all(|&x| x == 7));
+            assert!(b.as_bytes().iter().all(|&x| x == 7));
+            let s = AlignedBuf::with_shift(&vec![7u8; n], 3);
+            assert_eq!(s.as_bytes().as_ptr() as usize % BUF_ALIGN, 3);
+            assert_eq!(s.clone().as_bytes().as_ptr() as usize % BUF_ALIGN, 3);
         }
     }
 }

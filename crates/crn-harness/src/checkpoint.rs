@@ -463,55 +463,5 @@ pub fn convert(cfg: &ModelConfig, sd: &TensorMap) -> Result<Vec<u8>, CheckReport
         .map_err(|e| CheckReport { invalid: vec![(e.name, e.reason)], ..CheckReport::default() })
 }
 
-/// Blob bytes at an address that is a multiple of 64 (or, for tests, 64·k + `shift`), so
-/// [`blob::Blob::parse`] can view f32 data in place. Owns an over-allocated `Vec<u8>` and a
-/// window into it; the vector never grows, so the window never moves.
-#[derive(Debug)]
-pub struct AlignedBlob {
-    buf: Vec<u8>,
-    start: usize,
-    len: usize,
-}
-
-impl AlignedBlob {
-    /// A 64-byte-aligned copy of `bytes`.
-    pub fn new(bytes: &[u8]) -> Self {
-        Self::with_shift(bytes, 0)
-    }
-
-    /// A copy of `bytes` starting `shift` bytes past a 64-byte boundary.
-    pub fn with_shift(bytes: &[u8], shift: usize) -> Self {
-        const A: usize = 64;
-        let mut buf = vec![0u8; bytes.len() + A + shift];
-        let start = (A - buf.as_ptr() as usize % A) % A + shift;
-        buf[start..start + bytes.len()].copy_from_slice(bytes);
-        AlignedBlob { buf, start, len: bytes.len() }
-    }
-
-    /// The bytes.
-    pub fn as_bytes(&self) -> &[u8] {
-        &self.buf[self.start..self.start + self.len]
-    }
-
-    /// The bytes, mutable (length fixed).
-    pub fn as_bytes_mut(&mut self) -> &mut [u8] {
-        &mut self.buf[self.start..self.start + self.len]
-    }
-
-    /// Length in bytes.
-    pub fn len(&self) -> usize {
-        self.len
-    }
-
-    /// True when empty.
-    pub fn is_empty(&self) -> bool {
-        self.len == 0
-    }
-}
-
-impl Clone for AlignedBlob {
-    fn clone(&self) -> Self {
-        let shift = self.as_bytes().as_ptr() as usize % 64;
-        Self::with_shift(self.as_bytes(), shift)
-    }
-}
+/// Aligned host bytes for [`blob::Blob::parse`] (the harness-wide aligned buffer).
+pub use crate::aligned::AlignedBuf as AlignedBlob;

@@ -233,7 +233,7 @@ fn load_blob(cfg: &ModelConfig, path: Option<&PathBuf>, seed: u64) -> Res<Aligne
             }
         }
     };
-    Ok(AlignedBuf::from_bytes(&bytes))
+    Ok(AlignedBuf::new(&bytes))
 }
 
 fn parse_stage(s: &str, is_from: bool) -> Res<Stage> {
@@ -299,7 +299,7 @@ fn run(a: RunArgs) -> Res<()> {
     let p = plan(cfg);
     let mut arena = AlignedBuf::zeroed(p.arena_bytes);
     let mut engine =
-        Engine::new(cfg, blob.as_slice(), arena.as_mut_slice()).map_err(|e| format!("weights: {e}"))?;
+        Engine::new(cfg, blob.as_bytes(), arena.as_bytes_mut()).map_err(|e| format!("weights: {e}"))?;
     let setup_ms = t0.elapsed().as_secs_f64() * 1e3;
 
     let needs_calib = range.runs(Stage::Radar) || range.runs(Stage::Rvt) || range.runs(Stage::Pool);
