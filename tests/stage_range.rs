@@ -71,3 +71,45 @@ fn repeated_runs_are_byte_identical() {
         assert!(x.iter().zip(y).all(|(p, q)| p.to_bits() == q.to_bits()), "{name}");
     }
 }
+
+#[test]
+fn crc_observer_matches_the_crc_of_the_collected_tensors() {
+    let s = Setup::new(&TINY, 12);
+    let (full, _) = s.run(&s.inputs(), StageRange::ALL).unwrap();
+    let mut arena = crn_harness::aligned::AlignedBuf::zeroed(crn_core::plan::plan(&TINY).arena_bytes);
+    let mut e = crn_core::pipeline::Engine::new(&TINY, s.blob.as_bytes(), arena.as_bytes_mut()).unwrap();
+    e.set_calibration(&s.scene.calib).unwrap();
+    let mut crcs = crn_core::pipeline::CrcObserver::new();
+    e.run(&s.inputs(), StageRange::ALL, &mut crcs).unwrap();
+    let mut n = 0;
+    for (t, crc) in crcs.all() {
+        let bytes: Vec<u8> = full.get(t).iter().flat_map(|v| v.to_le_bytes()).collect();
+        assert_eq!(crc, crn_core::weights::blob::crc32(&bytes), "{}", t.name());
+        n += 1;
+    }
+    assert_eq!(n, 6);
+}
+
+#[test]
+fn stage_hooks_bracket_every_stage_of_every_camera() {
+    #[derive(Default)]
+    struct Hooks(Vec<(Stage, Option<usize>, bool)>);
+    impl crn_core::pipeline::Observer for Hooks {
+        fn stage_output(&mut self, _: T, _: Option<usize>, _: &[f32]) {}
+        fn stage_begin(&mut self, s: Stage, c: Option<usize>) {
+            self.0.push((s, c, true));
+        }
+        fn stage_end(&mut self, s: Stage, c: Option<usize>) {
+            assert_eq!(self.0.last(), Some(&(s, c, true)), "end without begin");
+            self.0.push((s, c, false));
+        }
+    }
+    let s = Setup::new(&TINY, 1);
+    let mut arena = crn_harness::aligned::AlignedBuf::zeroed(crn_core::plan::plan(&TINY).arena_bytes);
+    let mut e = crn_core::pipeline::Engine::new(&TINY, s.blob.as_bytes(), arena.as_bytes_mut()).unwrap();
+    e.set_calibration(&s.scene.calib).unwrap();
+    let mut h = Hooks::default();
+    e.run(&s.inputs(), StageRange::ALL, &mut h).unwrap();
+    assert_eq!(h.0.len(), 2 * (4 * TINY.cameras + 1));
+    assert_eq!(h.0.last(), Some(&(Stage::Pool, None, false)));
+}

@@ -239,6 +239,13 @@ pub trait Observer {
     /// `camera` is `Some(n)` for per-camera tensors (`data` is camera n's slice) and `None`
     /// for `pool.bev`.
     fn stage_output(&mut self, name: TensorName, camera: Option<usize>, data: &[f32]);
+    /// Called right before the engine computes `stage` for `camera` (`None`: the pool's final
+    /// average). With [`Observer::stage_end`] it brackets exactly the stage's own work, so
+    /// firmware can read a cycle or instruction counter per stage.
+    fn stage_begin(&mut self, _stage: Stage, _camera: Option<usize>) {}
+    /// Called right after the engine computed `stage` for `camera`, before its outputs are
+    /// handed to [`Observer::stage_output`].
+    fn stage_end(&mut self, _stage: Stage, _camera: Option<usize>) {}
 }
 
 /// An observer that ignores everything.
@@ -246,6 +253,49 @@ pub struct NoObserver;
 
 impl Observer for NoObserver {
     fn stage_output(&mut self, _: TensorName, _: Option<usize>, _: &[f32]) {}
+}
+
+/// CRC32 (IEEE, as [`crate::weights::blob::crc32`]) of every stage tensor, over its
+/// little-endian f32 bytes in full-tensor order (camera 0's slice first). Firmware prints these
+/// and the host computes the same, so "same bytes on every target" is one comparison.
+pub struct CrcObserver {
+    digests: [Option<crc::Digest<'static, u32>>; TENSORS.len()],
+}
+
+const CRC32: crc::Crc<u32> = crc::Crc::<u32>::new(&crc::CRC_32_ISO_HDLC);
+
+impl Default for CrcObserver {
+    fn default() -> Self {
+        CrcObserver { digests: [const { None }; TENSORS.len()] }
+    }
+}
+
+impl CrcObserver {
+    /// A fresh observer (no tensor seen).
+    pub fn new() -> Self {
+        Self::default()
+    }
+    /// The CRC32 of tensor `t`, if it was produced.
+    pub fn crc(&self, t: TensorName) -> Option<u32> {
+        let i = TENSORS.iter().position(|&x| x == t)?;
+        self.digests.get(i)?.as_ref().map(|d| d.clone().finalize())
+    }
+    /// `(tensor, crc)` for every tensor produced, in production order.
+    pub fn all(&self) -> impl Iterator<Item = (TensorName, u32)> + '_ {
+        TENSORS.iter().filter_map(move |&t| self.crc(t).map(|c| (t, c)))
+    }
+}
+
+impl Observer for CrcObserver {
+    fn stage_output(&mut self, name: TensorName, _camera: Option<usize>, data: &[f32]) {
+        let Some(i) = TENSORS.iter().position(|&x| x == name) else { return };
+        if let Some(slot) = self.digests.get_mut(i) {
+            let d = slot.get_or_insert_with(|| CRC32.digest());
+            for v in data {
+                d.update(&v.to_le_bytes());
+            }
+        }
+    }
 }
 
 /// What happened to the inputs of one frame.
@@ -351,7 +401,9 @@ impl<'w, 'a> Engine<'w, 'a> {
             if range.runs(Stage::Camera) {
                 let neck = inputs.camera_neck.unwrap_or(&[]);
                 let neck = neck.get(n * neck_len..(n + 1) * neck_len).unwrap_or(&[]);
+                obs.stage_begin(Stage::Camera, Some(n));
                 camera::run(&cfg, &self.weights, neck, &mut self.arena)?;
+                obs.stage_end(Stage::Camera, Some(n));
                 self.observe(obs, Stage::Camera, n)?;
             } else {
                 self.load(inputs, Stage::Camera, n, range)?;
@@ -361,24 +413,32 @@ impl<'w, 'a> Engine<'w, 'a> {
                 let points = inputs.radar_points.unwrap_or(&[]);
                 let proj = self.projections.get(n).ok_or(Error::LutMissing)?;
                 let d = &mut diag.radar_per_camera[n];
+                obs.stage_begin(Stage::Radar, Some(n));
                 radar::run(&cfg, &self.weights, proj, points, n == 0, &mut self.arena, d)?;
+                obs.stage_end(Stage::Radar, Some(n));
                 self.observe(obs, Stage::Radar, n)?;
             } else {
                 self.load(inputs, Stage::Radar, n, range)?;
             }
             // Radar-assisted view transformation.
             if range.runs(Stage::Rvt) {
+                obs.stage_begin(Stage::Rvt, Some(n));
                 rvt::run(&cfg, &self.weights, n, &mut self.arena)?;
+                obs.stage_end(Stage::Rvt, Some(n));
                 self.observe(obs, Stage::Rvt, n)?;
             } else {
                 self.load(inputs, Stage::Rvt, n, range)?;
             }
             if range.runs(Stage::Pool) {
+                obs.stage_begin(Stage::Pool, Some(n));
                 pool::accumulate(&cfg, n, &mut self.arena)?;
+                obs.stage_end(Stage::Pool, Some(n));
             }
         }
         if range.runs(Stage::Pool) {
+            obs.stage_begin(Stage::Pool, None);
             pool::finish(&cfg, &mut self.arena)?;
+            obs.stage_end(Stage::Pool, None);
             let bev = self.arena.f32(BufferId::Bev)?;
             obs.stage_output(TensorName::PoolBev, None, bev);
         }

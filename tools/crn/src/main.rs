@@ -263,14 +263,13 @@ struct Collector {
 }
 
 impl Observer for Collector {
+    fn stage_begin(&mut self, _: Stage, _: Option<usize>) {
+        self.last = Instant::now();
+    }
+    fn stage_end(&mut self, stage: Stage, _: Option<usize>) {
+        *self.stage_ms.entry(stage.name()).or_default() += self.last.elapsed().as_secs_f64() * 1e3;
+    }
     fn stage_output(&mut self, name: TensorName, camera: Option<usize>, data: &[f32]) {
-        let now = Instant::now();
-        let stage = name.producer().name();
-        // Time since the previous output is charged to the producing stage once per camera.
-        if name.producer().outputs().first() == Some(&name) {
-            *self.stage_ms.entry(stage).or_default() += (now - self.last).as_secs_f64() * 1e3;
-        }
-        self.last = now;
         let full = self.tensors.entry(name.name()).or_insert_with(|| vec![0.0; name.len(&self.cfg)]);
         let off = camera.unwrap_or(0) * name.per_camera_len(&self.cfg);
         if let Some(dst) = full.get_mut(off..off + data.len()) {
