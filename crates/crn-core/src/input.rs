@@ -14,6 +14,40 @@ pub struct CameraCalib {
 }
 
 impl CameraCalib {
+    /// Floats of one camera in the flat layout: intrinsics (9), cam_to_ego (16), ida (16),
+    /// each row-major.
+    pub const FLOATS: usize = 41;
+
+    /// Reads one camera from the flat layout ([`CameraCalib::FLOATS`] values); `None` when
+    /// `v` is shorter.
+    pub fn from_floats(v: &[f32]) -> Option<Self> {
+        let v = v.get(..Self::FLOATS)?;
+        let mut c = CameraCalib { intrinsics: [[0.0; 3]; 3], cam_to_ego: [[0.0; 4]; 4], ida: [[0.0; 4]; 4] };
+        for (i, x) in v.iter().enumerate() {
+            match i {
+                0..=8 => c.intrinsics[i / 3][i % 3] = *x,
+                9..=24 => c.cam_to_ego[(i - 9) / 4][(i - 9) % 4] = *x,
+                _ => c.ida[(i - 25) / 4][(i - 25) % 4] = *x,
+            }
+        }
+        Some(c)
+    }
+
+    /// The flat layout of [`CameraCalib::from_floats`].
+    pub fn to_floats(&self) -> [f32; Self::FLOATS] {
+        let mut out = [0.0; Self::FLOATS];
+        let all = self
+            .intrinsics
+            .iter()
+            .flatten()
+            .chain(self.cam_to_ego.iter().flatten())
+            .chain(self.ida.iter().flatten());
+        for (o, &x) in out.iter_mut().zip(all) {
+            *o = x;
+        }
+        out
+    }
+
     /// True when every entry is finite.
     pub fn is_finite(&self) -> bool {
         self.intrinsics.iter().flatten().all(|v| v.is_finite())
@@ -44,3 +78,30 @@ pub mod radar_field {
 
 /// One radar point: `[x, y, z, rcs, vx_comp, vy_comp, sweep_index]` (see [`radar_field`]).
 pub type RadarPoint = [f32; radar_field::COUNT];
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn flat_layout_round_trips() {
+        let mut c = CameraCalib { intrinsics: [[0.0; 3]; 3], cam_to_ego: [[0.0; 4]; 4], ida: [[0.0; 4]; 4] };
+        let mut k = 0.0;
+        for v in c
+            .intrinsics
+            .iter_mut()
+            .flatten()
+            .chain(c.cam_to_ego.iter_mut().flatten())
+            .chain(c.ida.iter_mut().flatten())
+        {
+            *v = k;
+            k += 1.0;
+        }
+        let f = c.to_floats();
+        assert_eq!(f[9], 0.0 + 9.0);
+        assert_eq!(c.cam_to_ego[0][0], 9.0);
+        assert_eq!(c.ida[3][3], 40.0);
+        assert_eq!(CameraCalib::from_floats(&f), Some(c));
+        assert_eq!(CameraCalib::from_floats(&f[..40]), None);
+    }
+}

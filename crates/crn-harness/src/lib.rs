@@ -4,6 +4,7 @@
 
 pub mod aligned;
 pub mod checkpoint;
+pub mod fixture;
 pub mod inputs;
 pub mod metrics;
 pub mod reference;

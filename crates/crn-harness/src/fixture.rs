@@ -1,0 +1,101 @@
+//! Firmware fixtures: the built-in weights and scene of a configuration as raw little-endian
+//! files a firmware embeds with `include_bytes!`, and the host's CRC32 per stage output for the
+//! same run, so host and target can be compared byte for byte.
+//!
+//! Files written by [`write_fixture`]:
+//! - `weights.bin`: the engine blob (f32);
+//! - `neck.bin`: `camera.neck` (N, neck, H, W) as f32 LE;
+//! - `points.bin`: `radar.points` (P, 7) as f32 LE;
+//! - `calib.bin`: N × [`CameraCalib::FLOATS`] f32 LE (intrinsics, cam_to_ego, ida, row-major);
+//! - `host_crc.txt`: one line `CRC <tensor> <crc32 hex>` per stage output, as the firmware
+//!   prints them.
+
+use std::io;
+use std::path::Path;
+
+use crn_core::config::ModelConfig;
+use crn_core::input::{CameraCalib, RadarPoint};
+use crn_core::pipeline::{CrcObserver, Engine, FrameInputs, StageRange, TensorName};
+use crn_core::plan::plan;
+
+use crate::aligned::AlignedBuf;
+use crate::{checkpoint, scene, synthetic_weights};
+
+/// The inputs of one firmware run.
+#[derive(Clone, Debug)]
+pub struct Fixture {
+    /// Configuration.
+    pub cfg: ModelConfig,
+    /// Engine weight blob.
+    pub blob: Vec<u8>,
+    /// `camera.neck`.
+    pub neck: Vec<f32>,
+    /// `radar.points`.
+    pub points: Vec<RadarPoint>,
+    /// Calibration per camera.
+    pub calib: Vec<CameraCalib>,
+}
+
+/// The built-in synthetic weights and scene of `seed`.
+pub fn fixture(cfg: &ModelConfig, seed: u64) -> Fixture {
+    let sd = synthetic_weights::synthetic_state_dict(cfg, seed);
+    // The synthetic state dict always matches the manifest; a failure is a harness bug.
+    let blob = checkpoint::convert(cfg, &sd).unwrap_or_else(|r| panic!("synthetic weights: {r}"));
+    let sc = scene::synthetic_scene(cfg, seed);
+    Fixture { cfg: *cfg, blob, neck: sc.neck.data, points: sc.radar_points, calib: sc.calib }
+}
+
+fn f32_bytes<'a>(v: impl IntoIterator<Item = &'a f32>) -> Vec<u8> {
+    v.into_iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
+/// Runs the host engine on the fixture and returns the CRC32 of every stage output.
+pub fn host_crcs(f: &Fixture) -> crn_core::Result<Vec<(TensorName, u32)>> {
+    let blob = AlignedBuf::new(&f.blob);
+    let mut arena = AlignedBuf::zeroed(plan(&f.cfg).arena_bytes);
+    let mut engine = Engine::new(&f.cfg, blob.as_bytes(), arena.as_bytes_mut())?;
+    engine.set_calibration(&f.calib)?;
+    let inputs =
+        FrameInputs { radar_points: Some(&f.points), camera_neck: Some(&f.neck), ..FrameInputs::default() };
+    let mut crcs = CrcObserver::new();
+    engine.run(&inputs, StageRange::ALL, &mut crcs)?;
+    Ok(crcs.all().collect())
+}
+
+/// Writes the fixture files (see the module documentation) into `dir`.
+pub fn write_fixture(f: &Fixture, dir: &Path) -> io::Result<()> {
+    std::fs::create_dir_all(dir)?;
+    std::fs::write(dir.join("weights.bin"), &f.blob)?;
+    std::fs::write(dir.join("neck.bin"), f32_bytes(&f.neck))?;
+    std::fs::write(dir.join("points.bin"), f32_bytes(f.points.iter().flatten()))?;
+    let calib: Vec<f32> = f.calib.iter().flat_map(|c| c.to_floats()).collect();
+    std::fs::write(dir.join("calib.bin"), f32_bytes(&calib))?;
+    let crcs = host_crcs(f).map_err(|e| io::Error::other(e.to_string()))?;
+    let text: String = crcs.iter().map(|(t, c)| format!("CRC {} {c:08x}\n", t.name())).collect();
+    std::fs::write(dir.join("host_crc.txt"), text)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crn_core::config::TINY;
+
+    #[test]
+    fn files_round_trip_and_crcs_are_stable() {
+        let f = fixture(&TINY, 0);
+        let dir = std::env::temp_dir().join(format!("crn-fixture-{}", std::process::id()));
+        write_fixture(&f, &dir).unwrap();
+        let calib = std::fs::read(dir.join("calib.bin")).unwrap();
+        let floats: Vec<f32> =
+            calib.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+        for (n, c) in f.calib.iter().enumerate() {
+            assert_eq!(CameraCalib::from_floats(&floats[n * CameraCalib::FLOATS..]), Some(*c));
+        }
+        let points = std::fs::read(dir.join("points.bin")).unwrap();
+        assert_eq!(points.len(), f.points.len() * 7 * 4);
+        let text = std::fs::read_to_string(dir.join("host_crc.txt")).unwrap();
+        assert_eq!(text.lines().count(), 6);
+        assert_eq!(host_crcs(&f).unwrap(), host_crcs(&fixture(&TINY, 0)).unwrap());
+        assert_ne!(host_crcs(&f).unwrap(), host_crcs(&fixture(&TINY, 1)).unwrap());
+    }
+}
