@@ -3,7 +3,7 @@
 //! Each stage is compared with its inputs taken from the engine's own previous outputs, so a
 //! stage's error is measured alone; the reference never calls crn-core kernels.
 
-use crn_core::config::{ModelConfig, CRN_R18, TINY};
+use crn_core::config::{CRN_R18, CRN_R18_ONE_CAMERA, TINY};
 use crn_core::pipeline::{FrameInputs, Stage, StageRange, TensorName as T};
 use crn_harness::reference as r;
 use crn_harness::rng::Rng;
@@ -86,8 +86,7 @@ fn tiny_every_stage_matches_the_f64_reference() {
 fn crn_r18_full_size_single_camera_matches_the_f64_reference() {
     // Full CRN-R18 shapes per camera (256-ch neck, 16×44, D = 70, 140×88 radar canvas,
     // 128×128 BEV); one camera (FRONT_LEFT) keeps the f64 reference within seconds.
-    let cfg = ModelConfig { cameras: 1, ..CRN_R18 };
-    check_all_stages(&Setup::new(&cfg, 3));
+    check_all_stages(&Setup::new(&CRN_R18_ONE_CAMERA, 3));
 }
 
 #[test]

@@ -427,9 +427,15 @@ pub const TINY: ModelConfig = ModelConfig {
     z_max_m: 3.0,
 };
 
+/// CRN-R18 with a single camera (FRONT_LEFT): every stage at full size per camera, one camera's
+/// work per frame. Used for full-size checks that must stay fast (the f64 reference, firmware
+/// under emulation).
+pub const CRN_R18_ONE_CAMERA: ModelConfig = ModelConfig { name: "crn-r18-1cam", cameras: 1, ..CRN_R18 };
+
 /// Every shipped configuration, in the order `crn plan` lists them.
-pub const ALL_CONFIGS: [&ModelConfig; 7] = [
+pub const ALL_CONFIGS: [&ModelConfig; 8] = [
     &CRN_R18,
+    &CRN_R18_ONE_CAMERA,
     &CRN_R18_RANGE_51,
     &CRN_R18_RANGE_77,
     &CRN_R18_RANGE_102,
