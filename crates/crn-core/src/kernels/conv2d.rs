@@ -114,106 +114,184 @@ pub fn conv2d_spec(p: &Conv2d, input: &[f32], weight: &[f32], bias: &[f32], out:
     Ok(())
 }
 
-/// Output channels per register tile.
+/// Output channels per register tile (the tile loop below names the four weight rows).
 const TILE_OC: usize = 4;
-/// Output columns per register tile.
-const TILE_OX: usize = 8;
+/// Output columns per register tile: 4×8 sums are eight 4-lane vectors (SSE2, NEON); the scalar
+/// FPU of a Cortex-M has 32 single registers, so there a 4×4 tile avoids spilling.
+const TILE_OX: usize = if cfg!(target_arch = "arm") { 4 } else { 8 };
+/// Capacity of the stack buffer of staged (padded) input rows, in f32.
+const STAGE_LEN: usize = if cfg!(target_pointer_width = "64") { 4096 } else { 1024 };
 
-/// The engine's convolution. Output channels are processed in blocks of [`TILE_OC`] and each
-/// output row in tiles of [`TILE_OX`] columns; a tile keeps its 4×8 sums in registers while it
-/// walks (ic, ky, kx) in the specification's order (a short last block of channels repeats its
-/// last channel and discards the copies; a row's last tile is shifted left to end at the row's
-/// end, recomputing a few identical values). Every output element therefore receives the same
-/// terms in the same order as [`conv2d_spec`]: the results are byte-identical (tested).
+/// The engine's convolution, byte-identical to [`conv2d_spec`] (tested).
+///
+/// For each output row, the `k` padded input rows a block of input channels needs are first
+/// copied into a stack buffer, with the padding written out (zeros or reflected values), so
+/// every tap then reads the buffer without a bounds or padding test. A tile of [`TILE_OC`]
+/// channels × [`TILE_OX`] columns keeps its sums in registers while it walks (ic, ky, kx) in the
+/// specification's order; between input-channel blocks the running sums are parked in `out`
+/// (an exact f32 store and reload), and the activation is applied after the last block. Padded
+/// taps are multiplied like any other (`w·0.0` is added, as the contract says). A short last
+/// block of channels repeats its last channel and a row's last tile computes a few columns past
+/// the row end (reading the buffer's zero tail); those copies are discarded. Every output element
+/// therefore receives the same terms in the same order as the specification.
 pub fn conv2d(p: &Conv2d, input: &[f32], weight: &[f32], bias: &[f32], out: &mut [f32]) -> Result<()> {
     p.validate(input.len(), weight.len(), bias.len(), out.len())?;
-    let (oh, ow) = p.out_hw();
-    let (k, s, pad) = (p.k, p.stride, p.pad);
-    if k > MAX_K {
+    // Constant kernel size and stride for the shapes CRN runs, so the tap loops unroll.
+    match (p.k, p.stride) {
+        (1, 1) => staged(p, 1, 1, input, weight, bias, out),
+        (2, 2) => staged(p, 2, 2, input, weight, bias, out),
+        (3, 1) => staged(p, 3, 1, input, weight, bias, out),
+        (3, 2) => staged(p, 3, 2, input, weight, bias, out),
+        (k, s) => staged(p, k, s, input, weight, bias, out),
+    }
+}
+
+/// [`conv2d`] for kernel size `k` and stride `s` (`p` validated; inlined so constants propagate).
+#[inline(always)]
+fn staged(
+    p: &Conv2d,
+    k: usize,
+    s: usize,
+    input: &[f32],
+    weight: &[f32],
+    bias: &[f32],
+    out: &mut [f32],
+) -> Result<()> {
+    // Tiles per column segment: k staged rows of (tiles·TILE_OX − 1)·s + k values must fit.
+    let max_tiles =
+        (STAGE_LEN / k + s).checked_sub(k).zip(TILE_OX.checked_mul(s)).map_or(0, |(room, step)| room / step);
+    if max_tiles == 0 || p.in_ch == 0 || p.in_h == 0 || p.in_w == 0 {
+        // Degenerate or oversized geometry: the specification handles it.
         return conv2d_spec(p, input, weight, bias, out);
     }
+    let (oh, ow) = p.out_hw();
+    let kk = k * k;
+    let per_oc = p.in_ch * kk;
     let plane_in = p.in_h * p.in_w;
     let plane_out = oh * ow;
-    let per_oc = p.in_ch * k * k;
-    let mut oc0 = 0;
-    while oc0 < p.out_ch {
-        let block = (p.out_ch - oc0).min(TILE_OC);
-        let mut ws: [&[f32]; TILE_OC] = [&[]; TILE_OC];
-        let mut bs = [0.0f32; TILE_OC];
-        for (o, (w, b)) in ws.iter_mut().zip(bs.iter_mut()).enumerate() {
-            let oc = oc0 + o.min(block - 1);
-            *w = &weight[oc * per_oc..(oc + 1) * per_oc];
-            *b = bias[oc];
-        }
-        for oy in 0..oh {
-            let mut rows = [None; MAX_K];
-            for (ky, r) in rows.iter_mut().enumerate().take(k) {
-                *r = source((oy * s + ky) as isize - pad as isize, p.in_h, p.mode);
-            }
-            let mut ox = 0;
-            while ox < ow {
-                let width = (ow - ox).min(TILE_OX);
-                if width < TILE_OX && ow >= TILE_OX {
-                    ox = ow - TILE_OX;
-                }
-                let width = width.max((ow - ox).min(TILE_OX));
-                // Every tap of the tile inside the row: contiguous (or strided) loads.
-                let interior = ox * s >= pad && (ox + TILE_OX - 1) * s + k <= p.in_w + pad;
-                let mut acc = [[0.0f32; TILE_OX]; TILE_OC];
-                for (a, &b) in acc.iter_mut().zip(&bs) {
-                    *a = [b; TILE_OX];
-                }
-                for ic in 0..p.in_ch {
-                    let in_plane = &input[ic * plane_in..(ic + 1) * plane_in];
-                    for (ky, row) in rows.iter().enumerate().take(k) {
-                        for kx in 0..k {
-                            let mut xs = [0.0f32; TILE_OX];
-                            if let Some(iy) = *row {
-                                let in_row = &in_plane[iy * p.in_w..(iy + 1) * p.in_w];
-                                if interior {
-                                    let base = ox * s + kx - pad;
-                                    if s == 1 {
-                                        xs.copy_from_slice(&in_row[base..base + TILE_OX]);
-                                    } else {
-                                        for (j, x) in xs.iter_mut().enumerate() {
-                                            *x = in_row[base + j * s];
-                                        }
-                                    }
-                                } else {
-                                    for (j, x) in xs.iter_mut().enumerate().take(width) {
-                                        let ix = ((ox + j) * s + kx) as isize - pad as isize;
-                                        if let Some(i) = source(ix, p.in_w, p.mode) {
-                                            *x = in_row[i];
-                                        }
-                                    }
-                                }
-                            }
-                            let t = (ic * k + ky) * k + kx;
-                            for (a, w) in acc.iter_mut().zip(&ws) {
-                                let wv = w[t];
-                                for j in 0..TILE_OX {
-                                    a[j] += wv * xs[j];
-                                }
-                            }
+    let mut stage = [0.0f32; STAGE_LEN];
+    let mut ox0 = 0;
+    while ox0 < ow {
+        let seg = (ow - ox0).min(max_tiles * TILE_OX);
+        let tiles = seg.div_ceil(TILE_OX);
+        let row_len = (tiles * TILE_OX - 1) * s + k;
+        let ic_block = STAGE_LEN / (k * row_len);
+        // Input column of staged position 0.
+        let col0 = (ox0 * s) as isize - p.pad as isize;
+        let mut ic0 = 0;
+        while ic0 < p.in_ch {
+            let n_ic = (p.in_ch - ic0).min(ic_block);
+            let (first, last) = (ic0 == 0, ic0 + n_ic == p.in_ch);
+            let planes = &input[ic0 * plane_in..(ic0 + n_ic) * plane_in];
+            for oy in 0..oh {
+                let rows = &mut stage[..n_ic * k * row_len];
+                for (plane, rows) in planes.chunks_exact(plane_in).zip(rows.chunks_exact_mut(k * row_len)) {
+                    for (ky, dst) in rows.chunks_exact_mut(row_len).enumerate() {
+                        match source((oy * s + ky) as isize - p.pad as isize, p.in_h, p.mode) {
+                            Some(y) => stage_row(&plane[y * p.in_w..(y + 1) * p.in_w], dst, col0, p.mode),
+                            None => dst.fill(0.0),
                         }
                     }
                 }
-                for (o, a) in acc.iter().enumerate().take(block) {
-                    let dst = &mut out[(oc0 + o) * plane_out + oy * ow + ox..][..width];
-                    for (d, &v) in dst.iter_mut().zip(a) {
-                        *d = p.act.apply(v);
+                let rows = &stage[..n_ic * k * row_len];
+                let mut oc0 = 0;
+                while oc0 < p.out_ch {
+                    let block = (p.out_ch - oc0).min(TILE_OC);
+                    let ws: [&[f32]; TILE_OC] = core::array::from_fn(|o| {
+                        let oc = oc0 + o.min(block - 1);
+                        &weight[oc * per_oc + ic0 * kk..][..n_ic * kk]
+                    });
+                    for t in 0..tiles {
+                        let ox = ox0 + t * TILE_OX;
+                        let width = (ox0 + seg - ox).min(TILE_OX);
+                        let at = |o: usize| (oc0 + o) * plane_out + oy * ow + ox;
+                        let mut acc = [[0.0f32; TILE_OX]; TILE_OC];
+                        for (o, a) in acc.iter_mut().enumerate().take(block) {
+                            if first {
+                                *a = [bias[oc0 + o]; TILE_OX];
+                            } else {
+                                a[..width].copy_from_slice(&out[at(o)..][..width]);
+                            }
+                        }
+                        let acc = tile(acc, &ws, rows, t * TILE_OX * s, k, s, row_len);
+                        for (o, a) in acc.iter().enumerate().take(block) {
+                            let dst = &mut out[at(o)..][..width];
+                            if last {
+                                for (d, &v) in dst.iter_mut().zip(a) {
+                                    *d = p.act.apply(v);
+                                }
+                            } else {
+                                dst.copy_from_slice(&a[..width]);
+                            }
+                        }
                     }
+                    oc0 += block;
                 }
-                ox += width;
             }
+            ic0 += n_ic;
         }
-        oc0 += block;
+        ox0 += seg;
     }
     Ok(())
 }
 
-/// Largest kernel the tiled path handles (larger kernels run the specification).
-const MAX_K: usize = 8;
+/// Writes `dst[q]` = the input value at padded column `col0 + q` of row `src` (zero or reflected
+/// outside the row; zero past the padded width, which only discarded columns read).
+fn stage_row(src: &[f32], dst: &mut [f32], col0: isize, mode: Padding) {
+    let (n, len) = (src.len() as isize, dst.len() as isize);
+    let lo = (-col0).max(0).min(len);
+    let hi = (n - col0).max(lo).min(len);
+    if lo < hi {
+        dst[lo as usize..hi as usize].copy_from_slice(&src[(col0 + lo) as usize..(col0 + hi) as usize]);
+    }
+    for q in (0..lo).chain(hi..len) {
+        dst[q as usize] = source(col0 + q, src.len(), mode).map_or(0.0, |i| src[i]);
+    }
+}
+
+/// Adds to the sums `acc` of one tile the terms of every staged row in `rows` (`k` rows of
+/// `row_len` per input channel, in (ic, ky) order), the tile starting at staged column `col`;
+/// `ws` are the tile's weight rows over the same channels, `k` weights per (ic, ky).
+#[inline(always)]
+fn tile(
+    mut acc: [[f32; TILE_OX]; TILE_OC],
+    ws: &[&[f32]; TILE_OC],
+    rows: &[f32],
+    col: usize,
+    k: usize,
+    s: usize,
+    row_len: usize,
+) -> [[f32; TILE_OX]; TILE_OC] {
+    let span = (TILE_OX - 1) * s + k;
+    let [w0, w1, w2, w3] = *ws;
+    let taps = w0
+        .chunks_exact(k)
+        .zip(w1.chunks_exact(k))
+        .zip(w2.chunks_exact(k))
+        .zip(w3.chunks_exact(k))
+        .zip(rows.chunks_exact(row_len));
+    for ((((w0, w1), w2), w3), row) in taps {
+        let win = &row[col..][..span];
+        let w = [w0, w1, w2, w3];
+        for kx in 0..k {
+            // Stride 1 as one contiguous copy: LLVM then emits plain vector loads.
+            let x: [f32; TILE_OX] = if s == 1 {
+                let mut x = [0.0; TILE_OX];
+                x.copy_from_slice(&win[kx..kx + TILE_OX]);
+                x
+            } else {
+                core::array::from_fn(|j| win[kx + j * s])
+            };
+            for (a, w) in acc.iter_mut().zip(&w) {
+                let wv = w[kx];
+                for (a, &x) in a.iter_mut().zip(&x) {
+                    *a += wv * x;
+                }
+            }
+        }
+    }
+    acc
+}
 
 #[cfg(test)]
 mod tests {
@@ -254,38 +332,88 @@ mod tests {
         assert_eq!(out[8], 57.0);
     }
 
+    /// Random values in [−1, 1) with some exact zeros of both signs (the sign of a zero sum
+    /// depends on the padded `w·0.0` terms being added).
+    fn values(n: usize, seed: &mut u64) -> std::vec::Vec<f32> {
+        (0..n)
+            .map(|i| match i % 11 {
+                3 => 0.0,
+                7 => -0.0,
+                _ => lcg(seed),
+            })
+            .collect()
+    }
+
+    /// Runs `conv2d` and `conv2d_spec` on random data and compares the output bits.
+    fn check_bytes(p: &Conv2d, seed: &mut u64) {
+        let (oh, ow) = p.out_hw();
+        let input = values(p.in_ch * p.in_h * p.in_w, seed);
+        let wt = values(p.out_ch * p.in_ch * p.k * p.k, seed);
+        let mut b = values(p.out_ch, seed);
+        if let Some(b0) = b.first_mut() {
+            *b0 = -0.0;
+        }
+        let mut a = std::vec![f32::NAN; p.out_ch * oh * ow];
+        let mut r = std::vec![0.0f32; p.out_ch * oh * ow];
+        conv2d(p, &input, &wt, &b, &mut a).unwrap();
+        conv2d_spec(p, &input, &wt, &b, &mut r).unwrap();
+        let ab: std::vec::Vec<u32> = a.iter().map(|v| v.to_bits()).collect();
+        let rb: std::vec::Vec<u32> = r.iter().map(|v| v.to_bits()).collect();
+        assert_eq!(ab, rb, "{p:?}");
+    }
+
     #[test]
     fn fast_equals_spec_bytes() {
         let mut seed = 1u64;
-        let cases = [
-            (3, 7, 9, 5, 3, 1, 1, Padding::Zeros),
-            (3, 7, 9, 5, 3, 1, 1, Padding::Reflect),
-            (4, 8, 6, 3, 3, 2, 1, Padding::Reflect),
-            (4, 9, 7, 3, 3, 2, 1, Padding::Zeros),
-            (2, 6, 8, 4, 2, 2, 0, Padding::Zeros),
-            (5, 4, 4, 6, 1, 1, 0, Padding::Zeros),
-            (2, 5, 5, 2, 7, 2, 3, Padding::Zeros),
-            (3, 5, 21, 9, 3, 1, 1, Padding::Zeros),
-            (3, 6, 21, 8, 3, 1, 1, Padding::Reflect),
-            (2, 9, 37, 5, 3, 2, 1, Padding::Reflect),
-            (4, 4, 19, 6, 1, 1, 0, Padding::Zeros),
-            (2, 8, 18, 4, 2, 2, 0, Padding::Zeros),
-        ];
-        for &(ic, h, w, oc, k, s, pad, mode) in &cases {
-            for act in [Activation::None, Activation::Relu] {
-                let p = Conv2d { in_ch: ic, in_h: h, in_w: w, out_ch: oc, k, stride: s, pad, mode, act };
-                let (oh, ow) = p.out_hw();
-                let input: std::vec::Vec<f32> = (0..ic * h * w).map(|_| lcg(&mut seed)).collect();
-                let wt: std::vec::Vec<f32> = (0..oc * ic * k * k).map(|_| lcg(&mut seed)).collect();
-                let b: std::vec::Vec<f32> = (0..oc).map(|_| lcg(&mut seed)).collect();
-                let mut a = std::vec![0.0f32; oc * oh * ow];
-                let mut r = a.clone();
-                conv2d(&p, &input, &wt, &b, &mut a).unwrap();
-                conv2d_spec(&p, &input, &wt, &b, &mut r).unwrap();
-                let ab: std::vec::Vec<u32> = a.iter().map(|v| v.to_bits()).collect();
-                let rb: std::vec::Vec<u32> = r.iter().map(|v| v.to_bits()).collect();
-                assert_eq!(ab, rb, "{p:?}");
+        let mut swept = 0;
+        // Every kernel size CRN uses plus 7, both strides, pads 0..3, both modes, widths below,
+        // at and above the tile width, channel counts around the tile height.
+        for k in [1, 2, 3, 7] {
+            for stride in [1, 2] {
+                for pad in 0..=3 {
+                    for mode in [Padding::Zeros, Padding::Reflect] {
+                        for (i, in_w) in [1, 3, 8, 9, 17, 21, 40].into_iter().enumerate() {
+                            let in_h = [5, 9, 4, 8][(k + pad + i) % 4];
+                            let (in_ch, out_ch) = [(1, 1), (3, 5), (4, 4), (5, 9), (2, 7)][(i + pad) % 5];
+                            let act =
+                                if (k + pad + i) % 2 == 0 { Activation::Relu } else { Activation::None };
+                            let p = Conv2d { in_ch, in_h, in_w, out_ch, k, stride, pad, mode, act };
+                            if p.validate(p.in_ch * in_h * in_w, 0, 0, 0)
+                                == Err(Error::ShapeMismatch { expected: k, got: in_h.min(in_w) })
+                            {
+                                continue;
+                            }
+                            check_bytes(&p, &mut seed);
+                            swept += 1;
+                        }
+                    }
+                }
             }
+        }
+        assert!(swept > 300, "{swept} shapes swept");
+        let shapes = [
+            // Several input-channel blocks (sums parked in `out` between blocks), both activations.
+            (37, 9, 40, 6, 3, 1, 1, Padding::Zeros, Activation::Relu),
+            (37, 9, 40, 6, 3, 1, 1, Padding::Reflect, Activation::None),
+            (29, 10, 44, 5, 3, 2, 1, Padding::Reflect, Activation::Relu),
+            (70, 3, 30, 3, 1, 1, 0, Padding::Zeros, Activation::Relu),
+            (19, 8, 60, 3, 2, 2, 0, Padding::Zeros, Activation::None),
+            // Rows wider than one staged segment.
+            (2, 8, 700, 3, 7, 1, 3, Padding::Reflect, Activation::None),
+            (1, 3, 1300, 2, 3, 1, 1, Padding::Zeros, Activation::Relu),
+            (3, 9, 1200, 2, 3, 2, 1, Padding::Reflect, Activation::None),
+            // Other kernel sizes and strides (runtime k and stride), k above the old limit.
+            (3, 11, 13, 5, 5, 3, 2, Padding::Reflect, Activation::Relu),
+            (2, 12, 12, 3, 9, 1, 4, Padding::Zeros, Activation::None),
+            // A stride too large to stage (the specification runs).
+            (2, 4, 1300, 3, 3, 700, 1, Padding::Zeros, Activation::None),
+            // Degenerate inputs: no rows (all padding), no input channels.
+            (2, 0, 5, 3, 3, 1, 2, Padding::Zeros, Activation::None),
+            (0, 4, 4, 3, 3, 1, 1, Padding::Zeros, Activation::Relu),
+            (3, 4, 4, 0, 3, 1, 1, Padding::Zeros, Activation::Relu),
+        ];
+        for (in_ch, in_h, in_w, out_ch, k, stride, pad, mode, act) in shapes {
+            check_bytes(&Conv2d { in_ch, in_h, in_w, out_ch, k, stride, pad, mode, act }, &mut seed);
         }
     }
 
