@@ -158,8 +158,11 @@ fn staged(
     out: &mut [f32],
 ) -> Result<()> {
     // Tiles per column segment: k staged rows of (tiles·TILE_OX − 1)·s + k values must fit.
-    let max_tiles =
-        (STAGE_LEN / k + s).checked_sub(k).zip(TILE_OX.checked_mul(s)).map_or(0, |(room, step)| room / step);
+    let max_tiles = (STAGE_LEN / k)
+        .saturating_add(s)
+        .checked_sub(k)
+        .zip(TILE_OX.checked_mul(s))
+        .map_or(0, |(room, step)| room / step);
     if max_tiles == 0 || p.in_ch == 0 || p.in_h == 0 || p.in_w == 0 {
         // Degenerate or oversized geometry: the specification handles it.
         return conv2d_spec(p, input, weight, bias, out);
