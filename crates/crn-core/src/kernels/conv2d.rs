@@ -37,25 +37,35 @@ pub struct Conv2d {
 impl Conv2d {
     /// Output rows and columns.
     pub const fn out_hw(&self) -> (usize, usize) {
-        let h = (self.in_h + 2 * self.pad).saturating_sub(self.k) / self.stride + 1;
-        let w = (self.in_w + 2 * self.pad).saturating_sub(self.k) / self.stride + 1;
+        // Saturating and with stride ≥ 1, so any geometry gives a value (validation rejects
+        // the absurd ones before a kernel runs).
+        let s = if self.stride == 0 { 1 } else { self.stride };
+        let h = self.in_h.saturating_add(self.pad.saturating_mul(2)).saturating_sub(self.k) / s + 1;
+        let w = self.in_w.saturating_add(self.pad.saturating_mul(2)).saturating_sub(self.k) / s + 1;
         (h, w)
     }
 
     fn validate(&self, input: usize, weight: usize, bias: usize, out: usize) -> Result<()> {
+        let bad = Error::ShapeMismatch { expected: self.k, got: self.in_h.min(self.in_w) };
+        // Every size product is checked: an absurd geometry is an error, never an overflow.
+        let mul = |a: usize, b: usize| a.checked_mul(b).ok_or(bad);
+        let padded_h = mul(2, self.pad)?.checked_add(self.in_h).ok_or(bad)?;
+        let padded_w = mul(2, self.pad)?.checked_add(self.in_w).ok_or(bad)?;
         if self.k == 0
             || self.stride == 0
-            || self.in_h + 2 * self.pad < self.k
-            || self.in_w + 2 * self.pad < self.k
+            || padded_h < self.k
+            || padded_w < self.k
             || (self.mode == Padding::Reflect && (self.pad >= self.in_h || self.pad >= self.in_w))
+            || isize::try_from(padded_h).is_err()
+            || isize::try_from(padded_w).is_err()
         {
-            return Err(Error::ShapeMismatch { expected: self.k, got: self.in_h.min(self.in_w) });
+            return Err(bad);
         }
         let (oh, ow) = self.out_hw();
-        check_len(self.in_ch * self.in_h * self.in_w, input)?;
-        check_len(self.out_ch * self.in_ch * self.k * self.k, weight)?;
+        check_len(mul(mul(self.in_ch, self.in_h)?, self.in_w)?, input)?;
+        check_len(mul(mul(self.out_ch, self.in_ch)?, mul(self.k, self.k)?)?, weight)?;
         check_len(self.out_ch, bias)?;
-        check_len(self.out_ch * oh * ow, out)
+        check_len(mul(mul(self.out_ch, oh)?, ow)?, out)
     }
 }
 
@@ -418,6 +428,24 @@ mod tests {
         for (in_ch, in_h, in_w, out_ch, k, stride, pad, mode, act) in shapes {
             check_bytes(&Conv2d { in_ch, in_h, in_w, out_ch, k, stride, pad, mode, act }, &mut seed);
         }
+    }
+
+    #[test]
+    fn absurd_geometry_is_an_error_not_an_overflow() {
+        let p = Conv2d {
+            in_ch: usize::MAX / 2,
+            in_h: 3,
+            in_w: 3,
+            out_ch: 1,
+            k: 3,
+            stride: 1,
+            pad: 1,
+            mode: Padding::Zeros,
+            act: Activation::None,
+        };
+        assert!(conv2d(&p, &[0.0; 9], &[0.0; 9], &[0.0], &mut [0.0; 9]).is_err());
+        let p = Conv2d { in_ch: 1, pad: usize::MAX / 2, ..p };
+        assert!(conv2d(&p, &[0.0; 9], &[0.0; 9], &[0.0], &mut [0.0; 9]).is_err());
     }
 
     #[test]
