@@ -1,6 +1,6 @@
 //! Independent f64 reference of CRN's front half (CRN-SPEC §1–§4, §9, §10, §13 and
 //! `docs/front-half-rules.md`): geometry tables, DepthNet, the radar stream, RVT and voxel
-//! pooling.
+//! pooling; and of MFA with sparse top-k aggregation (CRN-SPEC §5, §12.1; module `mfa`).
 //!
 //! Written from the specification only, with plain loops in f64; it never calls crn-core's
 //! kernels, stages, geometry or layer manifest. Weight names are derived here from CRN-SPEC §9
@@ -11,6 +11,7 @@
 
 pub mod camera;
 pub mod geometry;
+pub mod mfa;
 pub mod nn;
 pub mod pool;
 pub mod radar;
@@ -18,6 +19,7 @@ pub mod rvt;
 
 pub use camera::{camera, CameraOut};
 pub use geometry::{geometry, Geometry};
+pub use mfa::{confidence_map, mfa_dense, mfa_queries, mfa_queries_rewrite, mfa_sparse, top_k, MfaDims};
 pub use nn::{batch_norm, conv2d, conv_transpose2d, linear, relu, sigmoid, softmax_channels};
 pub use pool::pool;
 pub use radar::{radar, radar_from_canvas, RadarCounts, RadarOut};
