@@ -85,10 +85,30 @@ pub struct ModelConfig {
     pub z_min_m: f32,
     /// Upper z bound of the single BEV voxel (3 m).
     pub z_max_m: f32,
+    /// MFA embedding width E (128): queries, values and the positional encoding (E/2 per axis).
+    pub mfa_embed: usize,
+    /// MFA attention heads (4 in the released code); each head owns E / heads channels.
+    pub mfa_heads: usize,
+    /// MFA sampling points K per head and modality (4).
+    pub mfa_points: usize,
+    /// MFA layers (6).
+    pub mfa_layers: usize,
+    /// MFA feed-forward hidden width (256).
+    pub mfa_ffn: usize,
+    /// MFA queries N_k (CRN-SPEC §12.1): 0 = dense (every BEV cell is a query, the reference);
+    /// otherwise the N_k cells of highest confidence. Not part of the fingerprint: one weight
+    /// blob serves dense and sparse runs.
+    pub mfa_top_k: usize,
 }
 
 /// Largest camera count any configuration may use (diagnostics arrays are sized by it).
 pub const MAX_CAMERAS: usize = 8;
+
+/// Largest number of MFA layers (bounds the weight manifest).
+pub const MAX_MFA_LAYERS: usize = 8;
+
+/// MFA modalities M (image, radar).
+pub const MFA_MODALITIES: usize = 2;
 
 /// Why a configuration is inconsistent.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -107,6 +127,9 @@ pub enum ConfigError {
     Capacity,
     /// Depth range does not start in front of the camera, or a step is not positive.
     DepthRange,
+    /// MFA dimensions inconsistent: zero, embed not divisible by the heads or not even, more
+    /// than [`MAX_MFA_LAYERS`] layers, or more BEV cells than a `u32` index holds.
+    Mfa,
 }
 
 impl ModelConfig {
@@ -198,6 +221,32 @@ impl ModelConfig {
         (resized_h - self.image_h) as f32
     }
 
+    /// Channels per MFA head (E / heads = 32).
+    pub const fn mfa_head_dim(&self) -> usize {
+        self.mfa_embed / self.mfa_heads
+    }
+    /// Sampling offsets per query: heads · M · K · 2 (64), order (head, modality, point, xy).
+    pub const fn mfa_offsets(&self) -> usize {
+        self.mfa_heads * MFA_MODALITIES * self.mfa_points * 2
+    }
+    /// Attention logits per query: heads · M · K (32), order (head, modality, point).
+    pub const fn mfa_logits(&self) -> usize {
+        self.mfa_heads * MFA_MODALITIES * self.mfa_points
+    }
+    /// True when MFA runs on the top-k cells only (CRN-SPEC §12.1).
+    pub const fn mfa_sparse(&self) -> bool {
+        self.mfa_top_k > 0
+    }
+    /// Number of MFA queries: every cell when dense, else min(N_k, cells) (N_k at or above the
+    /// cell count selects every cell).
+    pub const fn mfa_queries(&self) -> usize {
+        if self.mfa_top_k == 0 || self.mfa_top_k > self.bev_cells() {
+            self.bev_cells()
+        } else {
+            self.mfa_top_k
+        }
+    }
+
     /// Checks the consistency rules listed in the module documentation.
     pub const fn check(&self) -> Result<(), ConfigError> {
         if self.cameras == 0 || self.cameras > MAX_CAMERAS {
@@ -261,6 +310,18 @@ impl ModelConfig {
         {
             return Err(ConfigError::Capacity);
         }
+        if self.mfa_embed == 0
+            || self.mfa_heads == 0
+            || self.mfa_points == 0
+            || self.mfa_layers == 0
+            || self.mfa_ffn == 0
+            || self.mfa_embed % self.mfa_heads != 0
+            || self.mfa_embed % 2 != 0
+            || self.mfa_layers > MAX_MFA_LAYERS
+            || self.bev_cells() > u32::MAX as usize
+        {
+            return Err(ConfigError::Mfa);
+        }
         Ok(())
     }
 
@@ -270,7 +331,8 @@ impl ModelConfig {
     }
 
     /// Fingerprint of every dimension (FNV-1a, 64 bit). A weight blob records the fingerprint
-    /// of the configuration it was converted for; the engine refuses any other.
+    /// of the configuration it was converted for; the engine refuses any other. `mfa_top_k`
+    /// (and the name) are excluded: the weights do not depend on them.
     pub const fn fingerprint(&self) -> u64 {
         let mut h = Fnv::new();
         h = h.usize(self.cameras).usize(self.raw_image_w).usize(self.raw_image_h);
@@ -291,6 +353,8 @@ impl ModelConfig {
         h = h.f32(self.rcs_mean).f32(self.rcs_std).f32(self.speed_mean).f32(self.speed_std);
         h = h.usize(self.bev_x).usize(self.bev_y).f32(self.bev_cell_m).f32(self.bev_min_m);
         h = h.f32(self.z_min_m).f32(self.z_max_m);
+        h = h.usize(self.mfa_embed).usize(self.mfa_heads).usize(self.mfa_points);
+        h = h.usize(self.mfa_layers).usize(self.mfa_ffn);
         h.0
     }
 }
@@ -364,7 +428,22 @@ pub const CRN_R18: ModelConfig = ModelConfig {
     bev_min_m: -51.2,
     z_min_m: -5.0,
     z_max_m: 3.0,
+    mfa_embed: 128,
+    mfa_heads: 4,
+    mfa_points: 4,
+    mfa_layers: 6,
+    mfa_ffn: 256,
+    mfa_top_k: 0,
 };
+
+/// `cfg` with MFA on the `top_k` cells of highest confidence (0 = dense). The fingerprint is
+/// unchanged, so the same weight blob serves every choice.
+pub const fn with_top_k(cfg: &ModelConfig, top_k: usize) -> ModelConfig {
+    ModelConfig { mfa_top_k: top_k, ..*cfg }
+}
+
+/// Top-k of the paper's long-range experiment (CRN-SPEC §11, §12.1).
+pub const SPARSE_TOP_K: usize = 4096;
 
 /// The range family of CRN-SPEC §12.2: cell size 0.8 m, X = Y = 2R / 0.8, D = round(70·R/51.2),
 /// radar canvas rows 2·D.
@@ -389,7 +468,8 @@ pub const CRN_R18_RANGE_205: ModelConfig = range_config("crn-r18-205m", 204.8);
 /// width: 6 cameras, 64×176 input (4×11 features at stride 16), neck 32 ch, DepthNet mid 32,
 /// C = 16, D = 14 over [2, 13.2) m, radar canvas 28×22, 128 points and 128 pillars per camera,
 /// PFN 8/16, SECOND 16/32/64 with one extra conv per stage, radar FPN 8 per branch, head mid 24,
-/// BEV 32×32 at 0.8 m (±12.8 m).
+/// BEV 32×32 at 0.8 m (±12.8 m); MFA embed 32 (4 heads of 8 channels), K = 4, 2 layers, FFN 64,
+/// dense ([`TINY_SPARSE`]: top-k 256 of the 1024 cells).
 pub const TINY: ModelConfig = ModelConfig {
     name: "tiny",
     cameras: 6,
@@ -425,6 +505,12 @@ pub const TINY: ModelConfig = ModelConfig {
     bev_min_m: -12.8,
     z_min_m: -5.0,
     z_max_m: 3.0,
+    mfa_embed: 32,
+    mfa_heads: 4,
+    mfa_points: 4,
+    mfa_layers: 2,
+    mfa_ffn: 64,
+    mfa_top_k: 0,
 };
 
 /// CRN-R18 with a single camera (FRONT_LEFT): every stage at full size per camera, one camera's
@@ -432,8 +518,30 @@ pub const TINY: ModelConfig = ModelConfig {
 /// under emulation).
 pub const CRN_R18_ONE_CAMERA: ModelConfig = ModelConfig { name: "crn-r18-1cam", cameras: 1, ..CRN_R18 };
 
+/// Sparse variant of `cfg` under another name.
+const fn sparse(name: &'static str, cfg: &ModelConfig, top_k: usize) -> ModelConfig {
+    ModelConfig { name, ..with_top_k(cfg, top_k) }
+}
+
+/// [`CRN_R18`] with sparse MFA on the 4096 most confident cells (of 16,384).
+pub const CRN_R18_SPARSE: ModelConfig = sparse("crn-r18-sparse", &CRN_R18, SPARSE_TOP_K);
+/// [`CRN_R18_RANGE_77`], sparse MFA on 4096 of 36,864 cells.
+pub const CRN_R18_RANGE_77_SPARSE: ModelConfig =
+    sparse("crn-r18-77m-sparse", &CRN_R18_RANGE_77, SPARSE_TOP_K);
+/// [`CRN_R18_RANGE_102`], sparse MFA on 4096 of 65,536 cells (the paper's setting).
+pub const CRN_R18_RANGE_102_SPARSE: ModelConfig =
+    sparse("crn-r18-102m-sparse", &CRN_R18_RANGE_102, SPARSE_TOP_K);
+/// [`CRN_R18_RANGE_154`], sparse MFA on 4096 of 147,456 cells.
+pub const CRN_R18_RANGE_154_SPARSE: ModelConfig =
+    sparse("crn-r18-154m-sparse", &CRN_R18_RANGE_154, SPARSE_TOP_K);
+/// [`CRN_R18_RANGE_205`], sparse MFA on 4096 of 262,144 cells.
+pub const CRN_R18_RANGE_205_SPARSE: ModelConfig =
+    sparse("crn-r18-205m-sparse", &CRN_R18_RANGE_205, SPARSE_TOP_K);
+/// [`TINY`] with sparse MFA on 256 of its 1024 cells.
+pub const TINY_SPARSE: ModelConfig = sparse("tiny-sparse", &TINY, 256);
+
 /// Every shipped configuration, in the order `crn plan` lists them.
-pub const ALL_CONFIGS: [&ModelConfig; 8] = [
+pub const ALL_CONFIGS: [&ModelConfig; 14] = [
     &CRN_R18,
     &CRN_R18_ONE_CAMERA,
     &CRN_R18_RANGE_51,
@@ -442,6 +550,12 @@ pub const ALL_CONFIGS: [&ModelConfig; 8] = [
     &CRN_R18_RANGE_154,
     &CRN_R18_RANGE_205,
     &TINY,
+    &CRN_R18_SPARSE,
+    &CRN_R18_RANGE_77_SPARSE,
+    &CRN_R18_RANGE_102_SPARSE,
+    &CRN_R18_RANGE_154_SPARSE,
+    &CRN_R18_RANGE_205_SPARSE,
+    &TINY_SPARSE,
 ];
 
 /// Looks a shipped configuration up by its name.
@@ -506,6 +620,22 @@ mod tests {
         assert_eq!(bad.check(), Err(ConfigError::RadarCanvas));
         let bad = ModelConfig { max_pillars: 70_000, ..CRN_R18 };
         assert_eq!(bad.check(), Err(ConfigError::Capacity));
+    }
+
+    #[test]
+    fn top_k_is_not_in_the_fingerprint_but_mfa_dims_are() {
+        assert_eq!(CRN_R18_SPARSE.fingerprint(), CRN_R18.fingerprint());
+        assert_eq!(with_top_k(&CRN_R18_RANGE_102, 1024).fingerprint(), CRN_R18_RANGE_102.fingerprint());
+        assert_eq!(TINY_SPARSE.fingerprint(), TINY.fingerprint());
+        assert_ne!(ModelConfig { mfa_layers: 5, ..CRN_R18 }.fingerprint(), CRN_R18.fingerprint());
+        assert_ne!(ModelConfig { mfa_ffn: 128, ..CRN_R18 }.fingerprint(), CRN_R18.fingerprint());
+        assert_eq!((CRN_R18.mfa_head_dim(), CRN_R18.mfa_offsets(), CRN_R18.mfa_logits()), (32, 64, 32));
+        assert_eq!((CRN_R18.mfa_queries(), CRN_R18_SPARSE.mfa_queries()), (16_384, 4096));
+        assert_eq!(with_top_k(&TINY, 5000).mfa_queries(), 1024);
+        assert!(!CRN_R18.mfa_sparse() && CRN_R18_SPARSE.mfa_sparse());
+        assert_eq!(ModelConfig { mfa_embed: 30, ..CRN_R18 }.check(), Err(ConfigError::Mfa));
+        assert_eq!(ModelConfig { mfa_layers: 9, ..CRN_R18 }.check(), Err(ConfigError::Mfa));
+        assert_eq!(ModelConfig { mfa_heads: 0, ..CRN_R18 }.check(), Err(ConfigError::Mfa));
     }
 
     #[test]

@@ -7,7 +7,7 @@ use crn_core::weights::blob::{
     self, DType, Precision, Quant, Rounding, CRC_LEN, DATA_ALIGN, ENTRY_LEN, HEADER_LEN, MAGIC, MAX_RANK,
     VERSION,
 };
-use crn_core::weights::manifest::{layer_ids, layer_spec, LayerKind, LayerSpec, NAME_LEN};
+use crn_core::weights::manifest::{layer_ids, layer_spec, LayerKind, LayerSpec, MFA_REF_2D, NAME_LEN};
 use crn_core::ModelConfig;
 use std::fmt;
 
@@ -158,9 +158,50 @@ pub fn check_state_dict(cfg: &ModelConfig, sd: &TensorMap) -> CheckReport {
             report.invalid.push((t.name.clone(), "negative running variance".into()));
         }
     }
-    let known: std::collections::BTreeSet<&str> = expected.iter().map(|t| t.name.as_str()).collect();
+    if let Some(got) = sd.get(MFA_REF_2D) {
+        check_ref_2d(cfg, got, &mut report);
+    }
+    let mut known: std::collections::BTreeSet<&str> = expected.iter().map(|t| t.name.as_str()).collect();
+    known.insert(MFA_REF_2D);
     report.unexpected = sd.keys().filter(|k| !known.contains(k.as_str())).cloned().collect();
     report
+}
+
+/// Shape of the reference's `model.fuser.ref_2d` buffer: `[1, Y·X, 1, 1, 2]`.
+pub fn ref_2d_shape(cfg: &ModelConfig) -> Vec<usize> {
+    vec![1, cfg.bev_cells(), 1, 1, 2]
+}
+
+/// The reference points as the engine computes them (CRN-SPEC §13): query q = i·X + j holds
+/// `(f32((j + 0.5) / X), f32((i + 0.5) / Y))`.
+pub fn ref_2d_values(cfg: &ModelConfig) -> Vec<f32> {
+    let mut v = Vec::with_capacity(2 * cfg.bev_cells());
+    for i in 0..cfg.bev_y {
+        for j in 0..cfg.bev_x {
+            v.push(((j as f64 + 0.5) / cfg.bev_x as f64) as f32);
+            v.push(((i as f64 + 0.5) / cfg.bev_y as f64) as f32);
+        }
+    }
+    v
+}
+
+/// `model.fuser.ref_2d` is optional and not converted (the engine computes the points); when
+/// present it must have the reference shape and hold the engine's points (to 1e-6), otherwise
+/// the checkpoint was made for another grid and would silently disagree.
+fn check_ref_2d(cfg: &ModelConfig, got: &Tensor, report: &mut CheckReport) {
+    let shape = ref_2d_shape(cfg);
+    if got.shape != shape {
+        report.misshaped.push((MFA_REF_2D.into(), shape, got.shape.clone()));
+        return;
+    }
+    let want = ref_2d_values(cfg);
+    let bad = got.data.iter().zip(&want).filter(|(g, w)| !((**g - **w).abs() <= 1e-6)).count();
+    if bad > 0 {
+        report.invalid.push((
+            MFA_REF_2D.into(),
+            format!("{bad} values differ from ((j + 0.5)/X, (i + 0.5)/Y), the points the engine uses"),
+        ));
+    }
 }
 
 /// The decimal eps the reference uses: its BN eps is a Python float literal (1e-5, 1e-3),
@@ -176,7 +217,9 @@ fn out_channel(spec: &LayerSpec, i: usize) -> usize {
     let inner: usize = shape[1..rank].iter().product();
     match spec.kind {
         LayerKind::ConvTranspose2d { k } => (i / (k * k)) % spec.out_ch,
-        LayerKind::Conv2d { .. } | LayerKind::Linear => i / inner.max(1),
+        LayerKind::Conv2d { .. } | LayerKind::Linear | LayerKind::LayerNorm => i / inner.max(1),
+        // Never folded (no BN); the row index.
+        LayerKind::Embedding => i / inner.max(1),
     }
 }
 
@@ -188,7 +231,9 @@ fn lookup<'m>(sd: &'m TensorMap, module: &str, suffix: &str) -> Result<&'m Tenso
 /// Folds every layer's BN into its weight and bias. In f64, rounded once to f32:
 /// `s = γ / sqrt(var + eps)`, `w'[o, …] = w[o, …]·s[o]` (o on dim 1 for a transposed conv),
 /// `b' = (b − mean)·s + β` (b = 0 when the conv has no bias). A layer without BN keeps its
-/// tensors. The result holds `<conv>.weight` and `<conv>.bias` for every layer and nothing else.
+/// tensors; LayerNorm (γ, β) and embeddings are copied unchanged. The result holds
+/// `<name>.weight` and `<name>.bias` for every layer and nothing else (an embedding, which has
+/// no bias, gets a zero `<name>.bias` the engine never reads; `model.fuser.ref_2d` is dropped).
 pub fn fold(cfg: &ModelConfig, sd: &TensorMap) -> Result<TensorMap, CheckReport> {
     let mut report = check_state_dict(cfg, sd);
     if !report.is_ok() {

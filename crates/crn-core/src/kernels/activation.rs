@@ -46,9 +46,57 @@ pub fn softmax_channels_inplace(x: &mut [f32], channels: usize, pixels: usize) -
     Ok(())
 }
 
+/// Softmax of one contiguous vector in place (MFA attention weights, one head's M·K logits):
+/// `max` over the entries, `e_i = expf(x_i − max)`, `sum = Σ e_i` from +0.0 in increasing i,
+/// `x_i = e_i / sum`. An empty slice is left alone.
+pub fn softmax_inplace(x: &mut [f32]) {
+    let mut max = f32::NEG_INFINITY;
+    for &v in x.iter() {
+        if v > max {
+            max = v;
+        }
+    }
+    let mut sum = 0.0f32;
+    for v in x.iter_mut() {
+        let e = libm::expf(*v - max);
+        *v = e;
+        sum += e;
+    }
+    for v in x.iter_mut() {
+        *v /= sum;
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn softmax_over_eight_hand_worked() {
+        // Logits ln(1..=8): weights k / 36; a constant shift changes nothing.
+        let mut x: [f32; 8] = core::array::from_fn(|k| ((k + 1) as f32).ln() + 50.0);
+        softmax_inplace(&mut x);
+        for (k, v) in x.iter().enumerate() {
+            assert!((v - (k + 1) as f32 / 36.0).abs() < 1e-6, "{x:?}");
+        }
+        // Exact order: max subtracted first, sum in increasing index, one division each.
+        let l = [0.5f32, -1.0, 2.0, 0.0, 1.0, -3.0, 0.25, 2.0];
+        let mut y = l;
+        softmax_inplace(&mut y);
+        let e: [f32; 8] = core::array::from_fn(|k| libm::expf(l[k] - 2.0));
+        let mut sum = 0.0f32;
+        for v in e {
+            sum += v;
+        }
+        for k in 0..8 {
+            assert_eq!(y[k].to_bits(), (e[k] / sum).to_bits());
+        }
+        assert_eq!(y[2], y[7]);
+        // Same as the per-pixel channel softmax with one pixel.
+        let mut z = l;
+        softmax_channels_inplace(&mut z, 8, 1).unwrap();
+        assert_eq!(y, z);
+    }
 
     #[test]
     fn softmax_hand_worked() {

@@ -7,8 +7,10 @@
 //! conv weights IOHW, linear weights `[out][in]`.
 
 pub mod activation;
+pub mod bilinear;
 pub mod conv2d;
 pub mod conv_transpose2d;
+pub mod layernorm;
 pub mod linear;
 
 pub use crate::weights::manifest::Padding;

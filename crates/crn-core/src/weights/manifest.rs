@@ -7,8 +7,14 @@
 //!
 //! After folding, every layer has exactly two tensors in the blob:
 //! `<name>.weight` (conv `[out, in, k, k]`, transposed conv `[in, out, k, k]`, linear
-//! `[out, in]`) and `<name>.bias` (`[out]`), where `<name>` is the reference name of the conv or
-//! linear module (e.g. `model.backbone_img.depth_net.reduce_conv.0`).
+//! `[out, in]`, LayerNorm γ `[C]`, embedding table `[rows, features]`) and `<name>.bias`
+//! (`[out]`; LayerNorm β; for an embedding, which has no bias in the reference, zeros that the
+//! engine never reads), where `<name>` is the reference name of the module (e.g.
+//! `model.backbone_img.depth_net.reduce_conv.0`). LayerNorm and embeddings are copied unchanged
+//! (nothing folds into them).
+//!
+//! The MFA buffer `model.fuser.ref_2d` (reference points) is not a layer: the engine computes
+//! the points itself (CRN-SPEC §13) and the converter accepts the tensor and ignores it.
 
 use crate::config::ModelConfig;
 use core::fmt::Write;
@@ -71,6 +77,56 @@ pub enum LayerId {
     RadarOccupancyConv,
     /// pred_occupancy.3: 1×1 mid → 1, bias.
     RadarOccupancyOut,
+    /// MFA `norm_img`: LayerNorm over the C image channels of a BEV cell (eps 1e-5).
+    MfaNormImg,
+    /// MFA `norm_pts`: LayerNorm over the C radar channels (eps 1e-5).
+    MfaNormPts,
+    /// MFA `input_proj`: linear 2C → E with bias.
+    MfaInputProj,
+    /// MFA `positional_encoding.row_embed`: embedding Y × E/2.
+    MfaRowEmbed,
+    /// MFA `positional_encoding.col_embed`: embedding X × E/2.
+    MfaColEmbed,
+    /// MFA layer `l` `sampling_offsets`: linear E → heads·M·K·2 with bias.
+    MfaOffsets {
+        /// Layer 0..mfa_layers.
+        l: u8,
+    },
+    /// MFA layer `l` `attention_weights`: linear E → heads·M·K with bias.
+    MfaAttnWeights {
+        /// Layer.
+        l: u8,
+    },
+    /// MFA layer `l` `value_proj_img`: linear C → E with bias.
+    MfaValueImg {
+        /// Layer.
+        l: u8,
+    },
+    /// MFA layer `l` `value_proj_pts`: linear C → E with bias.
+    MfaValuePts {
+        /// Layer.
+        l: u8,
+    },
+    /// MFA FFN `l` `layers.0.0`: linear E → F with bias (then ReLU).
+    MfaFfn1 {
+        /// Layer.
+        l: u8,
+    },
+    /// MFA FFN `l` `layers.1`: linear F → E with bias.
+    MfaFfn2 {
+        /// Layer.
+        l: u8,
+    },
+    /// MFA `norm_layers1.l`: LayerNorm over E after the attention residual.
+    MfaNorm1 {
+        /// Layer.
+        l: u8,
+    },
+    /// MFA `norm_layers2.l`: LayerNorm over E after the FFN residual.
+    MfaNorm2 {
+        /// Layer.
+        l: u8,
+    },
 }
 
 /// How a convolution pads its input.
@@ -103,6 +159,11 @@ pub enum LayerKind {
     },
     /// Fully connected layer.
     Linear,
+    /// LayerNorm over `out_ch` features with affine γ (`.weight`), β (`.bias`), eps
+    /// [`MFA_LN_EPS`].
+    LayerNorm,
+    /// Embedding table of `in_ch` rows × `out_ch` features (`.weight` only).
+    Embedding,
 }
 
 /// BatchNorm folded into a layer.
@@ -140,8 +201,11 @@ impl LayerSpec {
             LayerKind::Conv2d { k, .. } => ([self.out_ch, self.in_ch, k, k], 4),
             LayerKind::ConvTranspose2d { k } => ([self.in_ch, self.out_ch, k, k], 4),
             LayerKind::Linear => ([self.out_ch, self.in_ch, 0, 0], 2),
+            LayerKind::LayerNorm => ([self.out_ch, 0, 0, 0], 1),
+            LayerKind::Embedding => ([self.in_ch, self.out_ch, 0, 0], 2),
         }
     }
+
     /// Elements of the weight tensor.
     pub fn weight_len(&self) -> usize {
         let (s, r) = self.weight_shape();
@@ -149,8 +213,9 @@ impl LayerSpec {
     }
 }
 
-/// Upper bound on the number of layers of any configuration.
-pub const MAX_LAYERS: usize = 64;
+/// Upper bound on the number of layers of any configuration (front half ≤ 40, MFA
+/// 5 + 8 per layer ≤ 69).
+pub const MAX_LAYERS: usize = 128;
 
 /// The layer ids of a configuration in blob order.
 pub fn layer_ids(cfg: &ModelConfig) -> heapless::Vec<LayerId, MAX_LAYERS> {
@@ -187,6 +252,21 @@ pub fn layer_ids(cfg: &ModelConfig) -> heapless::Vec<LayerId, MAX_LAYERS> {
     push(LayerId::RadarContextOut);
     push(LayerId::RadarOccupancyConv);
     push(LayerId::RadarOccupancyOut);
+    push(LayerId::MfaNormImg);
+    push(LayerId::MfaNormPts);
+    push(LayerId::MfaInputProj);
+    push(LayerId::MfaRowEmbed);
+    push(LayerId::MfaColEmbed);
+    for l in 0..cfg.mfa_layers.min(crate::config::MAX_MFA_LAYERS) as u8 {
+        push(LayerId::MfaOffsets { l });
+        push(LayerId::MfaAttnWeights { l });
+        push(LayerId::MfaValueImg { l });
+        push(LayerId::MfaValuePts { l });
+        push(LayerId::MfaFfn1 { l });
+        push(LayerId::MfaFfn2 { l });
+        push(LayerId::MfaNorm1 { l });
+        push(LayerId::MfaNorm2 { l });
+    }
     v
 }
 
@@ -199,6 +279,13 @@ fn name(args: core::fmt::Arguments<'_>) -> Name {
 
 const IMG: &str = "model.backbone_img";
 const PTS: &str = "model.backbone_pts";
+const FUSER: &str = "model.fuser";
+
+/// Reference name of the MFA reference-point buffer (accepted and ignored by the converter).
+pub const MFA_REF_2D: &str = "model.fuser.ref_2d";
+
+/// LayerNorm eps of every MFA LayerNorm (PyTorch default).
+pub const MFA_LN_EPS: f32 = 1e-5;
 
 fn conv(k: usize, stride: usize, mode: Padding) -> LayerKind {
     LayerKind::Conv2d { k, stride, pad: k / 2, mode }
@@ -214,6 +301,7 @@ pub fn layer_spec(cfg: &ModelConfig, id: LayerId) -> LayerSpec {
     let bn3 = |n: Name| Some(BnSpec { name: n, eps: 1e-3 });
     let dn = "depth_net";
     let va = "view_aggregation_net";
+    let ln = LayerKind::LayerNorm;
     let (nm, kind, in_ch, out_ch, has_bias, bn) = match id {
         DepthReduce => (
             name(format_args!("{IMG}.{dn}.reduce_conv.0")),
@@ -347,6 +435,77 @@ pub fn layer_spec(cfg: &ModelConfig, id: LayerId) -> LayerSpec {
             true,
             None,
         ),
+        MfaNormImg | MfaNormPts => {
+            let m = if id == MfaNormImg { "img" } else { "pts" };
+            let c = cfg.context_channels;
+            (name(format_args!("{FUSER}.norm_{m}")), ln, c, c, true, None)
+        }
+        MfaInputProj => {
+            (name(format_args!("{FUSER}.input_proj")), LayerKind::Linear, c2, cfg.mfa_embed, true, None)
+        }
+        MfaRowEmbed => (
+            name(format_args!("{FUSER}.positional_encoding.row_embed")),
+            LayerKind::Embedding,
+            cfg.bev_y,
+            cfg.mfa_embed / 2,
+            false,
+            None,
+        ),
+        MfaColEmbed => (
+            name(format_args!("{FUSER}.positional_encoding.col_embed")),
+            LayerKind::Embedding,
+            cfg.bev_x,
+            cfg.mfa_embed / 2,
+            false,
+            None,
+        ),
+        MfaOffsets { l } => (
+            name(format_args!("{FUSER}.attn_layers.{l}.sampling_offsets")),
+            LayerKind::Linear,
+            cfg.mfa_embed,
+            cfg.mfa_offsets(),
+            true,
+            None,
+        ),
+        MfaAttnWeights { l } => (
+            name(format_args!("{FUSER}.attn_layers.{l}.attention_weights")),
+            LayerKind::Linear,
+            cfg.mfa_embed,
+            cfg.mfa_logits(),
+            true,
+            None,
+        ),
+        MfaValueImg { l } | MfaValuePts { l } => {
+            let m = if matches!(id, MfaValueImg { .. }) { "img" } else { "pts" };
+            (
+                name(format_args!("{FUSER}.attn_layers.{l}.value_proj_{m}")),
+                LayerKind::Linear,
+                cfg.context_channels,
+                cfg.mfa_embed,
+                true,
+                None,
+            )
+        }
+        MfaFfn1 { l } => (
+            name(format_args!("{FUSER}.ffn_layers.{l}.layers.0.0")),
+            LayerKind::Linear,
+            cfg.mfa_embed,
+            cfg.mfa_ffn,
+            true,
+            None,
+        ),
+        MfaFfn2 { l } => (
+            name(format_args!("{FUSER}.ffn_layers.{l}.layers.1")),
+            LayerKind::Linear,
+            cfg.mfa_ffn,
+            cfg.mfa_embed,
+            true,
+            None,
+        ),
+        MfaNorm1 { l } | MfaNorm2 { l } => {
+            let k = if matches!(id, MfaNorm1 { .. }) { 1 } else { 2 };
+            (name(format_args!("{FUSER}.norm_layers{k}.{l}")), ln, cfg.mfa_embed, cfg.mfa_embed, true, None)
+        }
     };
     LayerSpec { id, name: nm, kind, in_ch, out_ch, has_bias, bn }
 }
@@ -393,6 +552,29 @@ mod tests {
         assert_eq!(s.weight_shape(), ([256, 64, 2, 2], 4));
         let s = layer_spec(&CRN_R18, LayerId::ViewAggConv { i: 1 });
         assert_eq!(s.name.as_str(), "model.backbone_img.view_aggregation_net.conv.3");
-        assert_eq!(layer_ids(&CRN_R18).len(), 10 + 4 + 2 + 11 + 3 + 4);
+        assert_eq!(layer_ids(&CRN_R18).len(), 10 + 4 + 2 + 11 + 3 + 4 + 5 + 6 * 8);
+    }
+
+    #[test]
+    fn mfa_layers_follow_section_9() {
+        let c = &CRN_R18;
+        let shape = |id| layer_spec(c, id).weight_shape();
+        let nm = |id| layer_spec(c, id).name;
+        assert_eq!(nm(LayerId::MfaNormImg).as_str(), "model.fuser.norm_img");
+        assert_eq!(shape(LayerId::MfaNormPts), ([80, 0, 0, 0], 1));
+        assert_eq!(shape(LayerId::MfaInputProj), ([128, 160, 0, 0], 2));
+        assert_eq!(nm(LayerId::MfaRowEmbed).as_str(), "model.fuser.positional_encoding.row_embed");
+        assert_eq!(shape(LayerId::MfaColEmbed), ([128, 64, 0, 0], 2));
+        assert_eq!(nm(LayerId::MfaOffsets { l: 3 }).as_str(), "model.fuser.attn_layers.3.sampling_offsets");
+        assert_eq!(shape(LayerId::MfaOffsets { l: 3 }), ([64, 128, 0, 0], 2));
+        assert_eq!(shape(LayerId::MfaAttnWeights { l: 0 }), ([32, 128, 0, 0], 2));
+        assert_eq!(nm(LayerId::MfaValuePts { l: 1 }).as_str(), "model.fuser.attn_layers.1.value_proj_pts");
+        assert_eq!(shape(LayerId::MfaValueImg { l: 1 }), ([128, 80, 0, 0], 2));
+        assert_eq!(nm(LayerId::MfaFfn1 { l: 2 }).as_str(), "model.fuser.ffn_layers.2.layers.0.0");
+        assert_eq!(shape(LayerId::MfaFfn1 { l: 2 }), ([256, 128, 0, 0], 2));
+        assert_eq!(nm(LayerId::MfaFfn2 { l: 2 }).as_str(), "model.fuser.ffn_layers.2.layers.1");
+        assert_eq!(shape(LayerId::MfaFfn2 { l: 2 }), ([128, 256, 0, 0], 2));
+        assert_eq!(nm(LayerId::MfaNorm1 { l: 4 }).as_str(), "model.fuser.norm_layers1.4");
+        assert_eq!(nm(LayerId::MfaNorm2 { l: 4 }).as_str(), "model.fuser.norm_layers2.4");
     }
 }

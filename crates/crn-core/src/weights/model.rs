@@ -21,7 +21,7 @@ pub struct LayerW<'a> {
     pub out_ch: usize,
     /// Folded weight (manifest layout).
     pub weight: &'a [f32],
-    /// Folded bias, `out_ch` values.
+    /// Folded bias, `out_ch` values (LayerNorm: β; an embedding: zeros, unused).
     pub bias: &'a [f32],
 }
 
@@ -59,7 +59,7 @@ impl LayerW<'_> {
                 };
                 conv_transpose2d(&p, input, self.weight, self.bias, out)
             }
-            LayerKind::Linear => Err(Error::WeightShape),
+            LayerKind::Linear | LayerKind::LayerNorm | LayerKind::Embedding => Err(Error::WeightShape),
         }
     }
 
@@ -79,7 +79,7 @@ impl LayerW<'_> {
             }
             .out_hw(),
             LayerKind::ConvTranspose2d { k } => (in_h * k, in_w * k),
-            LayerKind::Linear => (1, 1),
+            LayerKind::Linear | LayerKind::LayerNorm | LayerKind::Embedding => (1, 1),
         }
     }
 }
