@@ -96,6 +96,10 @@ pub enum InputName {
     RadarOccupancy,
     /// `rvt.frustum`
     RvtFrustum,
+    /// `pool.bev`
+    PoolBev,
+    /// `pool.confidence`
+    PoolConfidence,
 }
 
 impl From<ConfigError> for Error {

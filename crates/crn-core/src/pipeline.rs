@@ -2,7 +2,8 @@
 //!
 //! A frame runs camera by camera (camera → radar → rvt → pool for camera 0, then camera 1, …),
 //! accumulating every camera's frustum columns into the BEV sum, then finishes the average.
-//! This keeps only one camera's intermediate tensors alive (see [`crate::plan`]).
+//! This keeps only one camera's intermediate tensors alive (see [`crate::plan`]). MFA then runs
+//! once on the pooled BEV, dense or sparse as the configuration's `mfa_top_k` says.
 //!
 //! Any stage can start from named tensors supplied by the caller ([`FrameInputs`]): stages
 //! before [`StageRange::from`] are skipped and their outputs that later stages need are copied
@@ -16,12 +17,13 @@ use crate::error::{Error, InputName, Result};
 use crate::geometry::{self, CameraProjection, LutStats};
 use crate::input::{CameraCalib, RadarPoint};
 use crate::plan::{plan, BufferId};
+use crate::stages::mfa::MfaDiag;
 use crate::stages::radar::RadarDiag;
-use crate::stages::{camera, pool, radar, rvt};
+use crate::stages::{camera, mfa, pool, radar, rvt};
 use crate::weights::blob::Blob;
 use crate::weights::ModelWeights;
 
-/// The stages of the front half, in execution order.
+/// The stages, in execution order.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
 #[cfg_attr(feature = "defmt", derive(defmt::Format))]
 pub enum Stage {
@@ -31,12 +33,15 @@ pub enum Stage {
     Radar,
     /// RVT: camera outputs + `radar.occupancy` → `rvt.frustum`.
     Rvt,
-    /// Voxel pooling: `rvt.frustum` + `radar.context` → `pool.bev`.
+    /// Voxel pooling: `rvt.frustum` + `radar.context` → `pool.bev` (sparse MFA: also
+    /// `camera.depth` + `radar.occupancy` → `pool.confidence`).
     Pool,
+    /// Multi-modal feature aggregation: `pool.bev` (sparse: + `pool.confidence`) → `mfa.out`.
+    Mfa,
 }
 
 /// Every stage, in order.
-pub const STAGES: [Stage; 4] = [Stage::Camera, Stage::Radar, Stage::Rvt, Stage::Pool];
+pub const STAGES: [Stage; 5] = [Stage::Camera, Stage::Radar, Stage::Rvt, Stage::Pool, Stage::Mfa];
 
 impl Stage {
     /// Name on the command line.
@@ -46,19 +51,21 @@ impl Stage {
             Stage::Radar => "radar",
             Stage::Rvt => "rvt",
             Stage::Pool => "pool",
+            Stage::Mfa => "mfa",
         }
     }
     /// Looks a stage up by name.
     pub fn from_name(name: &str) -> Option<Stage> {
         STAGES.iter().copied().find(|s| s.name() == name)
     }
-    /// The tensors this stage produces.
+    /// The tensors this stage produces (`pool.confidence` only when MFA is sparse).
     pub const fn outputs(self) -> &'static [TensorName] {
         match self {
             Stage::Camera => &[TensorName::CameraContext, TensorName::CameraDepth],
             Stage::Radar => &[TensorName::RadarContext, TensorName::RadarOccupancy],
             Stage::Rvt => &[TensorName::RvtFrustum],
-            Stage::Pool => &[TensorName::PoolBev],
+            Stage::Pool => &[TensorName::PoolBev, TensorName::PoolConfidence],
+            Stage::Mfa => &[TensorName::MfaOut],
         }
     }
 }
@@ -79,16 +86,22 @@ pub enum TensorName {
     RvtFrustum,
     /// `pool.bev` (2C, Y, X): [rvt.frustum | radar.context] averaged per BEV cell.
     PoolBev,
+    /// `pool.confidence` (Y, X): sparse MFA's cell confidence max(P̄, Ō), 0 for empty cells.
+    PoolConfidence,
+    /// `mfa.out` (E, Y, X): MFA output (sparse: zero except the selected cells).
+    MfaOut,
 }
 
 /// Every stage tensor, in production order.
-pub const TENSORS: [TensorName; 6] = [
+pub const TENSORS: [TensorName; 8] = [
     TensorName::CameraContext,
     TensorName::CameraDepth,
     TensorName::RadarContext,
     TensorName::RadarOccupancy,
     TensorName::RvtFrustum,
     TensorName::PoolBev,
+    TensorName::PoolConfidence,
+    TensorName::MfaOut,
 ];
 
 impl TensorName {
@@ -101,6 +114,8 @@ impl TensorName {
             TensorName::RadarOccupancy => "radar.occupancy",
             TensorName::RvtFrustum => "rvt.frustum",
             TensorName::PoolBev => "pool.bev",
+            TensorName::PoolConfidence => "pool.confidence",
+            TensorName::MfaOut => "mfa.out",
         }
     }
     /// Looks a tensor up by name.
@@ -113,12 +128,13 @@ impl TensorName {
             TensorName::CameraContext | TensorName::CameraDepth => Stage::Camera,
             TensorName::RadarContext | TensorName::RadarOccupancy => Stage::Radar,
             TensorName::RvtFrustum => Stage::Rvt,
-            TensorName::PoolBev => Stage::Pool,
+            TensorName::PoolBev | TensorName::PoolConfidence => Stage::Pool,
+            TensorName::MfaOut => Stage::Mfa,
         }
     }
     /// True for tensors with a leading camera dimension.
     pub const fn per_camera(self) -> bool {
-        !matches!(self, TensorName::PoolBev)
+        !matches!(self, TensorName::PoolBev | TensorName::PoolConfidence | TensorName::MfaOut)
     }
     /// Full shape including the camera dimension; rank in `.1`.
     pub const fn shape(self, cfg: &ModelConfig) -> ([usize; 4], usize) {
@@ -129,6 +145,8 @@ impl TensorName {
             TensorName::RadarContext | TensorName::RvtFrustum => ([n, c, d, w], 4),
             TensorName::RadarOccupancy => ([n, 1, d, w], 4),
             TensorName::PoolBev => ([cfg.bev_channels(), cfg.bev_y, cfg.bev_x, 1], 3),
+            TensorName::PoolConfidence => ([cfg.bev_y, cfg.bev_x, 1, 1], 2),
+            TensorName::MfaOut => ([cfg.mfa_embed, cfg.bev_y, cfg.bev_x, 1], 3),
         }
     }
     /// Elements of the full tensor.
@@ -158,6 +176,8 @@ impl TensorName {
             TensorName::RadarOccupancy => BufferId::RadarOccupancy,
             TensorName::RvtFrustum => BufferId::RvtFrustum,
             TensorName::PoolBev => BufferId::Bev,
+            TensorName::PoolConfidence => BufferId::PoolConfidence,
+            TensorName::MfaOut => BufferId::MfaOut,
         }
     }
     const fn input_name(self) -> InputName {
@@ -166,7 +186,9 @@ impl TensorName {
             TensorName::CameraDepth => InputName::CameraDepth,
             TensorName::RadarContext => InputName::RadarContext,
             TensorName::RadarOccupancy => InputName::RadarOccupancy,
-            TensorName::RvtFrustum | TensorName::PoolBev => InputName::RvtFrustum,
+            TensorName::RvtFrustum => InputName::RvtFrustum,
+            TensorName::PoolBev | TensorName::MfaOut => InputName::PoolBev,
+            TensorName::PoolConfidence => InputName::PoolConfidence,
         }
     }
 }
@@ -181,8 +203,15 @@ pub struct StageRange {
 }
 
 impl StageRange {
-    /// Every stage.
-    pub const ALL: StageRange = StageRange { from: Stage::Camera, to: Stage::Pool };
+    /// The front half, camera through pool (what the front-half tests, the benches and the
+    /// firmware fixtures run).
+    pub const FRONT_HALF: StageRange = StageRange { from: Stage::Camera, to: Stage::Pool };
+    /// Camera through pool, as before MFA existed: kept equal to [`StageRange::FRONT_HALF`] so
+    /// existing callers (firmware CRC lists, fixtures) keep their tensor set; use
+    /// [`StageRange::FULL`] for every stage.
+    pub const ALL: StageRange = StageRange::FRONT_HALF;
+    /// Every stage, camera through MFA.
+    pub const FULL: StageRange = StageRange { from: Stage::Camera, to: Stage::Mfa };
 
     /// A range; [`Error::StageRange`] when `from` comes after `to`.
     pub fn new(from: Stage, to: Stage) -> Result<Self> {
@@ -219,6 +248,10 @@ pub struct FrameInputs<'i> {
     pub radar_occupancy: Option<&'i [f32]>,
     /// `rvt.frustum`.
     pub rvt_frustum: Option<&'i [f32]>,
+    /// `pool.bev` (when starting at MFA).
+    pub pool_bev: Option<&'i [f32]>,
+    /// `pool.confidence` (when starting at a sparse MFA).
+    pub pool_confidence: Option<&'i [f32]>,
 }
 
 impl<'i> FrameInputs<'i> {
@@ -229,7 +262,9 @@ impl<'i> FrameInputs<'i> {
             TensorName::RadarContext => self.radar_context,
             TensorName::RadarOccupancy => self.radar_occupancy,
             TensorName::RvtFrustum => self.rvt_frustum,
-            TensorName::PoolBev => None,
+            TensorName::PoolBev => self.pool_bev,
+            TensorName::PoolConfidence => self.pool_confidence,
+            TensorName::MfaOut => None,
         }
     }
 }
@@ -237,10 +272,10 @@ impl<'i> FrameInputs<'i> {
 /// Receives every stage output as it is produced.
 pub trait Observer {
     /// `camera` is `Some(n)` for per-camera tensors (`data` is camera n's slice) and `None`
-    /// for `pool.bev`.
+    /// for the BEV tensors (`pool.bev`, `pool.confidence`, `mfa.out`).
     fn stage_output(&mut self, name: TensorName, camera: Option<usize>, data: &[f32]);
     /// Called right before the engine computes `stage` for `camera` (`None`: the pool's final
-    /// average). With [`Observer::stage_end`] it brackets exactly the stage's own work, so
+    /// average, and MFA). With [`Observer::stage_end`] it brackets exactly the stage's own work, so
     /// firmware can read a cycle or instruction counter per stage.
     fn stage_begin(&mut self, _stage: Stage, _camera: Option<usize>) {}
     /// Called right after the engine computed `stage` for `camera`, before its outputs are
@@ -307,6 +342,8 @@ pub struct FrameDiagnostics {
     pub radar_per_camera: [RadarDiag; MAX_CAMERAS],
     /// Stages that ran, as a bit set over `Stage as u8`.
     pub stages_run: u8,
+    /// MFA counters (zero when MFA did not run).
+    pub mfa: MfaDiag,
 }
 
 /// The inference engine for one configuration: weights borrowed in place, one arena.
@@ -387,14 +424,18 @@ impl<'w, 'a> Engine<'w, 'a> {
         if range.runs(Stage::Radar) && inputs.radar_points.is_none() {
             return Err(Error::MissingInput(InputName::RadarPoints));
         }
+        let sparse = cfg.mfa_sparse();
         for t in TENSORS {
-            if t.per_camera() && !range.runs(t.producer()) && range.from > t.producer() && needed(t, range) {
+            if !range.runs(t.producer()) && range.from > t.producer() && needed(t, range, sparse) {
                 let data = inputs.tensor(t).ok_or(Error::MissingInput(t.input_name()))?;
                 check(data.len(), t.len(&cfg))?;
             }
         }
         if range.runs(Stage::Pool) {
             pool::clear(&cfg, &mut self.arena)?;
+            if sparse {
+                pool::clear_confidence(&mut self.arena)?;
+            }
         }
         for n in 0..cfg.cameras {
             // Camera stream.
@@ -432,15 +473,41 @@ impl<'w, 'a> Engine<'w, 'a> {
             if range.runs(Stage::Pool) {
                 obs.stage_begin(Stage::Pool, Some(n));
                 pool::accumulate(&cfg, n, &mut self.arena)?;
+                if sparse {
+                    pool::accumulate_confidence(&cfg, n, &mut self.arena)?;
+                }
                 obs.stage_end(Stage::Pool, Some(n));
             }
         }
         if range.runs(Stage::Pool) {
             obs.stage_begin(Stage::Pool, None);
             pool::finish(&cfg, &mut self.arena)?;
+            if sparse {
+                pool::finish_confidence(&cfg, &mut self.arena)?;
+            }
             obs.stage_end(Stage::Pool, None);
             let bev = self.arena.f32(BufferId::Bev)?;
             obs.stage_output(TensorName::PoolBev, None, bev);
+            if sparse {
+                let conf = self.arena.f32(BufferId::PoolConfidence)?;
+                obs.stage_output(TensorName::PoolConfidence, None, conf);
+            }
+        } else if range.runs(Stage::Mfa) {
+            for t in [TensorName::PoolBev, TensorName::PoolConfidence] {
+                if needed(t, range, sparse) {
+                    let src = inputs.tensor(t).ok_or(Error::MissingInput(t.input_name()))?;
+                    let dst = self.arena.f32(t.buffer())?;
+                    check(src.len(), dst.len())?;
+                    dst.copy_from_slice(src);
+                }
+            }
+        }
+        if range.runs(Stage::Mfa) {
+            obs.stage_begin(Stage::Mfa, None);
+            mfa::run(&cfg, &self.weights, &mut self.arena, &mut diag.mfa)?;
+            obs.stage_end(Stage::Mfa, None);
+            let out = self.arena.f32(BufferId::MfaOut)?;
+            obs.stage_output(TensorName::MfaOut, None, out);
         }
         for s in STAGES {
             if range.runs(s) {
@@ -453,9 +520,15 @@ impl<'w, 'a> Engine<'w, 'a> {
         Ok(diag)
     }
 
-    /// `pool.bev` of the last run that included the pool stage.
+    /// `pool.bev` of the last run that included the pool stage (valid until the next run).
     pub fn bev(&mut self) -> Result<&[f32]> {
         let b = self.arena.f32(BufferId::Bev)?;
+        Ok(b)
+    }
+
+    /// `mfa.out` of the last run that included MFA.
+    pub fn mfa_out(&mut self) -> Result<&[f32]> {
+        let b = self.arena.f32(BufferId::MfaOut)?;
         Ok(b)
     }
 
@@ -475,7 +548,7 @@ impl<'w, 'a> Engine<'w, 'a> {
         }
         let cfg = self.cfg;
         for &t in stage.outputs() {
-            if !needed(t, range) {
+            if !needed(t, range, cfg.mfa_sparse()) {
                 continue;
             }
             let len = t.per_camera_len(&cfg);
@@ -491,14 +564,18 @@ impl<'w, 'a> Engine<'w, 'a> {
     }
 }
 
-/// True when a stage in `range` reads tensor `t`.
-fn needed(t: TensorName, range: StageRange) -> bool {
+/// True when a stage in `range` reads tensor `t` (`sparse`: MFA on the top-k cells, whose
+/// confidence pooling reads `camera.depth` and `radar.occupancy`).
+fn needed(t: TensorName, range: StageRange, sparse: bool) -> bool {
     match t {
-        TensorName::CameraContext | TensorName::CameraDepth | TensorName::RadarOccupancy => {
-            range.runs(Stage::Rvt)
+        TensorName::CameraContext => range.runs(Stage::Rvt),
+        TensorName::CameraDepth | TensorName::RadarOccupancy => {
+            range.runs(Stage::Rvt) || (sparse && range.runs(Stage::Pool))
         }
         TensorName::RadarContext | TensorName::RvtFrustum => range.runs(Stage::Pool),
-        TensorName::PoolBev => false,
+        TensorName::PoolBev => range.runs(Stage::Mfa),
+        TensorName::PoolConfidence => sparse && range.runs(Stage::Mfa),
+        TensorName::MfaOut => false,
     }
 }
 

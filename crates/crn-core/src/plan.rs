@@ -12,6 +12,12 @@
 //! buffers alive at one step; `arena_bytes / lower_bound` is published by `crn plan` and a test
 //! keeps it at or below 1.10 for every shipped configuration.
 //!
+//! After the camera loop, MFA ([`Step::MfaSelect`] … [`Step::MfaAttend`]) runs once; its value
+//! maps ([`Step::MfaValue`]) and its query pass ([`Step::MfaAttend`]) repeat per layer (dense).
+//! Dense and sparse plans of the same model differ: the dense plan has the two value maps
+//! (cells × E each), the sparse plan the confidence maps and the top-k list instead; a buffer
+//! a mode does not use has zero bytes.
+//!
 //! Inputs owned by the caller (neck features, radar points, weights) are not in the arena.
 
 use crate::config::ModelConfig;
@@ -97,12 +103,27 @@ pub enum Step {
     ViewAgg,
     /// Accumulate the camera's frustum columns into the BEV sum.
     Pool,
-    /// Divide the BEV sums by the cell counts → `pool.bev`.
+    /// Divide the BEV sums by the cell counts → `pool.bev` (sparse: and `pool.confidence`).
     PoolFinish,
+    /// Sparse MFA: top-k cells of `pool.confidence` → `mfa.topk`.
+    MfaSelect,
+    /// MFA input LayerNorms → `mfa.z`; dense: input projection of every cell → `mfa.out`.
+    MfaNorm,
+    /// Dense MFA: value maps of one layer (repeats per layer).
+    MfaValue,
+    /// MFA queries: one layer for every cell (dense, repeats per layer) or every layer for the
+    /// selected cells (sparse), in tiles of [`MFA_TILE`] queries → `mfa.out`.
+    MfaAttend,
 }
 
 /// Number of steps.
-pub const STEP_COUNT: usize = Step::PoolFinish as usize + 1;
+pub const STEP_COUNT: usize = Step::MfaAttend as usize + 1;
+
+/// The last step of a frame: buffers that persist across frames (lookup tables) live to here.
+pub const LAST_STEP: Step = Step::MfaAttend;
+
+/// Queries processed together by the MFA tile kernels (the width of every `mfa.tile_*` buffer).
+pub const MFA_TILE: usize = 64;
 
 /// Every buffer of the plan. The discriminant is the index into [`Plan::buffers`].
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -172,10 +193,45 @@ pub enum BufferId {
     RvtTmp,
     /// `rvt.frustum` of one camera (C × D × W).
     RvtFrustum,
+    /// Sparse: per-cell sum of the image confidence p_img = max_h V·P (Y × X).
+    PoolConfImg,
+    /// Sparse: per-cell sum of the radar confidence O_R (Y × X).
+    PoolConfRad,
+    /// Sparse: `pool.confidence` c = max(P̄, Ō), 0 for empty cells (Y × X).
+    PoolConfidence,
+    /// Sparse: selected cells in ascending index (min(N_k, cells) u32).
+    MfaTopK,
+    /// LayerNorm-ed BEV, cell-major: `[Z_img (C) | Z_rad (C)]` per cell (cells × 2C).
+    MfaZ,
+    /// Dense: image value map of the current layer, cell-major (cells × E).
+    MfaValueImg,
+    /// Dense: radar value map of the current layer, cell-major (cells × E).
+    MfaValueRad,
+    /// `mfa.out`: query state x, then the output (E × Y × X); sparse: zero except the selected
+    /// cells.
+    MfaOut,
+    /// Tile staging of LayerNorm / projection inputs, feature-major (2C × tile).
+    MfaTileIn,
+    /// Tile query state x (E × tile).
+    MfaTileX,
+    /// Tile x + pos (E × tile).
+    MfaTileQp,
+    /// Tile sampling offsets (heads·M·K·2 × tile).
+    MfaTileOffsets,
+    /// Tile attention logits (heads·M·K × tile).
+    MfaTileLogits,
+    /// Tile attention output, then FFN output (E × tile).
+    MfaTileAttn,
+    /// Tile FFN hidden layer (F × tile).
+    MfaTileHidden,
+    /// Tile LayerNorm statistics (2 × tile).
+    MfaTileStats,
+    /// Per-query scratch: head accumulator (E) and, sparse, the sampled sum S of one modality (C).
+    MfaQueryScratch,
 }
 
 /// Number of buffers.
-pub const BUFFER_COUNT: usize = BufferId::RvtFrustum as usize + 1;
+pub const BUFFER_COUNT: usize = BufferId::MfaQueryScratch as usize + 1;
 
 /// One buffer: what it holds and when it is alive.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -288,13 +344,25 @@ pub const fn buffers(cfg: &ModelConfig) -> [BufferSpec; BUFFER_COUNT] {
     let (h1, w1) = cfg.second_hw(1);
     let (h2, w2) = cfg.second_hw(2);
     let (by, bx) = (cfg.bev_y, cfg.bev_x);
+    let cells = cfg.bev_cells();
+    let sparse = cfg.mfa_sparse();
+    // Sizes of the mode-specific buffers (0 = not used by this mode).
+    let conf = if sparse { cells } else { 0 };
+    let topk = if sparse { cfg.mfa_queries() } else { 0 };
+    let values = if sparse { 0 } else { cells };
+    let e = cfg.mfa_embed;
+    let tile = if cells < MFA_TILE { cells } else { MFA_TILE };
+    let sums = if sparse { c } else { 0 };
+    // Sparse confidence pooling reads camera.depth and radar.occupancy at the pool step.
+    let conf_last = if sparse { S::Pool } else { S::RvtBuild };
+    let last = LAST_STEP;
     [
-        spec(B::LutCell, "lut.cell", I32, [n, d, w, 1], 3, S::Lut, S::PoolFinish),
-        spec(B::LutVMask, "lut.v_mask", U32, [n, mask_words(d * h * w), 1, 1], 2, S::Lut, S::PoolFinish),
-        spec(B::LutAMask, "lut.a_mask", U32, [n, mask_words(h * w), 1, 1], 2, S::Lut, S::PoolFinish),
-        spec(B::LutCount, "lut.count", U32, [by, bx, 1, 1], 2, S::Lut, S::PoolFinish),
-        spec(B::LutRecip, "lut.recip", F32, [by, bx, 1, 1], 2, S::Lut, S::PoolFinish),
-        spec(B::Bev, "pool.bev", F32, [c2, by, bx, 1], 3, S::CamReduce, S::PoolFinish),
+        spec(B::LutCell, "lut.cell", I32, [n, d, w, 1], 3, S::Lut, last),
+        spec(B::LutVMask, "lut.v_mask", U32, [n, mask_words(d * h * w), 1, 1], 2, S::Lut, last),
+        spec(B::LutAMask, "lut.a_mask", U32, [n, mask_words(h * w), 1, 1], 2, S::Lut, last),
+        spec(B::LutCount, "lut.count", U32, [by, bx, 1, 1], 2, S::Lut, last),
+        spec(B::LutRecip, "lut.recip", F32, [by, bx, 1, 1], 2, S::Lut, last),
+        spec(B::Bev, "pool.bev", F32, [c2, by, bx, 1], 3, S::CamReduce, S::MfaNorm),
         spec(
             B::RadarPv,
             "radar.pv",
@@ -352,15 +420,64 @@ pub const fn buffers(cfg: &ModelConfig) -> [BufferSpec; BUFFER_COUNT] {
             S::RadarOccupancyHead,
         ),
         spec(B::RadarContext, "radar.context", F32, [c, d, w, 1], 3, S::RadarContextHead, S::Pool),
-        spec(B::RadarOccupancy, "radar.occupancy", F32, [1, d, w, 1], 3, S::RadarOccupancyHead, S::RvtBuild),
+        spec(B::RadarOccupancy, "radar.occupancy", F32, [1, d, w, 1], 3, S::RadarOccupancyHead, conf_last),
         spec(B::CamA, "camera.act_a", F32, [mid, h, w, 1], 3, S::CamReduce, S::CamDepth),
         spec(B::CamB, "camera.act_b", F32, [mid, h, w, 1], 3, S::CamContext, S::CamDepth),
         spec(B::CamC, "camera.act_c", F32, [mid, h, w, 1], 3, S::CamDepth, S::CamDepth),
         spec(B::CameraContext, "camera.context", F32, [c, h, w, 1], 3, S::CamContext, S::RvtBuild),
-        spec(B::CameraDepth, "camera.depth", F32, [d, h, w, 1], 3, S::CamDepth, S::RvtBuild),
+        spec(B::CameraDepth, "camera.depth", F32, [d, h, w, 1], 3, S::CamDepth, conf_last),
         spec(B::RvtIn, "rvt.agg_in", F32, [c2, w, d, 1], 3, S::RvtBuild, S::ViewAgg),
         spec(B::RvtTmp, "rvt.agg_tmp", F32, [c2, w, d, 1], 3, S::ViewAgg, S::ViewAgg),
         spec(B::RvtFrustum, "rvt.frustum", F32, [c, d, w, 1], 3, S::ViewAgg, S::Pool),
+        spec(B::PoolConfImg, "pool.conf_img", F32, [conf, 1, 1, 1], 1, S::CamReduce, S::PoolFinish),
+        spec(B::PoolConfRad, "pool.conf_rad", F32, [conf, 1, 1, 1], 1, S::CamReduce, S::PoolFinish),
+        spec(B::PoolConfidence, "pool.confidence", F32, [conf, 1, 1, 1], 1, S::PoolFinish, S::MfaSelect),
+        spec(B::MfaTopK, "mfa.topk", U32, [topk, 1, 1, 1], 1, S::MfaSelect, S::MfaAttend),
+        spec(B::MfaZ, "mfa.z", F32, [cells, c2, 1, 1], 2, S::MfaNorm, S::MfaAttend),
+        spec(B::MfaValueImg, "mfa.value_img", F32, [values, e, 1, 1], 2, S::MfaValue, S::MfaAttend),
+        spec(B::MfaValueRad, "mfa.value_rad", F32, [values, e, 1, 1], 2, S::MfaValue, S::MfaAttend),
+        spec(B::MfaOut, "mfa.out", F32, [e, by, bx, 1], 3, S::MfaNorm, S::MfaAttend),
+        spec(B::MfaTileIn, "mfa.tile_in", F32, [c2, tile, 1, 1], 2, S::MfaNorm, S::MfaAttend),
+        spec(B::MfaTileX, "mfa.tile_x", F32, [e, tile, 1, 1], 2, S::MfaNorm, S::MfaAttend),
+        spec(B::MfaTileQp, "mfa.tile_qp", F32, [e, tile, 1, 1], 2, S::MfaAttend, S::MfaAttend),
+        spec(
+            B::MfaTileOffsets,
+            "mfa.tile_offsets",
+            F32,
+            [cfg.mfa_offsets(), tile, 1, 1],
+            2,
+            S::MfaAttend,
+            S::MfaAttend,
+        ),
+        spec(
+            B::MfaTileLogits,
+            "mfa.tile_logits",
+            F32,
+            [cfg.mfa_logits(), tile, 1, 1],
+            2,
+            S::MfaAttend,
+            S::MfaAttend,
+        ),
+        spec(B::MfaTileAttn, "mfa.tile_attn", F32, [e, tile, 1, 1], 2, S::MfaNorm, S::MfaAttend),
+        spec(
+            B::MfaTileHidden,
+            "mfa.tile_hidden",
+            F32,
+            [cfg.mfa_ffn, tile, 1, 1],
+            2,
+            S::MfaAttend,
+            S::MfaAttend,
+        ),
+        spec(B::MfaTileStats, "mfa.tile_stats", F32, [2, tile, 1, 1], 2, S::MfaNorm, S::MfaAttend),
+        spec(
+            B::MfaQueryScratch,
+            "mfa.query_scratch",
+            F32,
+            [e + sums, 1, 1, 1],
+            1,
+            S::MfaAttend,
+            S::MfaAttend,
+        ),
     ]
 }
 
@@ -512,6 +629,22 @@ mod tests {
         static ARENA: [u8; P.arena_bytes] = [0; P.arena_bytes];
         assert_eq!(ARENA.len(), P.arena_bytes);
         let bytes = std::hint::black_box(P.arena_bytes);
-        assert!(bytes < 512 * 1024, "tiny arena {bytes}");
+        assert!(bytes < 1024 * 1024, "tiny arena {bytes}");
+        const Q: Plan = plan(&crate::config::TINY_SPARSE);
+        assert!(Q.arena_bytes < 512 * 1024, "tiny-sparse arena {}", Q.arena_bytes);
+    }
+
+    #[test]
+    fn dense_and_sparse_plans_differ_only_in_mode_buffers() {
+        use crate::config::{CRN_R18_RANGE_102, CRN_R18_RANGE_102_SPARSE};
+        let (d, s) = (plan(&CRN_R18_RANGE_102), plan(&CRN_R18_RANGE_102_SPARSE));
+        let bytes = |p: &Plan, id: BufferId| p.get(id).spec.bytes();
+        assert_eq!(bytes(&d, BufferId::MfaValueImg), 65_536 * 128 * 4);
+        assert_eq!(bytes(&s, BufferId::MfaValueImg), 0);
+        assert_eq!(bytes(&d, BufferId::MfaTopK), 0);
+        assert_eq!(bytes(&s, BufferId::MfaTopK), 4096 * 4);
+        assert_eq!(bytes(&s, BufferId::PoolConfidence), 65_536 * 4);
+        assert_eq!(bytes(&d, BufferId::MfaOut), bytes(&s, BufferId::MfaOut));
+        assert!(s.arena_bytes < d.arena_bytes);
     }
 }

@@ -9,12 +9,21 @@
 //! entry −1 (outside the grid) are skipped; they were counted as dropped when the tables were
 //! built. The average is the sum times the stored f32 reciprocal `1 / max(count, 1)`, so an
 //! empty cell stays 0.
+//!
+//! Sparse MFA (CRN-SPEC §12.1) also needs a confidence per cell. [`accumulate_confidence`]
+//! runs at the same step, while the camera's `camera.depth` and `radar.occupancy` are alive:
+//! per column (d, w) `p_img = max_h (V[d][h][w] ? P[d][h][w] : 0)` (from +0.0, increasing h)
+//! and `p_rad = O_R[d][w]` are added to `pool.conf_img` / `pool.conf_rad` through the same
+//! table and in the same order as the features; [`finish_confidence`] writes
+//! `pool.confidence = max(sum_img·recip, sum_rad·recip)` for cells with count > 0 and +0.0
+//! for empty cells (`max(a, b)` = `if a >= b { a } else { b }`).
 
 use crate::arena::{cast_mut, Arena};
 use crate::config::ModelConfig;
 use crate::error::{Error, Result};
+use crate::geometry::v_bit;
 use crate::kernels::check_len;
-use crate::plan::BufferId;
+use crate::plan::{mask_words, BufferId};
 
 /// Zeroes the BEV sums (start of a frame).
 pub fn clear(cfg: &ModelConfig, arena: &mut Arena) -> Result<()> {
@@ -62,6 +71,99 @@ pub fn accumulate(cfg: &ModelConfig, cam: usize, arena: &mut Arena) -> Result<()
                 }
             }
         }
+    }
+    Ok(())
+}
+
+/// Zeroes the confidence sums (start of a sparse frame).
+pub fn clear_confidence(arena: &mut Arena) -> Result<()> {
+    let [a, b] = arena.f32s([BufferId::PoolConfImg, BufferId::PoolConfRad])?;
+    a.fill(0.0);
+    b.fill(0.0);
+    Ok(())
+}
+
+/// [`Step::Pool`](crate::plan::Step::Pool), sparse: adds camera `cam`'s column confidences
+/// (module docs) to `PoolConfImg` and `PoolConfRad`. Reads `CameraDepth`, `RadarOccupancy`,
+/// `LutVMask`, `LutCell`.
+pub fn accumulate_confidence(cfg: &ModelConfig, cam: usize, arena: &mut Arena) -> Result<()> {
+    if cam >= cfg.cameras {
+        return Err(Error::ShapeMismatch { expected: cfg.cameras, got: cam });
+    }
+    let (dn, hn, wn) = (cfg.depth_bins, cfg.feat_h(), cfg.feat_w());
+    let columns = dn * wn;
+    let cells = cfg.bev_cells();
+    let [ci_b, cr_b, cell_b, v_b, depth_b, occ_b] = arena.views([
+        BufferId::PoolConfImg,
+        BufferId::PoolConfRad,
+        BufferId::LutCell,
+        BufferId::LutVMask,
+        BufferId::CameraDepth,
+        BufferId::RadarOccupancy,
+    ])?;
+    let conf_img: &mut [f32] = cast_mut(ci_b)?;
+    let conf_rad: &mut [f32] = cast_mut(cr_b)?;
+    let cell_all: &[i32] = cast_mut(cell_b)?;
+    let v_all: &[u32] = cast_mut(v_b)?;
+    let depth: &[f32] = cast_mut(depth_b)?;
+    let occupancy: &[f32] = cast_mut(occ_b)?;
+    check_len(cells, conf_img.len())?;
+    check_len(cells, conf_rad.len())?;
+    check_len(dn * hn * wn, depth.len())?;
+    check_len(columns, occupancy.len())?;
+    let vw = mask_words(dn * hn * wn);
+    let v_mask = v_all.get(cam * vw..(cam + 1) * vw).ok_or(Error::LutMissing)?;
+    let lut = cell_all.get(cam * columns..(cam + 1) * columns).ok_or(Error::LutMissing)?;
+    if lut.iter().any(|&c| c < -1 || c >= cells as i32) {
+        return Err(Error::LutMissing);
+    }
+    for d in 0..dn {
+        for w in 0..wn {
+            let Ok(cell) = usize::try_from(lut[d * wn + w]) else { continue };
+            let mut p_img = 0.0f32;
+            for h in 0..hn {
+                let point = (d * hn + h) * wn + w;
+                if v_bit(v_mask, point) && depth[point] > p_img {
+                    p_img = depth[point];
+                }
+            }
+            conf_img[cell] += p_img;
+            conf_rad[cell] += occupancy[d * wn + w];
+        }
+    }
+    Ok(())
+}
+
+/// [`Step::PoolFinish`](crate::plan::Step::PoolFinish), sparse: `PoolConfidence` from the sums
+/// (module docs).
+pub fn finish_confidence(cfg: &ModelConfig, arena: &mut Arena) -> Result<()> {
+    let cells = cfg.bev_cells();
+    let [ci_b, cr_b, count_b, recip_b, out_b] = arena.views([
+        BufferId::PoolConfImg,
+        BufferId::PoolConfRad,
+        BufferId::LutCount,
+        BufferId::LutRecip,
+        BufferId::PoolConfidence,
+    ])?;
+    let conf_img: &[f32] = cast_mut(ci_b)?;
+    let conf_rad: &[f32] = cast_mut(cr_b)?;
+    let count: &[u32] = cast_mut(count_b)?;
+    let recip: &[f32] = cast_mut(recip_b)?;
+    let out: &mut [f32] = cast_mut(out_b)?;
+    for v in [conf_img.len(), conf_rad.len(), count.len(), recip.len(), out.len()] {
+        check_len(cells, v)?;
+    }
+    for i in 0..cells {
+        out[i] = if count[i] == 0 {
+            0.0
+        } else {
+            let (a, b) = (conf_img[i] * recip[i], conf_rad[i] * recip[i]);
+            if a >= b {
+                a
+            } else {
+                b
+            }
+        };
     }
     Ok(())
 }
