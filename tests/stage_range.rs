@@ -1,7 +1,7 @@
 //! Running stages by name: any stage starts from named tensors and gives the same bytes as the
 //! full run.
 
-use crn_core::config::TINY;
+use crn_core::config::{with_top_k, TINY};
 use crn_core::error::{Error, InputName};
 use crn_core::pipeline::{FrameInputs, Stage, StageRange, TensorName as T};
 use crn_tests::Setup;
@@ -63,13 +63,85 @@ fn a_skipped_stage_needs_its_outputs_as_inputs() {
 
 #[test]
 fn repeated_runs_are_byte_identical() {
-    let s = Setup::new(&TINY, 10);
-    let (a, _) = s.run(&s.inputs(), StageRange::ALL).unwrap();
-    let (b, _) = s.run(&s.inputs(), StageRange::ALL).unwrap();
-    for (name, x) in &a.tensors {
-        let y = &b.tensors[name];
-        assert!(x.iter().zip(y).all(|(p, q)| p.to_bits() == q.to_bits()), "{name}");
+    for cfg in [TINY, with_top_k(&TINY, 256)] {
+        let s = Setup::new(&cfg, 10);
+        let (a, _) = s.run(&s.inputs(), StageRange::FULL).unwrap();
+        let (b, _) = s.run(&s.inputs(), StageRange::FULL).unwrap();
+        assert!(a.tensors.contains_key("mfa.out"));
+        assert_eq!(a.tensors.contains_key("pool.confidence"), cfg.mfa_sparse());
+        for (name, x) in &a.tensors {
+            let y = &b.tensors[name];
+            assert!(x.iter().zip(y).all(|(p, q)| p.to_bits() == q.to_bits()), "{name}");
+        }
     }
+}
+
+#[test]
+fn mfa_from_pool_bev_reproduces_the_full_run() {
+    let mfa_only = StageRange::new(Stage::Mfa, Stage::Mfa).unwrap();
+    // Dense: pool.bev alone.
+    let s = Setup::new(&TINY, 9);
+    let (full, diag) = s.run(&s.inputs(), StageRange::FULL).unwrap();
+    let from_bev = FrameInputs { pool_bev: Some(full.get(T::PoolBev)), ..FrameInputs::default() };
+    let (out, d2) = s.run(&from_bev, mfa_only).unwrap();
+    assert_eq!(bits(out.get(T::MfaOut)), bits(full.get(T::MfaOut)));
+    assert_eq!(out.tensors.len(), 1);
+    assert_eq!(d2.mfa, diag.mfa);
+    // The synthetic weights send ≥ 5 % of the samples off the map (synthetic_weights docs).
+    let m = diag.mfa;
+    assert_eq!(m.samples, (1024 * 2 * 32) as u64);
+    assert!(m.off_map * 20 >= m.samples, "{m:?}");
+    println!("tiny dense: {} of {} samples off the map", m.off_map, m.samples);
+    assert_eq!(s.run(&FrameInputs::default(), mfa_only).err(), Some(Error::MissingInput(InputName::PoolBev)));
+
+    // Sparse: pool.bev and pool.confidence; from pool it also needs camera.depth and
+    // radar.occupancy for the confidence.
+    let sp = Setup::new(&with_top_k(&TINY, 256), 9);
+    let (full_sp, _) = sp.run(&sp.inputs(), StageRange::FULL).unwrap();
+    assert_eq!(full_sp.get(T::PoolBev), full.get(T::PoolBev));
+    let from_bev = FrameInputs {
+        pool_bev: Some(full_sp.get(T::PoolBev)),
+        pool_confidence: Some(full_sp.get(T::PoolConfidence)),
+        ..FrameInputs::default()
+    };
+    let (out, _) = sp.run(&from_bev, mfa_only).unwrap();
+    assert_eq!(bits(out.get(T::MfaOut)), bits(full_sp.get(T::MfaOut)));
+    let no_conf = FrameInputs { pool_bev: Some(full_sp.get(T::PoolBev)), ..FrameInputs::default() };
+    assert_eq!(sp.run(&no_conf, mfa_only).err(), Some(Error::MissingInput(InputName::PoolConfidence)));
+    let from_pool = FrameInputs {
+        rvt_frustum: Some(full_sp.get(T::RvtFrustum)),
+        radar_context: Some(full_sp.get(T::RadarContext)),
+        camera_depth: Some(full_sp.get(T::CameraDepth)),
+        radar_occupancy: Some(full_sp.get(T::RadarOccupancy)),
+        ..FrameInputs::default()
+    };
+    let (out, _) = sp.run(&from_pool, StageRange::new(Stage::Pool, Stage::Mfa).unwrap()).unwrap();
+    assert_eq!(bits(out.get(T::PoolConfidence)), bits(full_sp.get(T::PoolConfidence)));
+    assert_eq!(bits(out.get(T::MfaOut)), bits(full_sp.get(T::MfaOut)));
+
+    // Sparse equals dense at every selected cell, through the whole pipeline.
+    let (dense, sparse) = (full.get(T::MfaOut), full_sp.get(T::MfaOut));
+    let (cells, e) = (TINY.bev_cells(), TINY.mfa_embed);
+    let mut selected = 0;
+    let mut worst = 0.0f64;
+    for q in 0..cells {
+        let d: Vec<f64> = (0..e).map(|c| dense[c * cells + q] as f64).collect();
+        let s: Vec<f64> = (0..e).map(|c| sparse[c * cells + q] as f64).collect();
+        if s.iter().all(|&v| v == 0.0) {
+            continue;
+        }
+        selected += 1;
+        let num: f64 = d.iter().zip(&s).map(|(a, b)| (a - b) * (a - b)).sum();
+        let den: f64 = d.iter().map(|a| a * a).sum();
+        worst = worst.max((num / den).sqrt());
+    }
+    println!("tiny top-k 256: {selected} selected cells, worst relative L2 vs dense {worst:.2e}");
+    assert_eq!(selected, 256);
+    assert!(worst <= 1e-5, "{worst:e}");
+}
+
+fn bits(x: &[f32]) -> Vec<u32> {
+    x.iter().map(|v| v.to_bits()).collect()
 }
 
 #[test]

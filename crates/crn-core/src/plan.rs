@@ -630,8 +630,8 @@ mod tests {
         assert_eq!(ARENA.len(), P.arena_bytes);
         let bytes = std::hint::black_box(P.arena_bytes);
         assert!(bytes < 1024 * 1024, "tiny arena {bytes}");
-        const Q: Plan = plan(&crate::config::TINY_SPARSE);
-        assert!(Q.arena_bytes < 512 * 1024, "tiny-sparse arena {}", Q.arena_bytes);
+        let q = std::hint::black_box(plan(&crate::config::TINY_SPARSE));
+        assert!(q.arena_bytes < 512 * 1024, "tiny-sparse arena {}", q.arena_bytes);
     }
 
     #[test]

@@ -195,7 +195,9 @@ fn check_ref_2d(cfg: &ModelConfig, got: &Tensor, report: &mut CheckReport) {
         return;
     }
     let want = ref_2d_values(cfg);
-    let bad = got.data.iter().zip(&want).filter(|(g, w)| !((**g - **w).abs() <= 1e-6)).count();
+    let far =
+        |g: f32, w: f32| matches!((g - w).abs().partial_cmp(&1e-6), None | Some(std::cmp::Ordering::Greater));
+    let bad = got.data.iter().zip(&want).filter(|(g, w)| far(**g, **w)).count();
     if bad > 0 {
         report.invalid.push((
             MFA_REF_2D.into(),

@@ -31,6 +31,10 @@ enum Cmd {
         /// Configuration name (see `crn configs`).
         #[arg(long, default_value = "crn-r18")]
         config: String,
+        /// MFA queries: a number N_k (sparse top-k) or `all` (dense). Default: the
+        /// configuration's own.
+        #[arg(long)]
+        top_k: Option<String>,
         /// Print JSON instead of a table.
         #[arg(long)]
         json: bool,
@@ -94,19 +98,36 @@ struct RunArgs {
     /// Print a JSON summary instead of text.
     #[arg(long)]
     json: bool,
+    /// MFA queries: a number N_k (sparse top-k; N_k ≥ cells selects every cell) or `all`
+    /// (dense, the reference). Default: the configuration's own. The weights do not depend on it.
+    #[arg(long)]
+    top_k: Option<String>,
+}
+
+/// `cfg` with the `--top-k` choice applied.
+fn apply_top_k(cfg: &ModelConfig, top_k: Option<&str>) -> Res<ModelConfig> {
+    match top_k {
+        None => Ok(*cfg),
+        Some("all" | "dense") => Ok(config::with_top_k(cfg, 0)),
+        Some(v) => {
+            let k: usize = v.parse().map_err(|_| format!("--top-k {v:?}: expected a number or `all`"))?;
+            Ok(config::with_top_k(cfg, k))
+        }
+    }
 }
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let res = match cli.cmd {
         Cmd::Run(a) => run(a),
-        Cmd::Plan { config, json } => cmd_plan(&config, json),
+        Cmd::Plan { config, json, top_k } => cmd_plan(&config, json, top_k.as_deref()),
         Cmd::Convert { config, weights, out } => convert(&config, &weights, &out),
         Cmd::Synth { config, seed, weights_out, inputs_out } => synth(&config, seed, weights_out, inputs_out),
         Cmd::Configs => {
             for c in config::ALL_CONFIGS {
+                let mfa = if c.mfa_sparse() { format!("top-k {}", c.mfa_top_k) } else { "dense".into() };
                 println!(
-                    "{:<14} cameras {} input {}x{} C {} D {} BEV {}x{} @ {} m (range {} m)",
+                    "{:<20} cameras {} input {}x{} C {} D {} BEV {}x{} @ {} m (range {} m), MFA E {} x{} layers, {}",
                     c.name,
                     c.cameras,
                     c.image_h,
@@ -116,7 +137,10 @@ fn main() -> ExitCode {
                     c.bev_y,
                     c.bev_x,
                     c.bev_cell_m,
-                    c.range_m()
+                    c.range_m(),
+                    c.mfa_embed,
+                    c.mfa_layers,
+                    mfa
                 );
             }
             Ok(())
@@ -163,6 +187,7 @@ fn plan_json(cfg: &ModelConfig, p: &Plan) -> serde_json::Value {
         .collect();
     json!({
         "config": cfg.name,
+        "mfa_top_k": cfg.mfa_top_k,
         "fingerprint": format!("{:016x}", cfg.fingerprint()),
         "arena_bytes": p.arena_bytes,
         "lower_bound_bytes": p.lower_bound,
@@ -171,14 +196,16 @@ fn plan_json(cfg: &ModelConfig, p: &Plan) -> serde_json::Value {
     })
 }
 
-fn cmd_plan(name: &str, as_json: bool) -> Res<()> {
-    let cfg = config_by_name(name)?;
+fn cmd_plan(name: &str, as_json: bool, top_k: Option<&str>) -> Res<()> {
+    let cfg = &apply_top_k(config_by_name(name)?, top_k)?;
     let p = plan(cfg);
     if as_json {
         println!("{}", serde_json::to_string_pretty(&plan_json(cfg, &p)).map_err(|e| e.to_string())?);
         return Ok(());
     }
-    println!("plan for {} (fingerprint {:016x})", cfg.name, cfg.fingerprint());
+    let mode =
+        if cfg.mfa_sparse() { format!("sparse MFA, top-k {}", cfg.mfa_top_k) } else { "dense MFA".into() };
+    println!("plan for {} ({mode}; fingerprint {:016x})", cfg.name, cfg.fingerprint());
     println!("{:<24} {:<20} {:>5} {:>12} {:>12}  lifetime", "buffer", "shape", "dtype", "bytes", "offset");
     let mut order: Vec<_> = p.buffers.iter().collect();
     order.sort_by_key(|b| (b.offset, b.spec.first));
@@ -249,7 +276,8 @@ fn parse_stage(s: &str, is_from: bool) -> Res<Stage> {
         return next.ok_or_else(|| format!("nothing runs after {s} in this engine yet"));
     }
     Err(format!(
-        "unknown stage or tensor {s:?}; stages: camera, radar, rvt, pool; tensors: {}",
+        "unknown stage or tensor {s:?}; stages: {}; tensors: {}",
+        crn_core::pipeline::STAGES.iter().map(|t| t.name()).collect::<Vec<_>>().join(", "),
         crn_core::pipeline::TENSORS.iter().map(|t| t.name()).collect::<Vec<_>>().join(", ")
     ))
 }
@@ -284,7 +312,7 @@ fn crc32_f32(data: &[f32]) -> u32 {
 }
 
 fn run(a: RunArgs) -> Res<()> {
-    let cfg = config_by_name(&a.config)?;
+    let cfg = &apply_top_k(config_by_name(&a.config)?, a.top_k.as_deref())?;
     let t0 = Instant::now();
     let blob = load_blob(cfg, a.weights.as_ref(), a.seed)?;
     let inputs_map: TensorMap = match &a.inputs {
@@ -292,7 +320,7 @@ fn run(a: RunArgs) -> Res<()> {
         None => inputs::scene_to_inputs(&scene::synthetic_scene(cfg, a.seed)),
     };
     let from = a.from.as_deref().map(|s| parse_stage(s, true)).transpose()?.unwrap_or(Stage::Camera);
-    let to = a.to.as_deref().map(|s| parse_stage(s, false)).transpose()?.unwrap_or(Stage::Pool);
+    let to = a.to.as_deref().map(|s| parse_stage(s, false)).transpose()?.unwrap_or(Stage::Mfa);
     let range = StageRange::new(from, to).map_err(|e| format!("--from/--to: {e}"))?;
 
     let p = plan(cfg);
@@ -345,6 +373,8 @@ fn run(a: RunArgs) -> Res<()> {
         radar_context: get("radar.context", Some(TensorName::RadarContext))?,
         radar_occupancy: get("radar.occupancy", Some(TensorName::RadarOccupancy))?,
         rvt_frustum: get("rvt.frustum", Some(TensorName::RvtFrustum))?,
+        pool_bev: get("pool.bev", Some(TensorName::PoolBev))?,
+        pool_confidence: get("pool.confidence", Some(TensorName::PoolConfidence))?,
     };
     let mut col =
         Collector { cfg: *cfg, tensors: BTreeMap::new(), last: Instant::now(), stage_ms: BTreeMap::new() };
@@ -383,6 +413,8 @@ fn run(a: RunArgs) -> Res<()> {
             "config": cfg.name, "stages": summary, "radar": radar_json,
             "arena_bytes": p.arena_bytes, "setup_ms": setup_ms, "run_ms": run_ms,
             "stage_ms": col.stage_ms,
+            "mfa": json!({"top_k": cfg.mfa_top_k, "queries": diag.mfa.queries, "samples": diag.mfa.samples,
+                "off_map": diag.mfa.off_map}),
             "lut": lut.map(|l| json!({"columns_in_grid": l.columns_in_grid, "columns_dropped": l.columns_dropped,
                 "valid_points": l.valid_points, "cells_hit": l.cells_hit})),
         });
@@ -422,6 +454,18 @@ fn run(a: RunArgs) -> Res<()> {
                 "radar: {} kept, {} pillars; dropped: {} non-finite, {} sweep, {} behind, {} beyond, {} outside image, {} truncated, {} voxel range, {} pillar full, {} pillar overflow; {} dummy",
                 d.kept, d.pillars, d.nonfinite, d.sweep, d.behind, d.beyond, d.outside_image, d.truncated,
                 d.voxel_range, d.pillar_full, d.pillar_overflow, d.dummy
+            );
+        }
+        if range.runs(Stage::Mfa) {
+            let m = diag.mfa;
+            let mode =
+                if cfg.mfa_sparse() { format!("sparse, top-k {}", cfg.mfa_top_k) } else { "dense".into() };
+            println!(
+                "mfa ({mode}): {} queries, {} samples, {} off the map ({:.1} %)",
+                m.queries,
+                m.samples,
+                m.off_map,
+                100.0 * m.off_map as f64 / m.samples.max(1) as f64
             );
         }
         let stage_ms: Vec<String> = col.stage_ms.iter().map(|(k, v)| format!("{k} {v:.1} ms")).collect();

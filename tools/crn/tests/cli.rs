@@ -112,7 +112,7 @@ fn synth_convert_and_run_from_files_and_from_a_stage() {
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     let names: Vec<_> =
         v["stages"].as_array().unwrap().iter().map(|s| s["name"].as_str().unwrap().to_string()).collect();
-    assert_eq!(names, vec!["pool.bev"]);
+    assert_eq!(names, vec!["pool.bev", "mfa.out"]);
 
     // Weights for another configuration: a typed error, not a crash.
     let (ok, _, err) = crn(&["run", "--config", "crn-r18", "--weights", &s(&blob), "--to", "camera"]);
@@ -152,7 +152,7 @@ fn convert_names_missing_unexpected_and_misshaped_tensors() {
 fn unknown_names_are_reported() {
     let (ok, _, err) = crn(&["plan", "--config", "nope"]);
     assert!(!ok && err.contains("crn-r18"), "{err}");
-    let (ok, _, err) = crn(&["run", "--config", "tiny", "--from", "mfa"]);
+    let (ok, _, err) = crn(&["run", "--config", "tiny", "--from", "head"]);
     assert!(!ok && err.contains("unknown stage"), "{err}");
     let (ok, _, err) = crn(&["run", "--config", "tiny", "--from", "pool", "--to", "camera"]);
     assert!(!ok, "{err}");

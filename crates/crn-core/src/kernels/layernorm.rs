@@ -107,7 +107,7 @@ mod tests {
         let mut y = [0.0f32; 4];
         layer_norm(&x, &g, &b, 1e-5, &mut y).unwrap();
         let r = 1.0 / (3.5f64 + 1e-5).sqrt();
-        let want = [-2.0 * r, -1.0 * r * 2.0, 0.25, 3.0 * r * 0.5 - 1.0];
+        let want = [-2.0 * r, -r * 2.0, 0.25, 3.0 * r * 0.5 - 1.0];
         for (a, w) in y.iter().zip(want) {
             assert!((*a as f64 - w).abs() < 1e-6, "{y:?} vs {want:?}");
         }

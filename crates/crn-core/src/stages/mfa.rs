@@ -473,7 +473,7 @@ fn layer_tile(
             }
             softmax_inplace(a);
             let head_acc = &mut q_acc[h * hd..(h + 1) * hd];
-            for m in 0..MFA_MODALITIES {
+            for (m, wm) in vproj.iter().enumerate() {
                 let mut beta = 0.0f32;
                 if sparse {
                     sums.get_mut(..c).ok_or(short)?.fill(0.0);
@@ -502,7 +502,6 @@ fn layer_tile(
                 }
                 if sparse {
                     let sm = sums.get(..c).ok_or(short)?;
-                    let wm = vproj[m];
                     for (o, acc) in head_acc.iter_mut().enumerate() {
                         let row = h * hd + o;
                         let w_row = wm.weight.get(row * c..(row + 1) * c).ok_or(short)?;
@@ -646,6 +645,7 @@ mod tests {
                 z.iter().map(|zz| lin(LayerId::MfaValueImg { l }, &zz[..c], Activation::None)).collect(),
                 z.iter().map(|zz| lin(LayerId::MfaValuePts { l }, &zz[c..], Activation::None)).collect(),
             ];
+            #[allow(clippy::needless_range_loop)]
             for q in 0..cells {
                 let (i, j) = (q / bx, q % bx);
                 let half = e / 2;
