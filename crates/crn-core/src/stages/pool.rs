@@ -261,6 +261,54 @@ mod tests {
     }
 
     #[test]
+    fn confidence_by_hand() {
+        // MICRO tables as in `averages_by_hand`; masks (geometry tests): camera 0 has V = 1
+        // except (d = 1, h = 0), camera 1 has V = 1 only for h = 1.
+        let cfg = &crate::config::with_top_k(&MICRO, 4);
+        let mut mem = AlignedBytes::for_config(cfg);
+        let mut arena = mem.arena(cfg);
+        build_luts(cfg, &micro_calib(), &mut arena).unwrap();
+        let (dn, hn, wn) = (cfg.depth_bins, cfg.feat_h(), cfg.feat_w());
+        assert_eq!((dn, hn, wn), (2, 2, 3));
+        let p = |cam: usize, d: usize, h: usize, w: usize| {
+            (1 + 16 * cam + 8 * d + 4 * w + 2 * (1 - h)) as f32 / 64.0
+        };
+        let o = |cam: usize, d: usize, w: usize| (3 + 16 * cam + 4 * d + w) as f32 / 128.0;
+        clear_confidence(&mut arena).unwrap();
+        for cam in 0..2 {
+            {
+                let [depth, occ] = arena.f32s([BufferId::CameraDepth, BufferId::RadarOccupancy]).unwrap();
+                for d in 0..dn {
+                    for w in 0..wn {
+                        occ[d * wn + w] = o(cam, d, w);
+                        for h in 0..hn {
+                            depth[(d * hn + h) * wn + w] = p(cam, d, h, w);
+                        }
+                    }
+                }
+            }
+            accumulate_confidence(cfg, cam, &mut arena).unwrap();
+        }
+        finish_confidence(cfg, &mut arena).unwrap();
+        let conf = arena.f32(BufferId::PoolConfidence).unwrap().to_vec();
+        // P falls with h. Camera 0, d = 0: both rows valid, p_img = P(h = 0). Cell 11 ←
+        // columns (0,0,0), (0,0,1).
+        let max = |a: f32, b: f32| if a >= b { a } else { b };
+        let c11 = max((p(0, 0, 0, 0) + p(0, 0, 0, 1)) * 0.5, (o(0, 0, 0) + o(0, 0, 1)) * 0.5);
+        assert_eq!(conf[11], c11);
+        assert_eq!(conf[7], max(p(0, 0, 0, 2), o(0, 0, 2)));
+        // Camera 1: only h = 1 valid, so the larger P(h = 0) is masked out.
+        assert_eq!(conf[8], max((p(1, 0, 1, 0) + p(1, 0, 1, 1)) * 0.5, (o(1, 0, 0) + o(1, 0, 1)) * 0.5));
+        assert_eq!(conf[13], max(p(1, 1, 1, 0), o(1, 1, 0)));
+        assert_eq!(conf[1], max(p(1, 1, 1, 2), o(1, 1, 2)));
+        // Image confidence wins in camera 1 (P ≈ 0.3–0.5 vs O ≈ 0.15–0.2), radar nowhere here.
+        assert_eq!(conf[13], p(1, 1, 1, 0));
+        for cell in [0, 2, 3, 5, 6, 10, 12, 14, 15] {
+            assert_eq!(conf[cell], 0.0, "empty cell {cell}");
+        }
+    }
+
+    #[test]
     fn bad_camera_or_table_is_an_error() {
         let cfg = &MICRO;
         let mut mem = AlignedBytes::for_config(cfg);
