@@ -65,8 +65,8 @@ fn a_skipped_stage_needs_its_outputs_as_inputs() {
 fn repeated_runs_are_byte_identical() {
     for cfg in [TINY, with_top_k(&TINY, 256)] {
         let s = Setup::new(&cfg, 10);
-        let (a, _) = s.run(&s.inputs(), StageRange::FULL).unwrap();
-        let (b, _) = s.run(&s.inputs(), StageRange::FULL).unwrap();
+        let (a, _) = s.run(&s.inputs(), StageRange::ALL).unwrap();
+        let (b, _) = s.run(&s.inputs(), StageRange::ALL).unwrap();
         assert!(a.tensors.contains_key("mfa.out"));
         assert_eq!(a.tensors.contains_key("pool.confidence"), cfg.mfa_sparse());
         for (name, x) in &a.tensors {
@@ -81,7 +81,7 @@ fn mfa_from_pool_bev_reproduces_the_full_run() {
     let mfa_only = StageRange::new(Stage::Mfa, Stage::Mfa).unwrap();
     // Dense: pool.bev alone.
     let s = Setup::new(&TINY, 9);
-    let (full, diag) = s.run(&s.inputs(), StageRange::FULL).unwrap();
+    let (full, diag) = s.run(&s.inputs(), StageRange::ALL).unwrap();
     let from_bev = FrameInputs { pool_bev: Some(full.get(T::PoolBev)), ..FrameInputs::default() };
     let (out, d2) = s.run(&from_bev, mfa_only).unwrap();
     assert_eq!(bits(out.get(T::MfaOut)), bits(full.get(T::MfaOut)));
@@ -97,7 +97,7 @@ fn mfa_from_pool_bev_reproduces_the_full_run() {
     // Sparse: pool.bev and pool.confidence; from pool it also needs camera.depth and
     // radar.occupancy for the confidence.
     let sp = Setup::new(&with_top_k(&TINY, 256), 9);
-    let (full_sp, _) = sp.run(&sp.inputs(), StageRange::FULL).unwrap();
+    let (full_sp, _) = sp.run(&sp.inputs(), StageRange::ALL).unwrap();
     assert_eq!(full_sp.get(T::PoolBev), full.get(T::PoolBev));
     let from_bev = FrameInputs {
         pool_bev: Some(full_sp.get(T::PoolBev)),
@@ -159,7 +159,8 @@ fn crc_observer_matches_the_crc_of_the_collected_tensors() {
         assert_eq!(crc, crn_core::weights::blob::crc32(&bytes), "{}", t.name());
         n += 1;
     }
-    assert_eq!(n, 6);
+    // Dense TINY: six front-half tensors and mfa.out.
+    assert_eq!(n, 7);
 }
 
 #[test]
@@ -182,6 +183,8 @@ fn stage_hooks_bracket_every_stage_of_every_camera() {
     e.set_calibration(&s.scene.calib).unwrap();
     let mut h = Hooks::default();
     e.run(&s.inputs(), StageRange::ALL, &mut h).unwrap();
-    assert_eq!(h.0.len(), 2 * (4 * TINY.cameras + 1));
-    assert_eq!(h.0.last(), Some(&(Stage::Pool, None, false)));
+    // Per camera: camera, radar, rvt, pool; then the pool average and MFA.
+    assert_eq!(h.0.len(), 2 * (4 * TINY.cameras + 2));
+    assert_eq!(h.0[h.0.len() - 3], (Stage::Pool, None, false));
+    assert_eq!(h.0.last(), Some(&(Stage::Mfa, None, false)));
 }

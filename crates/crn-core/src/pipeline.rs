@@ -206,12 +206,8 @@ impl StageRange {
     /// The front half, camera through pool (what the front-half tests, the benches and the
     /// firmware fixtures run).
     pub const FRONT_HALF: StageRange = StageRange { from: Stage::Camera, to: Stage::Pool };
-    /// Camera through pool, as before MFA existed: kept equal to [`StageRange::FRONT_HALF`] so
-    /// existing callers (firmware CRC lists, fixtures) keep their tensor set; use
-    /// [`StageRange::FULL`] for every stage.
-    pub const ALL: StageRange = StageRange::FRONT_HALF;
     /// Every stage, camera through MFA.
-    pub const FULL: StageRange = StageRange { from: Stage::Camera, to: Stage::Mfa };
+    pub const ALL: StageRange = StageRange { from: Stage::Camera, to: Stage::Mfa };
 
     /// A range; [`Error::StageRange`] when `from` comes after `to`.
     pub fn new(from: Stage, to: Stage) -> Result<Self> {

@@ -94,7 +94,8 @@ mod tests {
         let points = std::fs::read(dir.join("points.bin")).unwrap();
         assert_eq!(points.len(), f.points.len() * 7 * 4);
         let text = std::fs::read_to_string(dir.join("host_crc.txt")).unwrap();
-        assert_eq!(text.lines().count(), 6);
+        // Dense TINY: the six front-half tensors and mfa.out.
+        assert_eq!(text.lines().count(), 7);
         assert_eq!(host_crcs(&f).unwrap(), host_crcs(&fixture(&TINY, 0)).unwrap());
         assert_ne!(host_crcs(&f).unwrap(), host_crcs(&fixture(&TINY, 1)).unwrap());
     }
