@@ -1,0 +1,44 @@
+//! Embeds one configuration: writes the built-in weights and scene (seed 0) of the
+//! configuration named by `CRN_FW_CONFIG` (default `tiny`) into `OUT_DIR/fixture/` with
+//! `crn_harness::fixture`, and `OUT_DIR/config.rs` naming the matching `crn_core::config`
+//! constant. Also puts `memory.x` on the linker search path for cortex-m-rt's `link.x`.
+
+use std::env;
+use std::fs;
+use std::path::PathBuf;
+
+/// Configurations this firmware can embed: (name, `crn_core::config` constant).
+const CONFIGS: [(&str, &str); 2] = [("tiny", "TINY"), ("crn-r18-1cam", "CRN_R18_ONE_CAMERA")];
+
+/// Seed of the built-in synthetic weights and scene (the host test uses the same).
+const SEED: u64 = 0;
+
+fn main() {
+    println!("cargo::rerun-if-env-changed=CRN_FW_CONFIG");
+    println!("cargo::rerun-if-changed=memory.x");
+    println!("cargo::rerun-if-changed=build.rs");
+
+    let name = env::var("CRN_FW_CONFIG").unwrap_or_else(|_| "tiny".to_string());
+    let Some(&(_, ident)) = CONFIGS.iter().find(|(n, _)| *n == name) else {
+        let known: Vec<&str> = CONFIGS.iter().map(|(n, _)| *n).collect();
+        panic!("CRN_FW_CONFIG={name}: not a firmware configuration (known: {})", known.join(", "));
+    };
+    let cfg = crn_core::config::by_name(&name)
+        .unwrap_or_else(|| panic!("CRN_FW_CONFIG={name}: unknown to crn_core::config"));
+
+    let out = PathBuf::from(env::var_os("OUT_DIR").expect("OUT_DIR is set by cargo"));
+    let fixture = crn_harness::fixture::fixture(cfg, SEED);
+    crn_harness::fixture::write_fixture(&fixture, &out.join("fixture"))
+        .unwrap_or_else(|e| panic!("writing the {name} fixture: {e}"));
+
+    let config_rs = format!(
+        "/// The embedded configuration.\n\
+         pub const CFG: crn_core::config::ModelConfig = crn_core::config::{ident};\n\
+         /// Its name (`CRN_FW_CONFIG`).\n\
+         pub const CONFIG_NAME: &str = {name:?};\n"
+    );
+    fs::write(out.join("config.rs"), config_rs).expect("write config.rs");
+
+    fs::copy("memory.x", out.join("memory.x")).expect("copy memory.x");
+    println!("cargo::rustc-link-search={}", out.display());
+}

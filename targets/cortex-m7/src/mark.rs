@@ -1,0 +1,38 @@
+//! Stage markers for the instruction-counting QEMU plugin (`tools/qemu-plugin`).
+//!
+//! QEMU models no DWT cycle counter, so the firmware cannot count its own instructions. Instead
+//! it calls [`crn_stage_mark`] at the beginning and end of every stage; that function stores a
+//! code to [`CRN_STAGE_MARK`]. The plugin instruments the stores made by the instructions of the
+//! symbol `crn_stage_mark`, reads the stored value and splits its executed-instruction count
+//! there. Without the plugin a mark is one store.
+//!
+//! Code: `stage << 1 | end`, stage 0 camera, 1 radar, 2 rvt, 3 pool, 4 lut (lookup tables built
+//! by `set_calibration`); `end` is 0 at the beginning and 1 at the end.
+
+use core::sync::atomic::{AtomicU32, Ordering};
+
+use crn_core::pipeline::Stage;
+
+/// Stage index of the lookup-table build (after the four engine stages).
+pub const LUT: u32 = 4;
+
+/// The last mark written (the plugin watches the store, not this value).
+pub static CRN_STAGE_MARK: AtomicU32 = AtomicU32::new(0);
+
+/// Records a stage boundary; kept out of line under its own symbol for the plugin.
+#[allow(unsafe_code)] // `no_mangle` only: the plugin finds the function by this symbol.
+#[no_mangle]
+#[inline(never)]
+pub extern "C" fn crn_stage_mark(code: u32) {
+    CRN_STAGE_MARK.store(code, Ordering::Relaxed);
+}
+
+/// The marker code of `stage` (see the module documentation).
+pub const fn code(stage: u32, end: bool) -> u32 {
+    stage << 1 | end as u32
+}
+
+/// The index of an engine stage in the marker code.
+pub const fn stage_index(stage: Stage) -> u32 {
+    stage as u32
+}
