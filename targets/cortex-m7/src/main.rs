@@ -137,7 +137,8 @@ fn run() -> Result<(), FwError> {
     engine.set_calibration(calib.get(..CFG.cameras).unwrap_or(&[]))?;
     mark::crn_stage_mark(mark::code(mark::LUT, true));
 
-    let inputs = FrameInputs { radar_points: Some(points), camera_neck: Some(neck), ..FrameInputs::default() };
+    let inputs =
+        FrameInputs { radar_points: Some(points), camera_neck: Some(neck), ..FrameInputs::default() };
     let mut obs = FwObserver { crcs: CrcObserver::new() };
     engine.run(&inputs, StageRange::ALL, &mut obs)?;
 

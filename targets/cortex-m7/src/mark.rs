@@ -6,12 +6,17 @@
 //! symbol `crn_stage_mark`, reads the stored value and splits its executed-instruction count
 //! there. Without the plugin a mark is one store.
 //!
-//! Code: `stage << 1 | end`, stage 0 camera, 1 radar, 2 rvt, 3 pool, 4 lut (lookup tables built
-//! by `set_calibration`); `end` is 0 at the beginning and 1 at the end.
+//! Code: `0xCA7E_0000 | stage << 1 | end`, stage 0 camera, 1 radar, 2 rvt, 3 pool, 4 lut (lookup
+//! tables built by `set_calibration`); `end` is 0 at the beginning and 1 at the end. The high
+//! half is a magic value no address of this memory map has, so the plugin can tell the mark from
+//! the function's other stores (its stack frame).
 
 use core::sync::atomic::{AtomicU32, Ordering};
 
 use crn_core::pipeline::Stage;
+
+/// High half of every marker code.
+pub const MAGIC: u32 = 0xCA7E_0000;
 
 /// Stage index of the lookup-table build (after the four engine stages).
 pub const LUT: u32 = 4;
@@ -25,11 +30,14 @@ pub static CRN_STAGE_MARK: AtomicU32 = AtomicU32::new(0);
 #[inline(never)]
 pub extern "C" fn crn_stage_mark(code: u32) {
     CRN_STAGE_MARK.store(code, Ordering::Relaxed);
+    // Nothing reads the static: without letting its address escape, the optimiser would drop
+    // the store (and with it the marker).
+    core::hint::black_box(&CRN_STAGE_MARK);
 }
 
 /// The marker code of `stage` (see the module documentation).
 pub const fn code(stage: u32, end: bool) -> u32 {
-    stage << 1 | end as u32
+    MAGIC | stage << 1 | end as u32
 }
 
 /// The index of an engine stage in the marker code.

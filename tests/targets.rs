@@ -1,0 +1,509 @@
+//! Host/target equality: every firmware under `targets/*/target.json`, for each configuration it
+//! lists, is built (release, `CRN_FW_CONFIG=<config>`), booted under its QEMU command with a
+//! timeout, and must print `DONE status=0`, exit 0 and report the same CRC32 for every stage
+//! output as the host engine on the same weights and scene (`crn_harness::fixture`, seed 0).
+//!
+//! Without the QEMU binary of a target the test prints a loud `SKIPPED` to stderr and passes,
+//! unless `CRN_REQUIRE_QEMU=1` (CI), which makes it fail. With a C compiler it builds the
+//! instruction-counting plugin (`tools/qemu-plugin`) and loads it into targets whose manifest has
+//! a `plugin` entry, for per-stage instruction counts.
+//!
+//! Results go to `<target dir>/crn-targets/<target>-<config>.json` (and the raw QEMU output
+//! beside it) for `crn report targets`.
+
+use std::collections::BTreeMap;
+use std::fs;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use crn_core::plan::plan;
+use crn_harness::fixture::{fixture, host_crcs};
+use serde_json::{json, Value};
+
+/// Seed of the embedded fixture (the firmware build scripts use the same).
+const SEED: u64 = 0;
+
+/// The workspace root.
+fn workspace() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("tests/ has a parent").to_path_buf()
+}
+
+/// The workspace's cargo target directory (`CARGO_TARGET_TMPDIR` is `<target dir>/tmp`).
+fn target_dir() -> PathBuf {
+    Path::new(env!("CARGO_TARGET_TMPDIR")).parent().expect("tmp dir has a parent").to_path_buf()
+}
+
+/// One `targets/<name>/target.json`.
+#[derive(Debug)]
+struct Manifest {
+    dir: PathBuf,
+    name: String,
+    triple: String,
+    configs: Vec<String>,
+    qemu: Vec<String>,
+    plugin: Vec<String>,
+    timeout: Duration,
+}
+
+fn strings(v: &Value, key: &str, path: &Path) -> Vec<String> {
+    match v.get(key) {
+        None => Vec::new(),
+        Some(Value::Array(a)) => a
+            .iter()
+            .map(|s| {
+                s.as_str().unwrap_or_else(|| panic!("{}: {key} holds a non-string", path.display())).into()
+            })
+            .collect(),
+        Some(_) => panic!("{}: {key} is not an array of strings", path.display()),
+    }
+}
+
+fn read_manifest(path: &Path) -> Manifest {
+    let text = fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let v: Value = serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let field = |k: &str| {
+        v.get(k)
+            .and_then(Value::as_str)
+            .unwrap_or_else(|| panic!("{}: missing string {k}", path.display()))
+            .to_string()
+    };
+    let m = Manifest {
+        dir: path.parent().expect("manifest in a directory").to_path_buf(),
+        name: field("name"),
+        triple: field("triple"),
+        configs: strings(&v, "configs", path),
+        qemu: strings(&v, "qemu", path),
+        plugin: strings(&v, "plugin", path),
+        timeout: Duration::from_secs(v.get("timeout_s").and_then(Value::as_u64).unwrap_or(120)),
+    };
+    assert!(!m.configs.is_empty(), "{}: no configs", path.display());
+    assert!(!m.qemu.is_empty(), "{}: empty qemu command", path.display());
+    assert!(m.qemu.iter().any(|a| a.contains("{elf}")), "{}: qemu command has no {{elf}}", path.display());
+    m
+}
+
+fn manifests() -> Vec<Manifest> {
+    let mut paths: Vec<PathBuf> = fs::read_dir(workspace().join("targets"))
+        .expect("targets/ exists")
+        .filter_map(|e| e.ok())
+        .map(|e| e.path().join("target.json"))
+        .filter(|p| p.is_file())
+        .collect();
+    paths.sort();
+    paths.iter().map(|p| read_manifest(p)).collect()
+}
+
+/// `program` as found on `PATH` (or as given, when it has a slash).
+fn which(program: &str) -> Option<PathBuf> {
+    if program.contains('/') {
+        return Path::new(program).is_file().then(|| PathBuf::from(program));
+    }
+    std::env::var_os("PATH")
+        .iter()
+        .flat_map(std::env::split_paths)
+        .map(|d| d.join(program))
+        .find(|p| p.is_file())
+}
+
+fn require_qemu() -> bool {
+    std::env::var("CRN_REQUIRE_QEMU").is_ok_and(|v| v == "1")
+}
+
+/// Writes to the process's stderr directly: libtest captures `eprintln!` of passing tests, and
+/// these lines must be seen.
+fn say(text: &str) {
+    let _ = writeln!(std::io::stderr(), "{text}");
+}
+
+fn skip_loudly(what: &str) {
+    let bar = "!".repeat(78);
+    say(&format!(
+        "\n{bar}\n!!! SKIPPED: {what}\n!!! Install QEMU (see targets/README.md); CRN_REQUIRE_QEMU=1 makes this a failure.\n{bar}\n"
+    ));
+}
+
+/// Builds `tools/qemu-plugin/crn_insns.c` into the target dir; `None` (with a warning) without
+/// a C compiler or on a compile error.
+fn build_plugin(out_dir: &Path) -> Option<PathBuf> {
+    let src = workspace().join("tools/qemu-plugin/crn_insns.c");
+    let so = out_dir.join("libcrn_insns.so");
+    let cc = std::env::var("CC").unwrap_or_else(|_| "cc".into());
+    let out = Command::new(&cc)
+        .args(["-shared", "-fPIC", "-O2", "-Wall", "-Wextra", "-Werror", "-o"])
+        .arg(&so)
+        .arg(&src)
+        .output();
+    match out {
+        Ok(o) if o.status.success() => Some(so),
+        Ok(o) => {
+            say(&format!(
+                "WARNING: building the QEMU plugin failed:\n{}",
+                String::from_utf8_lossy(&o.stderr)
+            ));
+            None
+        }
+        Err(e) => {
+            say(&format!("WARNING: no C compiler ({cc}: {e}): per-stage instruction counts not measured"));
+            None
+        }
+    }
+}
+
+/// Builds the firmware of `m` for `config`; returns the ELF.
+fn build_firmware(m: &Manifest, config: &str) -> Result<PathBuf, String> {
+    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+    let out = Command::new(cargo)
+        .current_dir(&m.dir)
+        .args(["build", "--release", "--target", &m.triple, "--message-format=json-render-diagnostics"])
+        .env("CRN_FW_CONFIG", config)
+        .env("CARGO_TARGET_DIR", target_dir().join("crn-fw").join(&m.name))
+        .env_remove("CARGO_BUILD_TARGET")
+        .stdin(Stdio::null())
+        .output()
+        .map_err(|e| format!("running cargo: {e}"))?;
+    if !out.status.success() {
+        let err = String::from_utf8_lossy(&out.stderr);
+        let tail: Vec<&str> = err.lines().rev().take(40).collect();
+        let tail: Vec<&str> = tail.into_iter().rev().collect();
+        return Err(format!("firmware build failed ({}):\n{}", out.status, tail.join("\n")));
+    }
+    String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+        .filter(|v| v["reason"] == "compiler-artifact")
+        .filter_map(|v| v["executable"].as_str().map(PathBuf::from))
+        .next_back()
+        .ok_or_else(|| "the firmware build produced no executable".into())
+}
+
+/// What a run printed, parsed.
+#[derive(Debug, Default)]
+struct Protocol {
+    banner: BTreeMap<String, String>,
+    arena_bytes: Option<u64>,
+    crcs: Vec<(String, u32)>,
+    stack: Option<(u64, u64)>,
+    done: Option<i64>,
+    errors: Vec<String>,
+    /// stage → (insns, calls)
+    stages: BTreeMap<String, (Option<u64>, Option<u64>)>,
+    insns_total: Option<u64>,
+    malformed: Vec<String>,
+}
+
+/// `key=value` fields of a line.
+fn fields<'a>(words: impl Iterator<Item = &'a str>) -> BTreeMap<&'a str, &'a str> {
+    words.filter_map(|w| w.split_once('=')).collect()
+}
+
+fn num(v: Option<&&str>) -> Option<u64> {
+    v.and_then(|s| s.parse().ok())
+}
+
+fn parse(text: &str) -> Protocol {
+    let mut p = Protocol::default();
+    for line in text.lines().map(str::trim_end) {
+        let mut words = line.split_whitespace();
+        let bad = |p: &mut Protocol| p.malformed.push(line.to_string());
+        match words.next() {
+            Some("CRN-FW") => {
+                p.banner = fields(words).into_iter().map(|(k, v)| (k.to_string(), v.to_string())).collect();
+            }
+            Some("ARENA") => p.arena_bytes = num(fields(words).get("bytes")),
+            Some("CRC") => match (words.next(), words.next().and_then(|c| u32::from_str_radix(c, 16).ok())) {
+                (Some(name), Some(crc)) => p.crcs.push((name.to_string(), crc)),
+                _ => bad(&mut p),
+            },
+            Some("STACK") => {
+                let f = fields(words);
+                match (num(f.get("used")), num(f.get("total"))) {
+                    (Some(u), Some(t)) => p.stack = Some((u, t)),
+                    _ => bad(&mut p),
+                }
+            }
+            Some("STAGE") => match words.next() {
+                Some(stage) => {
+                    let f = fields(words);
+                    p.stages.insert(stage.to_string(), (num(f.get("insns")), num(f.get("calls"))));
+                }
+                None => bad(&mut p),
+            },
+            Some("INSNS") => {
+                if let Some(t) = num(fields(words).get("total")) {
+                    p.insns_total = Some(t);
+                }
+            }
+            Some("DONE") => p.done = fields(words).get("status").and_then(|s| s.parse().ok()),
+            Some("ERROR") => p.errors.push(line["ERROR".len()..].trim().to_string()),
+            _ => {}
+        }
+    }
+    p
+}
+
+/// Sizes of the allocated sections of a little-endian ELF (32 or 64 bit), by name.
+fn section_sizes(elf: &[u8]) -> BTreeMap<String, u64> {
+    let mut sizes = BTreeMap::new();
+    let rd = |off: usize, n: usize| -> Option<u64> {
+        let b = elf.get(off..off + n)?;
+        Some(b.iter().rev().fold(0u64, |acc, &x| acc << 8 | u64::from(x)))
+    };
+    let mut parse = || -> Option<()> {
+        if elf.get(..4)? != b"\x7fELF" || *elf.get(5)? != 1 {
+            return None;
+        }
+        let wide = *elf.get(4)? == 2;
+        let (shoff, shentsize, shnum, shstrndx) = if wide {
+            (rd(0x28, 8)?, rd(0x3a, 2)?, rd(0x3c, 2)?, rd(0x3e, 2)?)
+        } else {
+            (rd(0x20, 4)?, rd(0x2e, 2)?, rd(0x30, 2)?, rd(0x32, 2)?)
+        };
+        let header = |i: u64| (shoff + i * shentsize) as usize;
+        // (name offset, flags, file offset, size) of section i
+        let sh = |i: u64| -> Option<(u64, u64, u64, u64)> {
+            let h = header(i);
+            if wide {
+                Some((rd(h, 4)?, rd(h + 8, 8)?, rd(h + 0x18, 8)?, rd(h + 0x20, 8)?))
+            } else {
+                Some((rd(h, 4)?, rd(h + 8, 4)?, rd(h + 0x10, 4)?, rd(h + 0x14, 4)?))
+            }
+        };
+        let (_, _, strtab, _) = sh(shstrndx)?;
+        for i in 0..shnum {
+            let (name, flags, _, size) = sh(i)?;
+            const SHF_ALLOC: u64 = 2;
+            if flags & SHF_ALLOC == 0 {
+                continue;
+            }
+            let start = (strtab + name) as usize;
+            let end = start + elf.get(start..)?.iter().position(|&c| c == 0)?;
+            let name = String::from_utf8_lossy(elf.get(start..end)?).into_owned();
+            *sizes.entry(name).or_insert(0) += size;
+        }
+        Some(())
+    };
+    parse();
+    sizes
+}
+
+/// Runs `cmd` with a deadline, stdout and stderr to files; returns (exit code, stdout, stderr,
+/// wall seconds), exit code `None` when killed at the deadline.
+fn run_with_timeout(
+    cmd: &[String],
+    timeout: Duration,
+    log: &Path,
+) -> Result<(Option<i32>, String, String, f64), String> {
+    let out_path = log.with_extension("stdout");
+    let err_path = log.with_extension("stderr");
+    let out = fs::File::create(&out_path).map_err(|e| format!("{}: {e}", out_path.display()))?;
+    let err = fs::File::create(&err_path).map_err(|e| format!("{}: {e}", err_path.display()))?;
+    let start = Instant::now();
+    let mut child = Command::new(&cmd[0])
+        .args(&cmd[1..])
+        .stdin(Stdio::null())
+        .stdout(out)
+        .stderr(err)
+        .spawn()
+        .map_err(|e| format!("starting {}: {e}", cmd[0]))?;
+    let code = loop {
+        match child.try_wait().map_err(|e| format!("waiting for {}: {e}", cmd[0]))? {
+            Some(status) => break status.code(),
+            None if start.elapsed() > timeout => {
+                let _ = child.kill();
+                let _ = child.wait();
+                break None;
+            }
+            None => std::thread::sleep(Duration::from_millis(20)),
+        }
+    };
+    let wall = start.elapsed().as_secs_f64();
+    let read = |p: &Path| fs::read_to_string(p).unwrap_or_default();
+    Ok((code, read(&out_path), read(&err_path), wall))
+}
+
+/// Builds, runs and checks one target/config; writes its JSON. Returns the failures.
+fn check(m: &Manifest, config: &str, plugin: Option<&Path>, results: &Path) -> Vec<String> {
+    let tag = format!("{}/{config}", m.name);
+    let Some(cfg) = crn_core::config::by_name(config) else {
+        return vec![format!("{tag}: unknown configuration {config}")];
+    };
+    let host: Vec<(String, u32)> = match host_crcs(&fixture(cfg, SEED)) {
+        Ok(c) => c.into_iter().map(|(t, c)| (t.name().to_string(), c)).collect(),
+        Err(e) => return vec![format!("{tag}: host run failed: {e}")],
+    };
+    let elf = match build_firmware(m, config) {
+        Ok(e) => e,
+        Err(e) => return vec![format!("{tag}: {e}")],
+    };
+    let stem = format!("{}-{config}", m.name);
+    let plugin_out = results.join(format!("{stem}.insns.txt"));
+    let _ = fs::remove_file(&plugin_out);
+    let fill = |a: &String| {
+        a.replace("{elf}", &elf.display().to_string())
+            .replace("{plugin}", &plugin.map(|p| p.display().to_string()).unwrap_or_default())
+            .replace("{plugin_out}", &plugin_out.display().to_string())
+    };
+    let mut cmd: Vec<String> = m.qemu.iter().map(fill).collect();
+    let with_plugin = plugin.is_some() && !m.plugin.is_empty();
+    if with_plugin {
+        cmd.extend(m.plugin.iter().map(fill));
+    }
+    let (code, stdout, stderr, wall) = match run_with_timeout(&cmd, m.timeout, &results.join(&stem)) {
+        Ok(r) => r,
+        Err(e) => return vec![format!("{tag}: {e}")],
+    };
+    let report = fs::read_to_string(&plugin_out).unwrap_or_default();
+    let mut proto = parse(&stdout);
+    let insns = parse(&report);
+    proto.stages.extend(insns.stages);
+    proto.insns_total = insns.insns_total.or(proto.insns_total);
+
+    let mut failures = Vec::new();
+    let mut fail = |s: String| failures.push(format!("{tag}: {s}"));
+    match code {
+        Some(0) => {}
+        Some(c) => fail(format!("QEMU exited with {c}")),
+        None => fail(format!("QEMU killed after the {} s timeout", m.timeout.as_secs())),
+    }
+    for e in &proto.errors {
+        fail(format!("firmware error: {e}"));
+    }
+    if proto.done != Some(0) {
+        fail(format!("no `DONE status=0` (got {:?})", proto.done));
+    }
+    for (k, want) in [("target", m.name.as_str()), ("config", config), ("precision", "f32")] {
+        if proto.banner.get(k).map(String::as_str) != Some(want) {
+            fail(format!("banner {k}={:?}, expected {want}", proto.banner.get(k)));
+        }
+    }
+    let arena = plan(cfg).arena_bytes as u64;
+    if proto.arena_bytes != Some(arena) {
+        fail(format!("ARENA bytes={:?}, the plan says {arena}", proto.arena_bytes));
+    }
+    if proto.stack.is_none() {
+        fail("no STACK line".into());
+    }
+    for m in &proto.malformed {
+        fail(format!("malformed line {m:?}"));
+    }
+    let target_crcs: BTreeMap<&str, u32> = proto.crcs.iter().map(|(n, c)| (n.as_str(), *c)).collect();
+    for (name, want) in &host {
+        match target_crcs.get(name.as_str()) {
+            Some(got) if got == want => {}
+            Some(got) => fail(format!("CRC {name}: target {got:08x}, host {want:08x}")),
+            None => fail(format!("CRC {name}: not printed by the target (host {want:08x})")),
+        }
+    }
+    if proto.crcs.len() != host.len() {
+        fail(format!("{} CRC lines, host has {} stage outputs", proto.crcs.len(), host.len()));
+    }
+    if with_plugin {
+        for stage in ["camera", "radar", "rvt", "pool"] {
+            if !matches!(proto.stages.get(stage), Some((Some(_), _))) {
+                fail(format!("plugin reported no instruction count for stage {stage}"));
+            }
+        }
+    }
+    if !failures.is_empty() {
+        failures
+            .push(format!("{tag}: command: {}\n--- stdout\n{stdout}\n--- stderr\n{stderr}", cmd.join(" ")));
+    }
+
+    let hex = |v: &[(String, u32)]| -> Value {
+        v.iter()
+            .map(|(n, c)| (n.clone(), Value::String(format!("{c:08x}"))))
+            .collect::<serde_json::Map<_, _>>()
+            .into()
+    };
+    let stages: serde_json::Map<String, Value> =
+        proto.stages.iter().map(|(s, (i, c))| (s.clone(), json!({ "insns": i, "calls": c }))).collect();
+    let elf_bytes = fs::read(&elf).unwrap_or_default();
+    let result = json!({
+        "target": m.name,
+        "config": config,
+        "triple": m.triple,
+        "precision": proto.banner.get("precision"),
+        "seed": SEED,
+        "equal": failures.is_empty(),
+        "exit_code": code,
+        "qemu_wall_s": wall,
+        "arena_bytes": proto.arena_bytes,
+        "stack": proto.stack.map(|(u, t)| json!({ "used": u, "total": t })),
+        "crcs": hex(&proto.crcs),
+        "host_crcs": hex(&host),
+        "stages": stages,
+        "insns_total": proto.insns_total,
+        "sections": section_sizes(&elf_bytes),
+        "elf": elf.display().to_string(),
+        "qemu": cmd,
+        "failures": failures,
+    });
+    let path = results.join(format!("{stem}.json"));
+    let text = serde_json::to_string_pretty(&result).expect("json");
+    if let Err(e) = fs::write(&path, text + "\n") {
+        failures.push(format!("{tag}: writing {}: {e}", path.display()));
+    }
+    let summary: Vec<String> =
+        proto.stages.iter().filter_map(|(s, (i, _))| i.map(|i| format!("{s}={i}"))).collect();
+    say(&format!(
+        "{tag}: {} CRCs {}, stack {:?}, {wall:.1} s in QEMU, insns {}; {}",
+        proto.crcs.len(),
+        if failures.is_empty() { "equal to the host" } else { "CHECK FAILED" },
+        proto.stack,
+        if summary.is_empty() { "not measured".to_string() } else { summary.join(" ") },
+        path.display()
+    ));
+    failures
+}
+
+#[test]
+fn firmware_matches_host_bytes() {
+    let manifests = manifests();
+    assert!(!manifests.is_empty(), "no targets/*/target.json");
+    let results = target_dir().join("crn-targets");
+    fs::create_dir_all(&results).expect("create results dir");
+    let mut plugin: Option<Option<PathBuf>> = None;
+    let mut failures = Vec::new();
+    for m in &manifests {
+        if which(&m.qemu[0]).is_none() {
+            let what = format!("{} not found — host/target equality NOT checked for {}", m.qemu[0], m.name);
+            if require_qemu() {
+                failures.push(format!("{what} (CRN_REQUIRE_QEMU=1)"));
+            } else {
+                skip_loudly(&what);
+            }
+            continue;
+        }
+        let plugin = if m.plugin.is_empty() {
+            None
+        } else {
+            plugin.get_or_insert_with(|| build_plugin(&results)).as_deref()
+        };
+        if plugin.is_none() && !m.plugin.is_empty() && require_qemu() {
+            failures.push(format!("{}: the QEMU instruction-count plugin could not be built", m.name));
+        }
+        for config in &m.configs {
+            failures.extend(check(m, config, plugin, &results));
+        }
+    }
+    assert!(failures.is_empty(), "host/target equality failed:\n{}", failures.join("\n"));
+}
+
+#[test]
+fn protocol_parser_reads_every_line() {
+    let text = "CRN-FW target=t config=tiny precision=f32\nARENA bytes=10\nCRC camera.depth 0000abcd\n\
+                STACK used=8 total=64\nSTAGE camera insns=-\nDONE status=0\n";
+    let p = parse(text);
+    assert_eq!(p.banner.get("config").map(String::as_str), Some("tiny"));
+    assert_eq!(p.arena_bytes, Some(10));
+    assert_eq!(p.crcs, vec![("camera.depth".to_string(), 0xabcd)]);
+    assert_eq!(p.stack, Some((8, 64)));
+    assert_eq!(p.stages.get("camera"), Some(&(None, None)));
+    assert_eq!(p.done, Some(0));
+    assert!(p.malformed.is_empty() && p.errors.is_empty());
+    let p = parse("ERROR arena too small\nCRC x zz\n");
+    assert_eq!(p.errors, vec!["arena too small".to_string()]);
+    assert_eq!(p.malformed.len(), 1);
+}
