@@ -89,10 +89,13 @@ void qemu_plugin_register_atexit_cb(qemu_plugin_id_t id, atexit_cb cb, void *uda
 __attribute__((visibility("default"))) int qemu_plugin_version = 4;
 
 /* Stage names by marker stage index (see targets/cortex-m7/src/mark.rs). */
-static const char *const STAGE_NAMES[] = {"camera", "radar", "rvt", "pool", "lut"};
+/* Index = `crn_core::pipeline::Stage as u32`; the lookup-table build is index 15. Unused
+ * indices have no name and are never reported. */
+static const char *const STAGE_NAMES[16] = {"camera", "radar", "rvt", "pool", "mfa", [15] = "lut"};
 #define STAGES (sizeof STAGE_NAMES / sizeof STAGE_NAMES[0])
 /* Report order: the lookup tables are built before the first frame. */
-static const unsigned REPORT_ORDER[STAGES] = {4, 0, 1, 2, 3};
+static const unsigned REPORT_ORDER[] = {15, 0, 1, 2, 3, 4};
+#define REPORTED (sizeof REPORT_ORDER / sizeof REPORT_ORDER[0])
 
 /* High half of every marker code. */
 #define MARK_MAGIC 0xCA7E0000u
@@ -125,7 +128,7 @@ static void on_mark(unsigned int vcpu, qemu_plugin_meminfo_t info, uint64_t vadd
     }
     uint32_t stage = (v.data.u32 & ~MARK_MAGIC_MASK) >> 1;
     bool end = v.data.u32 & 1;
-    if (stage >= STAGES || open_stage[stage] == !end) {
+    if (stage >= STAGES || STAGE_NAMES[stage] == NULL || open_stage[stage] == !end) {
         bad_marks++;
         return;
     }
@@ -166,7 +169,7 @@ static void report_at_exit(qemu_plugin_id_t id, void *udata)
             out = stderr;
         }
     }
-    for (size_t k = 0; k < STAGES; k++) {
+    for (size_t k = 0; k < REPORTED; k++) {
         unsigned s = REPORT_ORDER[k];
         if (stage_calls[s] > 0) {
             fprintf(out, "STAGE %s insns=%" PRIu64 " calls=%" PRIu64 "\n", STAGE_NAMES[s], stage_insns[s],

@@ -6,8 +6,8 @@
 //! symbol `crn_stage_mark`, reads the stored value and splits its executed-instruction count
 //! there. Without the plugin a mark is one store.
 //!
-//! Code: `0xCA7E_0000 | stage << 1 | end`, stage 0 camera, 1 radar, 2 rvt, 3 pool, 4 lut (lookup
-//! tables built by `set_calibration`); `end` is 0 at the beginning and 1 at the end. The high
+//! Code: `0xCA7E_0000 | stage << 1 | end`, stage = `Stage as u32` (0 camera, 1 radar, 2 rvt,
+//! 3 pool, 4 mfa, …) or 15 for the lookup tables built by `set_calibration`; `end` is 0 at the beginning and 1 at the end. The high
 //! half is a magic value no address of this memory map has, so the plugin can tell the mark from
 //! the function's other stores (its stack frame).
 
@@ -18,8 +18,8 @@ use crn_core::pipeline::Stage;
 /// High half of every marker code.
 pub const MAGIC: u32 = 0xCA7E_0000;
 
-/// Stage index of the lookup-table build (after the four engine stages).
-pub const LUT: u32 = 4;
+/// Stage index of the lookup-table build (kept clear of the engine's stages).
+pub const LUT: u32 = 15;
 
 /// The last mark written (the plugin watches the store, not this value).
 pub static CRN_STAGE_MARK: AtomicU32 = AtomicU32::new(0);
