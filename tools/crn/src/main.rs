@@ -68,6 +68,20 @@ enum Cmd {
     },
     /// List the shipped configurations.
     Configs,
+    /// Reports. `targets`: per firmware target and configuration, section sizes, stack
+    /// high-water, arena, executed instructions per stage and host equality, read from the
+    /// results the host-equality test writes (`cargo test -p crn-tests --test targets`).
+    Report {
+        /// Which report: `targets`.
+        which: String,
+        /// Print JSON instead of a Markdown table.
+        #[arg(long)]
+        json: bool,
+        /// Directory of the `*.json` results (default: `$CARGO_TARGET_DIR/crn-targets` or
+        /// `target/crn-targets`).
+        #[arg(long)]
+        results: Option<PathBuf>,
+    },
 }
 
 #[derive(clap::Args)]
@@ -123,6 +137,7 @@ fn main() -> ExitCode {
         Cmd::Plan { config, json, top_k } => cmd_plan(&config, json, top_k.as_deref()),
         Cmd::Convert { config, weights, out } => convert(&config, &weights, &out),
         Cmd::Synth { config, seed, weights_out, inputs_out } => synth(&config, seed, weights_out, inputs_out),
+        Cmd::Report { which, json, results } => report(&which, json, results),
         Cmd::Configs => {
             for c in config::ALL_CONFIGS {
                 let mfa = if c.mfa_sparse() { format!("top-k {}", c.mfa_top_k) } else { "dense".into() };
@@ -516,6 +531,82 @@ fn synth(name: &str, seed: u64, weights_out: Option<PathBuf>, inputs_out: Option
         let m = inputs::scene_to_inputs(&scene::synthetic_scene(cfg, seed));
         write_safetensors(&p, &m).map_err(|e| format!("{}: {e}", p.display()))?;
         println!("wrote {} input tensors to {}", m.len(), p.display());
+    }
+    Ok(())
+}
+
+fn report(which: &str, as_json: bool, results: Option<PathBuf>) -> Res<()> {
+    if which != "targets" {
+        return Err(format!("unknown report {which:?}; known: targets"));
+    }
+    let dir = results.unwrap_or_else(|| {
+        let target =
+            std::env::var_os("CARGO_TARGET_DIR").map(PathBuf::from).unwrap_or_else(|| "target".into());
+        target.join("crn-targets")
+    });
+    let mut runs = Vec::new();
+    let entries = std::fs::read_dir(&dir).map_err(|e| {
+        format!(
+            "{}: {e} (run `cargo test -p crn-tests --test targets` first; it writes the results)",
+            dir.display()
+        )
+    })?;
+    let mut paths: Vec<PathBuf> = entries
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "json"))
+        .collect();
+    paths.sort();
+    for p in &paths {
+        let text = std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?;
+        let v: serde_json::Value =
+            serde_json::from_str(&text).map_err(|e| format!("{}: {e}", p.display()))?;
+        runs.push(v);
+    }
+    if runs.is_empty() {
+        return Err(format!("no results in {}", dir.display()));
+    }
+    if as_json {
+        println!("{}", serde_json::to_string_pretty(&runs).map_err(|e| e.to_string())?);
+        return Ok(());
+    }
+    let num = |v: &serde_json::Value| v.as_u64().map(|n| n.to_string()).unwrap_or_else(|| "–".into());
+    println!(
+        "| target | config | .text | .rodata | .data | .bss | arena | stack used / total | host = target |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|");
+    for r in &runs {
+        let sec = &r["sections"];
+        println!(
+            "| {} | {} | {} | {} | {} | {} | {} | {} / {} | {} |",
+            r["target"].as_str().or(r["name"].as_str()).unwrap_or("?"),
+            r["config"].as_str().unwrap_or("?"),
+            num(&sec[".text"]),
+            num(&sec[".rodata"]),
+            num(&sec[".data"]),
+            num(&sec[".bss"]),
+            num(&r["arena_bytes"]),
+            num(&r["stack"]["used"]),
+            num(&r["stack"]["total"]),
+            if r["equal"].as_bool() == Some(true) { "yes (every CRC)" } else { "NO" }
+        );
+    }
+    let mut stages: Vec<String> = vec!["lut".into()];
+    stages.extend(crn_core::pipeline::STAGES.iter().map(|s| s.name().to_string()));
+    println!();
+    println!("Executed instructions per stage (summed over cameras):");
+    println!();
+    println!("| target | config | {} | total | QEMU wall s |", stages.join(" | "));
+    println!("|---|---|{}---|---|", "---|".repeat(stages.len()));
+    for r in &runs {
+        let per: Vec<String> = stages.iter().map(|s| num(&r["stages"][s.as_str()]["insns"])).collect();
+        println!(
+            "| {} | {} | {} | {} | {:.1} |",
+            r["target"].as_str().or(r["name"].as_str()).unwrap_or("?"),
+            r["config"].as_str().unwrap_or("?"),
+            per.join(" | "),
+            num(&r["insns_total"]),
+            r["qemu_wall_s"].as_f64().unwrap_or(f64::NAN)
+        );
     }
     Ok(())
 }

@@ -157,3 +157,26 @@ fn unknown_names_are_reported() {
     let (ok, _, err) = crn(&["run", "--config", "tiny", "--from", "pool", "--to", "camera"]);
     assert!(!ok, "{err}");
 }
+
+#[test]
+fn report_targets_reads_the_results_of_the_equality_test() {
+    let dir = tmp("results");
+    std::fs::create_dir_all(&dir).unwrap();
+    let run = serde_json::json!({
+        "target": "cortex-m7", "config": "tiny", "equal": true, "arena_bytes": 1234,
+        "sections": {".text": 10, ".rodata": 20, ".data": 0, ".bss": 30},
+        "stack": {"used": 40, "total": 50}, "insns_total": 999, "qemu_wall_s": 1.5,
+        "stages": {"camera": {"insns": 111, "calls": 6}, "lut": {"insns": 7, "calls": 1}},
+    });
+    std::fs::write(dir.join("cortex-m7-tiny.json"), run.to_string()).unwrap();
+    let (ok, out, err) = crn(&["report", "targets", "--results", dir.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    assert!(out.contains("| cortex-m7 | tiny | 10 | 20 | 0 | 30 | 1234 | 40 / 50 | yes"), "{out}");
+    assert!(out.contains("| cortex-m7 | tiny | 7 | 111 |"), "{out}");
+    let (ok, out, _) = crn(&["report", "targets", "--json", "--results", dir.to_str().unwrap()]);
+    assert!(ok);
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v[0]["insns_total"], 999);
+    let (ok, _, err) = crn(&["report", "targets", "--results", tmp("nothing-here").to_str().unwrap()]);
+    assert!(!ok && err.contains("cargo test"), "{err}");
+}
