@@ -1,0 +1,37 @@
+//! Embeds the firmware fixture of the configuration named by `CRN_FW_CONFIG` (default `tiny`):
+//! writes the raw weight / scene files and the host's CRCs into `OUT_DIR`
+//! (`crn_harness::fixture`, seed 0), a `config.rs` selecting the configuration, and passes the
+//! linker script.
+
+use std::env;
+use std::fs;
+use std::path::PathBuf;
+
+use crn_core::config::ALL_CONFIGS;
+
+fn main() {
+    println!("cargo:rerun-if-env-changed=CRN_FW_CONFIG");
+    println!("cargo:rerun-if-changed=build.rs");
+    println!("cargo:rerun-if-changed=link.x");
+
+    let name = env::var("CRN_FW_CONFIG").unwrap_or_else(|_| "tiny".to_string());
+    let Some(index) = ALL_CONFIGS.iter().position(|c| c.name == name) else {
+        let names: Vec<&str> = ALL_CONFIGS.iter().map(|c| c.name).collect();
+        panic!("CRN_FW_CONFIG={name:?} is not a configuration; one of {names:?}");
+    };
+    let cfg = ALL_CONFIGS[index];
+
+    let out = PathBuf::from(env::var_os("OUT_DIR").expect("OUT_DIR"));
+    let fixture = crn_harness::fixture::fixture(cfg, 0);
+    crn_harness::fixture::write_fixture(&fixture, &out)
+        .unwrap_or_else(|e| panic!("writing the {name} fixture into {}: {e}", out.display()));
+    let config_rs = format!(
+        "/// The configuration this firmware runs (`CRN_FW_CONFIG={name}`).\n\
+         pub const CFG: crn_core::ModelConfig = *crn_core::config::ALL_CONFIGS[{index}];\n"
+    );
+    fs::write(out.join("config.rs"), config_rs).expect("writing config.rs");
+
+    let manifest = PathBuf::from(env::var_os("CARGO_MANIFEST_DIR").expect("CARGO_MANIFEST_DIR"));
+    println!("cargo:rustc-link-search={}", manifest.display());
+    println!("cargo:rustc-link-arg=-Tlink.x");
+}

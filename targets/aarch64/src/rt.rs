@@ -1,0 +1,228 @@
+//! The only module with `unsafe` and assembly: the entry point, the exception vectors, the
+//! console (PL011 UART), semihosting exit, the PMU counters, the stack scan and the one-time
+//! hand-out of the static arena.
+//!
+//! Boot state (QEMU `virt`, `-kernel` ELF, no `secure`/`virtualization`): one core at EL1, MMU
+//! and caches off, so every data access is Device-nGnRnE and must be naturally aligned; the
+//! `aarch64-unknown-none` target is built with `+strict-align`, which the compiler honours.
+
+use core::arch::{asm, global_asm};
+use core::fmt;
+use core::ptr::{addr_of, addr_of_mut};
+
+use crn_core::plan::plan;
+
+use crate::config::CFG;
+
+/// Word painted over the whole stack before Rust runs; [`stack_used`] finds the deepest word
+/// that was overwritten.
+pub const STACK_PAINT: u64 = 0x5CA1_AB1E_DEAD_BEEF;
+
+global_asm!(
+    r#"
+    .section .text.entry, "ax"
+    .global _start
+_start:
+    adrp x0, __stack_top
+    add  x0, x0, :lo12:__stack_top
+    mov  sp, x0
+    // Paint the stack (nothing lives on it yet).
+    adrp x1, __stack_bottom
+    add  x1, x1, :lo12:__stack_bottom
+    ldr  x2, ={paint}
+1:  cmp  x1, x0
+    b.hs 2f
+    str  x2, [x1], #8
+    b    1b
+    // Zero .bss (8-byte aligned bounds; plain stores, DC ZVA faults on Device memory).
+2:  adrp x1, __bss_start
+    add  x1, x1, :lo12:__bss_start
+    adrp x0, __bss_end
+    add  x0, x0, :lo12:__bss_end
+3:  cmp  x1, x0
+    b.hs 4f
+    str  xzr, [x1], #8
+    b    3b
+    // FP/SIMD at EL1 and EL0: CPACR_EL1.FPEN = 0b11. The compiler uses NEON registers freely.
+4:  mov  x0, #(3 << 20)
+    msr  cpacr_el1, x0
+    adrp x0, __crn_vectors
+    add  x0, x0, :lo12:__crn_vectors
+    msr  vbar_el1, x0
+    isb
+    bl   crn_rust_start
+5:  wfe
+    b    5b
+
+    // Every exception is fatal: report the vector slot, ESR, ELR and FAR, then exit.
+    .macro CRN_VECTOR slot
+    .balign 128
+    mov  x0, #\slot
+    b    __crn_exception
+    .endm
+
+    .section .text.vectors, "ax"
+    .balign 2048
+__crn_vectors:
+    CRN_VECTOR 0
+    CRN_VECTOR 1
+    CRN_VECTOR 2
+    CRN_VECTOR 3
+    CRN_VECTOR 4
+    CRN_VECTOR 5
+    CRN_VECTOR 6
+    CRN_VECTOR 7
+    CRN_VECTOR 8
+    CRN_VECTOR 9
+    CRN_VECTOR 10
+    CRN_VECTOR 11
+    CRN_VECTOR 12
+    CRN_VECTOR 13
+    CRN_VECTOR 14
+    CRN_VECTOR 15
+__crn_exception:
+    mrs  x1, esr_el1
+    mrs  x2, elr_el1
+    mrs  x3, far_el1
+    bl   crn_exception
+6:  wfe
+    b    6b
+"#,
+    paint = const STACK_PAINT,
+);
+
+/// The arena, sized by the const plan; 64-byte aligned as [`crn_core::arena::Arena`] requires.
+#[repr(C, align(64))]
+struct ArenaStorage([u8; plan(&CFG).arena_bytes]);
+
+static mut ARENA: ArenaStorage = ArenaStorage([0; plan(&CFG).arena_bytes]);
+
+/// Called once by `_start` with the stack set up, `.bss` zeroed and FP enabled.
+#[no_mangle]
+extern "C" fn crn_rust_start() -> ! {
+    // SAFETY: `_start` calls this function exactly once, on the only running core, with no
+    // interrupts enabled, and nothing else names `ARENA`; so this is the only reference to it
+    // that ever exists and it may be `'static` and exclusive.
+    let arena: &'static mut [u8] = unsafe { &mut (*addr_of_mut!(ARENA)).0 };
+    exit(crate::run(arena))
+}
+
+#[no_mangle]
+extern "C" fn crn_exception(slot: u64, esr: u64, elr: u64, far: u64) -> ! {
+    use fmt::Write;
+    let _ = writeln!(Uart, "ERROR exception slot={slot} esr={esr:#x} elr={elr:#x} far={far:#x}");
+    exit(3)
+}
+
+/// The PL011 UART of `virt` (`-nographic` connects it to stdout). QEMU needs no set-up.
+pub struct Uart;
+
+const UART_BASE: usize = 0x0900_0000;
+const UART_DR: usize = UART_BASE;
+const UART_FR: usize = UART_BASE + 0x18;
+const UART_FR_TXFF: u32 = 1 << 5;
+
+impl Uart {
+    fn put(b: u8) {
+        // SAFETY: UART_FR and UART_DR are the PL011's flag and data registers on `virt`,
+        // 4-byte aligned MMIO; reading FR and writing DR have no effect beyond the UART.
+        unsafe {
+            while core::ptr::read_volatile(UART_FR as *const u32) & UART_FR_TXFF != 0 {}
+            core::ptr::write_volatile(UART_DR as *mut u32, u32::from(b));
+        }
+    }
+}
+
+impl fmt::Write for Uart {
+    fn write_str(&mut self, s: &str) -> fmt::Result {
+        s.bytes().for_each(Uart::put);
+        Ok(())
+    }
+}
+
+/// Ends the QEMU run with `code` as its exit status (semihosting `SYS_EXIT_EXTENDED`,
+/// reason `ADP_Stopped_ApplicationExit`). Needs `-semihosting-config enable=on`.
+pub fn exit(code: u32) -> ! {
+    const SYS_EXIT_EXTENDED: u64 = 0x20;
+    const ADP_STOPPED_APPLICATION_EXIT: u64 = 0x2_0026;
+    let block = [ADP_STOPPED_APPLICATION_EXIT, u64::from(code)];
+    // SAFETY: the semihosting call reads the two-word block, which lives across the call;
+    // with semihosting enabled QEMU exits here. Without it HLT traps to the vectors, which
+    // report the exception and park the core.
+    unsafe {
+        asm!("hlt #0xf000", in("x0") SYS_EXIT_EXTENDED, in("x1") block.as_ptr(), options(nostack));
+    }
+    loop {
+        // SAFETY: WFE only waits.
+        unsafe { asm!("wfe", options(nomem, nostack)) };
+    }
+}
+
+/// Performance Monitors Unit: cycle counter and event counter 0 = `INST_RETIRED` (0x08).
+pub mod pmu {
+    use core::arch::asm;
+
+    const PMCR_E: u64 = 1 << 0;
+    const PMCR_P: u64 = 1 << 1;
+    const PMCR_C: u64 = 1 << 2;
+    const PMCR_LC: u64 = 1 << 6;
+    const INST_RETIRED: u64 = 0x08;
+    const COUNTER0: u64 = 1 << 0;
+    const CYCLE_COUNTER: u64 = 1 << 31;
+
+    /// Resets and starts both counters (counting at EL1 and EL0).
+    pub fn start() {
+        // SAFETY: PMU configuration registers are accessible at EL1 and only change what the
+        // counters count; nothing else in the firmware uses the PMU.
+        unsafe {
+            asm!(
+                "msr pmevtyper0_el0, {ev}",
+                "msr pmcr_el0, {cr}",
+                "msr pmcntenset_el0, {en}",
+                "isb",
+                ev = in(reg) INST_RETIRED,
+                cr = in(reg) PMCR_E | PMCR_P | PMCR_C | PMCR_LC,
+                en = in(reg) COUNTER0 | CYCLE_COUNTER,
+                options(nostack),
+            );
+        }
+    }
+
+    /// `(instructions retired mod 2^32, cycles)`.
+    pub fn read() -> (u32, u64) {
+        let (insns, cycles): (u64, u64);
+        // SAFETY: reading the PMU counters has no side effects. The ISB keeps the reads after
+        // the preceding instructions.
+        unsafe {
+            asm!(
+                "isb",
+                "mrs {i}, pmevcntr0_el0",
+                "mrs {c}, pmccntr_el0",
+                i = out(reg) insns,
+                c = out(reg) cycles,
+                options(nomem, nostack),
+            );
+        }
+        // PMEVCNTR0_EL0 is 32 bits wide on this PMU (no PMUv3p5 long event counters).
+        (insns as u32, cycles)
+    }
+}
+
+/// `(used, total)` bytes of the stack: from its top down to the deepest word that no longer
+/// holds [`STACK_PAINT`].
+pub fn stack_used() -> (usize, usize) {
+    extern "C" {
+        static __stack_bottom: u64;
+        static __stack_top: u64;
+    }
+    let bottom = addr_of!(__stack_bottom) as usize;
+    let top = addr_of!(__stack_top) as usize;
+    let mut p = bottom;
+    // SAFETY: [__stack_bottom, __stack_top) is the stack region of the linker script, 16-byte
+    // aligned RAM; every word in it is readable. Words below the live stack pointer are only
+    // read (volatile, so the compiler does not assume their contents).
+    while p < top && unsafe { core::ptr::read_volatile(p as *const u64) } == STACK_PAINT {
+        p += 8;
+    }
+    (top - p, top - bottom)
+}
