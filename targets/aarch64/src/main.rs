@@ -211,6 +211,11 @@ fn frame(arena: &'static mut [u8], out: &mut Uart) -> Result<(), Failure> {
 
 #[panic_handler]
 fn panic(info: &core::panic::PanicInfo<'_>) -> ! {
-    let _ = writeln!(Uart, "ERROR panic: {info}");
+    let mut out = Uart;
+    let _ = write!(out, "ERROR panic");
+    if let Some(at) = info.location() {
+        let _ = write!(out, " at {}:{}", at.file(), at.line());
+    }
+    let _ = writeln!(out, ": {}", info.message());
     rt::exit(101)
 }
