@@ -18,6 +18,7 @@
 
 #![no_std]
 #![no_main]
+#![deny(unsafe_code)]
 
 mod rt;
 

@@ -6,6 +6,8 @@
 //! and caches off, so every data access is Device-nGnRnE and must be naturally aligned; the
 //! `aarch64-unknown-none` target is built with `+strict-align`, which the compiler honours.
 
+#![allow(unsafe_code)]
+
 use core::arch::{asm, global_asm};
 use core::fmt;
 use core::ptr::{addr_of, addr_of_mut};
