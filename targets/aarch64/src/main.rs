@@ -30,7 +30,7 @@ use core::fmt::Write;
 
 use crn_core::config::MAX_CAMERAS;
 use crn_core::input::{CameraCalib, RadarPoint};
-use crn_core::pipeline::{CrcObserver, Engine, FrameInputs, Observer, Stage, StageRange, TensorName};
+use crn_core::pipeline::{CrcObserver, Engine, FrameInputs, Observer, Stage, StageRange, TensorName, STAGES};
 use crn_core::plan::plan;
 
 use config::CFG;
@@ -54,9 +54,16 @@ macro_rules! include_fixture {
 /// The host's `CRC …` lines for the same fixture (`crn_harness::fixture::write_fixture`).
 const HOST_CRC: &str = include_str!(concat!(env!("OUT_DIR"), "/host_crc.txt"));
 
-/// Counter slots in print order: the lookup tables, then the four stages.
-const COUNTED: [&str; 5] =
-    ["lut", Stage::Camera.name(), Stage::Radar.name(), Stage::Rvt.name(), Stage::Pool.name()];
+/// Counter slots in print order: the lookup tables, then every engine stage (slot 1 + `Stage`).
+const COUNTED: [&str; 1 + STAGES.len()] = {
+    let mut names = ["lut"; 1 + STAGES.len()];
+    let mut i = 0;
+    while i < STAGES.len() {
+        names[1 + i] = STAGES[i].name();
+        i += 1;
+    }
+    names
+};
 
 /// Instructions retired as a 64-bit count, from the 32-bit `INST_RETIRED` counter.
 ///
@@ -184,7 +191,7 @@ fn frame(arena: &'static mut [u8], out: &mut Uart) -> Result<(), Failure> {
         crcs: CrcObserver::new(),
         counter: InstructionCounter::start(),
         begin: 0,
-        insns: [0; 5],
+        insns: [0; COUNTED.len()],
     };
     obs.begin();
     let lut = engine.set_calibration(cameras);
