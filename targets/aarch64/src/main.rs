@@ -7,7 +7,7 @@
 //! ```text
 //! CRN-FW target=aarch64 config=<name> precision=f32
 //! ARENA bytes=<n>
-//! STAGE <lut|camera|radar|rvt|pool> insns=<n>
+//! STAGE <lut|camera|radar|rvt|pool|mfa> insns=<n>
 //! CRC <tensor> <crc32, 8 hex digits>
 //! STACK used=<bytes> total=<bytes>
 //! DONE status=0
