@@ -599,12 +599,20 @@ fn report(which: &str, as_json: bool, results: Option<PathBuf>) -> Res<()> {
     println!("|---|---|{}---|---|", "---|".repeat(stages.len()));
     for r in &runs {
         let per: Vec<String> = stages.iter().map(|s| num(&r["stages"][s.as_str()]["insns"])).collect();
+        // Targets that count per stage only (the AArch64 PMU) have no whole-run total: sum.
+        let total = match r["insns_total"].as_u64() {
+            Some(t) => t.to_string(),
+            None => {
+                let sum: u64 = stages.iter().filter_map(|s| r["stages"][s.as_str()]["insns"].as_u64()).sum();
+                format!("{sum} (sum of stages)")
+            }
+        };
         println!(
             "| {} | {} | {} | {} | {:.1} |",
             r["target"].as_str().or(r["name"].as_str()).unwrap_or("?"),
             r["config"].as_str().unwrap_or("?"),
             per.join(" | "),
-            num(&r["insns_total"]),
+            total,
             r["qemu_wall_s"].as_f64().unwrap_or(f64::NAN)
         );
     }
