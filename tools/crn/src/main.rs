@@ -116,6 +116,12 @@ struct RunArgs {
     /// (dense, the reference). Default: the configuration's own. The weights do not depend on it.
     #[arg(long)]
     top_k: Option<String>,
+    /// Run MFA a second time from this run's `pool.bev` with another `--top-k` choice (e.g.
+    /// `--top-k 4096 --also-top-k all`), and print both timings and how the two outputs agree
+    /// at the cells the sparse run selected. A sparse second run needs a sparse first run (it
+    /// reuses `pool.confidence`).
+    #[arg(long)]
+    also_top_k: Option<String>,
 }
 
 /// `cfg` with the `--top-k` choice applied.
@@ -486,6 +492,9 @@ fn run(a: RunArgs) -> Res<()> {
         let stage_ms: Vec<String> = col.stage_ms.iter().map(|(k, v)| format!("{k} {v:.1} ms")).collect();
         println!("time: setup {setup_ms:.1} ms, run {run_ms:.1} ms ({})", stage_ms.join(", "));
     }
+    if let Some(extra) = a.also_top_k.as_deref() {
+        compare_top_k(cfg, &blob, &outputs, extra, col.stage_ms.get("mfa").copied(), a.json)?;
+    }
     if let Some(path) = &a.dump {
         // The dump holds the inputs the run read as well, so it can be fed back with --from.
         for (name, t) in &inputs_map {
@@ -614,6 +623,81 @@ fn report(which: &str, as_json: bool, results: Option<PathBuf>) -> Res<()> {
             per.join(" | "),
             total,
             r["qemu_wall_s"].as_f64().unwrap_or(f64::NAN)
+        );
+    }
+    Ok(())
+}
+
+/// Runs MFA again with another top-k choice from the first run's `pool.bev` (and
+/// `pool.confidence`) and reports timing and agreement at the sparse run's selected cells.
+fn compare_top_k(
+    first: &ModelConfig,
+    blob: &AlignedBuf,
+    outputs: &TensorMap,
+    extra: &str,
+    first_ms: Option<f64>,
+    as_json: bool,
+) -> Res<()> {
+    let cfg = &apply_top_k(first, Some(extra))?;
+    let bev = outputs.get("pool.bev").ok_or("--also-top-k needs a run that produces pool.bev")?;
+    let first_out = outputs.get("mfa.out").ok_or("--also-top-k needs a run that produces mfa.out")?;
+    let conf = outputs.get("pool.confidence");
+    if cfg.mfa_sparse() && conf.is_none() {
+        return Err("--also-top-k N (sparse) needs a sparse first run: give --top-k N as well".into());
+    }
+    let mut arena = AlignedBuf::zeroed(plan(cfg).arena_bytes);
+    let mut engine =
+        Engine::new(cfg, blob.as_bytes(), arena.as_bytes_mut()).map_err(|e| format!("weights: {e}"))?;
+    let inputs = FrameInputs {
+        pool_bev: Some(&bev.data),
+        pool_confidence: conf.map(|t| &t.data[..]),
+        ..FrameInputs::default()
+    };
+    let mut col =
+        Collector { cfg: *cfg, tensors: BTreeMap::new(), last: Instant::now(), stage_ms: BTreeMap::new() };
+    let range = StageRange::new(Stage::Mfa, Stage::Mfa).map_err(|e| e.to_string())?;
+    engine.run(&inputs, range, &mut col).map_err(|e| format!("run: {e}"))?;
+    let second = col.tensors.remove("mfa.out").ok_or("second MFA run produced no mfa.out")?;
+    let second_ms = col.stage_ms.get("mfa").copied().unwrap_or(f64::NAN);
+    // Compare where the sparse one of the two is non-zero (its selected cells).
+    let (sparse, dense) =
+        if first.mfa_sparse() { (&first_out.data, &second) } else { (&second, &first_out.data) };
+    let (cells, e) = (cfg.bev_cells(), cfg.mfa_embed);
+    let (mut num, mut den, mut max_abs, mut selected) = (0.0f64, 0.0f64, 0.0f64, 0usize);
+    for c in 0..cells {
+        if (0..e).all(|k| sparse[k * cells + c] == 0.0) {
+            continue;
+        }
+        selected += 1;
+        for k in 0..e {
+            let (a, b) = (sparse[k * cells + c] as f64, dense[k * cells + c] as f64);
+            num += (a - b) * (a - b);
+            den += b * b;
+            max_abs = max_abs.max((a - b).abs());
+        }
+    }
+    let rel = if den > 0.0 { (num / den).sqrt() } else { num.sqrt() };
+    let mode = |c: &ModelConfig| {
+        if c.mfa_sparse() {
+            format!("sparse top-k {}", c.mfa_top_k)
+        } else {
+            "dense".into()
+        }
+    };
+    if as_json {
+        let v = json!({"first": mode(first), "second": mode(cfg), "first_mfa_ms": first_ms, "second_mfa_ms": second_ms,
+            "selected_cells": selected, "rel_l2_at_selected": rel, "max_abs_at_selected": max_abs,
+            "second_crc32": format!("{:08x}", crc32_f32(&second))});
+        println!("{}", serde_json::to_string_pretty(&v).map_err(|e| e.to_string())?);
+    } else {
+        println!(
+            "mfa {}: {:.1} ms, {}: {:.1} ms ({:.2}x); at the {selected} selected cells sparse vs dense: rel L2 {rel:.2e}, max abs {max_abs:.2e}; second mfa.out crc32 {:08x}",
+            mode(first),
+            first_ms.unwrap_or(f64::NAN),
+            mode(cfg),
+            second_ms,
+            second_ms / first_ms.unwrap_or(f64::NAN),
+            crc32_f32(&second)
         );
     }
     Ok(())

@@ -180,3 +180,18 @@ fn report_targets_reads_the_results_of_the_equality_test() {
     let (ok, _, err) = crn(&["report", "targets", "--results", tmp("nothing-here").to_str().unwrap()]);
     assert!(!ok && err.contains("cargo test"), "{err}");
 }
+
+#[test]
+fn sparse_and_dense_mfa_side_by_side() {
+    let (ok, out, err) = crn(&["run", "--config", "tiny", "--top-k", "256", "--also-top-k", "all", "--json"]);
+    assert!(ok, "{err}");
+    // Two JSON documents: the run, then the comparison.
+    let mut docs = serde_json::Deserializer::from_str(&out).into_iter::<serde_json::Value>();
+    let run = docs.next().unwrap().unwrap();
+    assert_eq!(run["mfa"]["queries"], 256);
+    let cmp = docs.next().unwrap().unwrap();
+    assert_eq!(cmp["selected_cells"], 256);
+    assert!(cmp["rel_l2_at_selected"].as_f64().unwrap() < 1e-5, "{cmp}");
+    let (ok, _, err) = crn(&["run", "--config", "tiny", "--also-top-k", "64"]);
+    assert!(!ok && err.contains("sparse first run"), "{err}");
+}
