@@ -59,7 +59,7 @@ fn front_half(c: &mut Criterion) {
         });
     }
     g.bench_function("whole front half", |b| {
-        b.iter(|| engine.run(&full_inputs, StageRange::ALL, &mut NoObserver).expect("run"))
+        b.iter(|| engine.run(&full_inputs, StageRange::FRONT_HALF, &mut NoObserver).expect("run"))
     });
     g.finish();
 }
