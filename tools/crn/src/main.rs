@@ -164,6 +164,22 @@ fn main() -> ExitCode {
                     mfa
                 );
             }
+            // The memory plan of every configuration with dense and with sparse MFA.
+            let mib = |b: usize| b as f64 / (1 << 20) as f64;
+            println!();
+            println!("| config | arena, dense MFA | arena, sparse MFA (top-k 4096) | arena / lower bound (dense, sparse) |");
+            println!("|---|---|---|---|");
+            for c in config::ALL_CONFIGS.iter().filter(|c| !c.mfa_sparse()) {
+                let (d, s) = (plan(&config::with_top_k(c, 0)), plan(&config::with_top_k(c, 4096)));
+                println!(
+                    "| {} | {:.2} MiB | {:.2} MiB | {:.4}, {:.4} |",
+                    c.name,
+                    mib(d.arena_bytes),
+                    mib(s.arena_bytes),
+                    d.arena_bytes as f64 / d.lower_bound.max(1) as f64,
+                    s.arena_bytes as f64 / s.lower_bound.max(1) as f64
+                );
+            }
             Ok(())
         }
     };
