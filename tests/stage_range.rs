@@ -55,7 +55,7 @@ fn a_skipped_stage_needs_its_outputs_as_inputs() {
     let missing = FrameInputs::default();
     let err = s.run(&missing, StageRange::new(Stage::Pool, Stage::Pool).unwrap()).err();
     assert!(
-        matches!(err, Some(Error::MissingInput(InputName::RadarContext | InputName::RvtFrustum))),
+        matches!(err, Some(Error::MissingInput(InputName::Tensor(T::RadarContext | T::RvtFrustum)))),
         "{err:?}"
     );
     assert_eq!(StageRange::new(Stage::Pool, Stage::Camera).err(), Some(Error::StageRange));
@@ -92,7 +92,10 @@ fn mfa_from_pool_bev_reproduces_the_full_run() {
     assert_eq!(m.samples, (1024 * 2 * 32) as u64);
     assert!(m.off_map * 20 >= m.samples, "{m:?}");
     println!("tiny dense: {} of {} samples off the map", m.off_map, m.samples);
-    assert_eq!(s.run(&FrameInputs::default(), mfa_only).err(), Some(Error::MissingInput(InputName::PoolBev)));
+    assert_eq!(
+        s.run(&FrameInputs::default(), mfa_only).err(),
+        Some(Error::MissingInput(InputName::Tensor(T::PoolBev)))
+    );
 
     // Sparse: pool.bev and pool.confidence; from pool it also needs camera.depth and
     // radar.occupancy for the confidence.
@@ -107,7 +110,10 @@ fn mfa_from_pool_bev_reproduces_the_full_run() {
     let (out, _) = sp.run(&from_bev, mfa_only).unwrap();
     assert_eq!(bits(out.get(T::MfaOut)), bits(full_sp.get(T::MfaOut)));
     let no_conf = FrameInputs { pool_bev: Some(full_sp.get(T::PoolBev)), ..FrameInputs::default() };
-    assert_eq!(sp.run(&no_conf, mfa_only).err(), Some(Error::MissingInput(InputName::PoolConfidence)));
+    assert_eq!(
+        sp.run(&no_conf, mfa_only).err(),
+        Some(Error::MissingInput(InputName::Tensor(T::PoolConfidence)))
+    );
     let from_pool = FrameInputs {
         rvt_frustum: Some(full_sp.get(T::RvtFrustum)),
         radar_context: Some(full_sp.get(T::RadarContext)),

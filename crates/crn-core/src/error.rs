@@ -86,20 +86,19 @@ pub enum InputName {
     RadarPoints,
     /// `camera.neck`
     CameraNeck,
-    /// `camera.context`
-    CameraContext,
-    /// `camera.depth`
-    CameraDepth,
-    /// `radar.context`
-    RadarContext,
-    /// `radar.occupancy`
-    RadarOccupancy,
-    /// `rvt.frustum`
-    RvtFrustum,
-    /// `pool.bev`
-    PoolBev,
-    /// `pool.confidence`
-    PoolConfidence,
+    /// A stage tensor supplied instead of running the stage that produces it.
+    Tensor(crate::pipeline::TensorName),
+}
+
+impl InputName {
+    /// The tensor name the inputs file uses (`radar.points`, `camera.depth`, …).
+    pub const fn name(self) -> &'static str {
+        match self {
+            InputName::RadarPoints => "radar.points",
+            InputName::CameraNeck => "camera.neck",
+            InputName::Tensor(t) => t.name(),
+        }
+    }
 }
 
 impl From<ConfigError> for Error {
@@ -120,7 +119,7 @@ impl core::fmt::Display for Error {
             Error::ShapeMismatch { expected, got } => {
                 write!(f, "shape mismatch: expected {expected} elements, got {got}")
             }
-            Error::MissingInput(n) => write!(f, "missing input {n:?}"),
+            Error::MissingInput(n) => write!(f, "missing input tensor {}", n.name()),
             Error::CalibrationNonFinite { camera } => {
                 write!(f, "camera {camera}: calibration not finite")
             }

@@ -181,15 +181,7 @@ impl TensorName {
         }
     }
     const fn input_name(self) -> InputName {
-        match self {
-            TensorName::CameraContext => InputName::CameraContext,
-            TensorName::CameraDepth => InputName::CameraDepth,
-            TensorName::RadarContext => InputName::RadarContext,
-            TensorName::RadarOccupancy => InputName::RadarOccupancy,
-            TensorName::RvtFrustum => InputName::RvtFrustum,
-            TensorName::PoolBev | TensorName::MfaOut => InputName::PoolBev,
-            TensorName::PoolConfidence => InputName::PoolConfidence,
-        }
+        InputName::Tensor(self)
     }
 }
 
