@@ -6,7 +6,7 @@
 //! | `calib.intrinsics` | (N, 3, 3)                   | f32   | px                      | pinhole K of the raw image (1600×900 for nuScenes) |
 //! | `calib.cam_to_ego` | (N, 4, 4)                   | f32   | m (rotation unitless)   | camera → ego (sensor2ego), ego: x forward, y left, z up, origin at the rear axle on the ground |
 //! | `calib.ida`        | (N, 4, 4)                   | f32   | px                      | raw pixel → network-input pixel (eval: `u' = s·u`, `v' = s·v − crop`) |
-//! | `radar.points`     | (P, 7)                      | f32   | m, dBsm, m/s, index     | x, y, z [m, ego]; RCS [dBsm]; vx, vy [m/s, ego frame, ego-motion compensated]; sweep index (0 = newest, integral value) |
+//! | `radar.points`     | (P, 7)                      | f32   | m, dBsm, m/s, index     | x, y, z (m, ego); RCS (dBsm); vx, vy (m/s, ego frame, ego-motion compensated); sweep index (0 = newest, integral value) |
 //! | `camera.neck`      | (N, neck_channels, H, W)    | f32   | —                       | camera neck features at stride 16, camera order FRONT_LEFT, FRONT, FRONT_RIGHT, BACK_LEFT, BACK, BACK_RIGHT |
 //!
 //! `P = 0` is allowed (shape `(0, 7)`): a frame without radar. Camera order everywhere is the

@@ -136,8 +136,8 @@ const STAGE_LEN: usize = if cfg!(target_pointer_width = "64") { 4096 } else { 10
 ///
 /// For each output row, the `k` padded input rows a block of input channels needs are first
 /// copied into a stack buffer, with the padding written out (zeros or reflected values), so
-/// every tap then reads the buffer without a bounds or padding test. A tile of [`TILE_OC`]
-/// channels × [`TILE_OX`] columns keeps its sums in registers while it walks (ic, ky, kx) in the
+/// every tap then reads the buffer without a bounds or padding test. A tile of `TILE_OC`
+/// channels × `TILE_OX` columns keeps its sums in registers while it walks (ic, ky, kx) in the
 /// specification's order; between input-channel blocks the running sums are parked in `out`
 /// (an exact f32 store and reload), and the activation is applied after the last block. Padded
 /// taps are multiplied like any other (`w·0.0` is added, as the contract says). A short last

@@ -3,7 +3,7 @@
 //! For a vector x of n features (n ≥ 1), γ, β of n values and eps:
 //! 1. `sum = Σ_i x[i]` from +0.0 in increasing i; `mean = sum / n` (n as f32);
 //! 2. `d_i = x[i] − mean`; `sq = Σ_i d_i·d_i` from +0.0 in increasing i; `var = sq / n`
-//!    (biased, as PyTorch; two passes, so no cancellation of E[x²] − mean²);
+//!    (biased, as PyTorch; two passes, so no cancellation of E\[x²\] − mean²);
 //! 3. `rstd = 1 / sqrtf(var + eps)` (libm);
 //! 4. `y[i] = (d_i·rstd)·γ[i] + β[i]`.
 //!

@@ -1,12 +1,12 @@
 //! MFA — multi-modal feature aggregation (CRN-SPEC §5; sparse top-k §12.1), f32.
 //!
 //! Input `pool.bev` (2C × Y × X), output `mfa.out` (E × Y × X). Per frame:
-//! 1. [`normalize`] ([`Step::MfaNorm`]): per cell, `Z_img = LN_img(bev[0..C])`,
+//! 1. [`normalize`] ([`Step::MfaNorm`](crate::plan::Step::MfaNorm)): per cell, `Z_img = LN_img(bev[0..C])`,
 //!    `Z_rad = LN_rad(bev[C..2C])` (kernels::layernorm: two-pass mean and variance in f32,
 //!    an all-zero cell gives β), evaluated once for every cell (O(X·Y)) and stored cell-major
 //!    in `mfa.z` (`[Z_img | Z_rad]` per cell) so a sample reads contiguous channels. Dense: the
 //!    query of every cell `q0 = input_proj(Z_img ‖ Z_rad)` into `mfa.out`.
-//! 2. Sparse only, [`select`] ([`Step::MfaSelect`]): the N_k cells of highest `pool.confidence`.
+//! 2. Sparse only, [`select`] ([`Step::MfaSelect`](crate::plan::Step::MfaSelect)): the N_k cells of highest `pool.confidence`.
 //! 3. Post-norm layers l = 0..L on the queries (the kernels below, in tiles of [`MFA_TILE`]
 //!    queries stored feature-major so every linear layer is `kernels::linear::linear_cols`):
 //!    - `qp = x + pos`, `pos = col_embed[j] ‖ row_embed[i]` (E/2 each) for query cell (i, j);
@@ -21,7 +21,7 @@
 //!      then point k:
 //!      - dense (the reference): `out[h][c] += a·(Σ_corners w·V_m[cell][h·hd + c])` with the
 //!        value maps `V_m = value_proj_m(Z_m)` of this layer, cell-major (`mfa.value_img`,
-//!        `mfa.value_rad`, built by [`values`] at [`Step::MfaValue`]);
+//!        `mfa.value_rad`, built by [`values`] at [`Step::MfaValue`](crate::plan::Step::MfaValue));
 //!      - sparse, the exact sample-then-project rewrite: per (h, m)
 //!        `S[c] += a·(Σ_corners w·Z_m[cell][c])` (C channels), `β += a·mass`
 //!        (mass = Σ in-range corner weights, kernels::bilinear), then
@@ -115,7 +115,7 @@ fn ranks_before(ca: f32, a: u32, cb: f32, b: u32) -> bool {
     ka > kb || (ka == kb && a < b)
 }
 
-/// [`Step::MfaSelect`](crate::plan::Step::MfaSelect): the min(N_k, cells) cells of highest
+/// [`Step::MfaSelect`](crate::plan::Step::MfaSelect)(crate::plan::Step::MfaSelect): the min(N_k, cells) cells of highest
 /// `PoolConfidence` into `MfaTopK`, in ascending cell index. Returns the count.
 ///
 /// Algorithm (no sort of all cells): a binary heap of capacity N_k held in `MfaTopK`, whose
@@ -242,7 +242,7 @@ fn gather_rows(
     Ok(())
 }
 
-/// [`Step::MfaNorm`](crate::plan::Step::MfaNorm): `MfaZ` = per-cell LayerNorms of `Bev`
+/// [`Step::MfaNorm`](crate::plan::Step::MfaNorm)(crate::plan::Step::MfaNorm): `MfaZ` = per-cell LayerNorms of `Bev`
 /// (cell-major); dense also writes `q0 = input_proj(Z)` of every cell into `MfaOut`.
 pub fn normalize(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena) -> Result<()> {
     let (c, cells, e) = (cfg.context_channels, cfg.bev_cells(), cfg.mfa_embed);
@@ -287,7 +287,7 @@ pub fn normalize(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena) -> Resu
     Ok(())
 }
 
-/// [`Step::MfaValue`](crate::plan::Step::MfaValue), dense: `MfaValueImg`, `MfaValueRad` =
+/// [`Step::MfaValue`](crate::plan::Step::MfaValue)(crate::plan::Step::MfaValue), dense: `MfaValueImg`, `MfaValueRad` =
 /// `value_proj_{img,pts}` of layer `l` applied to every cell's Z, stored cell-major (cells × E).
 pub fn values(cfg: &ModelConfig, w: &ModelWeights, l: usize, arena: &mut Arena) -> Result<()> {
     let (c, cells, e) = (cfg.context_channels, cfg.bev_cells(), cfg.mfa_embed);

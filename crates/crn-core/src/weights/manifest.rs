@@ -61,7 +61,7 @@ pub enum LayerId {
     Second {
         /// Stage 0..3.
         stage: u8,
-        /// Conv index within the stage, 0..=second_layers[stage].
+        /// Conv index within the stage, `0..=second_layers[stage]`.
         conv: u8,
     },
     /// Radar SECONDFPN branch `branch`: 0 conv k2 s2, 1 conv k1, 2 transposed conv k2 s2; BN.

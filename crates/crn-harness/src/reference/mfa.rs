@@ -27,16 +27,16 @@
 //!
 //! Weight names (all from CRN-SPEC §9 plus the standard PyTorch `.weight`/`.bias` suffixes of
 //! `nn.Linear`, `nn.LayerNorm`, `nn.Embedding`; linear weights are (out, in)):
-//! - `model.fuser.norm_img.{weight,bias}` [C], `model.fuser.norm_pts.{weight,bias}` [C];
+//! - `model.fuser.norm_img.{weight,bias}` \[C\], `model.fuser.norm_pts.{weight,bias}` \[C\];
 //! - `model.fuser.input_proj.{weight [E, 2C], bias [E]}`;
 //! - `model.fuser.positional_encoding.row_embed.weight` [Y, E/2] and `.col_embed.weight`
 //!   [X, E/2] (§9 gives [128, 64] for the 128² grid; which table has Y and which X rows is
 //!   inferred from mmdet `LearnedPositionalEncoding`: the row table is indexed by the row i);
 //! - per layer i: `model.fuser.attn_layers.{i}.sampling_offsets` [heads·M·K·2, E] + [heads·M·K·2],
 //!   `.attention_weights` [heads·M·K, E] + [heads·M·K], `.value_proj_img` and `.value_proj_pts`
-//!   [E, C] + [E]; `model.fuser.ffn_layers.{i}.layers.0.0` [F, E] + [F],
-//!   `model.fuser.ffn_layers.{i}.layers.1` [E, F] + [E]; `model.fuser.norm_layers1.{i}` and
-//!   `model.fuser.norm_layers2.{i}` `{weight,bias}` [E].
+//!   \[E, C\] + \[E\]; `model.fuser.ffn_layers.{i}.layers.0.0` \[F, E\] + \[F\],
+//!   `model.fuser.ffn_layers.{i}.layers.1` \[E, F\] + \[E\]; `model.fuser.norm_layers1.{i}` and
+//!   `model.fuser.norm_layers2.{i}` `{weight,bias}` \[E\].
 //! - `model.fuser.ref_2d` is not read: the reference points are recomputed (§13).
 //!
 //! Layouts: `pool.bev` (2C, Y, X) and `mfa.out` (E, Y, X) are channel-major; the per-query
@@ -532,7 +532,7 @@ pub fn mfa_queries_with_stats(
 /// Exact sample-then-project rewrite (CRN-SPEC §12.1), a second f64 path: per query, head h
 /// and modality m, `S = Σ_k w_k·bilinear(Z_m, loc_k)` over the C LayerNorm-ed channels and
 /// `β = Σ_k w_k·(sum of the in-range corner weights at loc_k)`, then
-/// `out[h] = Σ_m W_m[h]·S_{h,m} + b_m[h]·β_{h,m}` (W_m[h] = rows h·E/heads.. of value_proj_m).
+/// `out[h] = Σ_m W_m[h]·S_{h,m} + b_m[h]·β_{h,m}` (`W_m[h]` = rows h·E/heads.. of value_proj_m).
 /// Never forms the value maps. Same result layout as [`mfa_queries`].
 pub fn mfa_queries_rewrite(
     d: &MfaDims,
