@@ -2,9 +2,13 @@
 //!
 //! `cargo bench -p crn-benches --bench sparse_aggregation` — for each range configuration,
 //! one frame of MFA dense, MFA sparse with N_k = 4096, and the top-k selection alone, all
-//! started from the same `pool.bev` and `pool.confidence` (`crn run --from pool.bev`). After
-//! criterion's own report it prints a table of medians measured side by side in this run:
-//! range, BEV cells, dense ms, sparse ms, dense / sparse, sparse(R) / sparse(51.2 m).
+//! started from the same `pool.bev` and `pool.confidence` (`crn run --from pool.bev`). The frame
+//! is real: the front half runs once per range on the built-in scene and weights (nuScenes rig,
+//! objects out to the range), so the BEV has the empty cells and the confidence a frame has.
+//! `CRN_BENCH_BEV=synthetic` uses a synthetic disc-shaped BEV with uniformly random confidence
+//! instead (a harder case for sparse mode: the selected cells spread over the whole map).
+//! After criterion's own report it prints a table of medians measured side by side in this
+//! run: range, BEV cells, dense ms, sparse ms, dense / sparse, sparse(R) / sparse(51.2 m).
 //! `CRN_BENCH_QUICK=1` skips the two largest ranges' dense runs (which take tens of seconds).
 
 use std::cell::RefCell;
@@ -17,12 +21,12 @@ use crn_core::config::{
     with_top_k, ModelConfig, CRN_R18_RANGE_102, CRN_R18_RANGE_154, CRN_R18_RANGE_205, CRN_R18_RANGE_51,
     CRN_R18_RANGE_77,
 };
-use crn_core::pipeline::{Engine, FrameInputs, NoObserver, Stage, StageRange};
+use crn_core::pipeline::{Engine, FrameInputs, NoObserver, Observer, Stage, StageRange, TensorName};
 use crn_core::plan::plan;
 use crn_core::stages::mfa::select_top_k;
 use crn_harness::aligned::AlignedBuf;
 use crn_harness::rng::Rng;
-use crn_harness::{checkpoint, synthetic_weights};
+use crn_harness::{checkpoint, scene, synthetic_weights};
 
 const TOP_K: usize = 4096;
 
@@ -52,8 +56,43 @@ fn synthetic_bev(cfg: &ModelConfig, seed: u64) -> (Vec<f32>, Vec<f32>) {
     (bev, conf)
 }
 
+/// `pool.bev` and `pool.confidence` of one frame: the front half on the built-in scene.
+fn real_bev(base: &ModelConfig, blob: &AlignedBuf) -> (Vec<f32>, Vec<f32>) {
+    struct Keep(Vec<f32>, Vec<f32>);
+    impl Observer for Keep {
+        fn stage_output(&mut self, name: TensorName, _: Option<usize>, data: &[f32]) {
+            match name {
+                TensorName::PoolBev => self.0 = data.to_vec(),
+                TensorName::PoolConfidence => self.1 = data.to_vec(),
+                _ => {}
+            }
+        }
+    }
+    let cfg = with_top_k(base, TOP_K);
+    let sc = scene::synthetic_scene(&cfg, 0);
+    let mut arena = AlignedBuf::zeroed(plan(&cfg).arena_bytes);
+    let mut engine = Engine::new(&cfg, blob.as_bytes(), arena.as_bytes_mut()).expect("engine");
+    engine.set_calibration(&sc.calib).expect("calibration");
+    let inputs = FrameInputs {
+        radar_points: Some(&sc.radar_points),
+        camera_neck: Some(&sc.neck.data),
+        ..FrameInputs::default()
+    };
+    let mut keep = Keep(Vec::new(), Vec::new());
+    let to_pool = StageRange::new(Stage::Camera, Stage::Pool).expect("range");
+    engine.run(&inputs, to_pool, &mut keep).expect("front half");
+    let nonempty = keep.1.iter().filter(|&&c| c > 0.0).count();
+    println!("{} m: front half done, {nonempty} of {} cells non-empty", cfg.range_m(), cfg.bev_cells());
+    (keep.0, keep.1)
+}
+
 fn sparse_aggregation(c: &mut Criterion) {
     let quick = std::env::var_os("CRN_BENCH_QUICK").is_some();
+    let synthetic = std::env::var("CRN_BENCH_BEV").is_ok_and(|v| v == "synthetic");
+    println!(
+        "BEV source: {}",
+        if synthetic { "synthetic disc, random confidence" } else { "front half on the built-in scene" }
+    );
     let ranges =
         [&CRN_R18_RANGE_51, &CRN_R18_RANGE_77, &CRN_R18_RANGE_102, &CRN_R18_RANGE_154, &CRN_R18_RANGE_205];
     let samples: Samples = Rc::new(RefCell::new(BTreeMap::new()));
@@ -62,7 +101,7 @@ fn sparse_aggregation(c: &mut Criterion) {
     for (ri, base) in ranges.iter().enumerate() {
         let sd = synthetic_weights::synthetic_state_dict(base, 0);
         let blob = AlignedBuf::new(&checkpoint::convert(base, &sd).expect("convert"));
-        let (bev, conf) = synthetic_bev(base, ri as u64);
+        let (bev, conf) = if synthetic { synthetic_bev(base, ri as u64) } else { real_bev(base, &blob) };
         let inputs =
             FrameInputs { pool_bev: Some(&bev), pool_confidence: Some(&conf), ..FrameInputs::default() };
         let mfa = StageRange::new(Stage::Mfa, Stage::Mfa).expect("range");
