@@ -509,7 +509,7 @@ pub(crate) mod test_support {
             let n: usize = shape.iter().product();
             let s = &storage[offset..offset + n];
             offset += n;
-            Ok(s)
+            Ok(crate::weights::model::Wt::F32(s))
         })
         .unwrap()
     }

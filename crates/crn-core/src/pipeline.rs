@@ -32,7 +32,7 @@ use crate::stages::mfa::MfaDiag;
 use crate::stages::radar::RadarDiag;
 use crate::stages::temporal::{self, TemporalDiag, TemporalMode, MAX_TEMPORAL_FRAMES, MAX_TEMPORAL_SLOTS};
 use crate::stages::{camera, decode, head, image, mfa, pool, radar, rvt};
-use crate::weights::blob::Blob;
+use crate::weights::blob::{Blob, Precision};
 use crate::weights::ModelWeights;
 
 /// The stages, in execution order.
@@ -619,7 +619,7 @@ impl<'w, 'a> Engine<'w, 'a> {
     /// `plan(cfg).arena_bytes` bytes aligned to 64.
     pub fn new(cfg: &ModelConfig, blob: &'w [u8], arena: &'a mut [u8]) -> Result<Self> {
         let blob = Blob::parse(blob, cfg)?;
-        let weights = ModelWeights::from_lookup(cfg, |name, shape| blob.f32(name, shape))?;
+        let weights = ModelWeights::from_lookup(cfg, |name, shape| blob.float(name, shape))?;
         Self::with_weights(cfg, weights, arena)
     }
 
@@ -742,6 +742,7 @@ impl<'w, 'a> Engine<'w, 'a> {
             return Err(Error::MissingInput(InputName::RadarPoints));
         }
         let sparse = cfg.mfa_sparse();
+        let in_place_bev = sparse && self.weights.precision() == Precision::F32;
         for t in TENSORS {
             if !range.runs(t.producer()) && range.from > t.producer() && needed(t, range, sparse) {
                 let data = inputs.tensor(t).ok_or(Error::MissingInput(t.input_name()))?;
@@ -820,8 +821,10 @@ impl<'w, 'a> Engine<'w, 'a> {
         if range.runs(Stage::Pool) {
             obs.stage_begin(Stage::Pool, None);
             pool::finish(&cfg, &mut self.arena)?;
+            self.weights.narrow(self.arena.f32(BufferId::Bev)?);
             if sparse {
                 pool::finish_confidence(&cfg, &mut self.arena)?;
+                self.weights.narrow(self.arena.f32(BufferId::PoolConfidence)?);
             }
             obs.stage_end(Stage::Pool, None);
             let bev = self.arena.f32(BufferId::Bev)?;
@@ -832,17 +835,19 @@ impl<'w, 'a> Engine<'w, 'a> {
             }
         } else if range.runs(Stage::Mfa) {
             for t in [TensorName::PoolBev, TensorName::PoolConfidence] {
-                // Sparse MFA reads a supplied pool.bev in place (no copy of the map).
-                if needed(t, range, sparse) && !(sparse && t == TensorName::PoolBev) {
+                // Sparse f32 MFA reads a supplied pool.bev in place (no copy of the map); an f16
+                // model stores (rounds) it first.
+                if needed(t, range, sparse) && !(in_place_bev && t == TensorName::PoolBev) {
                     let src = inputs.tensor(t).ok_or(Error::MissingInput(t.input_name()))?;
                     let dst = self.arena.f32(t.buffer())?;
                     check(src.len(), dst.len())?;
                     dst.copy_from_slice(src);
+                    self.weights.narrow(dst);
                 }
             }
         }
         if range.runs(Stage::Mfa) {
-            let supplied = if sparse && !range.runs(Stage::Pool) { inputs.pool_bev } else { None };
+            let supplied = if in_place_bev && !range.runs(Stage::Pool) { inputs.pool_bev } else { None };
             obs.stage_begin(Stage::Mfa, None);
             mfa::run_with_bev(&cfg, &self.weights, &mut self.arena, supplied, &mut diag.mfa)?;
             obs.stage_end(Stage::Mfa, None);
@@ -940,6 +945,7 @@ impl<'w, 'a> Engine<'w, 'a> {
                     .get(cam * len..(cam + 1) * len)
                     .ok_or(Error::ShapeMismatch { expected: len * self.cfg.cameras, got: raw.len() })?;
                 image::preprocess(&self.cfg, src, &mut self.arena)?;
+                self.weights.narrow(self.arena.f32(BufferId::CameraImage)?);
                 Ok(true)
             }
             ImageInput::Normalised(x) => {
@@ -950,6 +956,7 @@ impl<'w, 'a> Engine<'w, 'a> {
                 let dst = self.arena.f32(BufferId::CameraImage)?;
                 check(dst.len(), len)?;
                 dst.copy_from_slice(src);
+                self.weights.narrow(dst);
                 Ok(false)
             }
         }
@@ -970,6 +977,7 @@ impl<'w, 'a> Engine<'w, 'a> {
         let dst = self.arena.f32(t.buffer())?;
         check(src.len(), dst.len())?;
         dst.copy_from_slice(src);
+        self.weights.narrow(dst);
         Ok(())
     }
 
@@ -1002,6 +1010,10 @@ impl<'w, 'a> Engine<'w, 'a> {
                     let rel = temporal::past_to_now(pose_inv, &past_pose);
                     temporal::build_past_lut(&cfg, &self.calib, &rel, &mut self.arena)?;
                     temporal::pool_past(&cfg, j % t.exact_slots(), &mut self.arena)?;
+                    self.weights.narrow(self.arena.f32(BufferId::Bev)?);
+                    if cfg.mfa_sparse() {
+                        self.weights.narrow(self.arena.f32(BufferId::PoolConfidence)?);
+                    }
                     let mut d = MfaDiag::default();
                     mfa::run(&cfg, &self.weights, &mut self.arena, &mut d)?;
                     temporal::stack_mfa(&cfg, k, &mut self.arena)?;
@@ -1010,6 +1022,13 @@ impl<'w, 'a> Engine<'w, 'a> {
                     let now_to_past = temporal::past_to_now(&past_inv, pose);
                     let slot = j % t.streaming_slots().max(1);
                     temporal::warp(&cfg, slot, &now_to_past, k, &mut self.arena)?;
+                    let len = TensorName::MfaOut.len(&cfg);
+                    let stack = self.arena.f32(BufferId::TemporalStack)?;
+                    let got = stack.len();
+                    let warped = stack
+                        .get_mut(k * len..(k + 1) * len)
+                        .ok_or(Error::ShapeMismatch { expected: (k + 1) * len, got })?;
+                    self.weights.narrow(warped);
                 }
             }
             diag.recomputed += 1;
@@ -1048,6 +1067,7 @@ impl<'w, 'a> Engine<'w, 'a> {
             let dst = self.arena.f32(t.buffer())?;
             check(dst.len(), len)?;
             dst.copy_from_slice(src);
+            self.weights.narrow(dst);
         }
         Ok(())
     }

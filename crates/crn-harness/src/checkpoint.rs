@@ -401,6 +401,13 @@ impl BlobWriter {
         self.push(name, DType::F32, &t.shape, Quant::None, data)
     }
 
+    /// Queues an f16 tensor: every f32 value rounded once to the nearest f16 (ties to even;
+    /// f32 → f16, never f64 → f16, DESIGN.md "Numbers").
+    pub fn push_f16(&mut self, name: &str, t: &Tensor) -> Result<(), BlobWriteError> {
+        let data = t.data.iter().flat_map(|&v| half::f16::from_f32(v).to_le_bytes()).collect();
+        self.push(name, DType::F16, &t.shape, Quant::None, data)
+    }
+
     /// The blob bytes: header, table, data (each tensor at a multiple of 64), CRC32.
     pub fn to_bytes(&self) -> Result<Vec<u8>, BlobWriteError> {
         let table_end = HEADER_LEN + self.entries.len() * ENTRY_LEN;
@@ -474,15 +481,21 @@ pub fn reseal(bytes: &mut [u8]) {
     bytes[total - CRC_LEN..total].copy_from_slice(&crc.to_le_bytes());
 }
 
-/// Writes every tensor of `tensors` as F32: the manifest's `<conv>.weight`, `<conv>.bias` first,
-/// in layer order, then any other tensors sorted by name. The f16 and int8 converters use
-/// [`BlobWriter`] directly.
+/// Writes every tensor of `tensors` in the float type of `precision` (F32, or F16 rounded once
+/// from the folded f32 values): the manifest's `<conv>.weight`, `<conv>.bias` first, in layer
+/// order, then any other tensors sorted by name. An int8 blob needs calibration and is not
+/// written here (an error).
 pub fn write_blob(
     cfg: &ModelConfig,
     precision: Precision,
     rounding: Rounding,
     tensors: &TensorMap,
 ) -> Result<Vec<u8>, BlobWriteError> {
+    let push = match precision {
+        Precision::F32 => BlobWriter::push_f32,
+        Precision::F16 => BlobWriter::push_f16,
+        Precision::Int8 => return Err(err("(blob)", "an int8 blob is not written by write_blob")),
+    };
     let mut w = BlobWriter::new(cfg, precision, rounding);
     let mut layer_names = Vec::new();
     for id in layer_ids(cfg) {
@@ -492,12 +505,12 @@ pub fn write_blob(
     }
     for n in &layer_names {
         if let Some(t) = tensors.get(n) {
-            w.push_f32(n, t)?;
+            push(&mut w, n, t)?;
         }
     }
     for (n, t) in tensors {
         if !layer_names.contains(n) {
-            w.push_f32(n, t)?;
+            push(&mut w, n, t)?;
         }
     }
     w.to_bytes()
@@ -505,8 +518,13 @@ pub fn write_blob(
 
 /// Check, fold and write an F32 blob (rounding field: [`Rounding::SingleTiesUp`]).
 pub fn convert(cfg: &ModelConfig, sd: &TensorMap) -> Result<Vec<u8>, CheckReport> {
+    convert_to(cfg, sd, Precision::F32)
+}
+
+/// Check, fold (in f64, stored f32) and write a blob of a float `precision` (F32 or F16).
+pub fn convert_to(cfg: &ModelConfig, sd: &TensorMap, precision: Precision) -> Result<Vec<u8>, CheckReport> {
     let folded = fold(cfg, sd)?;
-    write_blob(cfg, Precision::F32, Rounding::SingleTiesUp, &folded)
+    write_blob(cfg, precision, Rounding::SingleTiesUp, &folded)
         .map_err(|e| CheckReport { invalid: vec![(e.name, e.reason)], ..CheckReport::default() })
 }
 

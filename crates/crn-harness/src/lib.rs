@@ -14,6 +14,7 @@ pub mod reference;
 pub mod report;
 pub mod rng;
 pub mod scene;
+pub mod sequence;
 pub mod synthetic_weights;
 pub mod tensor;
 

@@ -8,6 +8,7 @@
 //!   increasing (ic, ky, kx) order — padded taps too (`w·0.0`) — with no fused multiply-add.
 //!   The activation is applied to the final sum.
 
+use super::Elem;
 use super::{check_len, Activation, Padding};
 use crate::error::{Error, Result};
 
@@ -104,14 +105,20 @@ fn value(p: &Conv2d, input: &[f32], plane: usize, iy: isize, ix: isize) -> f32 {
 }
 
 /// The scalar specification: one output element at a time.
-pub fn conv2d_spec(p: &Conv2d, input: &[f32], weight: &[f32], bias: &[f32], out: &mut [f32]) -> Result<()> {
+pub fn conv2d_spec<W: Elem>(
+    p: &Conv2d,
+    input: &[f32],
+    weight: &[W],
+    bias: &[W],
+    out: &mut [f32],
+) -> Result<()> {
     p.validate(input.len(), weight.len(), bias.len(), out.len())?;
     let (oh, ow) = p.out_hw();
     let (k, s, pad) = (p.k, p.stride as isize, p.pad as isize);
     for oc in 0..p.out_ch {
         for oy in 0..oh {
             for ox in 0..ow {
-                let mut acc = bias[oc];
+                let mut acc = bias[oc].f32();
                 for ic in 0..p.in_ch {
                     for ky in 0..k {
                         for kx in 0..k {
@@ -122,7 +129,7 @@ pub fn conv2d_spec(p: &Conv2d, input: &[f32], weight: &[f32], bias: &[f32], out:
                                 oy as isize * s + ky as isize - pad,
                                 ox as isize * s + kx as isize - pad,
                             );
-                            acc += weight[((oc * p.in_ch + ic) * k + ky) * k + kx] * x;
+                            acc += weight[((oc * p.in_ch + ic) * k + ky) * k + kx].f32() * x;
                         }
                     }
                 }
@@ -153,7 +160,7 @@ const STAGE_LEN: usize = if cfg!(target_pointer_width = "64") { 4096 } else { 10
 /// block of channels repeats its last channel and a row's last tile computes a few columns past
 /// the row end (reading the buffer's zero tail); those copies are discarded. Every output element
 /// therefore receives the same terms in the same order as the specification.
-pub fn conv2d(p: &Conv2d, input: &[f32], weight: &[f32], bias: &[f32], out: &mut [f32]) -> Result<()> {
+pub fn conv2d<W: Elem>(p: &Conv2d, input: &[f32], weight: &[W], bias: &[W], out: &mut [f32]) -> Result<()> {
     p.validate(input.len(), weight.len(), bias.len(), out.len())?;
     // Constant kernel size and stride for the shapes CRN runs, so the tap loops unroll.
     match (p.k, p.stride) {
@@ -167,13 +174,13 @@ pub fn conv2d(p: &Conv2d, input: &[f32], weight: &[f32], bias: &[f32], out: &mut
 
 /// [`conv2d`] for kernel size `k` and stride `s` (`p` validated; inlined so constants propagate).
 #[inline(always)]
-fn staged(
+fn staged<W: Elem>(
     p: &Conv2d,
     k: usize,
     s: usize,
     input: &[f32],
-    weight: &[f32],
-    bias: &[f32],
+    weight: &[W],
+    bias: &[W],
     out: &mut [f32],
 ) -> Result<()> {
     // Tiles per column segment: k staged rows of (tiles·TILE_OX − 1)·s + k values must fit.
@@ -219,7 +226,7 @@ fn staged(
                 let mut oc0 = 0;
                 while oc0 < p.out_ch {
                     let block = (p.out_ch - oc0).min(TILE_OC);
-                    let ws: [&[f32]; TILE_OC] = core::array::from_fn(|o| {
+                    let ws: [&[W]; TILE_OC] = core::array::from_fn(|o| {
                         let oc = oc0 + o.min(block - 1);
                         &weight[oc * per_oc + ic0 * kk..][..n_ic * kk]
                     });
@@ -230,7 +237,7 @@ fn staged(
                         let mut acc = [[0.0f32; TILE_OX]; TILE_OC];
                         for (o, a) in acc.iter_mut().enumerate().take(block) {
                             if first {
-                                *a = [bias[oc0 + o]; TILE_OX];
+                                *a = [bias[oc0 + o].f32(); TILE_OX];
                             } else {
                                 a[..width].copy_from_slice(&out[at(o)..][..width]);
                             }
@@ -275,9 +282,9 @@ fn stage_row(src: &[f32], dst: &mut [f32], col0: isize, mode: Padding) {
 /// `row_len` per input channel, in (ic, ky) order), the tile starting at staged column `col`;
 /// `ws` are the tile's weight rows over the same channels, `k` weights per (ic, ky).
 #[inline(always)]
-fn tile(
+fn tile<W: Elem>(
     mut acc: [[f32; TILE_OX]; TILE_OC],
-    ws: &[&[f32]; TILE_OC],
+    ws: &[&[W]; TILE_OC],
     rows: &[f32],
     col: usize,
     k: usize,
@@ -305,7 +312,7 @@ fn tile(
                 core::array::from_fn(|j| win[kx + j * s])
             };
             for (a, w) in acc.iter_mut().zip(&w) {
-                let wv = w[kx];
+                let wv = w[kx].f32();
                 for (a, &x) in a.iter_mut().zip(&x) {
                     *a += wv * x;
                 }

@@ -8,7 +8,7 @@
 //!   `out[o][y·k+a][x·k+b] = bias[o] + Σ_i in[i][y][x]·w[i][o][a][b]`, summed in increasing i,
 //!   f32, no fused multiply-add.
 
-use super::{check_len, Activation};
+use super::{check_len, Activation, Elem};
 use crate::error::{Error, Result};
 
 /// Geometry of one transposed convolution.
@@ -45,11 +45,11 @@ impl ConvTranspose2d {
 }
 
 /// The scalar specification.
-pub fn conv_transpose2d_spec(
+pub fn conv_transpose2d_spec<W: Elem>(
     p: &ConvTranspose2d,
     input: &[f32],
-    weight: &[f32],
-    bias: &[f32],
+    weight: &[W],
+    bias: &[W],
     out: &mut [f32],
 ) -> Result<()> {
     p.validate(input.len(), weight.len(), bias.len(), out.len())?;
@@ -58,10 +58,10 @@ pub fn conv_transpose2d_spec(
         for oy in 0..p.out_h {
             for ox in 0..p.out_w {
                 let (y, a, x, b) = (oy / k, oy % k, ox / k, ox % k);
-                let mut acc = bias[o];
+                let mut acc = bias[o].f32();
                 for i in 0..p.in_ch {
-                    acc +=
-                        input[(i * p.in_h + y) * p.in_w + x] * weight[((i * p.out_ch + o) * k + a) * k + b];
+                    acc += input[(i * p.in_h + y) * p.in_w + x]
+                        * weight[((i * p.out_ch + o) * k + a) * k + b].f32();
                 }
                 out[(o * p.out_h + oy) * p.out_w + ox] = p.act.apply(acc);
             }
@@ -72,18 +72,18 @@ pub fn conv_transpose2d_spec(
 
 /// The engine's transposed convolution (same order per element as the specification, with the
 /// input channel loop outside so rows are contiguous).
-pub fn conv_transpose2d(
+pub fn conv_transpose2d<W: Elem>(
     p: &ConvTranspose2d,
     input: &[f32],
-    weight: &[f32],
-    bias: &[f32],
+    weight: &[W],
+    bias: &[W],
     out: &mut [f32],
 ) -> Result<()> {
     p.validate(input.len(), weight.len(), bias.len(), out.len())?;
     let k = p.k;
     let plane_out = p.out_h * p.out_w;
     for (o, plane) in out.chunks_exact_mut(plane_out).enumerate() {
-        plane.fill(bias[o]);
+        plane.fill(bias[o].f32());
         for i in 0..p.in_ch {
             let in_plane = &input[i * p.in_h * p.in_w..(i + 1) * p.in_h * p.in_w];
             let wk = &weight[(i * p.out_ch + o) * k * k..(i * p.out_ch + o + 1) * k * k];
@@ -92,7 +92,7 @@ pub fn conv_transpose2d(
                 let in_row = &in_plane[y * p.in_w..(y + 1) * p.in_w];
                 let out_row = &mut plane[oy * p.out_w..(oy + 1) * p.out_w];
                 for (ox, v) in out_row.iter_mut().enumerate() {
-                    *v += in_row[ox / k] * wk[a * k + ox % k];
+                    *v += in_row[ox / k] * wk[a * k + ox % k].f32();
                 }
             }
         }

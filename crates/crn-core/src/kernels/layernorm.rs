@@ -14,11 +14,11 @@
 //! column of a feature-major block `x[i][t]` (n features × `cols` positions) with the same
 //! per-element operation order, so both give identical bits (tested).
 
-use super::check_len;
+use super::{check_len, Elem};
 use crate::error::{Error, Result};
 
 /// LayerNorm of the contiguous vector `x` into `y` (same length as `gamma`, `beta`).
-pub fn layer_norm(x: &[f32], gamma: &[f32], beta: &[f32], eps: f32, y: &mut [f32]) -> Result<()> {
+pub fn layer_norm<W: Elem>(x: &[f32], gamma: &[W], beta: &[W], eps: f32, y: &mut [f32]) -> Result<()> {
     let n = x.len();
     if n == 0 {
         return Err(Error::ShapeMismatch { expected: 1, got: 0 });
@@ -39,18 +39,18 @@ pub fn layer_norm(x: &[f32], gamma: &[f32], beta: &[f32], eps: f32, y: &mut [f32
     }
     let rstd = 1.0 / libm::sqrtf(sq / nf + eps);
     for (((o, &v), &g), &b) in y.iter_mut().zip(x).zip(gamma).zip(beta) {
-        *o = (v - mean) * rstd * g + b;
+        *o = (v - mean) * rstd * g.f32() + b.f32();
     }
     Ok(())
 }
 
 /// In-place LayerNorm of each of the `cols` columns of the feature-major block `x`
 /// (`x[i·cols + t]`, i < n = `gamma.len()`). `stats` is scratch of at least 2·`cols` values.
-pub fn layer_norm_cols(
+pub fn layer_norm_cols<W: Elem>(
     x: &mut [f32],
     cols: usize,
-    gamma: &[f32],
-    beta: &[f32],
+    gamma: &[W],
+    beta: &[W],
     eps: f32,
     stats: &mut [f32],
 ) -> Result<()> {
@@ -86,6 +86,7 @@ pub fn layer_norm_cols(
         *s = 1.0 / libm::sqrtf(*s / nf + eps);
     }
     for ((row, &g), &b) in x.chunks_exact_mut(cols).zip(gamma).zip(beta) {
+        let (g, b) = (g.f32(), b.f32());
         for ((v, &m), &r) in row.iter_mut().zip(mean.iter()).zip(sq.iter()) {
             *v = (*v - m) * r * g + b;
         }
@@ -153,7 +154,7 @@ mod tests {
                 assert_eq!(y[i].to_bits(), block[i * cols + t].to_bits());
             }
         }
-        assert!(layer_norm(&[], &[], &[], 1e-5, &mut []).is_err());
+        assert!(layer_norm::<f32>(&[], &[], &[], 1e-5, &mut []).is_err());
         assert!(layer_norm_cols(&mut block, cols, &g, &b, 1e-5, &mut stats[..3]).is_err());
     }
 }

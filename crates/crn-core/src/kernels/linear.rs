@@ -7,19 +7,19 @@
 //! [`linear`] on that column (bias, then increasing i), so the bits are identical (tested),
 //! while the loop over columns is contiguous and vectorises.
 
-use super::{check_len, Activation};
+use super::{check_len, Activation, Elem};
 use crate::error::Result;
 
 /// `y = act(W·x + b)` for one input vector.
-pub fn linear(x: &[f32], weight: &[f32], bias: &[f32], act: Activation, y: &mut [f32]) -> Result<()> {
+pub fn linear<W: Elem>(x: &[f32], weight: &[W], bias: &[W], act: Activation, y: &mut [f32]) -> Result<()> {
     let (n_in, n_out) = (x.len(), y.len());
     check_len(n_in * n_out, weight.len())?;
     check_len(n_out, bias.len())?;
     for (o, out) in y.iter_mut().enumerate() {
         let row = &weight[o * n_in..(o + 1) * n_in];
-        let mut acc = bias[o];
+        let mut acc = bias[o].f32();
         for (&w, &v) in row.iter().zip(x) {
-            acc += w * v;
+            acc += w.f32() * v;
         }
         *out = act.apply(acc);
     }
@@ -28,11 +28,11 @@ pub fn linear(x: &[f32], weight: &[f32], bias: &[f32], act: Activation, y: &mut 
 
 /// `y[·][t] = act(W·x[·][t] + b)` for each of the `cols` columns of the feature-major block `x`
 /// (`in · cols` values; `in = weight.len() / bias.len()`), into `y` (`out · cols`).
-pub fn linear_cols(
+pub fn linear_cols<W: Elem>(
     x: &[f32],
     cols: usize,
-    weight: &[f32],
-    bias: &[f32],
+    weight: &[W],
+    bias: &[W],
     act: Activation,
     y: &mut [f32],
 ) -> Result<()> {
@@ -44,8 +44,9 @@ pub fn linear_cols(
     check_len(n_in * cols, x.len())?;
     check_len(n_out * cols, y.len())?;
     for ((out_row, w_row), &b) in y.chunks_exact_mut(cols).zip(weight.chunks_exact(n_in)).zip(bias) {
-        out_row.fill(b);
+        out_row.fill(b.f32());
         for (&w, x_row) in w_row.iter().zip(x.chunks_exact(cols)) {
+            let w = w.f32();
             for (acc, &v) in out_row.iter_mut().zip(x_row) {
                 *acc += w * v;
             }

@@ -19,6 +19,38 @@ pub mod topk;
 
 pub use crate::weights::manifest::Padding;
 
+/// A stored weight element, read as f32. f32 weights are read as they are; f16 weights are
+/// widened exactly (every f16 is an f32), so a kernel's arithmetic is f32 in both cases and the
+/// f32 instantiation is the same code as before the f16 path existed.
+pub trait Elem: Copy {
+    /// The value as f32 (exact).
+    fn f32(self) -> f32;
+}
+
+impl Elem for f32 {
+    #[inline(always)]
+    fn f32(self) -> f32 {
+        self
+    }
+}
+
+impl Elem for half::f16 {
+    #[inline(always)]
+    fn f32(self) -> f32 {
+        self.to_f32()
+    }
+}
+
+/// Rounds every value of `buf` to the nearest f16 (ties to even) and stores it back as f32: the
+/// f16 path's one narrowing per stored value (DESIGN.md "Numbers"; `docs/f16-contract.md`).
+/// Idempotent: values already on the f16 grid are unchanged. Beyond the f16 range a value becomes
+/// ±∞ (as an f16 store would); NaN stays NaN.
+pub fn narrow_f16(buf: &mut [f32]) {
+    for v in buf {
+        *v = half::f16::from_f32(*v).to_f32();
+    }
+}
+
 /// Activation fused into a kernel's output.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Activation {

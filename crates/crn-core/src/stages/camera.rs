@@ -62,13 +62,16 @@ pub fn run(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena) -> Result<()>
                 y,
                 hw,
             )?;
-            add_relu_inplace(y, x)
+            add_relu_inplace(y, x)?;
+            w.narrow(y);
+            Ok(())
         };
         block(0, a, b, c)?;
         block(1, c, b, a)?;
         block(2, a, b, c)?;
         w.layer(LayerId::DepthOut)?.run_conv(c, h, wd, Activation::None, depth, hw)?;
         softmax_channels_inplace(depth, cfg.depth_bins, h * wd)?;
+        w.narrow(depth);
     }
     Ok(())
 }
@@ -100,7 +103,7 @@ mod tests {
                 act,
             };
             let mut out = std::vec![0.0; l.out_ch * h * wd];
-            conv2d_spec(&p, x, l.weight, l.bias, &mut out).unwrap();
+            conv2d_spec(&p, x, l.weight.as_f32().unwrap(), l.bias.as_f32().unwrap(), &mut out).unwrap();
             out
         };
         let r = conv(LayerId::DepthReduce, neck, Activation::Relu);

@@ -366,12 +366,13 @@ fn conv(
     w.layer(id)?.run_conv(input, in_hw.0, in_hw.1, act, out, out_hw)
 }
 
-/// `x = relu(x + c)` element by element.
-fn add_relu(x: &mut [f32], c: &[f32]) -> Result<()> {
+/// `x = relu(x + c)` element by element (a stored value: rounded to f16 in an f16 model).
+fn add_relu(w: &ModelWeights, x: &mut [f32], c: &[f32]) -> Result<()> {
     check_len(x.len(), c.len())?;
     for (v, &a) in x.iter_mut().zip(c) {
         *v = Activation::Relu.apply(*v + a);
     }
+    w.narrow(x);
     Ok(())
 }
 
@@ -419,7 +420,7 @@ pub fn layer(cfg: &ModelConfig, w: &ModelWeights, level: usize, arena: &mut Aren
             conv(w, LayerId::HeadDownsample { layer: l8 }, input, in_hw, Activation::None, x, hw)?;
             conv(w, id(0, 0), input, in_hw, Activation::Relu, a, hw)?;
             conv(w, id(0, 1), a, hw, Activation::None, b, hw)?;
-            add_relu(x, b)?;
+            add_relu(w, x, b)?;
             block_in_place(w, [id(1, 0), id(1, 1)], hw, x, a, b)
         }
         _ => Err(short(3, level)),
@@ -437,7 +438,7 @@ fn block_in_place(
 ) -> Result<()> {
     conv(w, ids[0], x, hw, Activation::Relu, a, hw)?;
     conv(w, ids[1], a, hw, Activation::None, b, hw)?;
-    add_relu(x, b)
+    add_relu(w, x, b)
 }
 
 /// [`Step::HeadNeck`](crate::plan::Step::HeadNeck): the four upsampling branches into

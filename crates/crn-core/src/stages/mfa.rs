@@ -50,11 +50,10 @@ use crate::config::{ModelConfig, MFA_MODALITIES};
 use crate::error::{Error, Result};
 use crate::kernels::activation::softmax_inplace;
 use crate::kernels::bilinear::{accumulate, corners, Corners};
-use crate::kernels::layernorm::layer_norm_cols;
-use crate::kernels::linear::linear_cols;
 use crate::kernels::{check_len, Activation};
 use crate::plan::{mfa_z_blocks, mfa_z_slots, BufferId, MFA_TILE, MFA_Z_BLOCK};
 use crate::weights::manifest::{LayerId, MFA_LN_EPS};
+use crate::weights::model::{LayerW, Wt};
 use crate::weights::ModelWeights;
 
 /// Largest M·K (logits per head) the stage handles (K ≤ 16).
@@ -177,7 +176,7 @@ struct LazyZ<'b> {
     z: &'b mut [f32],
     slot: &'b mut [u32],
     block: &'b mut [f32],
-    ln: [(&'b [f32], &'b [f32]); 2],
+    ln: [LayerW<'b>; 2],
     cells: usize,
     c: usize,
     st: &'b mut ZState,
@@ -217,7 +216,7 @@ impl<'b> LazyZ<'b> {
         }
         let img = w.layer(LayerId::MfaNormImg)?;
         let rad = w.layer(LayerId::MfaNormPts)?;
-        Ok(LazyZ { bev, z, slot, block, ln: [(img.weight, img.bias), (rad.weight, rad.bias)], cells, c, st })
+        Ok(LazyZ { bev, z, slot, block, ln: [*img, *rad], cells, c, st })
     }
 
     /// The row of `cell` in `z`, normalising its block first if needed.
@@ -253,9 +252,9 @@ impl<'b> LazyZ<'b> {
         let tin = tin.get_mut(..c2 * n).ok_or(short)?;
         gather_columns(self.bev, self.cells, c2, n, |t| start + t, tin)?;
         let (img, rad) = tin.split_at_mut(c * n);
-        let [(g_img, b_img), (g_rad, b_rad)] = self.ln;
-        layer_norm_cols(img, n, g_img, b_img, MFA_LN_EPS, stats)?;
-        layer_norm_cols(rad, n, g_rad, b_rad, MFA_LN_EPS, stats)?;
+        let [ln_img, ln_rad] = self.ln;
+        ln_img.layer_norm_cols(img, n, MFA_LN_EPS, stats)?;
+        ln_rad.layer_norm_cols(rad, n, MFA_LN_EPS, stats)?;
         let first = s * MFA_Z_BLOCK * c2;
         let dst = self.z.get_mut(first..first + n * c2).ok_or(short)?;
         for (t, row) in dst.chunks_exact_mut(c2).enumerate() {
@@ -426,8 +425,8 @@ pub fn normalize(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena) -> Resu
         let tin = tile_in.get_mut(..c2 * n).ok_or(Error::ShapeMismatch { expected: c2 * n, got: 0 })?;
         gather_columns(bev, cells, c2, n, |t| start + t, tin)?;
         let (img, rad) = tin.split_at_mut(c * n);
-        layer_norm_cols(img, n, ln_img.weight, ln_img.bias, MFA_LN_EPS, stats)?;
-        layer_norm_cols(rad, n, ln_rad.weight, ln_rad.bias, MFA_LN_EPS, stats)?;
+        ln_img.layer_norm_cols(img, n, MFA_LN_EPS, stats)?;
+        ln_rad.layer_norm_cols(rad, n, MFA_LN_EPS, stats)?;
         for t in 0..n {
             let row = &mut z[(start + t) * c2..(start + t + 1) * c2];
             for (ch, v) in row.iter_mut().enumerate() {
@@ -435,7 +434,7 @@ pub fn normalize(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena) -> Resu
             }
         }
         let tx = tile_x.get_mut(..e * n).ok_or(Error::ShapeMismatch { expected: e * n, got: 0 })?;
-        linear_cols(tin, n, proj.weight, proj.bias, Activation::None, tx)?;
+        proj.linear_cols(tin, n, Activation::None, tx)?;
         for (row, o) in tx.chunks_exact(n).zip(out.chunks_exact_mut(cells)) {
             o[start..start + n].copy_from_slice(row);
         }
@@ -466,7 +465,7 @@ pub fn values(cfg: &ModelConfig, w: &ModelWeights, l: usize, arena: &mut Arena) 
             let tin = tile_in.get_mut(..c * n).ok_or(Error::ShapeMismatch { expected: c * n, got: 0 })?;
             gather_rows(z, 2 * c, m * c, c, n, |t| start + t, tin)?;
             let ta = tile_attn.get_mut(..e * n).ok_or(Error::ShapeMismatch { expected: e * n, got: 0 })?;
-            linear_cols(tin, n, layer.weight, layer.bias, Activation::None, ta)?;
+            layer.linear_cols(tin, n, Activation::None, ta)?;
             for t in 0..n {
                 let row = &mut v[(start + t) * e..(start + t + 1) * e];
                 for (o, r) in row.iter_mut().enumerate() {
@@ -559,7 +558,7 @@ fn sparse_tile(
             }
         }
         let tx = cast_mut::<f32>(tile_x)?.get_mut(..e * n).ok_or(short)?;
-        linear_cols(tin, n, proj.weight, proj.bias, Activation::None, tx)?;
+        proj.linear_cols(tin, n, Activation::None, tx)?;
     }
     for l in 0..cfg.mfa_layers {
         layer_tile(cfg, w, l, arena, list, Some(&mut *zs), ext, diag)?;
@@ -587,16 +586,16 @@ fn project_head(
     wt: &[f32],
     e: usize,
     h0: usize,
-    b: &[f32],
+    b: &Wt,
     s: &[f32],
     beta: f32,
     t: &mut [f32],
     acc: &mut [f32],
 ) {
-    let hd = acc.len().min(b.len()).min(t.len());
+    let hd = acc.len().min(b.len().saturating_sub(h0)).min(t.len());
     let t = &mut t[..hd];
-    for (tv, &bv) in t.iter_mut().zip(b) {
-        *tv = bv * beta;
+    for (i, tv) in t.iter_mut().enumerate() {
+        *tv = b.get(h0 + i).unwrap_or(0.0) * beta;
     }
     for (ci, &sv) in s.iter().enumerate() {
         let Some(row) = wt.get(ci * e + h0..ci * e + h0 + hd) else { return };
@@ -610,16 +609,18 @@ fn project_head(
 }
 
 /// `wt[m][c][o] = W_m[o][c]` for the value projections `W_m` (E × C each) of one layer.
-fn transpose_values(vproj: &[&[f32]; MFA_MODALITIES], e: usize, c: usize, wt: &mut [f32]) {
+fn transpose_values(vproj: &[Wt; MFA_MODALITIES], e: usize, c: usize, wt: &mut [f32]) -> Result<()> {
     for (m, w) in vproj.iter().enumerate() {
-        for (o, row) in w.chunks_exact(c.max(1)).take(e).enumerate() {
-            for (ci, &v) in row.iter().enumerate() {
-                if let Some(d) = wt.get_mut((m * c + ci) * e + o) {
+        check_len(e * c, w.len())?;
+        for o in 0..e {
+            for ci in 0..c {
+                if let (Some(d), Some(v)) = (wt.get_mut((m * c + ci) * e + o), w.get(o * c + ci)) {
                     *d = v;
                 }
             }
         }
     }
+    Ok(())
 }
 
 #[allow(clippy::too_many_arguments)] // one layer over one tile: sparse state and external map are optional
@@ -694,19 +695,21 @@ fn layer_tile(
     let (wt, head_t) = proj_t.split_at_mut((MFA_MODALITIES * c * e).min(proj_t.len()));
     if sparse {
         check_len(MFA_MODALITIES * c * e + hd, wt.len() + head_t.len())?;
-        transpose_values(&[vproj[0].weight, vproj[1].weight], e, c, wt);
+        transpose_values(&[vproj[0].weight, vproj[1].weight], e, c, wt)?;
     }
 
     // qp = x + pos.
     for (ch, (q_row, x_row)) in qp.chunks_exact_mut(n).zip(x.chunks_exact(n)).enumerate() {
         for ((q, &xv), &cell) in q_row.iter_mut().zip(x_row).zip(cells) {
             let (i, j) = (cell as usize / bx, cell as usize % bx);
-            let p = if ch < half { col_embed[j * half + ch] } else { row_embed[i * half + ch - half] };
-            *q = xv + p;
+            let p =
+                if ch < half { col_embed.get(j * half + ch) } else { row_embed.get(i * half + ch - half) };
+            *q = xv + p.ok_or(short)?;
         }
     }
-    linear_cols(qp, n, off_l.weight, off_l.bias, Activation::None, offsets)?;
-    linear_cols(qp, n, att_l.weight, att_l.bias, Activation::None, logits)?;
+    w.narrow(qp);
+    off_l.linear_cols(qp, n, Activation::None, offsets)?;
+    att_l.linear_cols(qp, n, Activation::None, logits)?;
 
     let (xf, yf) = (bx as f32, by as f32);
     for (t, &cell) in cells.iter().enumerate() {
@@ -753,8 +756,10 @@ fn layer_tile(
                 if sparse {
                     let sm = sums.get(..c).ok_or(short)?;
                     let wt_m = wt.get(m * c * e..(m + 1) * c * e).ok_or(short)?;
-                    let b_head = wm.bias.get(h * hd..(h + 1) * hd).ok_or(short)?;
-                    project_head(wt_m, e, h * hd, b_head, sm, beta, head_t, head_acc);
+                    if wm.bias.len() < (h + 1) * hd {
+                        return Err(short);
+                    }
+                    project_head(wt_m, e, h * hd, &wm.bias, sm, beta, head_t, head_acc);
                 }
             }
         }
@@ -762,18 +767,21 @@ fn layer_tile(
             attn[ch * n + t] = v;
         }
     }
+    w.narrow(attn);
     // x = LN1(x + out).
     for (xv, &av) in x.iter_mut().zip(attn.iter()) {
         *xv += av;
     }
-    layer_norm_cols(x, n, ln1.weight, ln1.bias, MFA_LN_EPS, st_b)?;
+    w.narrow(x);
+    ln1.layer_norm_cols(x, n, MFA_LN_EPS, st_b)?;
     // x = LN2(x + W2·ReLU(W1·x + b1) + b2).
-    linear_cols(x, n, ffn1.weight, ffn1.bias, Activation::Relu, hidden)?;
-    linear_cols(hidden, n, ffn2.weight, ffn2.bias, Activation::None, attn)?;
+    ffn1.linear_cols(x, n, Activation::Relu, hidden)?;
+    ffn2.linear_cols(hidden, n, Activation::None, attn)?;
     for (xv, &fv) in x.iter_mut().zip(attn.iter()) {
         *xv += fv;
     }
-    layer_norm_cols(x, n, ln2.weight, ln2.bias, MFA_LN_EPS, st_b)?;
+    w.narrow(x);
+    ln2.layer_norm_cols(x, n, MFA_LN_EPS, st_b)?;
     Ok(())
 }
 
@@ -793,7 +801,7 @@ mod tests {
         for (e, hd, c) in [(128usize, 32usize, 80usize), (32, 8, 16), (12, 3, 5), (6, 6, 0)] {
             let w = rng.vec(e * c, 1.5);
             let mut wt = std::vec![0.0f32; 2 * c * e];
-            transpose_values(&[&w, &w], e, c, &mut wt);
+            transpose_values(&[Wt::F32(&w), Wt::F32(&w)], e, c, &mut wt).unwrap();
             let b = rng.vec(e, 0.5);
             let sv = rng.vec(c, 3.0);
             let beta = 0.37f32;
@@ -801,7 +809,7 @@ mod tests {
                 let start = rng.vec(hd, 1.0);
                 let mut got = start.clone();
                 let mut t = std::vec![0.0f32; hd];
-                project_head(&wt[c * e..], e, h0, &b[h0..h0 + hd], &sv, beta, &mut t, &mut got);
+                project_head(&wt[c * e..], e, h0, &Wt::F32(&b), &sv, beta, &mut t, &mut got);
                 for o in 0..hd {
                     let r = h0 + o;
                     let mut acc = b[r] * beta;
@@ -910,13 +918,13 @@ mod tests {
         let lin = |id, x: &[f32], act| {
             let l = lay(id);
             let mut y = std::vec![0.0; l.out_ch];
-            linear(x, l.weight, l.bias, act, &mut y).unwrap();
+            linear(x, l.weight.as_f32().unwrap(), l.bias.as_f32().unwrap(), act, &mut y).unwrap();
             y
         };
         let ln = |id, x: &[f32]| {
             let l = lay(id);
             let mut y = std::vec![0.0; x.len()];
-            layer_norm(x, l.weight, l.bias, MFA_LN_EPS, &mut y).unwrap();
+            layer_norm(x, l.weight.as_f32().unwrap(), l.bias.as_f32().unwrap(), MFA_LN_EPS, &mut y).unwrap();
             y
         };
         // Z per cell and q0.
@@ -942,9 +950,9 @@ mod tests {
                 let qp: Vec<f32> = (0..e)
                     .map(|ch| {
                         let p = if ch < half {
-                            lay(LayerId::MfaColEmbed).weight[j * half + ch]
+                            lay(LayerId::MfaColEmbed).weight.get(j * half + ch).unwrap()
                         } else {
-                            lay(LayerId::MfaRowEmbed).weight[i * half + ch - half]
+                            lay(LayerId::MfaRowEmbed).weight.get(i * half + ch - half).unwrap()
                         };
                         x[q][ch] + p
                     })

@@ -29,6 +29,8 @@ use crate::weights::ModelWeights;
 /// `CameraDepth`, `RadarOccupancy`, `LutVMask`, `LutAMask`; writes `RvtFrustum` (C × D × W).
 pub fn run(cfg: &ModelConfig, w: &ModelWeights, cam: usize, arena: &mut Arena) -> Result<()> {
     build_input(cfg, cam, arena)?;
+    // The ViewAggregation input is a stored tensor (f16 model: rounded once, after its sums).
+    w.narrow(arena.f32(BufferId::RvtIn)?);
     view_aggregation(cfg, w, arena)
 }
 
@@ -283,7 +285,7 @@ mod tests {
                 act,
             };
             let mut out = std::vec![0.0; l.out_ch * wn * dn];
-            conv2d_spec(&p, x, l.weight, l.bias, &mut out).unwrap();
+            conv2d_spec(&p, x, l.weight.as_f32().unwrap(), l.bias.as_f32().unwrap(), &mut out).unwrap();
             out
         };
         let y = conv(LayerId::ViewAggReduce, &agg_in, Activation::Relu);

@@ -487,6 +487,26 @@ impl<'a> Blob<'a> {
         }
         bytemuck::try_cast_slice(e.data).map_err(|_| Error::BlobMisaligned)
     }
+    /// The f16 tensor `name` with exactly `shape`, viewed in place (as [`Blob::f32`]).
+    pub fn f16(&self, name: &str, shape: &[usize]) -> Result<&'a [half::f16]> {
+        let e = self.find(name).ok_or(Error::WeightMissing)?;
+        if e.dtype != DType::F16 || e.dims() != shape {
+            return Err(Error::WeightShape);
+        }
+        let bits: &[u16] = bytemuck::try_cast_slice(e.data).map_err(|_| Error::BlobMisaligned)?;
+        Ok(bytemuck::cast_slice(bits))
+    }
+
+    /// The float tensor `name` of the blob's precision: f32 in an f32 blob, f16 in an f16 blob
+    /// ([`Error::WeightShape`] for another dtype, [`Error::BlobPrecision`] for an int8 blob,
+    /// which the float layers cannot read).
+    pub fn float(&self, name: &str, shape: &[usize]) -> Result<super::model::Wt<'a>> {
+        match self.precision {
+            Precision::F32 => self.f32(name, shape).map(super::model::Wt::F32),
+            Precision::F16 => self.f16(name, shape).map(super::model::Wt::F16),
+            Precision::Int8 => Err(Error::BlobPrecision),
+        }
+    }
 }
 
 #[cfg(test)]

@@ -422,6 +422,7 @@ pub fn run(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena) -> Result<()>
                 }
             };
             add_relu_inplace(y, identity)?;
+            w.narrow(y);
             // The block output becomes the next input.
             let out_slot = match cfg.image.backbone {
                 Backbone::ResNet18 => 2,

@@ -107,6 +107,8 @@ pub fn backbone_and_heads(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena
     fpn_branch(cfg, w, arena, 2, B::Second2Out)?;
     head(cfg, w, arena, LayerId::RadarContextConv, LayerId::RadarContextOut, B::RadarContext)?;
     head(cfg, w, arena, LayerId::RadarOccupancyConv, LayerId::RadarOccupancyOut, B::RadarOccupancy)?;
-    sigmoid_inplace(arena.f32(B::RadarOccupancy)?);
+    let occupancy = arena.f32(B::RadarOccupancy)?;
+    sigmoid_inplace(occupancy);
+    w.narrow(occupancy);
     Ok(())
 }

@@ -5,7 +5,6 @@ use super::project::PV_FEATURES;
 use super::{bump, RadarDiag};
 use crate::config::ModelConfig;
 use crate::error::{Error, Result};
-use crate::kernels::linear::linear;
 use crate::kernels::{check_len, Activation};
 use crate::weights::manifest::LayerId;
 use crate::weights::model::ModelWeights;
@@ -193,7 +192,7 @@ pub fn pfn(
             } else {
                 [0.0; PFN_IN]
             };
-            linear(&f, l0.weight, l0.bias, Activation::Relu, &mut slot[..c0])?;
+            l0.linear(&f, Activation::Relu, &mut slot[..c0])?;
         }
         for c in 0..c0 {
             let m = slot_max(scratch, row, slots, c);
@@ -203,7 +202,7 @@ pub fn pfn(
         }
         for slot in scratch.chunks_exact_mut(row) {
             let (xm, y) = slot.split_at_mut(2 * c0);
-            linear(xm, l1.weight, l1.bias, Activation::Relu, y)?;
+            l1.linear(xm, Activation::Relu, y)?;
         }
         for (c, v) in feature.iter_mut().enumerate() {
             *v = slot_max(scratch, row, slots, 2 * c0 + c);

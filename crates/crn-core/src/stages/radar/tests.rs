@@ -54,7 +54,7 @@ fn random_store(cfg: &ModelConfig, seed: u64) -> Store {
 
 fn weights<'a>(cfg: &ModelConfig, store: &'a Store) -> ModelWeights<'a> {
     ModelWeights::from_lookup(cfg, |name, _shape| {
-        store.get(name).map(|v| v.as_slice()).ok_or(Error::WeightMissing)
+        store.get(name).map(|v| crate::weights::model::Wt::F32(v.as_slice())).ok_or(Error::WeightMissing)
     })
     .unwrap()
 }

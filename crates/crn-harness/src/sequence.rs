@@ -1,0 +1,134 @@
+//! Runs the engine over the built-in synthetic sequence and collects every stage output and the
+//! detections of every frame: what the precision fidelity report and the golden-CRC tests
+//! compare (f32 against f16 / int8 on the same scenes and the same weights).
+
+use std::collections::BTreeMap;
+
+use crn_core::config::ModelConfig;
+use crn_core::pipeline::{Engine, FrameInputs, ImageInput, Observer, Stage, StageRange, TensorName, TENSORS};
+use crn_core::plan::plan;
+use crn_core::stages::decode::Detection;
+
+use crate::aligned::AlignedBuf;
+use crate::scene;
+
+/// Every stage output (all cameras, by dotted name) and the detections of one frame.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct FrameOutputs {
+    /// Full tensors by name (`camera.depth` holds all cameras).
+    pub tensors: BTreeMap<&'static str, Vec<f32>>,
+    /// Detections in decode order.
+    pub detections: Vec<Detection>,
+}
+
+impl FrameOutputs {
+    /// CRC32 of a tensor's little-endian f32 bytes (the firmware's and `crn run`'s CRC).
+    pub fn crc(&self, name: &str) -> Option<u32> {
+        self.tensors.get(name).map(|d| crc32_f32(d))
+    }
+
+    /// CRC32 of the detections (the engine's record bytes, [`Detection::crc_bytes`]).
+    pub fn detections_crc(&self) -> u32 {
+        let bytes: Vec<u8> = self.detections.iter().flat_map(|d| d.crc_bytes()).collect();
+        crn_core::weights::blob::crc32(&bytes)
+    }
+}
+
+/// CRC32 of the little-endian bytes of `data`.
+pub fn crc32_f32(data: &[f32]) -> u32 {
+    let bytes: Vec<u8> = data.iter().flat_map(|v| v.to_le_bytes()).collect();
+    crn_core::weights::blob::crc32(&bytes)
+}
+
+/// An [`Observer`] that keeps every stage output and the detections.
+pub struct Collector {
+    cfg: ModelConfig,
+    /// What was collected.
+    pub out: FrameOutputs,
+}
+
+impl Collector {
+    /// An empty collector for `cfg`.
+    pub fn new(cfg: &ModelConfig) -> Self {
+        Collector { cfg: *cfg, out: FrameOutputs::default() }
+    }
+}
+
+impl Observer for Collector {
+    fn stage_output(&mut self, name: TensorName, camera: Option<usize>, data: &[f32]) {
+        let full = self.out.tensors.entry(name.name()).or_insert_with(|| vec![0.0; name.len(&self.cfg)]);
+        let off = camera.unwrap_or(0) * name.per_camera_len(&self.cfg);
+        if let Some(dst) = full.get_mut(off..off + data.len()) {
+            dst.copy_from_slice(data);
+        }
+    }
+    fn detections(&mut self, dets: &[Detection]) {
+        self.out.detections.extend_from_slice(dets);
+    }
+}
+
+/// What to run: the synthetic sequence of `seed`, `frames` keyframes, from raw images
+/// (`images`, seed `seed·1000 + frame` as `crn run --images`) or from the scene's neck features,
+/// through `to` (temporal fusion whenever the range reaches it).
+#[derive(Clone, Copy, Debug)]
+pub struct SequenceRun {
+    /// Scene seed.
+    pub seed: u64,
+    /// Number of keyframes.
+    pub frames: usize,
+    /// Start at the image stage (raw images) instead of the camera stage (neck features).
+    pub images: bool,
+    /// Last stage.
+    pub to: Stage,
+}
+
+impl Default for SequenceRun {
+    fn default() -> Self {
+        SequenceRun { seed: 0, frames: 3, images: true, to: Stage::Decode }
+    }
+}
+
+/// Runs `blob` (any precision the engine reads) over the sequence; one [`FrameOutputs`] per
+/// frame. `progress(frame)` is called after each frame.
+pub fn run_sequence(
+    cfg: &ModelConfig,
+    blob: &[u8],
+    run: &SequenceRun,
+    mut progress: impl FnMut(usize),
+) -> Result<Vec<FrameOutputs>, String> {
+    let from = if run.images { Stage::Image } else { Stage::Camera };
+    let range = StageRange::new(from, run.to).map_err(|e| e.to_string())?;
+    let p = plan(cfg);
+    let mut arena = AlignedBuf::zeroed(p.arena_bytes);
+    let blob = AlignedBuf::new(blob);
+    let mut engine =
+        Engine::new(cfg, blob.as_bytes(), arena.as_bytes_mut()).map_err(|e| format!("weights: {e}"))?;
+    let seq = scene::synthetic_sequence(cfg, run.seed, run.frames.max(1));
+    engine.set_calibration(&seq[0].scene.calib).map_err(|e| format!("calibration: {e}"))?;
+    let mut out = Vec::with_capacity(seq.len());
+    for (i, f) in seq.iter().enumerate() {
+        let raw;
+        let images = if run.images {
+            raw = crate::images::raw_images(cfg, run.seed.wrapping_mul(1000) + i as u64);
+            Some(ImageInput::Raw(&raw))
+        } else {
+            None
+        };
+        let inputs = FrameInputs {
+            radar_points: Some(&f.scene.radar_points),
+            camera_neck: if run.images { None } else { Some(&f.scene.neck.data) },
+            ego_pose: range.runs(Stage::Temporal).then_some(f.ego_pose),
+            ..FrameInputs::default()
+        };
+        let mut c = Collector::new(cfg);
+        engine.run_with_images(&inputs, images, range, &mut c).map_err(|e| format!("frame {i}: {e}"))?;
+        out.push(c.out);
+        progress(i);
+    }
+    Ok(out)
+}
+
+/// The tensor names a run over `range` produces, in stage order.
+pub fn produced(range: StageRange) -> Vec<&'static str> {
+    TENSORS.iter().filter(|t| range.runs(t.producer())).map(|t| t.name()).collect()
+}

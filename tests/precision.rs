@@ -1,0 +1,30 @@
+//! The reduced-precision paths against the f32 path on the built-in synthetic sequence.
+
+use crn_core::config::{ModelConfig, TINY};
+use crn_core::pipeline::Stage;
+use crn_core::weights::blob::Precision;
+use crn_harness::metrics::compare;
+use crn_harness::sequence::{run_sequence, FrameOutputs, SequenceRun};
+use crn_harness::{checkpoint, synthetic_weights};
+
+fn outputs(cfg: &ModelConfig, precision: Precision, run: &SequenceRun) -> Vec<FrameOutputs> {
+    let sd = synthetic_weights::synthetic_state_dict(cfg, 0);
+    let blob = checkpoint::convert_to(cfg, &sd, precision).expect("convert");
+    run_sequence(cfg, &blob, run, |_| {}).expect("run")
+}
+
+#[test]
+fn f16_tracks_f32_at_every_stage() {
+    let cfg = &TINY;
+    let run = SequenceRun { frames: 3, ..SequenceRun::default() };
+    let a = outputs(cfg, Precision::F32, &run);
+    let b = outputs(cfg, Precision::F16, &run);
+    for (i, (fa, fb)) in a.iter().zip(&b).enumerate() {
+        for (name, x) in &fa.tensors {
+            let y = &fb.tensors[name];
+            let r: Vec<f64> = x.iter().map(|&v| v as f64).collect();
+            let c = compare(y, &r);
+            println!("frame {i} {name:<18} {c}");
+        }
+    }
+}
