@@ -4,7 +4,9 @@
 
 pub mod aligned;
 pub mod bev_png;
+pub mod calibration;
 pub mod checkpoint;
+pub mod fidelity;
 pub mod fixture;
 pub mod images;
 pub mod inputs;
