@@ -506,7 +506,8 @@ impl CalibrationFile {
 
     /// Parses and validates ([`CalibrationFile::validate`]).
     pub fn from_json(text: &str) -> Result<Self, CalibrationError> {
-        let f: CalibrationFile = serde_json::from_str(text).map_err(|e| CalibrationError::Json(e.to_string()))?;
+        let f: CalibrationFile =
+            serde_json::from_str(text).map_err(|e| CalibrationError::Json(e.to_string()))?;
         f.validate()?;
         Ok(f)
     }
@@ -540,7 +541,8 @@ impl CalibrationFile {
             if !names.insert(t.name.as_str()) {
                 return Err(CalibrationError::DuplicateTensor(t.name.clone()));
             }
-            let bad = |reason: &str| CalibrationError::Invalid { tensor: t.name.clone(), reason: reason.into() };
+            let bad =
+                |reason: &str| CalibrationError::Invalid { tensor: t.name.clone(), reason: reason.into() };
             match (t.count, t.min, t.max, t.mean) {
                 (0, None, None, None) => {
                     if t.p_lo.is_some() || t.p_hi.is_some() {
@@ -710,7 +712,7 @@ mod tests {
         let (lo, hi) = h.percentiles(100.0).unwrap();
         assert!(lo < 0.0 && lo >= -h.bin_width(), "{lo}");
         assert_eq!(hi, 1.0); // x = R goes to the last bin, upper edge R
-        // Zeros only: R stays 2^-64, percentiles bracket 0.
+                             // Zeros only: R stays 2^-64, percentiles bracket 0.
         let mut z = StreamingHistogram::new();
         z.add(&[0.0; 5]);
         let (lo, hi) = z.percentiles(99.0).unwrap();
@@ -842,7 +844,7 @@ mod tests {
         assert_eq!(q.quantize(0.0), -64);
         assert_eq!(q.quantize(3.0), 127);
         assert_eq!(q.quantize(-1.0), -128); // −63.75 → −64 steps below the zero point
-        // [0, 0]: degenerate, scale 1, zero at −128.
+                                            // [0, 0]: degenerate, scale 1, zero at −128.
         let q = qparams_from_range(0.0, 0.0).unwrap();
         assert_eq!((q.scale, q.zero_point), (1.0, -128));
         // All positive: widened to [0, hi]; zero point −128.

@@ -42,7 +42,12 @@ pub struct LsbHistogram {
 impl LsbHistogram {
     /// An empty histogram for steps of `scale` (> 0, finite; anything else gives `None`).
     pub fn new(scale: f64) -> Option<Self> {
-        (scale.is_finite() && scale > 0.0).then_some(LsbHistogram { scale, bins: [0; 7], nonfinite: 0, max_lsb: 0 })
+        (scale.is_finite() && scale > 0.0).then_some(LsbHistogram {
+            scale,
+            bins: [0; 7],
+            nonfinite: 0,
+            max_lsb: 0,
+        })
     }
 
     /// The bin of a rounded error.
@@ -101,7 +106,11 @@ pub enum RowProblem {
 /// Compares `candidate` against `reference` (`None` when the lengths differ). The L2, max-abs
 /// and cosine figures are [`metrics::compare`]'s, except the cosine of exactly one all-zero
 /// vector, which is 0 here (there it is NaN).
-pub fn compare_tensor(reference: &[f32], candidate: &[f32], lsb_scale: Option<f64>) -> Option<TensorComparison> {
+pub fn compare_tensor(
+    reference: &[f32],
+    candidate: &[f32],
+    lsb_scale: Option<f64>,
+) -> Option<TensorComparison> {
     if reference.len() != candidate.len() {
         return None;
     }
@@ -116,7 +125,14 @@ pub fn compare_tensor(reference: &[f32], candidate: &[f32], lsb_scale: Option<f6
         }
         h
     });
-    Some(TensorComparison { count: m.len, rel_l2: m.rel_l2, max_abs: m.max_abs, cosine, ref_norm: m.ref_norm, lsb })
+    Some(TensorComparison {
+        count: m.len,
+        rel_l2: m.rel_l2,
+        max_abs: m.max_abs,
+        cosine,
+        ref_norm: m.ref_norm,
+        lsb,
+    })
 }
 
 /// One tensor of a fidelity report.
@@ -211,8 +227,13 @@ pub struct DetectionMatch {
 /// lower candidate index. Greedy one to one: a candidate matches at most one reference.
 /// Candidates are not filtered by score (any detection the candidate path output counts).
 /// Distances are computed in f64; a NaN centre or score matches nothing.
-pub fn match_detections(reference: &[Detection], candidate: &[Detection], rule: &MatchRule) -> DetectionMatch {
-    let mut order: Vec<usize> = (0..reference.len()).filter(|&i| reference[i].score > rule.min_score).collect();
+pub fn match_detections(
+    reference: &[Detection],
+    candidate: &[Detection],
+    rule: &MatchRule,
+) -> DetectionMatch {
+    let mut order: Vec<usize> =
+        (0..reference.len()).filter(|&i| reference[i].score > rule.min_score).collect();
     order.sort_by(|&a, &b| reference[b].score.total_cmp(&reference[a].score).then(a.cmp(&b)));
     let mut used = vec![false; candidate.len()];
     let (mut pairs, mut unmatched) = (Vec::new(), Vec::new());
@@ -300,8 +321,13 @@ impl FidelityReport {
             .iter()
             .map(|r| match &r.result {
                 Ok(c) => {
-                    let mut row =
-                        vec![r.name.clone(), c.count.to_string(), fmt_e(c.rel_l2), fmt_e(c.max_abs), format!("{:.6}", c.cosine)];
+                    let mut row = vec![
+                        r.name.clone(),
+                        c.count.to_string(),
+                        fmt_e(c.rel_l2),
+                        fmt_e(c.max_abs),
+                        format!("{:.6}", c.cosine),
+                    ];
                     if with_lsb {
                         match &c.lsb {
                             Some(h) => {
@@ -394,7 +420,9 @@ impl std::fmt::Display for Violation {
         let what = self.tensor.as_deref().unwrap_or("detections");
         match self.metric {
             "missing" => write!(f, "{}: {what} was not compared", self.precision.name()),
-            "rel_l2" => write!(f, "{}: {what} rel L2 {:.3e} > {:.1e}", self.precision.name(), self.value, self.limit),
+            "rel_l2" => {
+                write!(f, "{}: {what} rel L2 {:.3e} > {:.1e}", self.precision.name(), self.value, self.limit)
+            }
             m => write!(f, "{}: {what} {m} {:.6} < {}", self.precision.name(), self.value, self.limit),
         }
     }
@@ -442,7 +470,8 @@ impl Thresholds {
             }
             Precision::Int8 => {
                 for pat in &self.int8_cosine_tensors {
-                    let rows: Vec<&StageRow> = report.rows.iter().filter(|r| matches_pattern(pat, &r.name)).collect();
+                    let rows: Vec<&StageRow> =
+                        report.rows.iter().filter(|r| matches_pattern(pat, &r.name)).collect();
                     if rows.is_empty() {
                         out.push(missing(Some(pat.clone()), self.int8_cosine_min));
                     }
@@ -516,7 +545,8 @@ mod tests {
 
     #[test]
     fn lsb_binning_edges() {
-        let bins: Vec<usize> = [0, 1, 2, 3, 4, 7, 8, 15, 16, 1000].iter().map(|&l| LsbHistogram::bin_of(l)).collect();
+        let bins: Vec<usize> =
+            [0, 1, 2, 3, 4, 7, 8, 15, 16, 1000].iter().map(|&l| LsbHistogram::bin_of(l)).collect();
         assert_eq!(bins, [0, 1, 2, 3, 4, 4, 5, 5, 6, 6]);
         // Scale 0.5: errors 0.24 (0.48 LSB → 0), 0.25 (0.5 LSB → 1, ties up), 0.74 (1.48 → 1),
         // 1.75 (3.5 → 4), 3.5 (7 → 7), 4.0 (8), 100 (200), NaN.
@@ -534,7 +564,10 @@ mod tests {
     }
 
     fn map(entries: &[(&str, Vec<usize>, Vec<f32>)]) -> TensorMap {
-        entries.iter().map(|(n, s, d)| (n.to_string(), Tensor { shape: s.clone(), data: d.clone() })).collect()
+        entries
+            .iter()
+            .map(|(n, s, d)| (n.to_string(), Tensor { shape: s.clone(), data: d.clone() }))
+            .collect()
     }
 
     #[test]
@@ -560,12 +593,20 @@ mod tests {
         assert_eq!((mfa.rel_l2, mfa.lsb.as_ref().unwrap().bins[0]), (0.0, 2));
         assert!(close(mfa.cosine, 1.0));
         assert_eq!(rows[3].result, Err(RowProblem::MissingInReference));
-        let text = FidelityReport { precision: Precision::Int8, scenes: "t".into(), rows, detections: None }.to_text();
+        let text = FidelityReport { precision: Precision::Int8, scenes: "t".into(), rows, detections: None }
+            .to_text();
         assert!(text.contains("missing in the candidate") && text.contains("LSB 0"), "{text}");
     }
 
     fn det(label: u8, score: f32, x: f32, y: f32) -> Detection {
-        Detection { label, score, center_m: [x, y, 0.0], size_m: [1.0; 3], yaw_rad: 0.0, velocity_mps: [0.0; 2] }
+        Detection {
+            label,
+            score,
+            center_m: [x, y, 0.0],
+            size_m: [1.0; 3],
+            yaw_rad: 0.0,
+            velocity_mps: [0.0; 2],
+        }
     }
 
     #[test]
@@ -677,7 +718,11 @@ mod tests {
         let ok = FidelityReport {
             precision: Precision::Int8,
             scenes: "t".into(),
-            rows: vec![row("pool.bev", 0.1, 0.999), row("mfa.out", 0.1, 0.999), row("head.heatmap", 0.1, 1.0)],
+            rows: vec![
+                row("pool.bev", 0.1, 0.999),
+                row("mfa.out", 0.1, 0.999),
+                row("head.heatmap", 0.1, 1.0),
+            ],
             detections: Some(dm(20)),
         };
         assert!(t.check(&ok).is_empty());

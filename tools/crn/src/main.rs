@@ -17,6 +17,8 @@ use crn_harness::tensor::{read_safetensors, write_safetensors, Tensor, TensorMap
 use crn_harness::{bev_png, checkpoint, inputs, nuscenes, scene, synthetic_weights};
 use serde_json::json;
 
+mod calibrate;
+
 #[derive(Parser)]
 #[command(name = "crn", version, about = "CRN (Camera Radar Net) inference engine: run, plan, convert")]
 struct Cli {
@@ -72,6 +74,9 @@ enum Cmd {
         #[arg(long)]
         inputs_out: Option<PathBuf>,
     },
+    /// Run the f32 model over calibration scenes and write per-tensor ranges (min, max,
+    /// percentiles) for the int8 converter.
+    Calibrate(Box<calibrate::CalibrateArgs>),
     /// List the shipped configurations.
     Configs,
     /// Reports. `targets`: per firmware target and configuration, section sizes, stack
@@ -170,6 +175,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let res = match cli.cmd {
         Cmd::Run(a) => run(*a),
+        Cmd::Calibrate(a) => calibrate::calibrate(*a),
         Cmd::Plan { config, json, top_k, temporal } => {
             cmd_plan(&config, json, top_k.as_deref(), temporal.as_deref())
         }

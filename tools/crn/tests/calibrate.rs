@@ -1,0 +1,143 @@
+//! `crn calibrate` end to end: the ranges it writes against ranges computed here from the
+//! stage dumps of `crn run` over the same frames.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::process::Command;
+
+use crn_harness::calibration::{CalibrationFile, HISTOGRAM_BINS};
+use crn_harness::tensor::read_safetensors;
+
+fn crn(args: &[&str]) -> (bool, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_crn")).args(args).output().expect("run crn");
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into(),
+        String::from_utf8_lossy(&out.stderr).into(),
+    )
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("crn-calibrate-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir.join(name)
+}
+
+/// Exact nearest-rank percentiles (`k = ⌈p/100·n⌉`, `p_hi = x_(k)`, `p_lo = x_(n+1−k)`).
+fn exact_percentiles(sorted: &[f32], percent: f64) -> (f32, f32) {
+    let n = sorted.len();
+    let k = ((percent / 100.0 * n as f64) - 1e-9).ceil().clamp(1.0, n as f64) as usize;
+    (sorted[n - k], sorted[k - 1])
+}
+
+#[test]
+fn ranges_match_an_independent_pass_over_the_dumps() {
+    let (out, dump) = (tmp("calibration.json"), tmp("dump.safetensors"));
+    let s = |p: &PathBuf| p.to_str().unwrap().to_string();
+    let (ok, stdout, err) =
+        crn(&["calibrate", "--config", "tiny", "--frames", "2", "--percentile", "99.9", "--out", &s(&out)]);
+    assert!(ok, "{err}");
+    assert!(stdout.contains("wrote the ranges"), "{stdout}");
+    let (ok, _, err) = crn(&["run", "--config", "tiny", "--frames", "2", "--dump", &s(&dump)]);
+    assert!(ok, "{err}");
+
+    let file = CalibrationFile::read(&out).unwrap();
+    file.check_config(&crn_core::config::TINY).unwrap();
+    assert_eq!((file.frames, file.percentile, file.histogram_bins), (2, Some(99.9), Some(HISTOGRAM_BINS)));
+
+    // Pool every stage tensor of both frame dumps (the dumps hold the inputs too: `camera.neck`
+    // is a stage tensor the run read, and calibration records it as well).
+    let mut pooled: BTreeMap<String, Vec<f32>> = BTreeMap::new();
+    for i in 0..2 {
+        let m = read_safetensors(&dump.with_file_name(format!("dump-{i}.safetensors"))).unwrap();
+        for t in crn_core::pipeline::TENSORS {
+            if let Some(x) = m.get(t.name()) {
+                pooled.entry(t.name().to_string()).or_default().extend_from_slice(&x.data);
+            }
+        }
+    }
+    let names: Vec<&str> = file.tensors.iter().map(|t| t.name.as_str()).collect();
+    let expected: Vec<&str> =
+        crn_core::pipeline::TENSORS.iter().map(|t| t.name()).filter(|n| pooled.contains_key(*n)).collect();
+    assert_eq!(names, expected);
+    for name in ["camera.neck", "camera.depth", "pool.bev", "mfa.out", "temporal.bev", "head.heatmap"] {
+        assert!(names.contains(&name), "{name} missing");
+    }
+
+    let cfg = &crn_core::config::TINY;
+    for t in &file.tensors {
+        let data = &pooled[&t.name];
+        let finite: Vec<f32> = data.iter().copied().filter(|v| v.is_finite()).collect();
+        assert_eq!(t.count as usize, finite.len(), "{}", t.name);
+        assert_eq!(t.nonfinite as usize, data.len() - finite.len(), "{}", t.name);
+        // Two frames of the full tensor, all cameras pooled.
+        let tn = crn_core::pipeline::TensorName::from_name(&t.name).unwrap();
+        assert_eq!(data.len(), 2 * tn.len(cfg), "{}", t.name);
+        let lo = finite.iter().copied().fold(f32::INFINITY, f32::min);
+        let hi = finite.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        assert_eq!((t.min, t.max), (Some(lo), Some(hi)), "{}", t.name);
+        assert!(lo <= hi);
+        let mean = finite.iter().map(|&v| v as f64).sum::<f64>() / finite.len() as f64;
+        let m = t.mean.unwrap();
+        assert!((m - mean).abs() <= 1e-9 * mean.abs().max(hi.abs() as f64), "{}: {m} vs {mean}", t.name);
+
+        // Percentiles: outside the exact values by less than one histogram bin, whose width
+        // is 2R/B with R the smallest power of two ≥ max |x|.
+        let mut sorted = finite.clone();
+        sorted.sort_by(f32::total_cmp);
+        let (elo, ehi) = exact_percentiles(&sorted, 99.9);
+        let max_abs = lo.abs().max(hi.abs()) as f64;
+        let r = if max_abs > 0.0 { 2f64.powi(max_abs.log2().ceil() as i32) } else { 2f64.powi(-64) };
+        let w = 2.0 * r / HISTOGRAM_BINS as f64;
+        assert_eq!(t.histogram_bin_width, Some(w), "{}", t.name);
+        let (plo, phi) = (t.p_lo.unwrap() as f64, t.p_hi.unwrap() as f64);
+        assert!(plo <= elo as f64 && plo > elo as f64 - w, "{}: p_lo {plo} vs exact {elo}", t.name);
+        assert!(phi >= ehi as f64 && phi < ehi as f64 + w, "{}: p_hi {phi} vs exact {ehi}", t.name);
+        // And a real clip: the 99.9 % range is inside [min, max].
+        assert!(lo as f64 <= plo && phi <= hi as f64);
+    }
+}
+
+#[test]
+fn inputs_directory_and_bad_arguments() {
+    let dir = tmp("inputs");
+    std::fs::create_dir_all(&dir).unwrap();
+    let x = dir.join("a.safetensors");
+    let (ok, _, err) =
+        crn(&["synth", "--config", "tiny", "--seed", "2", "--inputs-out", x.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    std::fs::write(dir.join("notes.txt"), "not an input").unwrap();
+    let out = tmp("dir.json");
+    let (ok, _, err) = crn(&[
+        "calibrate",
+        "--config",
+        "tiny",
+        "--inputs",
+        dir.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    let file = CalibrationFile::read(&out).unwrap();
+    assert_eq!((file.frames, file.percentile), (1, None));
+    assert!(file.tensors.iter().all(|t| t.p_lo.is_none() && t.min.unwrap() <= t.max.unwrap()));
+    // Compare with a dump of the same file.
+    let dump = tmp("dir-dump.safetensors");
+    let (ok, _, err) =
+        crn(&["run", "--config", "tiny", "--inputs", x.to_str().unwrap(), "--dump", dump.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    let m = read_safetensors(&dump).unwrap();
+    let bev = &m["pool.bev"].data;
+    let t = file.get("pool.bev").unwrap();
+    assert_eq!(t.count as usize, bev.len());
+    assert_eq!(t.max, Some(bev.iter().copied().fold(f32::NEG_INFINITY, f32::max)));
+
+    let empty = tmp("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    let (ok, _, err) = crn(&["calibrate", "--config", "tiny", "--inputs", empty.to_str().unwrap()]);
+    assert!(!ok && err.contains("no *.safetensors"), "{err}");
+    let (ok, _, err) = crn(&["calibrate", "--config", "tiny", "--frames", "1", "--percentile", "40"]);
+    assert!(!ok && err.contains("(50, 100]"), "{err}");
+    let (ok, _, err) = crn(&["calibrate", "--config", "tiny", "--frames", "0"]);
+    assert!(!ok && err.contains("at least one frame"), "{err}");
+}
