@@ -128,7 +128,145 @@ pub fn run_sequence(
     Ok(out)
 }
 
+/// Runs `stage` of `blob` alone on every frame of the sequence, its inputs taken from
+/// `reference` (the same sequence run end to end, usually in f32; frame for frame), so the
+/// comparison with the reference shows the stage's own error, without what earlier stages
+/// added. The temporal stage needs its MFA (and, in exact mode, its pooling) in the same run:
+/// it runs from pool (exact) or MFA (streaming). The image stage reads the raw images.
+pub fn run_stage_alone(
+    cfg: &ModelConfig,
+    blob: &[u8],
+    run: &SequenceRun,
+    reference: &[FrameOutputs],
+    stage: Stage,
+) -> Result<Vec<FrameOutputs>, String> {
+    let from = match stage {
+        Stage::Temporal if cfg.temporal.mode == crn_core::config::TemporalMode::Exact => Stage::Pool,
+        Stage::Temporal => Stage::Mfa,
+        s => s,
+    };
+    let range = StageRange::new(from, stage).map_err(|e| e.to_string())?;
+    let p = plan(cfg);
+    let mut arena = AlignedBuf::zeroed(p.arena_bytes);
+    let blob = AlignedBuf::new(blob);
+    let mut engine = Engine::new(cfg, blob.as_bytes(), arena.as_bytes_mut()).map_err(|e| format!("weights: {e}"))?;
+    let seq = scene::synthetic_sequence(cfg, run.seed, run.frames.max(1));
+    engine.set_calibration(&seq[0].scene.calib).map_err(|e| format!("calibration: {e}"))?;
+    let mut out = Vec::with_capacity(seq.len());
+    for (i, (f, r)) in seq.iter().zip(reference).enumerate() {
+        let raw;
+        let images = if stage == Stage::Image {
+            raw = crate::images::raw_images(cfg, run.seed.wrapping_mul(1000) + i as u64);
+            Some(ImageInput::Raw(&raw))
+        } else {
+            None
+        };
+        let mut inputs = FrameInputs {
+            radar_points: Some(&f.scene.radar_points),
+            ego_pose: range.runs(Stage::Temporal).then_some(f.ego_pose),
+            ..FrameInputs::default()
+        };
+        for t in TENSORS {
+            if t.producer() < from {
+                if let Some(d) = r.tensors.get(t.name()) {
+                    inputs = inputs.with_tensor(t, d);
+                }
+            }
+        }
+        let mut c = Collector::new(cfg);
+        engine.run_with_images(&inputs, images, range, &mut c).map_err(|e| format!("frame {i}: {e}"))?;
+        // Only the stage's own outputs (a temporal run also reports its pool and MFA).
+        c.out.tensors.retain(|name, _| TENSORS.iter().any(|t| t.name() == *name && t.producer() == stage));
+        out.push(c.out);
+    }
+    Ok(out)
+}
+
 /// The tensor names a run over `range` produces, in stage order.
 pub fn produced(range: StageRange) -> Vec<&'static str> {
     TENSORS.iter().filter(|t| range.runs(t.producer())).map(|t| t.name()).collect()
+}
+
+/// The frames' tensors concatenated per name (shape `[frames, len]`), for
+/// [`crate::fidelity::compare_tensor_maps`]: one comparison per tensor over the whole sequence.
+pub fn pooled(frames: &[FrameOutputs]) -> crate::TensorMap {
+    let mut out = crate::TensorMap::new();
+    for f in frames {
+        for (name, data) in &f.tensors {
+            let t = out
+                .entry((*name).to_string())
+                .or_insert_with(|| crate::Tensor { shape: vec![0, data.len()], data: Vec::new() });
+            t.shape[0] += 1;
+            t.data.extend_from_slice(data);
+        }
+    }
+    out
+}
+
+/// How a precision is compared with f32.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Comparison {
+    /// Both paths run end to end; every stage carries the errors of the stages before it.
+    EndToEnd,
+    /// Each stage of the path runs alone on the f32 path's inputs ([`run_stage_alone`]).
+    StageAlone,
+}
+
+/// The f32 run and a reduced-precision run of the same weights over the sequence, compared
+/// per tensor (pooled over frames) and, end to end, the detections of every frame matched
+/// with the f32 detections (totals summed over frames).
+pub fn fidelity_report(
+    cfg: &ModelConfig,
+    f32_blob: &[u8],
+    blob: &[u8],
+    precision: crate::fidelity::Precision,
+    run: &SequenceRun,
+    comparison: Comparison,
+    mut progress: impl FnMut(&str),
+) -> Result<crate::fidelity::FidelityReport, String> {
+    use crate::fidelity::{compare_tensor_maps, match_detections, DetectionMatch, FidelityReport, MatchRule};
+    let reference = run_sequence(cfg, f32_blob, run, |i| progress(&format!("f32 frame {i}")))?;
+    let candidate = match comparison {
+        Comparison::EndToEnd => run_sequence(cfg, blob, run, |i| progress(&format!("{precision:?} frame {i}")))?,
+        Comparison::StageAlone => {
+            let from = if run.images { Stage::Image } else { Stage::Camera };
+            let mut frames = vec![FrameOutputs::default(); reference.len()];
+            for s in crn_core::pipeline::STAGES.into_iter().filter(|&s| s >= from && s <= run.to) {
+                if s == Stage::Decode {
+                    continue;
+                }
+                let alone = run_stage_alone(cfg, blob, run, &reference, s)?;
+                for (f, a) in frames.iter_mut().zip(alone) {
+                    f.tensors.extend(a.tensors);
+                }
+                progress(&format!("{precision:?} {} alone", s.name()));
+            }
+            frames
+        }
+    };
+    let rows = compare_tensor_maps(&pooled(&reference), &pooled(&candidate), None);
+    let detections = (comparison == Comparison::EndToEnd && run.to == Stage::Decode).then(|| {
+        let rule = MatchRule::default();
+        let mut total = DetectionMatch { total: 0, matched: 0, ratio: 1.0, pairs: Vec::new(), unmatched: Vec::new() };
+        for (r, c) in reference.iter().zip(&candidate) {
+            let m = match_detections(&r.detections, &c.detections, &rule);
+            total.total += m.total;
+            total.matched += m.matched;
+        }
+        total.ratio = if total.total == 0 { 1.0 } else { total.matched as f64 / total.total as f64 };
+        total
+    });
+    let how = match comparison {
+        Comparison::EndToEnd => "end to end",
+        Comparison::StageAlone => "each stage alone on the f32 inputs",
+    };
+    let scenes = format!(
+        "{}, synthetic sequence seed {}, {} frames, {} → {}, {how}",
+        cfg.name,
+        run.seed,
+        run.frames,
+        if run.images { "image" } else { "camera" },
+        run.to.name()
+    );
+    Ok(FidelityReport { precision, scenes, rows, detections })
 }

@@ -58,6 +58,10 @@ enum Cmd {
         /// Output blob.
         #[arg(long)]
         out: PathBuf,
+        /// Blob precision: `f32` or `f16` (weights rounded once to the nearest f16). `int8`
+        /// needs the int8 stages, which are not built yet.
+        #[arg(long, default_value = "f32")]
+        precision: String,
     },
     /// Write the built-in synthetic weights (reference names) and/or scene inputs to files.
     Synth {
@@ -82,9 +86,32 @@ enum Cmd {
     /// Reports. `targets`: per firmware target and configuration, section sizes, stack
     /// high-water, arena, executed instructions per stage and host equality, read from the
     /// results the host-equality test writes (`cargo test -p crn-tests --test targets`).
+    /// `fidelity`: a reduced precision against f32 on the built-in synthetic sequence (same
+    /// weights), per stage tensor: relative L2, max-abs, cosine; detections matched.
     Report {
-        /// Which report: `targets`.
+        /// Which report: `targets` or `fidelity`.
         which: String,
+        /// fidelity: configuration name.
+        #[arg(long, default_value = "tiny")]
+        config: String,
+        /// fidelity: precision compared with f32 (`f16`).
+        #[arg(long, default_value = "f16")]
+        precision: String,
+        /// fidelity: keyframes of the synthetic sequence.
+        #[arg(long, default_value_t = 3)]
+        frames: usize,
+        /// fidelity: seed of the weights and the sequence.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// fidelity: start at the camera stage (the scene's neck features) instead of raw images.
+        #[arg(long)]
+        from_camera: bool,
+        /// fidelity: also run every stage alone on the f32 path's inputs (its own error).
+        #[arg(long)]
+        stage_alone: bool,
+        /// fidelity: exit with status 1 when a target of the issue is violated.
+        #[arg(long)]
+        check: bool,
         /// Print JSON instead of a Markdown table.
         #[arg(long)]
         json: bool,
@@ -104,6 +131,10 @@ struct RunArgs {
     /// the built-in synthetic weights of `--seed`.
     #[arg(long)]
     weights: Option<PathBuf>,
+    /// Precision of the run: `f32` or `f16` (the synthetic or safetensors weights are converted
+    /// to it; a blob must already be of it).
+    #[arg(long, default_value = "f32")]
+    precision: String,
     /// Inputs safetensors (calibration, radar points, neck features, `camera.image`, `ego.pose`
     /// or any stage tensor). Repeat for a sequence (one file per keyframe, in order). Default:
     /// `--frames` frames of the built-in synthetic sequence of `--seed`.
@@ -179,9 +210,18 @@ fn main() -> ExitCode {
         Cmd::Plan { config, json, top_k, temporal } => {
             cmd_plan(&config, json, top_k.as_deref(), temporal.as_deref())
         }
-        Cmd::Convert { config, weights, out } => convert(&config, &weights, &out),
+        Cmd::Convert { config, weights, out, precision } => {
+            parse_precision(&precision).and_then(|p| convert(&config, &weights, &out, p))
+        }
         Cmd::Synth { config, seed, weights_out, inputs_out } => synth(&config, seed, weights_out, inputs_out),
-        Cmd::Report { which, json, results } => report(&which, json, results),
+        Cmd::Report { which, json, results, config, precision, frames, seed, from_camera, stage_alone, check } => {
+            if which == "fidelity" {
+                let f = FidelityArgs { config, precision, frames, seed, from_camera, stage_alone, check, json };
+                fidelity(&f)
+            } else {
+                report(&which, json, results)
+            }
+        }
         Cmd::Configs => {
             for c in config::ALL_CONFIGS {
                 let mfa = if c.mfa_sparse() { format!("top-k {}", c.mfa_top_k) } else { "dense".into() };
@@ -324,15 +364,33 @@ fn cmd_plan(name: &str, as_json: bool, top_k: Option<&str>, temporal: Option<&st
 
 /// Loads weights as an engine blob: a file that starts with the blob magic is used as is,
 /// anything else is read as a safetensors checkpoint with reference names and converted.
-fn load_blob(cfg: &ModelConfig, path: Option<&PathBuf>, seed: u64) -> Res<AlignedBuf> {
+/// `f32`, `f16` or `int8` (int8: not built yet, an error).
+fn parse_precision(s: &str) -> Res<blob::Precision> {
+    match s {
+        "f32" => Ok(blob::Precision::F32),
+        "f16" => Ok(blob::Precision::F16),
+        "int8" => Err("precision int8: the int8 stages are not built yet (issue 6); use f32 or f16".into()),
+        other => Err(format!("unknown precision {other:?}; known: f32, f16, int8")),
+    }
+}
+
+fn load_blob(cfg: &ModelConfig, path: Option<&PathBuf>, seed: u64, precision: blob::Precision) -> Res<AlignedBuf> {
     let bytes = match path {
         None => {
             let sd = synthetic_weights::synthetic_state_dict(cfg, seed);
-            checkpoint::convert(cfg, &sd).map_err(|r| format!("synthetic weights: {r}"))?
+            checkpoint::convert_to(cfg, &sd, precision).map_err(|r| format!("synthetic weights: {r}"))?
         }
         Some(p) => {
             let raw = std::fs::read(p).map_err(|e| format!("{}: {e}", p.display()))?;
             if raw.starts_with(&blob::MAGIC) {
+                let got = raw.get(blob::header::PRECISION).copied().and_then(blob::Precision::from_u8);
+                if got != Some(precision) {
+                    return Err(format!(
+                        "{}: a {:?} blob, but --precision asks for {precision:?} (convert it with `crn convert --precision`)",
+                        p.display(),
+                        got
+                    ));
+                }
                 raw
             } else {
                 let sd = crn_harness::tensor::read_safetensors_bytes(&raw)
@@ -346,7 +404,7 @@ fn load_blob(cfg: &ModelConfig, path: Option<&PathBuf>, seed: u64) -> Res<Aligne
                         report.unexpected[0]
                     );
                 }
-                checkpoint::convert(cfg, &sd).map_err(|r| format!("{}: {r}", p.display()))?
+                checkpoint::convert_to(cfg, &sd, precision).map_err(|r| format!("{}: {r}", p.display()))?
             }
         }
     };
@@ -486,7 +544,8 @@ fn run(a: RunArgs) -> Res<()> {
         a.temporal.as_deref(),
     )?;
     let t0 = Instant::now();
-    let blob = load_blob(cfg, a.weights.as_ref(), a.seed)?;
+    let precision = parse_precision(&a.precision)?;
+    let blob = load_blob(cfg, a.weights.as_ref(), a.seed, precision)?;
     let frames = load_frames(cfg, &a)?;
     let default_from = if a.images { Stage::Image } else { Stage::Camera };
     let from = a.from.as_deref().map(|s| parse_stage(s, true)).transpose()?.unwrap_or(default_from);
@@ -809,21 +868,96 @@ fn frame_inputs<'i>(
     Ok(f)
 }
 
-fn convert(name: &str, weights: &Path, out: &Path) -> Res<()> {
+fn convert(name: &str, weights: &Path, out: &Path, precision: blob::Precision) -> Res<()> {
     let cfg = config_by_name(name)?;
     let sd = read_safetensors(weights).map_err(|e| format!("{}: {e}", weights.display()))?;
     let report = checkpoint::check_state_dict(cfg, &sd);
     print!("{report}");
-    let bytes =
-        checkpoint::convert(cfg, &sd).map_err(|r| format!("{}: not converted:\n{r}", weights.display()))?;
+    let bytes = checkpoint::convert_to(cfg, &sd, precision)
+        .map_err(|r| format!("{}: not converted:\n{r}", weights.display()))?;
     std::fs::write(out, &bytes).map_err(|e| format!("{}: {e}", out.display()))?;
     println!(
-        "wrote {} ({} bytes, config {}, fingerprint {:016x}, precision f32)",
+        "wrote {} ({} bytes, config {}, fingerprint {:016x}, precision {})",
         out.display(),
         bytes.len(),
         cfg.name,
-        cfg.fingerprint()
+        cfg.fingerprint(),
+        precision_name(precision)
     );
+    Ok(())
+}
+
+fn precision_name(p: blob::Precision) -> &'static str {
+    match p {
+        blob::Precision::F32 => "f32",
+        blob::Precision::F16 => "f16",
+        blob::Precision::Int8 => "int8",
+    }
+}
+
+/// Options of `crn report fidelity`.
+struct FidelityArgs {
+    config: String,
+    precision: String,
+    frames: usize,
+    seed: u64,
+    from_camera: bool,
+    stage_alone: bool,
+    check: bool,
+    json: bool,
+}
+
+/// `crn report fidelity`: the same synthetic weights in f32 and in `--precision`, over the
+/// built-in sequence, end to end (and each stage alone with `--stage-alone`).
+fn fidelity(a: &FidelityArgs) -> Res<()> {
+    use crn_harness::fidelity::{Precision as FP, Thresholds};
+    use crn_harness::sequence::{fidelity_report, Comparison, SequenceRun};
+    let cfg = config_by_name(&a.config)?;
+    let (precision, fp) = match parse_precision(&a.precision)? {
+        blob::Precision::F16 => (blob::Precision::F16, FP::F16),
+        p => return Err(format!("the fidelity report compares f16 or int8 with f32, not {}", precision_name(p))),
+    };
+    let sd = synthetic_weights::synthetic_state_dict(cfg, a.seed);
+    let reference = checkpoint::convert_to(cfg, &sd, blob::Precision::F32).map_err(|r| r.to_string())?;
+    let candidate = checkpoint::convert_to(cfg, &sd, precision).map_err(|r| r.to_string())?;
+    let run = SequenceRun { seed: a.seed, frames: a.frames.max(1), images: !a.from_camera, to: Stage::Decode };
+    let mut modes = vec![Comparison::EndToEnd];
+    if a.stage_alone {
+        modes.push(Comparison::StageAlone);
+    }
+    let bar = indicatif::ProgressBar::new_spinner();
+    let mut reports = Vec::new();
+    for m in modes {
+        let r = fidelity_report(cfg, &reference, &candidate, fp, &run, m, |what| bar.set_message(what.to_string()))?;
+        reports.push(r);
+    }
+    bar.finish_and_clear();
+    let thresholds = Thresholds::default();
+    let violations: Vec<String> =
+        reports.iter().flat_map(|r| thresholds.check(r)).map(|v| v.to_string()).collect();
+    if a.json {
+        let rs: Vec<serde_json::Value> = reports
+            .iter()
+            .map(|r| serde_json::from_str(&r.to_json()).unwrap_or(serde_json::Value::Null))
+            .collect();
+        let out = json!({ "reports": rs, "thresholds": thresholds, "violations": violations });
+        println!("{}", serde_json::to_string_pretty(&out).map_err(|e| e.to_string())?);
+    } else {
+        for r in &reports {
+            println!("{}", r.to_text());
+        }
+        if violations.is_empty() {
+            println!("all targets met");
+        } else {
+            println!("targets not met ({}):", violations.len());
+            for v in &violations {
+                println!("  {v}");
+            }
+        }
+    }
+    if a.check && !violations.is_empty() {
+        return Err(format!("{} fidelity targets not met", violations.len()));
+    }
     Ok(())
 }
 

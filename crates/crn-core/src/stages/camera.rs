@@ -69,7 +69,8 @@ pub fn run(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena) -> Result<()>
         block(0, a, b, c)?;
         block(1, c, b, a)?;
         block(2, a, b, c)?;
-        w.layer(LayerId::DepthOut)?.run_conv(c, h, wd, Activation::None, depth, hw)?;
+        // f16 model: the logits stay f32 into the softmax (fused); the probabilities are stored.
+        w.layer(LayerId::DepthOut)?.run_conv_unrounded(c, h, wd, Activation::None, depth, hw)?;
         softmax_channels_inplace(depth, cfg.depth_bins, h * wd)?;
         w.narrow(depth);
     }

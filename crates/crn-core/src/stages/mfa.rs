@@ -708,8 +708,10 @@ fn layer_tile(
         }
     }
     w.narrow(qp);
-    off_l.linear_cols(qp, n, Activation::None, offsets)?;
-    att_l.linear_cols(qp, n, Activation::None, logits)?;
+    // f16 model: sampling offsets (coordinates) and attention logits (softmax in registers)
+    // stay f32.
+    off_l.linear_cols_unrounded(qp, n, Activation::None, offsets)?;
+    att_l.linear_cols_unrounded(qp, n, Activation::None, logits)?;
 
     let (xf, yf) = (bx as f32, by as f32);
     for (t, &cell) in cells.iter().enumerate() {

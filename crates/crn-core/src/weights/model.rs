@@ -133,9 +133,15 @@ impl LayerW<'_> {
 
     /// The layer on every column of a feature-major block ([`linear_cols`]).
     pub fn linear_cols(&self, x: &[f32], cols: usize, act: Activation, y: &mut [f32]) -> Result<()> {
-        with_wt!(self, |w, b| linear_cols(x, cols, w, b, act, y))?;
+        self.linear_cols_unrounded(x, cols, act, y)?;
         self.narrow(y);
         Ok(())
+    }
+
+    /// [`LayerW::linear_cols`] without the f16 rounding of the output: for outputs that stay
+    /// f32 in an f16 model (MFA sampling offsets and attention logits, `docs/f16-contract.md`).
+    pub fn linear_cols_unrounded(&self, x: &[f32], cols: usize, act: Activation, y: &mut [f32]) -> Result<()> {
+        with_wt!(self, |w, b| linear_cols(x, cols, w, b, act, y))
     }
 
     /// LayerNorm (γ = weight, β = bias) of one vector ([`layer_norm`]).
@@ -163,6 +169,23 @@ impl LayerW<'_> {
         out: &mut [f32],
         out_hw: (usize, usize),
     ) -> Result<()> {
+        self.run_conv_unrounded(input, in_h, in_w, act, out, out_hw)?;
+        self.narrow(out);
+        Ok(())
+    }
+
+    /// [`LayerW::run_conv`] without the f16 rounding of the output: for logits that a fused
+    /// non-linearity consumes in f32 before its result is stored (depth softmax, occupancy
+    /// sigmoid; `docs/f16-contract.md`).
+    pub fn run_conv_unrounded(
+        &self,
+        input: &[f32],
+        in_h: usize,
+        in_w: usize,
+        act: Activation,
+        out: &mut [f32],
+        out_hw: (usize, usize),
+    ) -> Result<()> {
         match self.kind {
             LayerKind::Conv2d { k, stride, pad, mode } => {
                 let p =
@@ -170,9 +193,7 @@ impl LayerW<'_> {
                 if p.out_hw() != out_hw {
                     return Err(Error::ShapeMismatch { expected: p.out_hw().0, got: out_hw.0 });
                 }
-                with_wt!(self, |w, b| conv2d(&p, input, w, b, &mut *out))?;
-                self.narrow(out);
-                Ok(())
+                with_wt!(self, |w, b| conv2d(&p, input, w, b, &mut *out))
             }
             LayerKind::ConvTranspose2d { k } => {
                 let p = ConvTranspose2d {
@@ -185,9 +206,7 @@ impl LayerW<'_> {
                     out_w: out_hw.1,
                     act,
                 };
-                with_wt!(self, |w, b| conv_transpose2d(&p, input, w, b, &mut *out))?;
-                self.narrow(out);
-                Ok(())
+                with_wt!(self, |w, b| conv_transpose2d(&p, input, w, b, &mut *out))
             }
             LayerKind::Linear | LayerKind::LayerNorm | LayerKind::Embedding => Err(Error::WeightShape),
         }

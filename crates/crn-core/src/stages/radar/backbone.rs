@@ -67,7 +67,8 @@ fn fpn_branch(
     layer.run_conv(input, in_h, in_w, Activation::Relu, dst, grid)
 }
 
-/// One radar head: 3×3 reflect conv + ReLU into `RadarHeadMid`, then 1×1 into `out`.
+/// One radar head: 3×3 reflect conv + ReLU into `RadarHeadMid`, then 1×1 into `out`
+/// (`logits`: the 1×1 output feeds a fused sigmoid, so an f16 model leaves it unrounded).
 fn head(
     cfg: &ModelConfig,
     w: &ModelWeights,
@@ -75,11 +76,17 @@ fn head(
     trunk: LayerId,
     last: LayerId,
     out: BufferId,
+    logits: bool,
 ) -> Result<()> {
     let [fpn, mid, out] = arena.f32s([BufferId::RadarFpn, BufferId::RadarHeadMid, out])?;
     let grid = (cfg.depth_bins, cfg.feat_w());
     w.layer(trunk)?.run_conv(fpn, grid.0, grid.1, Activation::Relu, mid, grid)?;
-    w.layer(last)?.run_conv(mid, grid.0, grid.1, Activation::None, out, grid)
+    let last = w.layer(last)?;
+    if logits {
+        last.run_conv_unrounded(mid, grid.0, grid.1, Activation::None, out, grid)
+    } else {
+        last.run_conv(mid, grid.0, grid.1, Activation::None, out, grid)
+    }
 }
 
 /// Steps `Second0..=RadarOccupancyHead`: from `RadarCanvas` (already in the arena) to
@@ -105,8 +112,8 @@ pub fn backbone_and_heads(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena
     let hw1 = cfg.second_hw(1);
     second_stage(cfg, w, arena, 2, B::Second1Out, hw1, B::Second2Out, B::Second2Tmp)?;
     fpn_branch(cfg, w, arena, 2, B::Second2Out)?;
-    head(cfg, w, arena, LayerId::RadarContextConv, LayerId::RadarContextOut, B::RadarContext)?;
-    head(cfg, w, arena, LayerId::RadarOccupancyConv, LayerId::RadarOccupancyOut, B::RadarOccupancy)?;
+    head(cfg, w, arena, LayerId::RadarContextConv, LayerId::RadarContextOut, B::RadarContext, false)?;
+    head(cfg, w, arena, LayerId::RadarOccupancyConv, LayerId::RadarOccupancyOut, B::RadarOccupancy, true)?;
     let occupancy = arena.f32(B::RadarOccupancy)?;
     sigmoid_inplace(occupancy);
     w.narrow(occupancy);
