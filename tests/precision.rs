@@ -1,50 +1,169 @@
-//! The reduced-precision paths against the f32 path on the built-in synthetic sequence.
+//! The f16 path against the f32 path on the built-in synthetic sequence (same weights, f16 blob
+//! converted from the same folded f32 tensors): the fidelity report and its targets, the f16
+//! contract's grid, repeatability, and golden CRC32s per stage and precision.
+
+use std::collections::BTreeSet;
 
 use crn_core::config::{ModelConfig, TINY};
-use crn_core::pipeline::Stage;
 use crn_core::weights::blob::Precision;
-use crn_harness::metrics::compare;
-use crn_harness::sequence::{run_sequence, run_stage_alone, FrameOutputs, SequenceRun};
+use crn_harness::fidelity::{Precision as FP, Thresholds};
+use crn_harness::sequence::{fidelity_report, run_sequence, Comparison, FrameOutputs, SequenceRun};
 use crn_harness::{checkpoint, synthetic_weights};
 
+fn blob(cfg: &ModelConfig, precision: Precision) -> Vec<u8> {
+    let sd = synthetic_weights::synthetic_state_dict(cfg, 0);
+    checkpoint::convert_to(cfg, &sd, precision).expect("convert")
+}
+
 fn outputs(cfg: &ModelConfig, precision: Precision, run: &SequenceRun) -> Vec<FrameOutputs> {
-    let sd = synthetic_weights::synthetic_state_dict(cfg, 0);
-    let blob = checkpoint::convert_to(cfg, &sd, precision).expect("convert");
-    run_sequence(cfg, &blob, run, |_| {}).expect("run")
+    run_sequence(cfg, &blob(cfg, precision), run, |_| {}).expect("run")
+}
+
+/// Tensors where the f16 path misses the issue's relative-L2 target of 1e-3 (measured with
+/// `crn report fidelity --config tiny --frames 3 --stage-alone`): one f16 rounding per stored
+/// value accumulates through the deep conv chains (DepthNet, MFA's 2 layers, the reduce conv,
+/// the head's 20 convs). End to end also the stages downstream of them. The test fails when a
+/// tensor outside these lists misses the target, or when one of them starts meeting it (then
+/// the list, `docs/f16-contract.md` and the closing note must say so).
+const ABOVE_TARGET_END_TO_END: &[&str] = &[
+    "camera.depth",
+    "rvt.frustum",
+    "pool.bev",
+    "mfa.out",
+    "temporal.bev",
+    "head.heatmap",
+    "head.reg",
+    "head.height",
+    "head.dim",
+    "head.rot",
+    "head.vel",
+];
+const ABOVE_TARGET_ALONE: &[&str] = &[
+    "camera.depth",
+    "mfa.out",
+    "temporal.bev",
+    "head.heatmap",
+    "head.reg",
+    "head.height",
+    "head.dim",
+    "head.rot",
+    "head.vel",
+];
+
+#[test]
+fn f16_fidelity_report_and_targets() {
+    let cfg = &TINY;
+    let run = SequenceRun { frames: 3, ..SequenceRun::default() };
+    let (a, b) = (blob(cfg, Precision::F32), blob(cfg, Precision::F16));
+    let t = Thresholds::default();
+    for (mode, known) in
+        [(Comparison::EndToEnd, ABOVE_TARGET_END_TO_END), (Comparison::StageAlone, ABOVE_TARGET_ALONE)]
+    {
+        let r = fidelity_report(cfg, &a, &b, FP::F16, &run, mode, |_| {}).expect("report");
+        println!("{}", r.to_text());
+        // Every stage tensor of image → decode was compared, none missing.
+        assert_eq!(r.rows.len(), 16, "{mode:?}");
+        for row in &r.rows {
+            let c = row.result.as_ref().unwrap_or_else(|e| panic!("{}: {e:?}", row.name));
+            assert!(c.ref_norm > 0.0 && c.rel_l2.is_finite(), "{}", row.name);
+            // A sanity bound far from the target: f16 is not broken anywhere.
+            assert!(c.rel_l2 < 1e-2 && c.cosine > 0.9999, "{mode:?} {}: {c:?}", row.name);
+        }
+        let above: BTreeSet<String> =
+            t.check(&r).into_iter().map(|v| v.tensor.unwrap_or_else(|| "detections".into())).collect();
+        let known: BTreeSet<String> = known.iter().map(|s| s.to_string()).collect();
+        assert_eq!(above, known, "{mode:?}: tensors above the f16 target changed");
+        if mode == Comparison::EndToEnd {
+            // The int8 detection rule, applied to f16 (informative for f16: the issue sets it
+            // for int8): f32 detections with score > 0.3 matched by class within 0.5 m.
+            let d = r.detections.as_ref().expect("detections compared");
+            println!("f16 detections matched {} / {} = {:.4}", d.matched, d.total, d.ratio);
+            assert!(d.total > 100 && d.ratio >= 0.95, "{d:?}");
+        }
+    }
 }
 
 #[test]
-fn f16_tracks_f32_at_every_stage() {
+fn f16_stage_outputs_are_on_the_f16_grid_and_repeatable() {
     let cfg = &TINY;
-    let run = SequenceRun { frames: 3, ..SequenceRun::default() };
-    let a = outputs(cfg, Precision::F32, &run);
+    let run = SequenceRun { frames: 2, ..SequenceRun::default() };
+    let a = outputs(cfg, Precision::F16, &run);
+    for f in &a {
+        assert_eq!(f.tensors.len(), 16);
+        for (name, data) in &f.tensors {
+            let off =
+                data.iter().filter(|&&v| half::f16::from_f32(v).to_f32().to_bits() != v.to_bits()).count();
+            assert_eq!(off, 0, "{name}: {off} values are not f16 values");
+        }
+    }
+    // The f32 path's outputs are not all on the f16 grid (so the check above can fail).
+    let f = outputs(cfg, Precision::F32, &run);
+    let off: usize =
+        f[1].tensors.values().flatten().filter(|&&v| half::f16::from_f32(v).to_f32() != v).count();
+    assert!(off > 1000, "{off}");
     let b = outputs(cfg, Precision::F16, &run);
-    for (i, (fa, fb)) in a.iter().zip(&b).enumerate() {
-        for (name, x) in &fa.tensors {
-            let y = &fb.tensors[name];
-            let r: Vec<f64> = x.iter().map(|&v| v as f64).collect();
-            let c = compare(y, &r);
-            println!("frame {i} {name:<18} {c}");
+    assert_eq!(a, b, "two f16 runs differ");
+}
+
+/// CRC32 of every stage output of frame 1 of the 2-frame sequence (tiny, seed 0, raw images
+/// → decode), per precision, and of the detections. A change of any output byte shows here.
+/// The f32 values equal those of the build before the f16 path existed (checked with `crn
+/// run --config tiny --frames 2 --images --json` of commit 25e0e81).
+#[test]
+fn golden_crcs_per_stage_and_precision() {
+    let cfg = &TINY;
+    let run = SequenceRun { frames: 2, ..SequenceRun::default() };
+    for (p, want) in [(Precision::F32, GOLDEN_F32), (Precision::F16, GOLDEN_F16)] {
+        let out = outputs(cfg, p, &run);
+        let f = &out[1];
+        let got: Vec<(&str, u32)> = crn_core::pipeline::TENSORS
+            .iter()
+            .filter_map(|t| f.crc(t.name()).map(|c| (t.name(), c)))
+            .collect();
+        let mut got_all = got.clone();
+        got_all.push(("detections", f.detections_crc()));
+        for (n, c) in &got_all {
+            println!("{p:?} {n:<16} {c:08x}");
         }
+        assert_eq!(got_all, want, "{p:?}");
     }
 }
 
-#[test]
-fn f16_stage_alone() {
-    let cfg = &TINY;
-    let run = SequenceRun { frames: 3, ..SequenceRun::default() };
-    let sd = synthetic_weights::synthetic_state_dict(cfg, 0);
-    let b16 = checkpoint::convert_to(cfg, &sd, Precision::F16).expect("convert");
-    let a = outputs(cfg, Precision::F32, &run);
-    for stage in [Stage::Image, Stage::Camera, Stage::Radar, Stage::Rvt, Stage::Pool, Stage::Mfa, Stage::Temporal, Stage::Head] {
-        let b = run_stage_alone(cfg, &b16, &run, &a, stage).expect("alone");
-        for (i, (fa, fb)) in a.iter().zip(&b).enumerate() {
-            for (name, y) in &fb.tensors {
-                let x = &fa.tensors[name];
-                let r: Vec<f64> = x.iter().map(|&v| v as f64).collect();
-                let c = compare(y, &r);
-                println!("alone frame {i} {name:<18} {c}");
-            }
-        }
-    }
-}
+const GOLDEN_F32: &[(&str, u32)] = &[
+    ("camera.image", 0x243bb431),
+    ("camera.neck", 0xb292a421),
+    ("camera.context", 0x4c092360),
+    ("camera.depth", 0x6baebf3d),
+    ("radar.context", 0x35816e3a),
+    ("radar.occupancy", 0x27dc87f2),
+    ("rvt.frustum", 0x793647b1),
+    ("pool.bev", 0x4f9aeeab),
+    ("mfa.out", 0x9ddd204b),
+    ("temporal.bev", 0x549b4488),
+    ("head.heatmap", 0x6f6ff517),
+    ("head.reg", 0x484cac87),
+    ("head.height", 0xf92a5fa8),
+    ("head.dim", 0x4c224a94),
+    ("head.rot", 0x2e568214),
+    ("head.vel", 0x70376d83),
+    ("detections", 0x541b98cc),
+];
+const GOLDEN_F16: &[(&str, u32)] = &[
+    ("camera.image", 0xde0e7a93),
+    ("camera.neck", 0x3389b814),
+    ("camera.context", 0xa99febbb),
+    ("camera.depth", 0x42abc83c),
+    ("radar.context", 0xfef99944),
+    ("radar.occupancy", 0x780be521),
+    ("rvt.frustum", 0x236811ea),
+    ("pool.bev", 0x36a9c8e1),
+    ("mfa.out", 0xd9c0e5b2),
+    ("temporal.bev", 0x823917f2),
+    ("head.heatmap", 0x9cc79657),
+    ("head.reg", 0xecac12dc),
+    ("head.height", 0xe92e706c),
+    ("head.dim", 0xfa7eb4f0),
+    ("head.rot", 0xcc09869a),
+    ("head.vel", 0x4dce58e6),
+    ("detections", 0xb7ed462c),
+];

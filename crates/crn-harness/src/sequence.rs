@@ -149,7 +149,8 @@ pub fn run_stage_alone(
     let p = plan(cfg);
     let mut arena = AlignedBuf::zeroed(p.arena_bytes);
     let blob = AlignedBuf::new(blob);
-    let mut engine = Engine::new(cfg, blob.as_bytes(), arena.as_bytes_mut()).map_err(|e| format!("weights: {e}"))?;
+    let mut engine =
+        Engine::new(cfg, blob.as_bytes(), arena.as_bytes_mut()).map_err(|e| format!("weights: {e}"))?;
     let seq = scene::synthetic_sequence(cfg, run.seed, run.frames.max(1));
     engine.set_calibration(&seq[0].scene.calib).map_err(|e| format!("calibration: {e}"))?;
     let mut out = Vec::with_capacity(seq.len());
@@ -227,7 +228,9 @@ pub fn fidelity_report(
     use crate::fidelity::{compare_tensor_maps, match_detections, DetectionMatch, FidelityReport, MatchRule};
     let reference = run_sequence(cfg, f32_blob, run, |i| progress(&format!("f32 frame {i}")))?;
     let candidate = match comparison {
-        Comparison::EndToEnd => run_sequence(cfg, blob, run, |i| progress(&format!("{precision:?} frame {i}")))?,
+        Comparison::EndToEnd => {
+            run_sequence(cfg, blob, run, |i| progress(&format!("{precision:?} frame {i}")))?
+        }
         Comparison::StageAlone => {
             let from = if run.images { Stage::Image } else { Stage::Camera };
             let mut frames = vec![FrameOutputs::default(); reference.len()];
@@ -247,7 +250,8 @@ pub fn fidelity_report(
     let rows = compare_tensor_maps(&pooled(&reference), &pooled(&candidate), None);
     let detections = (comparison == Comparison::EndToEnd && run.to == Stage::Decode).then(|| {
         let rule = MatchRule::default();
-        let mut total = DetectionMatch { total: 0, matched: 0, ratio: 1.0, pairs: Vec::new(), unmatched: Vec::new() };
+        let mut total =
+            DetectionMatch { total: 0, matched: 0, ratio: 1.0, pairs: Vec::new(), unmatched: Vec::new() };
         for (r, c) in reference.iter().zip(&candidate) {
             let m = match_detections(&r.detections, &c.detections, &rule);
             total.total += m.total;

@@ -214,9 +214,21 @@ fn main() -> ExitCode {
             parse_precision(&precision).and_then(|p| convert(&config, &weights, &out, p))
         }
         Cmd::Synth { config, seed, weights_out, inputs_out } => synth(&config, seed, weights_out, inputs_out),
-        Cmd::Report { which, json, results, config, precision, frames, seed, from_camera, stage_alone, check } => {
+        Cmd::Report {
+            which,
+            json,
+            results,
+            config,
+            precision,
+            frames,
+            seed,
+            from_camera,
+            stage_alone,
+            check,
+        } => {
             if which == "fidelity" {
-                let f = FidelityArgs { config, precision, frames, seed, from_camera, stage_alone, check, json };
+                let f =
+                    FidelityArgs { config, precision, frames, seed, from_camera, stage_alone, check, json };
                 fidelity(&f)
             } else {
                 report(&which, json, results)
@@ -374,7 +386,12 @@ fn parse_precision(s: &str) -> Res<blob::Precision> {
     }
 }
 
-fn load_blob(cfg: &ModelConfig, path: Option<&PathBuf>, seed: u64, precision: blob::Precision) -> Res<AlignedBuf> {
+fn load_blob(
+    cfg: &ModelConfig,
+    path: Option<&PathBuf>,
+    seed: u64,
+    precision: blob::Precision,
+) -> Res<AlignedBuf> {
     let bytes = match path {
         None => {
             let sd = synthetic_weights::synthetic_state_dict(cfg, seed);
@@ -915,12 +932,18 @@ fn fidelity(a: &FidelityArgs) -> Res<()> {
     let cfg = config_by_name(&a.config)?;
     let (precision, fp) = match parse_precision(&a.precision)? {
         blob::Precision::F16 => (blob::Precision::F16, FP::F16),
-        p => return Err(format!("the fidelity report compares f16 or int8 with f32, not {}", precision_name(p))),
+        p => {
+            return Err(format!(
+                "the fidelity report compares f16 or int8 with f32, not {}",
+                precision_name(p)
+            ))
+        }
     };
     let sd = synthetic_weights::synthetic_state_dict(cfg, a.seed);
     let reference = checkpoint::convert_to(cfg, &sd, blob::Precision::F32).map_err(|r| r.to_string())?;
     let candidate = checkpoint::convert_to(cfg, &sd, precision).map_err(|r| r.to_string())?;
-    let run = SequenceRun { seed: a.seed, frames: a.frames.max(1), images: !a.from_camera, to: Stage::Decode };
+    let run =
+        SequenceRun { seed: a.seed, frames: a.frames.max(1), images: !a.from_camera, to: Stage::Decode };
     let mut modes = vec![Comparison::EndToEnd];
     if a.stage_alone {
         modes.push(Comparison::StageAlone);
@@ -928,7 +951,9 @@ fn fidelity(a: &FidelityArgs) -> Res<()> {
     let bar = indicatif::ProgressBar::new_spinner();
     let mut reports = Vec::new();
     for m in modes {
-        let r = fidelity_report(cfg, &reference, &candidate, fp, &run, m, |what| bar.set_message(what.to_string()))?;
+        let r = fidelity_report(cfg, &reference, &candidate, fp, &run, m, |what| {
+            bar.set_message(what.to_string())
+        })?;
         reports.push(r);
     }
     bar.finish_and_clear();

@@ -140,7 +140,13 @@ impl LayerW<'_> {
 
     /// [`LayerW::linear_cols`] without the f16 rounding of the output: for outputs that stay
     /// f32 in an f16 model (MFA sampling offsets and attention logits, `docs/f16-contract.md`).
-    pub fn linear_cols_unrounded(&self, x: &[f32], cols: usize, act: Activation, y: &mut [f32]) -> Result<()> {
+    pub fn linear_cols_unrounded(
+        &self,
+        x: &[f32],
+        cols: usize,
+        act: Activation,
+        y: &mut [f32],
+    ) -> Result<()> {
         with_wt!(self, |w, b| linear_cols(x, cols, w, b, act, y))
     }
 
