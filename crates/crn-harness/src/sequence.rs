@@ -94,38 +94,11 @@ pub fn run_sequence(
     cfg: &ModelConfig,
     blob: &[u8],
     run: &SequenceRun,
-    mut progress: impl FnMut(usize),
+    progress: impl FnMut(usize),
 ) -> Result<Vec<FrameOutputs>, String> {
     let from = if run.images { Stage::Image } else { Stage::Camera };
     let range = StageRange::new(from, run.to).map_err(|e| e.to_string())?;
-    let p = plan(cfg);
-    let mut arena = AlignedBuf::zeroed(p.arena_bytes);
-    let blob = AlignedBuf::new(blob);
-    let mut engine =
-        Engine::new(cfg, blob.as_bytes(), arena.as_bytes_mut()).map_err(|e| format!("weights: {e}"))?;
-    let seq = scene::synthetic_sequence(cfg, run.seed, run.frames.max(1));
-    engine.set_calibration(&seq[0].scene.calib).map_err(|e| format!("calibration: {e}"))?;
-    let mut out = Vec::with_capacity(seq.len());
-    for (i, f) in seq.iter().enumerate() {
-        let raw;
-        let images = if run.images {
-            raw = crate::images::raw_images(cfg, run.seed.wrapping_mul(1000) + i as u64);
-            Some(ImageInput::Raw(&raw))
-        } else {
-            None
-        };
-        let inputs = FrameInputs {
-            radar_points: Some(&f.scene.radar_points),
-            camera_neck: if run.images { None } else { Some(&f.scene.neck.data) },
-            ego_pose: range.runs(Stage::Temporal).then_some(f.ego_pose),
-            ..FrameInputs::default()
-        };
-        let mut c = Collector::new(cfg);
-        engine.run_with_images(&inputs, images, range, &mut c).map_err(|e| format!("frame {i}: {e}"))?;
-        out.push(c.out);
-        progress(i);
-    }
-    Ok(out)
+    drive(cfg, blob, run, range, |_| Vec::new(), |_| true, progress)
 }
 
 /// Runs `stage` of `blob` alone on every frame of the sequence, its inputs taken from
@@ -146,6 +119,36 @@ pub fn run_stage_alone(
         s => s,
     };
     let range = StageRange::new(from, stage).map_err(|e| e.to_string())?;
+    let supplied = |i: usize| -> Vec<(TensorName, &[f32])> {
+        let Some(r) = reference.get(i) else { return Vec::new() };
+        TENSORS
+            .into_iter()
+            .filter(|t| t.producer() < from)
+            .filter_map(|t| r.tensors.get(t.name()).map(|d| (t, d.as_slice())))
+            .collect()
+    };
+    // Only the stage's own outputs (a temporal run also reports its pool and MFA).
+    let own = |name: &str| TENSORS.iter().any(|t| t.name() == name && t.producer() == stage);
+    let out = drive(cfg, blob, run, range, supplied, own, |_| {})?;
+    if out.len() != reference.len() {
+        return Err(format!("{} reference frames for a {}-frame run", reference.len(), out.len()));
+    }
+    Ok(out)
+}
+
+/// One engine over the sequence of `run` for `range`: raw images when the image stage runs,
+/// the scene's neck features when the camera stage starts the range, ego poses when temporal
+/// fusion runs, plus the tensors `supplied(frame)` (which override the scene's); keeps the
+/// outputs whose name passes `keep`.
+fn drive<'r>(
+    cfg: &ModelConfig,
+    blob: &[u8],
+    run: &SequenceRun,
+    range: StageRange,
+    supplied: impl Fn(usize) -> Vec<(TensorName, &'r [f32])>,
+    keep: impl Fn(&str) -> bool,
+    mut progress: impl FnMut(usize),
+) -> Result<Vec<FrameOutputs>, String> {
     let p = plan(cfg);
     let mut arena = AlignedBuf::zeroed(p.arena_bytes);
     let blob = AlignedBuf::new(blob);
@@ -154,31 +157,29 @@ pub fn run_stage_alone(
     let seq = scene::synthetic_sequence(cfg, run.seed, run.frames.max(1));
     engine.set_calibration(&seq[0].scene.calib).map_err(|e| format!("calibration: {e}"))?;
     let mut out = Vec::with_capacity(seq.len());
-    for (i, (f, r)) in seq.iter().zip(reference).enumerate() {
+    for (i, f) in seq.iter().enumerate() {
         let raw;
-        let images = if stage == Stage::Image {
+        let images = if range.runs(Stage::Image) {
             raw = crate::images::raw_images(cfg, run.seed.wrapping_mul(1000) + i as u64);
             Some(ImageInput::Raw(&raw))
         } else {
             None
         };
+        let extra = supplied(i);
         let mut inputs = FrameInputs {
             radar_points: Some(&f.scene.radar_points),
+            camera_neck: (range.from == Stage::Camera).then_some(f.scene.neck.data.as_slice()),
             ego_pose: range.runs(Stage::Temporal).then_some(f.ego_pose),
             ..FrameInputs::default()
         };
-        for t in TENSORS {
-            if t.producer() < from {
-                if let Some(d) = r.tensors.get(t.name()) {
-                    inputs = inputs.with_tensor(t, d);
-                }
-            }
+        for &(t, d) in &extra {
+            inputs = inputs.with_tensor(t, d);
         }
         let mut c = Collector::new(cfg);
         engine.run_with_images(&inputs, images, range, &mut c).map_err(|e| format!("frame {i}: {e}"))?;
-        // Only the stage's own outputs (a temporal run also reports its pool and MFA).
-        c.out.tensors.retain(|name, _| TENSORS.iter().any(|t| t.name() == *name && t.producer() == stage));
+        c.out.tensors.retain(|name, _| keep(name));
         out.push(c.out);
+        progress(i);
     }
     Ok(out)
 }
