@@ -50,6 +50,8 @@ struct Manifest {
     from_image: bool,
     /// Last stage per configuration (`"to": {"config": "stage"}`; default decode).
     to: BTreeMap<String, String>,
+    /// The kernel-benchmark binary and its QEMU timeout (`"kernel_bench": {"bin", "timeout_s"}`).
+    kernel_bench: Option<(String, Duration)>,
 }
 
 fn strings(v: &Value, key: &str, path: &Path) -> Vec<String> {
@@ -92,6 +94,11 @@ fn read_manifest(path: &Path) -> Manifest {
             .and_then(Value::as_object)
             .map(|o| o.iter().filter_map(|(k, v)| Some((k.clone(), v.as_str()?.to_string()))).collect())
             .unwrap_or_default(),
+        kernel_bench: v.get("kernel_bench").map(|k| {
+            let bin = k.get("bin").and_then(Value::as_str);
+            let bin = bin.unwrap_or_else(|| panic!("{}: kernel_bench without bin", path.display()));
+            (bin.to_string(), Duration::from_secs(k.get("timeout_s").and_then(Value::as_u64).unwrap_or(60)))
+        }),
     };
     assert!(!m.configs.is_empty(), "{}: no configs", path.display());
     assert!(!m.qemu.is_empty(), "{}: empty qemu command", path.display());
@@ -166,12 +173,15 @@ fn build_plugin(out_dir: &Path) -> Option<PathBuf> {
     }
 }
 
-/// Builds the firmware of `m` for `config`; returns the ELF.
-fn build_firmware(m: &Manifest, config: &str, to: &str) -> Result<PathBuf, String> {
+/// Builds the firmware of `m` for `config`; returns the ELF of binary `bin` (default: the
+/// pipeline firmware, i.e. not the kernel benchmark).
+fn build_firmware(m: &Manifest, config: &str, to: &str, bin: Option<&str>) -> Result<PathBuf, String> {
     let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+    let bench = m.kernel_bench.as_ref().map(|(b, _)| b.as_str());
     let out = Command::new(cargo)
         .current_dir(&m.dir)
         .args(["build", "--release", "--target", &m.triple, "--message-format=json-render-diagnostics"])
+        .args(bin.map(|b| ["--bin", b]).into_iter().flatten())
         .env("CRN_FW_CONFIG", config)
         .env("CRN_FW_TO", to)
         .env("CARGO_TARGET_DIR", target_dir().join("crn-fw").join(&m.name))
@@ -189,6 +199,10 @@ fn build_firmware(m: &Manifest, config: &str, to: &str) -> Result<PathBuf, Strin
         .lines()
         .filter_map(|l| serde_json::from_str::<Value>(l).ok())
         .filter(|v| v["reason"] == "compiler-artifact")
+        .filter(|v| match (bin, v["target"]["name"].as_str()) {
+            (Some(b), name) => name == Some(b),
+            (None, name) => bench.is_none() || name != bench,
+        })
         .filter_map(|v| v["executable"].as_str().map(PathBuf::from))
         .next_back()
         .ok_or_else(|| "the firmware build produced no executable".into())
@@ -357,7 +371,7 @@ fn check(m: &Manifest, config: &str, plugin: Option<&Path>, results: &Path) -> V
         Ok(c) => c,
         Err(e) => return vec![format!("{tag}: host run failed: {e}")],
     };
-    let elf = match build_firmware(m, config, to_name) {
+    let elf = match build_firmware(m, config, to_name, None) {
         Ok(e) => e,
         Err(e) => return vec![format!("{tag}: {e}")],
     };
@@ -553,4 +567,263 @@ fn plugin_stage_names_follow_the_engine_stages() {
     let mut want: Vec<usize> = vec![15];
     want.extend(0..crn_core::pipeline::STAGES.len());
     assert_eq!(reported, want);
+}
+
+/// The kernel benchmark's data stream (`targets/cortex-m7/src/kernels.rs` has the same one;
+/// a difference shows as a host/target CRC mismatch).
+struct BenchRng(u64);
+
+impl BenchRng {
+    fn next(&mut self) -> u64 {
+        self.0 ^= self.0 << 13;
+        self.0 ^= self.0 >> 7;
+        self.0 ^= self.0 << 17;
+        self.0
+    }
+    fn int8(&mut self) -> i8 {
+        (self.next() >> 24) as i8
+    }
+    fn bias(&mut self) -> i32 {
+        (self.next() % 200_001) as i32 - 100_000
+    }
+    fn requant(&mut self) -> crn_core::quant::Requant {
+        let m = (1 << 30) + (self.next() % (1 << 30)) as i32;
+        crn_core::quant::Requant::new(m, 9 + (self.next() % 3) as i32).expect("valid pair")
+    }
+}
+
+/// CRC32 of the host's specification output for one `LAYER` line of the kernel benchmark
+/// (zero points −7 and 3, ReLU and zero padding for convolutions, double rounding for 1×1).
+fn bench_host_crc(f: &BTreeMap<&str, &str>) -> Result<u32, String> {
+    use crn_core::kernels::conv2d::Conv2d;
+    use crn_core::kernels::conv2d_i8::{conv2d_i8_spec, Conv2dI8, Conv2dI8Weights};
+    use crn_core::kernels::linear_i8::{linear_i8_spec, LinearI8};
+    use crn_core::kernels::{Activation, Padding};
+    use crn_core::quant::RoundingRule;
+    let get = |k: &str| -> Result<usize, String> {
+        f.get(k).and_then(|v| v.parse().ok()).ok_or_else(|| format!("LAYER without {k}"))
+    };
+    let mut rng = BenchRng(get("seed")? as u64);
+    let bytes = |v: &[i8]| v.iter().map(|&b| b as u8).collect::<Vec<u8>>();
+    match f.get("kind").copied() {
+        Some("conv") => {
+            let (in_ch, out_ch, in_h, in_w) = (get("in_ch")?, get("out_ch")?, get("in_h")?, get("in_w")?);
+            let (k, stride, pad) = (get("k")?, get("stride")?, get("pad")?);
+            let geom = Conv2d {
+                in_ch,
+                in_h,
+                in_w,
+                out_ch,
+                k,
+                stride,
+                pad,
+                mode: Padding::Zeros,
+                act: Activation::Relu,
+            };
+            let rule = if k == 1 { RoundingRule::DoubleRounding } else { RoundingRule::SingleRoundHalfUp };
+            let p = Conv2dI8 { geom, input_zero_point: -7, output_zero_point: 3, rule };
+            let input: Vec<i8> = (0..in_ch * in_h * in_w).map(|_| rng.int8()).collect();
+            let weight: Vec<i8> = (0..out_ch * in_ch * k * k).map(|_| rng.int8()).collect();
+            let bias: Vec<i32> = (0..out_ch).map(|_| rng.bias()).collect();
+            let requant: Vec<_> = (0..out_ch).map(|_| rng.requant()).collect();
+            let (oh, ow) = geom.out_hw();
+            let mut out = vec![0i8; out_ch * oh * ow];
+            let w = Conv2dI8Weights { weight: &weight, bias: &bias, requant: &requant };
+            conv2d_i8_spec(&p, &input, &w, &mut out).map_err(|e| format!("host conv: {e:?}"))?;
+            Ok(crn_core::weights::blob::crc32(&bytes(&out)))
+        }
+        Some("linear") => {
+            let (n_in, n_out) = (get("n_in")?, get("n_out")?);
+            let p = LinearI8 {
+                input_zero_point: -7,
+                output_zero_point: 3,
+                act: Activation::None,
+                rule: RoundingRule::SingleRoundHalfUp,
+            };
+            let x: Vec<i8> = (0..n_in).map(|_| rng.int8()).collect();
+            let weight: Vec<i8> = (0..n_in * n_out).map(|_| rng.int8()).collect();
+            let bias: Vec<i32> = (0..n_out).map(|_| rng.bias()).collect();
+            let requant: Vec<_> = (0..n_out).map(|_| rng.requant()).collect();
+            let mut y = vec![0i8; n_out];
+            linear_i8_spec(&p, &x, &weight, &bias, &requant, &mut y)
+                .map_err(|e| format!("host linear: {e:?}"))?;
+            Ok(crn_core::weights::blob::crc32(&bytes(&y)))
+        }
+        other => Err(format!("LAYER kind {other:?}")),
+    }
+}
+
+/// Builds and runs the kernel benchmark of `m`; returns the failures. Prints the
+/// instructions-per-MAC table and writes it to `<results>/<target>-kernels.{md,json}`.
+fn check_kernel_bench(
+    m: &Manifest,
+    bin: &str,
+    timeout: Duration,
+    plugin: Option<&Path>,
+    results: &Path,
+) -> Vec<String> {
+    let tag = format!("{}/kernels", m.name);
+    // The pipeline test's build environment, so the two builds share their artefacts.
+    let config = &m.configs[0];
+    let to = m.to.get(config).map(String::as_str).unwrap_or("decode");
+    let elf = match build_firmware(m, config, to, Some(bin)) {
+        Ok(e) => e,
+        Err(e) => return vec![format!("{tag}: {e}")],
+    };
+    let stem = format!("{}-kernels", m.name);
+    let plugin_out = results.join(format!("{stem}.insns.txt"));
+    let _ = fs::remove_file(&plugin_out);
+    let fill = |a: &String| {
+        a.replace("{elf}", &elf.display().to_string())
+            .replace("{plugin}", &plugin.map(|p| p.display().to_string()).unwrap_or_default())
+            .replace("{plugin_out}", &plugin_out.display().to_string())
+    };
+    let mut cmd: Vec<String> = m.qemu.iter().map(fill).collect();
+    if plugin.is_some() {
+        cmd.extend(m.plugin.iter().map(fill));
+    }
+    let (code, stdout, stderr, wall) = match run_with_timeout(&cmd, timeout, &results.join(&stem)) {
+        Ok(r) => r,
+        Err(e) => return vec![format!("{tag}: {e}")],
+    };
+    let mut failures = Vec::new();
+    let mut fail = |s: String| failures.push(format!("{tag}: {s}"));
+    match code {
+        Some(0) => {}
+        Some(c) => fail(format!("QEMU exited with {c} (1: an output differs from the specification)")),
+        None => fail(format!("QEMU killed after the {} s timeout", timeout.as_secs())),
+    }
+    let report = fs::read_to_string(&plugin_out).unwrap_or_default();
+    let spans: BTreeMap<u64, u64> = report
+        .lines()
+        .filter_map(|l| {
+            let mut w = l.split_whitespace();
+            (w.next() == Some("SPAN")).then_some(())?;
+            let id = w.next()?.parse().ok()?;
+            Some((id, num(fields(w).get("insns"))?))
+        })
+        .collect();
+    let mut empty_span = None;
+    let mut done = None;
+    // (layer, macs, host crc) and (layer, variant, span, crc, equal)
+    let mut layers: Vec<(String, u64, Option<u32>)> = Vec::new();
+    let mut runs: Vec<(String, String, u64, u32, bool)> = Vec::new();
+    for line in stdout.lines().map(str::trim_end) {
+        let mut words = line.split_whitespace();
+        match words.next() {
+            Some("SPAN-EMPTY") => empty_span = num(fields(words).get("span")),
+            Some("LAYER") => {
+                let name = words.next().unwrap_or("?").to_string();
+                let f = fields(words);
+                let host = bench_host_crc(&f).map_err(|e| fail(format!("{name}: {e}"))).ok();
+                layers.push((name, num(f.get("macs")).unwrap_or(0), host));
+            }
+            Some("RUN") => {
+                let (name, variant) = (words.next().unwrap_or("?"), words.next().unwrap_or("?"));
+                let f = fields(words);
+                let crc = f.get("crc").and_then(|c| u32::from_str_radix(c, 16).ok());
+                match (num(f.get("span")), crc, f.get("equal")) {
+                    (Some(s), Some(c), Some(e)) => runs.push((name.into(), variant.into(), s, c, *e == "1")),
+                    _ => fail(format!("malformed line {line:?}")),
+                }
+            }
+            Some("DONE") => done = fields(words).get("status").and_then(|s| s.parse::<i64>().ok()),
+            Some("ERROR") => fail(format!("firmware error: {line}")),
+            _ => {}
+        }
+    }
+    if done != Some(0) {
+        fail(format!("no `DONE status=0` (got {done:?})"));
+    }
+    if layers.is_empty() {
+        fail("no LAYER lines".into());
+    }
+    let overhead = empty_span.and_then(|s| spans.get(&s).copied());
+    if plugin.is_some() && overhead.is_none() {
+        fail("the plugin reported no span for the empty span".into());
+    }
+    let mut table =
+        String::from("| layer | MACs | spec | fast | dsp | dsp-portable |\n|---|---:|---:|---:|---:|---:|\n");
+    let mut rows = Vec::new();
+    for (name, macs, host) in &layers {
+        let mut cells = Vec::new();
+        for variant in ["spec", "fast", "dsp", "dsp-portable"] {
+            let Some((_, _, span, crc, equal)) = runs.iter().find(|r| &r.0 == name && r.1 == variant) else {
+                fail(format!("{name}: no RUN line for {variant}"));
+                cells.push("—".to_string());
+                continue;
+            };
+            if !equal {
+                fail(format!("{name} {variant}: output differs from the specification on the target"));
+            }
+            if let Some(h) = host {
+                if crc != h {
+                    fail(format!("{name} {variant}: target CRC {crc:08x}, host specification {h:08x}"));
+                }
+            }
+            let insns = spans.get(span).map(|i| i.saturating_sub(overhead.unwrap_or(0)));
+            if plugin.is_some() && insns.is_none() {
+                fail(format!("{name} {variant}: the plugin reported no span {span}"));
+            }
+            rows.push(json!({ "layer": name, "variant": variant, "macs": macs, "insns": insns, "crc": format!("{crc:08x}") }));
+            cells.push(match insns {
+                Some(i) if *macs > 0 => format!("{:.2}", i as f64 / *macs as f64),
+                _ => "not measured".into(),
+            });
+        }
+        table.push_str(&format!("| {name} | {macs} | {} |\n", cells.join(" | ")));
+    }
+    let text = format!(
+        "Instructions per MAC on {} (QEMU, executed instructions / (out·in·k²) MACs, marker \
+         overhead {} instructions subtracted); all outputs byte-equal to the specification: {}\n\n{table}",
+        m.name,
+        overhead.map_or("not measured".into(), |o| o.to_string()),
+        if failures.is_empty() { "yes" } else { "NO" }
+    );
+    say(&format!("{tag}: {wall:.1} s in QEMU\n{text}"));
+    let _ = fs::write(results.join(format!("{stem}.md")), &text);
+    let result = json!({
+        "target": m.name, "equal": failures.is_empty(), "exit_code": code, "qemu_wall_s": wall,
+        "marker_overhead_insns": overhead, "runs": rows, "failures": failures,
+    });
+    let _ = fs::write(
+        results.join(format!("{stem}.json")),
+        serde_json::to_string_pretty(&result).expect("json") + "\n",
+    );
+    if !failures.is_empty() {
+        failures
+            .push(format!("{tag}: command: {}\n--- stdout\n{stdout}\n--- stderr\n{stderr}", cmd.join(" ")));
+    }
+    failures
+}
+
+/// The int8 kernels on the target: the DSP kernels (and the portable ones) are byte-equal to
+/// the scalar specification on the target and to the host's specification; prints the
+/// instructions per MAC (never asserted).
+#[test]
+fn kernel_bench_matches_spec_on_target() {
+    let results = target_dir().join("crn-targets");
+    fs::create_dir_all(&results).expect("create results dir");
+    let mut failures = Vec::new();
+    for m in manifests() {
+        let Some((bin, timeout)) = m.kernel_bench.clone() else { continue };
+        if which(&m.qemu[0]).is_none() {
+            let what = format!("{} not found — kernel byte equality NOT checked for {}", m.qemu[0], m.name);
+            if require_qemu() {
+                failures.push(format!("{what} (CRN_REQUIRE_QEMU=1)"));
+            } else {
+                skip_loudly(&what);
+            }
+            continue;
+        }
+        // Its own copy of the plugin: the other test may be rebuilding the shared one.
+        let dir = results.join("kernel-bench-plugin");
+        fs::create_dir_all(&dir).expect("create plugin dir");
+        let plugin = if m.plugin.is_empty() { None } else { build_plugin(&dir) };
+        if plugin.is_none() && require_qemu() {
+            failures.push(format!("{}: the QEMU instruction-count plugin could not be built", m.name));
+        }
+        failures.extend(check_kernel_bench(&m, &bin, timeout, plugin.as_deref(), &results));
+    }
+    assert!(failures.is_empty(), "kernel benchmark failed:\n{}", failures.join("\n"));
 }

@@ -12,6 +12,9 @@
  *   - prints at exit, one line each:
  *       STAGE <camera|radar|rvt|pool|lut> insns=<n> calls=<k>
  *       INSNS total=<n>
+ * Spans: a code `0xCA7D0000 | id << 1 | end` (id < 2^15) opens or closes span `id`, for
+ * measurements finer than a stage (the kernel benchmark of targets/cortex-m7). Each closed span
+ * is reported, in the order it closed, as `SPAN <id> insns=<n>` (at most MAX_SPANS lines).
  * Counting is per translation block, so a block that the marker store splits is counted whole
  * on both sides: each stage total is exact up to the handful of instructions of the marker call.
  *
@@ -100,6 +103,9 @@ static const unsigned REPORT_ORDER[] = {15, 0, 1, 2, 3, 4, 5, 6, 7, 8};
 /* High half of every marker code. */
 #define MARK_MAGIC 0xCA7E0000u
 #define MARK_MAGIC_MASK 0xFFFF0000u
+/* High half of every span code. */
+#define SPAN_MAGIC 0xCA7D0000u
+#define MAX_SPANS 4096
 
 static struct qemu_plugin_scoreboard *insns_board;
 static const char *marker_symbol = "crn_stage_mark";
@@ -111,6 +117,13 @@ static bool open_stage[STAGES];
 static uint64_t stage_insns[STAGES];
 static uint64_t stage_calls[STAGES];
 static uint64_t bad_marks;
+/* Open span: its id and start count (spans do not nest). */
+static bool span_open;
+static uint32_t span_id;
+static uint64_t span_begun_at;
+static uint32_t span_ids[MAX_SPANS];
+static uint64_t span_insns[MAX_SPANS];
+static size_t spans;
 
 static uint64_t *insns_of(unsigned int vcpu)
 {
@@ -122,6 +135,25 @@ static void on_mark(unsigned int vcpu, qemu_plugin_meminfo_t info, uint64_t vadd
     (void)vaddr;
     (void)udata;
     qemu_plugin_mem_value v = qemu_plugin_mem_get_value(info);
+    if (v.type == QEMU_PLUGIN_MEM_VALUE_U32 && (v.data.u32 & MARK_MAGIC_MASK) == SPAN_MAGIC) {
+        uint32_t id = (v.data.u32 & ~MARK_MAGIC_MASK) >> 1;
+        bool end = v.data.u32 & 1;
+        uint64_t now = *insns_of(vcpu);
+        if (!end && !span_open) {
+            span_open = true;
+            span_id = id;
+            span_begun_at = now;
+        } else if (end && span_open && id == span_id && spans < MAX_SPANS) {
+            span_ids[spans] = id;
+            span_insns[spans] = now - span_begun_at;
+            spans++;
+            span_open = false;
+        } else {
+            bad_marks++;
+            span_open = false;
+        }
+        return;
+    }
     /* The marker function's other stores (its stack frame) carry no magic. */
     if (v.type != QEMU_PLUGIN_MEM_VALUE_U32 || (v.data.u32 & MARK_MAGIC_MASK) != MARK_MAGIC) {
         return;
@@ -175,6 +207,9 @@ static void report_at_exit(qemu_plugin_id_t id, void *udata)
             fprintf(out, "STAGE %s insns=%" PRIu64 " calls=%" PRIu64 "\n", STAGE_NAMES[s], stage_insns[s],
                     stage_calls[s]);
         }
+    }
+    for (size_t k = 0; k < spans; k++) {
+        fprintf(out, "SPAN %" PRIu32 " insns=%" PRIu64 "\n", span_ids[k], span_insns[k]);
     }
     fprintf(out, "INSNS total=%" PRIu64 "\n", *insns_of(0));
     if (bad_marks > 0) {

@@ -4,7 +4,8 @@
 //! [`config::ModelConfig`] ([`plan`]). Stages follow the paper's figure: radar → camera → rvt →
 //! pool. See `DESIGN.md` and `CRN-SPEC.md` in the shared documentation for the contract.
 #![no_std]
-#![forbid(unsafe_code)]
+// `deny`, not `forbid`: `kernels::dsp` (inline assembly) is the one module that allows it.
+#![deny(unsafe_code)]
 #![deny(missing_docs)]
 #![cfg_attr(
     not(test),

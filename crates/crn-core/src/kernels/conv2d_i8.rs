@@ -17,6 +17,7 @@
 //!   the result is clamped from below at `zy` ([`saturate_i8_relu`]).
 
 use super::conv2d::Conv2d;
+use super::dsp::{splat16, Dsp, Native};
 use super::{Activation, Padding};
 use crate::quant::{
     check_accumulator, check_len, check_zero_point, requantize, saturate_i8, saturate_i8_relu, QuantError,
@@ -50,7 +51,18 @@ pub struct Conv2dI8Weights<'a> {
 /// Largest kernel size of the fast path (larger kernels run the specification).
 const MAX_K: usize = 16;
 
+/// Output pixels per block of [`conv2d_i8_dsp`] (one segment of an output row).
+const PX: usize = 4;
+
 impl Conv2dI8 {
+    /// Scratch words [`conv2d_i8_dsp`] needs: the packed columns of one block of 4 output
+    /// pixels, 2 words per pixel and group of 4 terms, `8·⌈in_ch·k²/4⌉` (4.5 KiB for 64 input
+    /// channels, 3×3).
+    pub const fn dsp_scratch_words(&self) -> usize {
+        let terms = self.geom.in_ch.saturating_mul(self.geom.k.saturating_mul(self.geom.k));
+        terms.div_ceil(4).saturating_mul(2 * PX)
+    }
+
     /// Checks geometry, lengths, zero points and the i32 accumulator bound.
     fn validate(&self, input: usize, w: &Conv2dI8Weights<'_>, out: usize) -> Result<()> {
         let p = &self.geom;
@@ -280,6 +292,196 @@ fn tiles(p: &Conv2dI8, k: usize, input: &[i8], w: &Conv2dI8Weights<'_>, out: &mu
     }
 }
 
+/// The int8 convolution on the DSP instructions ([`super::dsp`]): byte-identical to
+/// [`conv2d_i8_spec`] (property-tested on the host with the portable twin, checked on the
+/// Cortex-M7 under QEMU with the instructions).
+///
+/// `scratch` holds at least [`Conv2dI8::dsp_scratch_words`] words (else
+/// [`QuantError::ShapeMismatch`]); its contents on return are unspecified.
+///
+/// Structure (CMSIS-NN's `arm_convolve_s8` class, adapted to CHW): a block is 4 consecutive
+/// output pixels of one row. Its 4 columns (the `in_ch·k²` input values each pixel sees, in the
+/// specification's (ic, ky, kx) order, padding written out) are gathered once and packed: each
+/// group of 4 terms `x₀…x₃` of a pixel becomes 2 words of 16-bit lanes, `(x₀ − z_x, x₂ − z_x)`
+/// and `(x₁ − z_x, x₃ − z_x)`, by `SXTAB16` with the offset `−z_x` in both lanes (one
+/// instruction per word). Then every output channel runs over the groups: one 4-byte load of its
+/// weights, `SXTB16` and `SXTB16 ROR #8` give `(w₀, w₂)` and `(w₁, w₃)`, and 8 `SMLAD` add the 16
+/// products into the 4 pixels' accumulators (started at the bias). The columns are reused by
+/// every output channel, the widened weights by 4 pixels. A last partial group is zero-filled
+/// (weights 0, inputs `z_x`); a row's last block repeats its last pixel and stores only the
+/// real ones. Under the validated accumulator bound every order of summation is exact, hence
+/// the same bytes as the specification.
+pub fn conv2d_i8_dsp(
+    p: &Conv2dI8,
+    input: &[i8],
+    w: &Conv2dI8Weights<'_>,
+    scratch: &mut [u32],
+    out: &mut [i8],
+) -> Result<()> {
+    conv2d_i8_dsp_using::<Native>(p, input, w, scratch, out)
+}
+
+/// [`conv2d_i8_dsp`] on the operations `D` (e.g. [`super::dsp::Portable`] on a Cortex-M, to
+/// compare the instructions against their twin).
+pub fn conv2d_i8_dsp_using<D: Dsp>(
+    p: &Conv2dI8,
+    input: &[i8],
+    w: &Conv2dI8Weights<'_>,
+    scratch: &mut [u32],
+    out: &mut [i8],
+) -> Result<()> {
+    p.validate(input.len(), w, out.len())?;
+    let need = p.dsp_scratch_words();
+    let got = scratch.len();
+    let cols = scratch.get_mut(..need).ok_or(QuantError::ShapeMismatch { expected: need, got })?;
+    let g = &p.geom;
+    if g.k > MAX_K || g.out_ch == 0 || g.in_ch == 0 {
+        return conv2d_i8_spec(p, input, w, out);
+    }
+    match g.k {
+        1 => dsp_blocks::<D, 1>(p, input, w, cols, out),
+        3 => dsp_blocks::<D, 3>(p, input, w, cols, out),
+        _ => dsp_blocks::<D, 0>(p, input, w, cols, out),
+    }
+    Ok(())
+}
+
+/// Gathered raw input bytes of one block: per pixel, 4 kernel rows of `k` taps.
+type Raw = [[u8; 4 * MAX_K]; PX];
+
+/// Packs the first `groups` groups of 4 bytes of every pixel of `raw` into `cols` (8 words per
+/// group: per pixel `(x₀, x₂) − z_x`, `(x₁, x₃) − z_x`).
+#[inline(always)]
+fn pack_groups<D: Dsp>(raw: &Raw, groups: usize, offset: u32, cols: &mut [u32]) {
+    for (j, c) in cols.chunks_exact_mut(2 * PX).take(groups).enumerate() {
+        for (px, pair) in c.chunks_exact_mut(2).enumerate() {
+            let b = &raw[px][4 * j..4 * j + 4];
+            let v = u32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+            pair[0] = D::sxtab16(offset, v);
+            pair[1] = D::sxtab16_ror8(offset, v);
+        }
+    }
+}
+
+/// One group of 4 terms for 4 pixels: `w` holds 4 int8 weights, `c` the 8 packed column words.
+#[inline(always)]
+fn mac_group<D: Dsp>(acc: &mut [i32; PX], w: u32, c: &[u32]) {
+    let (w02, w13) = (D::sxtb16(w), D::sxtb16_ror8(w));
+    for (a, pair) in acc.iter_mut().zip(c.chunks_exact(2)) {
+        *a = D::smlad(D::smlad(*a, w02, pair[0]), w13, pair[1]);
+    }
+}
+
+/// Σ over all groups for one output channel and 4 pixels, started at `start`.
+#[inline(always)]
+fn dot_block<D: Dsp>(start: i32, weight: &[i8], cols: &[u32]) -> [i32; PX] {
+    let mut acc = [start; PX];
+    let full = weight.len() / 4;
+    let (Some((wf, wt)), Some((cf, ct))) =
+        (weight.split_at_checked(full * 4), cols.split_at_checked(full * 2 * PX))
+    else {
+        return acc;
+    };
+    D::mac_groups_x4(&mut acc, wf, cf);
+    if !wt.is_empty() {
+        let mut b = [0u8; 4];
+        for (d, &v) in b.iter_mut().zip(wt) {
+            *d = v as u8;
+        }
+        if let Some(c) = ct.get(..2 * PX) {
+            mac_group::<D>(&mut acc, u32::from_le_bytes(b), c);
+        }
+    }
+    acc
+}
+
+/// [`conv2d_i8_dsp`] for kernel size `KC` (0: the runtime `k`); geometry validated.
+#[inline(always)]
+fn dsp_blocks<D: Dsp, const KC: usize>(
+    p: &Conv2dI8,
+    input: &[i8],
+    w: &Conv2dI8Weights<'_>,
+    cols: &mut [u32],
+    out: &mut [i8],
+) {
+    let g = &p.geom;
+    let k = if KC == 0 { g.k } else { KC };
+    let (oh, ow) = g.out_hw();
+    let (s, pad) = (g.stride, g.pad as isize);
+    let (terms, rows, plane) = (g.in_ch * k * k, g.in_ch * k, g.in_h * g.in_w);
+    let zx = p.input_zero_point;
+    let offset = splat16(-zx);
+    let zx_byte = zx as i8 as u8;
+    // Input columns one block's pixels span in a row.
+    let span = (PX - 1) * s + k;
+    let mut raw: Raw = [[zx_byte; 4 * MAX_K]; PX];
+    for oy in 0..oh {
+        let iy0 = (oy * s) as isize - pad;
+        let rows_inside = iy0 >= 0 && iy0 as usize + k <= g.in_h;
+        let mut ox0 = 0;
+        while ox0 < ow {
+            let valid = (ow - ox0).min(PX);
+            // Column offset of each pixel from the block's first (the last pixel repeats).
+            let dx: [usize; PX] = core::array::from_fn(|i| i.min(valid - 1) * s);
+            let ix0 = (ox0 * s) as isize - pad;
+            let inside = rows_inside && ix0 >= 0 && ix0 as usize + span <= g.in_w;
+            // Gather and pack the columns, 4 kernel rows (ic, ky) at a time.
+            let (mut ic, mut ky) = (0, 0);
+            let mut r = 0;
+            let mut groups = 0;
+            while r < rows {
+                let quad = (rows - r).min(4);
+                for q in 0..quad {
+                    let taps = q * k..q * k + k;
+                    if inside {
+                        let at = ic * plane + (iy0 as usize + ky) * g.in_w + ix0 as usize;
+                        let seg = &input[at..at + span];
+                        for (px, row) in raw.iter_mut().enumerate() {
+                            for (d, &v) in row[taps.clone()].iter_mut().zip(&seg[dx[px]..dx[px] + k]) {
+                                *d = v as u8;
+                            }
+                        }
+                    } else {
+                        let y = source(iy0 + ky as isize, g.in_h, g.mode);
+                        for (px, row) in raw.iter_mut().enumerate() {
+                            for (kx, d) in row[taps.clone()].iter_mut().enumerate() {
+                                let x = source(ix0 + (dx[px] + kx) as isize, g.in_w, g.mode);
+                                *d = match (y, x) {
+                                    (Some(y), Some(x)) => input[ic * plane + y * g.in_w + x] as u8,
+                                    _ => zx_byte,
+                                };
+                            }
+                        }
+                    }
+                    ky += 1;
+                    if ky == k {
+                        (ic, ky) = (ic + 1, 0);
+                    }
+                }
+                let n = quad * k;
+                if quad < 4 {
+                    for row in raw.iter_mut() {
+                        row[n..4 * k].fill(zx_byte);
+                    }
+                }
+                let words = n.div_ceil(4);
+                pack_groups::<D>(&raw, words, offset, &mut cols[groups * 2 * PX..]);
+                groups += words;
+                r += 4;
+            }
+            for oc in 0..g.out_ch {
+                let acc = dot_block::<D>(w.bias[oc], &w.weight[oc * terms..][..terms], cols);
+                let rq = w.requant[oc];
+                let at = (oc * oh + oy) * ow + ox0;
+                for (o, &a) in out[at..at + valid].iter_mut().zip(&acc) {
+                    *o = p.finish(a, rq);
+                }
+            }
+            ox0 += PX;
+        }
+    }
+}
+
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
@@ -452,8 +654,8 @@ pub(crate) mod tests {
         #![proptest_config(ProptestConfig::with_cases(300))]
 
         #[test]
-        fn fast_matches_spec_byte_for_byte(
-            (in_ch, out_ch, in_h, in_w) in (1usize..5, 1usize..6, 1usize..9, 1usize..9),
+        fn fast_and_dsp_match_spec_byte_for_byte(
+            (in_ch, out_ch, in_h, in_w) in (1usize..7, 1usize..6, 1usize..12, 1usize..12),
             (k, stride, pad) in (1usize..6, 1usize..4, 0usize..3),
             (reflect, relu) in (any::<bool>(), any::<bool>()),
             (zx, zy) in (prop_oneof![Just(-128i32), Just(127), -128i32..=127], -128i32..=127),
@@ -484,7 +686,13 @@ pub(crate) mod tests {
             let mut fast = std::vec![1i8; out_ch * oh * ow];
             conv2d_i8_spec(&p, &input, &w, &mut spec).unwrap();
             conv2d_i8(&p, &input, &w, &mut fast).unwrap();
-            prop_assert_eq!(spec, fast);
+            prop_assert_eq!(&spec, &fast);
+            let mut dsp = std::vec![2i8; out_ch * oh * ow];
+            let mut scratch = std::vec![0xdead_beef_u32; p.dsp_scratch_words()];
+            conv2d_i8_dsp(&p, &input, &w, &mut scratch, &mut dsp).unwrap();
+            prop_assert_eq!(&spec, &dsp);
+            conv2d_i8_dsp_using::<super::super::dsp::Portable>(&p, &input, &w, &mut scratch, &mut dsp).unwrap();
+            prop_assert_eq!(&spec, &dsp);
         }
     }
 }

@@ -9,6 +9,7 @@
 //! byte for byte (property-tested).
 
 use super::conv2d_i8::smlad;
+use super::dsp::{splat16, Dsp, Native};
 use super::Activation;
 use crate::quant::{
     check_accumulator, check_len, check_zero_point, requantize, saturate_i8, saturate_i8_relu, QuantError,
@@ -120,6 +121,121 @@ pub fn linear_i8(
     Ok(())
 }
 
+/// Output rows per block of [`linear_i8_dsp`].
+const ROWS: usize = 4;
+
+/// Scratch words [`linear_i8_dsp`] needs for `n_in` inputs: the packed input vector, 2 words
+/// per group of 4 inputs, `2·⌈n_in/4⌉`.
+pub const fn linear_i8_dsp_scratch_words(n_in: usize) -> usize {
+    n_in.div_ceil(4).saturating_mul(2)
+}
+
+/// The int8 linear layer on the DSP instructions ([`super::dsp`]), byte-identical to
+/// [`linear_i8_spec`] (property-tested on the host with the portable twin, checked on the
+/// Cortex-M7 under QEMU with the instructions).
+///
+/// `scratch` holds at least [`linear_i8_dsp_scratch_words`]`(x.len())` words (else
+/// [`QuantError::ShapeMismatch`]); its contents on return are unspecified.
+///
+/// The input is packed once: each group of 4 inputs becomes the 16-bit lane pairs
+/// `(x₀ − z_x, x₂ − z_x)`, `(x₁ − z_x, x₃ − z_x)` (`SXTAB16` with the offset `−z_x`). Then 4
+/// output rows at a time run over the groups: per row one 4-byte load of its weights,
+/// `SXTB16` / `SXTB16 ROR #8`, and 2 `SMLAD`, the accumulators started at the bias. A last
+/// partial group is zero-filled; the last block repeats its last row and stores only the real
+/// ones.
+pub fn linear_i8_dsp(
+    p: &LinearI8,
+    x: &[i8],
+    weight: &[i8],
+    bias: &[i32],
+    requant: &[Requant],
+    scratch: &mut [u32],
+    y: &mut [i8],
+) -> Result<()> {
+    linear_i8_dsp_using::<Native>(p, x, weight, bias, requant, scratch, y)
+}
+
+/// Reads 4 int8 weights as one word (zero-filled past the end of `w`).
+#[inline(always)]
+fn word4(w: &[i8]) -> u32 {
+    match w {
+        [a, b, c, d, ..] => u32::from_le_bytes([*a as u8, *b as u8, *c as u8, *d as u8]),
+        _ => {
+            let mut b = [0u8; 4];
+            for (d, &v) in b.iter_mut().zip(w) {
+                *d = v as u8;
+            }
+            u32::from_le_bytes(b)
+        }
+    }
+}
+
+/// [`linear_i8_dsp`] on the operations `D` (e.g. [`super::dsp::Portable`] on a Cortex-M).
+pub fn linear_i8_dsp_using<D: Dsp>(
+    p: &LinearI8,
+    x: &[i8],
+    weight: &[i8],
+    bias: &[i32],
+    requant: &[Requant],
+    scratch: &mut [u32],
+    y: &mut [i8],
+) -> Result<()> {
+    p.validate(x, weight, bias, requant, y)?;
+    let (n_in, n_out) = (x.len(), y.len());
+    let need = linear_i8_dsp_scratch_words(n_in);
+    let got = scratch.len();
+    let cols = scratch.get_mut(..need).ok_or(QuantError::ShapeMismatch { expected: need, got })?;
+    if n_in == 0 || n_out == 0 {
+        return linear_i8_spec(p, x, weight, bias, requant, y);
+    }
+    let offset = splat16(-p.input_zero_point);
+    let zx_byte = p.input_zero_point as i8 as u8;
+    for (pair, xs) in cols.chunks_exact_mut(2).zip(x.chunks(4)) {
+        let mut b = [zx_byte; 4];
+        for (d, &v) in b.iter_mut().zip(xs) {
+            *d = v as u8;
+        }
+        let v = u32::from_le_bytes(b);
+        pair[0] = D::sxtab16(offset, v);
+        pair[1] = D::sxtab16_ror8(offset, v);
+    }
+    let mut o0 = 0;
+    while o0 < n_out {
+        let valid = (n_out - o0).min(ROWS);
+        let row = |i: usize| {
+            let o = o0 + i.min(valid - 1);
+            (o, &weight[o * n_in..][..n_in])
+        };
+        let (r0, r1, r2, r3) = (row(0), row(1), row(2), row(3));
+        let mut acc = [bias[r0.0], bias[r1.0], bias[r2.0], bias[r3.0]];
+        let full = n_in / 4 * 4;
+        let groups = r0.1[..full]
+            .chunks_exact(4)
+            .zip(r1.1[..full].chunks_exact(4))
+            .zip(r2.1[..full].chunks_exact(4).zip(r3.1[..full].chunks_exact(4)))
+            .zip(cols.chunks_exact(2));
+        for (((w0, w1), (w2, w3)), c) in groups {
+            for (a, w) in acc.iter_mut().zip([word4(w0), word4(w1), word4(w2), word4(w3)]) {
+                *a = D::smlad(D::smlad(*a, D::sxtb16(w), c[0]), D::sxtb16_ror8(w), c[1]);
+            }
+        }
+        if full < n_in {
+            if let Some(c) = cols.get(full / 2..full / 2 + 2) {
+                let tails = [&r0.1[full..], &r1.1[full..], &r2.1[full..], &r3.1[full..]];
+                for (a, t) in acc.iter_mut().zip(tails) {
+                    let w = word4(t);
+                    *a = D::smlad(D::smlad(*a, D::sxtb16(w), c[0]), D::sxtb16_ror8(w), c[1]);
+                }
+            }
+        }
+        for (i, &a) in acc.iter().enumerate().take(valid) {
+            y[o0 + i] = p.finish(a, requant[o0 + i]);
+        }
+        o0 += ROWS;
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -176,9 +292,9 @@ mod tests {
         #![proptest_config(ProptestConfig::with_cases(500))]
 
         #[test]
-        fn fast_matches_spec_byte_for_byte(
+        fn fast_and_dsp_match_spec_byte_for_byte(
             n_in in 0usize..40,
-            n_out in 1usize..9,
+            n_out in 1usize..12,
             (zx, zy) in (prop_oneof![Just(-128i32), Just(127), -128i32..=127], -128i32..=127),
             (relu, double) in (any::<bool>(), any::<bool>()),
             seed in any::<u64>(),
@@ -203,7 +319,14 @@ mod tests {
             let mut fast = std::vec![1i8; n_out];
             linear_i8_spec(&p, &x, &w, &bias, &rq, &mut spec).unwrap();
             linear_i8(&p, &x, &w, &bias, &rq, &mut fast).unwrap();
-            prop_assert_eq!(spec, fast);
+            prop_assert_eq!(&spec, &fast);
+            let mut dsp = std::vec![2i8; n_out];
+            let mut scratch = std::vec![0xdead_beef_u32; linear_i8_dsp_scratch_words(n_in)];
+            linear_i8_dsp(&p, &x, &w, &bias, &rq, &mut scratch, &mut dsp).unwrap();
+            prop_assert_eq!(&spec, &dsp);
+            linear_i8_dsp_using::<super::super::dsp::Portable>(&p, &x, &w, &bias, &rq, &mut scratch, &mut dsp)
+                .unwrap();
+            prop_assert_eq!(&spec, &dsp);
         }
     }
 }

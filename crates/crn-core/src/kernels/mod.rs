@@ -11,6 +11,9 @@ pub mod bilinear;
 pub mod conv2d;
 pub mod conv2d_i8;
 pub mod conv_transpose2d;
+// The one module of crn-core allowed `unsafe` (inline assembly of the DSP instructions).
+#[allow(unsafe_code)]
+pub mod dsp;
 pub mod layernorm;
 pub mod linear;
 pub mod linear_i8;
