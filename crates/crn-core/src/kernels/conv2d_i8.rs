@@ -429,6 +429,59 @@ fn dsp_blocks<D: Dsp, const KC: usize>(
             let (mut ic, mut ky) = (0, 0);
             let mut r = 0;
             let mut groups = 0;
+            // Interior blocks of the two shapes CRN runs most, stride 1: each kernel row read as
+            // one word (4 bytes; the 4th is not used by 3×3, so a byte beyond the receptive field
+            // must exist in the row), the 4 rows of a quad combined into the group words
+            // directly.
+            let words_fit = s == 1 && inside && ix0 as usize + span < g.in_w;
+            let read = |at: usize| match input.get(at..at + 4) {
+                Some(&[a, b, c, d]) => u32::from_le_bytes([a as u8, b as u8, c as u8, d as u8]),
+                _ => 0,
+            };
+            while KC == 3 && words_fit && rows - r >= 4 {
+                let mut at = [0usize; 4];
+                for a in at.iter_mut() {
+                    *a = ic * plane + (iy0 as usize + ky) * g.in_w + ix0 as usize;
+                    ky += 1;
+                    if ky == k {
+                        (ic, ky) = (ic + 1, 0);
+                    }
+                }
+                let Some(c) = cols.get_mut(groups * 2 * PX..(groups + 3) * 2 * PX) else { break };
+                for (px, &d) in dx.iter().enumerate() {
+                    let [r0, r1, r2, r3] =
+                        [read(at[0] + d), read(at[1] + d), read(at[2] + d), read(at[3] + d)];
+                    let g0 = (r0 & 0x00ff_ffff) | (r1 << 24);
+                    let g1 = ((r1 >> 8) & 0xffff) | (r2 << 16);
+                    let g2 = ((r2 >> 16) & 0xff) | (r3 << 8);
+                    for (j, v) in [g0, g1, g2].into_iter().enumerate() {
+                        c[j * 2 * PX + 2 * px] = D::sxtab16(offset, v);
+                        c[j * 2 * PX + 2 * px + 1] = D::sxtab16_ror8(offset, v);
+                    }
+                }
+                groups += 3;
+                r += 4;
+            }
+            // 1×1: 4 channels at the 4 (consecutive) pixels, one word per channel, transposed.
+            let pos0 = (iy0.max(0) as usize) * g.in_w + ix0.max(0) as usize;
+            while KC == 1 && s == 1 && inside && valid == PX && rows - r >= 4 {
+                let rw = [
+                    read(ic * plane + pos0),
+                    read((ic + 1) * plane + pos0),
+                    read((ic + 2) * plane + pos0),
+                    read((ic + 3) * plane + pos0),
+                ];
+                let Some(c) = cols.get_mut(groups * 2 * PX..(groups + 1) * 2 * PX) else { break };
+                for (px, pair) in c.chunks_exact_mut(2).enumerate() {
+                    let b = |w: u32| (w >> (8 * px)) & 0xff;
+                    let v = b(rw[0]) | b(rw[1]) << 8 | b(rw[2]) << 16 | b(rw[3]) << 24;
+                    pair[0] = D::sxtab16(offset, v);
+                    pair[1] = D::sxtab16_ror8(offset, v);
+                }
+                ic += 4;
+                groups += 1;
+                r += 4;
+            }
             while r < rows {
                 let quad = (rows - r).min(4);
                 for q in 0..quad {
@@ -612,6 +665,42 @@ pub(crate) mod tests {
                 1 => i8::MAX,
                 _ => (self.next() >> 13) as i8,
             }
+        }
+    }
+
+    #[test]
+    fn dsp_matches_spec_on_wide_layers() {
+        // Interior word-read paths (3×3 and 1×1, stride 1) need rows wider than the proptest's.
+        for (k, pad, stride, in_ch) in
+            [(3, 1, 1, 16), (3, 0, 1, 5), (1, 0, 1, 12), (3, 1, 2, 8), (1, 0, 1, 7)]
+        {
+            let g = Conv2d { act: Activation::Relu, ..geom(in_ch, 9, 23, 6, k, stride, pad) };
+            let p = Conv2dI8 {
+                geom: g,
+                input_zero_point: 127,
+                output_zero_point: -4,
+                rule: RoundingRule::SingleRoundHalfUp,
+            };
+            let mut rng = Rng(7 + k as u64);
+            let input: Vec<i8> = (0..in_ch * 9 * 23).map(|_| rng.int8()).collect();
+            let weight: Vec<i8> = (0..6 * in_ch * k * k).map(|_| rng.int8()).collect();
+            let bias = std::vec![-777i32, 0, 5, 100_000, -100_000, 1];
+            let requant = std::vec![Requant::new(P30 + 99, 8).unwrap(); 6];
+            let w = Conv2dI8Weights { weight: &weight, bias: &bias, requant: &requant };
+            let (oh, ow) = g.out_hw();
+            let mut spec = std::vec![0i8; 6 * oh * ow];
+            conv2d_i8_spec(&p, &input, &w, &mut spec).unwrap();
+            let mut dsp = std::vec![0i8; 6 * oh * ow];
+            let mut scratch = std::vec![0u32; p.dsp_scratch_words()];
+            conv2d_i8_dsp(&p, &input, &w, &mut scratch, &mut dsp).unwrap();
+            assert_eq!(spec, dsp, "k={k} pad={pad} stride={stride} in_ch={in_ch}");
+            assert!(spec.iter().any(|&v| v != spec[0]), "degenerate output");
+            // Too little scratch is a typed error.
+            let short = p.dsp_scratch_words() - 1;
+            assert!(matches!(
+                conv2d_i8_dsp(&p, &input, &w, &mut scratch[..short], &mut dsp),
+                Err(QuantError::ShapeMismatch { .. })
+            ));
         }
     }
 
