@@ -7,13 +7,18 @@
 //! the tensors one full run produced, and the bench then prints a table of medians:
 //! stage, GMAC, median ms, GMAC/s (median of the per-iteration times of all criterion calls,
 //! warm-up included; each time is the stage's own, between its begin and end hooks). `CRN_BENCH_QUICK=1` takes shorter samples.
+//!
+//! Every stage is timed in f32 and in f16 (the same weights converted, `docs/f16-contract.md`)
+//! back to back, and the table has the f16 / f32 ratio. `CRN_BENCH_CONFIG=<name>` benches
+//! another configuration (default `crn-r18`).
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use crn_benches::{Keep, Setup};
-use crn_core::config::{ModelConfig, CRN_R18};
+use crn_core::config::{ModelConfig, ALL_CONFIGS, CRN_R18};
 use crn_core::macs;
 use crn_core::pipeline::{Engine, ImageInput, Observer, Stage, StageRange, TensorName, STAGES};
 use crn_core::plan::plan;
+use crn_core::weights::blob::Precision;
 use crn_harness::aligned::AlignedBuf;
 use std::time::{Duration, Instant};
 
@@ -55,23 +60,41 @@ fn stage_macs(cfg: &ModelConfig, s: Stage) -> u64 {
 }
 
 fn frame(c: &mut Criterion) {
-    let cfg = CRN_R18;
+    let cfg = match std::env::var("CRN_BENCH_CONFIG") {
+        Ok(name) => {
+            **ALL_CONFIGS.iter().find(|c| c.name == name).expect("CRN_BENCH_CONFIG: unknown configuration")
+        }
+        Err(_) => CRN_R18,
+    };
     let quick = std::env::var_os("CRN_BENCH_QUICK").is_some();
-    let setup = Setup::new(&cfg);
-    let mut arena = AlignedBuf::zeroed(plan(&cfg).arena_bytes);
-    let mut engine = Engine::new(&cfg, setup.blob.as_bytes(), arena.as_bytes_mut()).expect("engine");
-    engine.set_calibration(&setup.scene.calib).expect("calibration");
     let images = crn_harness::images::raw_images(&cfg, 0);
-    let mut keep = Keep::new(&cfg);
-    let t0 = Instant::now();
-    engine
-        .run_with_images(&setup.inputs(), Some(ImageInput::Raw(&images)), StageRange::FROM_IMAGE, &mut keep)
-        .expect("full run");
-    let full_ms = t0.elapsed().as_secs_f64() * 1e3;
-    let inputs = keep.inputs(setup.inputs());
+    let precisions = [Precision::F32, Precision::F16];
+    let setups = precisions.map(|p| Setup::with_precision(&cfg, p));
+    let mut arenas = precisions.map(|_| AlignedBuf::zeroed(plan(&cfg).arena_bytes));
+    let mut full_ms = [0.0f64; 2];
+    let mut keeps = Vec::new();
+    let mut engines = Vec::new();
+    for ((setup, arena), ms) in setups.iter().zip(arenas.iter_mut()).zip(full_ms.iter_mut()) {
+        let mut engine = Engine::new(&cfg, setup.blob.as_bytes(), arena.as_bytes_mut()).expect("engine");
+        engine.set_calibration(&setup.scene.calib).expect("calibration");
+        let mut keep = Keep::new(&cfg);
+        let t0 = Instant::now();
+        engine
+            .run_with_images(
+                &setup.inputs(),
+                Some(ImageInput::Raw(&images)),
+                StageRange::FROM_IMAGE,
+                &mut keep,
+            )
+            .expect("full run");
+        *ms = t0.elapsed().as_secs_f64() * 1e3;
+        keeps.push(keep);
+        engines.push(engine);
+    }
+    let inputs: Vec<_> = keeps.iter().zip(&setups).map(|(k, s)| k.inputs(s.inputs())).collect();
 
     let mut medians = Vec::new();
-    let mut g = c.benchmark_group("crn-r18 frame (6 cameras)");
+    let mut g = c.benchmark_group(format!("{} frame ({} cameras)", cfg.name, cfg.cameras));
     let (samples, secs) = if quick { (10, 5) } else { (10, 30) };
     g.sample_size(samples).warm_up_time(Duration::from_secs(1)).measurement_time(Duration::from_secs(secs));
     for stage in STAGES {
@@ -81,39 +104,55 @@ fn frame(c: &mut Criterion) {
         let from = if stage == Stage::Temporal { Stage::Pool } else { stage };
         let range = StageRange::new(from, stage).expect("range");
         let image = if stage == Stage::Image { Some(ImageInput::Raw(&images)) } else { None };
-        let mut times = Vec::new();
-        g.bench_function(stage.name(), |b| {
-            b.iter_custom(|iters| {
-                let mut clock = StageClock { stage, began: None, spent: Duration::ZERO };
-                for _ in 0..iters {
-                    engine.run_with_images(&inputs, image, range, &mut clock).expect("run");
-                }
-                times.push(clock.spent.as_secs_f64() * 1e3 / iters as f64);
-                clock.spent
-            })
-        });
-        times.sort_by(|a, b| a.total_cmp(b));
-        medians.push((stage, times.get(times.len() / 2).copied().unwrap_or(f64::NAN)));
+        let mut pair = [f64::NAN; 2];
+        for (k, ((engine, inputs), p)) in engines.iter_mut().zip(&inputs).zip(precisions).enumerate() {
+            let mut times = Vec::new();
+            g.bench_function(format!("{} {p:?}", stage.name()), |b| {
+                b.iter_custom(|iters| {
+                    let mut clock = StageClock { stage, began: None, spent: Duration::ZERO };
+                    for _ in 0..iters {
+                        engine.run_with_images(inputs, image, range, &mut clock).expect("run");
+                    }
+                    times.push(clock.spent.as_secs_f64() * 1e3 / iters as f64);
+                    clock.spent
+                })
+            });
+            times.sort_by(|a, b| a.total_cmp(b));
+            pair[k] = times.get(times.len() / 2).copied().unwrap_or(f64::NAN);
+        }
+        medians.push((stage, pair));
     }
     g.finish();
 
     println!(
-        "\ncrn-r18, one frame, 6 cameras (medians of the criterion samples; first full run {full_ms:.0} ms)"
+        "\n{}, one frame, {} cameras (medians of the criterion samples; first full run f32 {:.0} ms, f16 {:.0} ms)",
+        cfg.name, cfg.cameras, full_ms[0], full_ms[1]
     );
-    println!("| stage | GMAC | median ms | GMAC/s |");
-    println!("|---|---:|---:|---:|");
-    let (mut total_ms, mut total_macs) = (0.0, 0u64);
+    println!("| stage | GMAC | f32 median ms | f32 GMAC/s | f16 median ms | f16 / f32 |");
+    println!("|---|---:|---:|---:|---:|---:|");
+    let (mut total, mut total_macs) = ([0.0f64; 2], 0u64);
     for (s, ms) in medians {
         let m = stage_macs(&cfg, s);
-        total_ms += ms;
+        total[0] += ms[0];
+        total[1] += ms[1];
         total_macs += m;
-        let rate = if m == 0 { "—".to_string() } else { format!("{:.2}", m as f64 / 1e9 / (ms / 1e3)) };
-        println!("| {} | {:.2} | {ms:.1} | {rate} |", s.name(), m as f64 / 1e9);
+        let rate = if m == 0 { "—".to_string() } else { format!("{:.2}", m as f64 / 1e9 / (ms[0] / 1e3)) };
+        println!(
+            "| {} | {:.2} | {:.1} | {rate} | {:.1} | {:.2} |",
+            s.name(),
+            m as f64 / 1e9,
+            ms[0],
+            ms[1],
+            ms[1] / ms[0]
+        );
     }
     println!(
-        "| sum | {:.2} | {total_ms:.1} | {:.2} |",
+        "| sum | {:.2} | {:.1} | {:.2} | {:.1} | {:.2} |",
         total_macs as f64 / 1e9,
-        total_macs as f64 / 1e9 / (total_ms / 1e3)
+        total[0],
+        total_macs as f64 / 1e9 / (total[0] / 1e3),
+        total[1],
+        total[1] / total[0]
     );
 }
 

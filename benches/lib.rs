@@ -21,8 +21,13 @@ pub struct Setup {
 impl Setup {
     /// Weights and scene of `cfg` (panics on a harness bug: benches have no error path).
     pub fn new(cfg: &ModelConfig) -> Self {
+        Self::with_precision(cfg, crn_core::weights::blob::Precision::F32)
+    }
+
+    /// The same weights converted to a float `precision` (f32 or f16).
+    pub fn with_precision(cfg: &ModelConfig, precision: crn_core::weights::blob::Precision) -> Self {
         let sd = synthetic_weights::synthetic_state_dict(cfg, 0);
-        let blob = AlignedBuf::new(&checkpoint::convert(cfg, &sd).expect("convert"));
+        let blob = AlignedBuf::new(&checkpoint::convert_to(cfg, &sd, precision).expect("convert"));
         Setup { blob, scene: scene::synthetic_scene(cfg, 0) }
     }
 
