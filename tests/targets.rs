@@ -353,6 +353,31 @@ fn run_with_timeout(
     Ok((code, read(&out_path), read(&err_path), wall))
 }
 
+/// The manifest's QEMU command for `elf` (`{elf}`, `{plugin}`, `{plugin_out}` filled in), with
+/// the plugin arguments when a plugin is available and the manifest has them; also the plugin's
+/// report file `<results>/<stem>.insns.txt` (removed first) and whether the plugin is on.
+fn qemu_command(
+    m: &Manifest,
+    elf: &Path,
+    plugin: Option<&Path>,
+    results: &Path,
+    stem: &str,
+) -> (Vec<String>, PathBuf, bool) {
+    let plugin_out = results.join(format!("{stem}.insns.txt"));
+    let _ = fs::remove_file(&plugin_out);
+    let fill = |a: &String| {
+        a.replace("{elf}", &elf.display().to_string())
+            .replace("{plugin}", &plugin.map(|p| p.display().to_string()).unwrap_or_default())
+            .replace("{plugin_out}", &plugin_out.display().to_string())
+    };
+    let mut cmd: Vec<String> = m.qemu.iter().map(fill).collect();
+    let with_plugin = plugin.is_some() && !m.plugin.is_empty();
+    if with_plugin {
+        cmd.extend(m.plugin.iter().map(fill));
+    }
+    (cmd, plugin_out, with_plugin)
+}
+
 /// Builds, runs and checks one target/config; writes its JSON. Returns the failures.
 fn check(m: &Manifest, config: &str, plugin: Option<&Path>, results: &Path) -> Vec<String> {
     let tag = format!("{}/{config}", m.name);
@@ -376,18 +401,7 @@ fn check(m: &Manifest, config: &str, plugin: Option<&Path>, results: &Path) -> V
         Err(e) => return vec![format!("{tag}: {e}")],
     };
     let stem = format!("{}-{config}", m.name);
-    let plugin_out = results.join(format!("{stem}.insns.txt"));
-    let _ = fs::remove_file(&plugin_out);
-    let fill = |a: &String| {
-        a.replace("{elf}", &elf.display().to_string())
-            .replace("{plugin}", &plugin.map(|p| p.display().to_string()).unwrap_or_default())
-            .replace("{plugin_out}", &plugin_out.display().to_string())
-    };
-    let mut cmd: Vec<String> = m.qemu.iter().map(fill).collect();
-    let with_plugin = plugin.is_some() && !m.plugin.is_empty();
-    if with_plugin {
-        cmd.extend(m.plugin.iter().map(fill));
-    }
+    let (cmd, plugin_out, with_plugin) = qemu_command(m, &elf, plugin, results, &stem);
     let (code, stdout, stderr, wall) = match run_with_timeout(&cmd, m.timeout, &results.join(&stem)) {
         Ok(r) => r,
         Err(e) => return vec![format!("{tag}: {e}")],
@@ -569,88 +583,50 @@ fn plugin_stage_names_follow_the_engine_stages() {
     assert_eq!(reported, want);
 }
 
-/// The kernel benchmark's data stream (`targets/cortex-m7/src/kernels.rs` has the same one;
-/// a difference shows as a host/target CRC mismatch).
-struct BenchRng(u64);
-
-impl BenchRng {
-    fn next(&mut self) -> u64 {
-        self.0 ^= self.0 << 13;
-        self.0 ^= self.0 >> 7;
-        self.0 ^= self.0 << 17;
-        self.0
-    }
-    fn int8(&mut self) -> i8 {
-        (self.next() >> 24) as i8
-    }
-    fn bias(&mut self) -> i32 {
-        (self.next() % 200_001) as i32 - 100_000
-    }
-    fn requant(&mut self) -> crn_core::quant::Requant {
-        let m = (1 << 30) + (self.next() % (1 << 30)) as i32;
-        crn_core::quant::Requant::new(m, 9 + (self.next() % 3) as i32).expect("valid pair")
-    }
-}
-
-/// CRC32 of the host's specification output for one `LAYER` line of the kernel benchmark
-/// (zero points −7 and 3, ReLU and zero padding for convolutions, double rounding for 1×1).
-fn bench_host_crc(f: &BTreeMap<&str, &str>) -> Result<u32, String> {
-    use crn_core::kernels::conv2d::Conv2d;
-    use crn_core::kernels::conv2d_i8::{conv2d_i8_spec, Conv2dI8, Conv2dI8Weights};
-    use crn_core::kernels::linear_i8::{linear_i8_spec, LinearI8};
-    use crn_core::kernels::{Activation, Padding};
-    use crn_core::quant::RoundingRule;
-    let get = |k: &str| -> Result<usize, String> {
-        f.get(k).and_then(|v| v.parse().ok()).ok_or_else(|| format!("LAYER without {k}"))
+/// CRC32 of the host's specification output for the kernel benchmark layer `name`, on the data
+/// of `seed` (`crn_core::kernels::bench`, the definition the firmware runs). The firmware's
+/// `LAYER` fields must agree with that definition.
+fn bench_host_crc(name: &str, f: &BTreeMap<&str, &str>) -> Result<u32, String> {
+    use crn_core::kernels::bench::{bench_fill, BenchKind, BENCH_LAYERS};
+    use crn_core::kernels::conv2d_i8::{conv2d_i8_spec, Conv2dI8Weights};
+    use crn_core::kernels::linear_i8::linear_i8_spec;
+    use crn_core::quant::Requant;
+    let (_, kind) = *BENCH_LAYERS.iter().find(|(n, _)| *n == name).ok_or("not a benchmark layer")?;
+    let field = |k: &str| f.get(k).and_then(|v| v.parse::<usize>().ok());
+    let s = kind.sizes();
+    let shape_ok = match kind {
+        BenchKind::Conv { in_ch, out_ch, in_h, in_w, k, stride, pad } => [
+            ("in_ch", in_ch),
+            ("out_ch", out_ch),
+            ("in_h", in_h),
+            ("in_w", in_w),
+            ("k", k),
+            ("stride", stride),
+            ("pad", pad),
+        ]
+        .iter()
+        .all(|&(key, v)| field(key) == Some(v)),
+        BenchKind::Linear { n_in, n_out } => field("n_in") == Some(n_in) && field("n_out") == Some(n_out),
     };
-    let mut rng = BenchRng(get("seed")? as u64);
-    let bytes = |v: &[i8]| v.iter().map(|&b| b as u8).collect::<Vec<u8>>();
-    match f.get("kind").copied() {
-        Some("conv") => {
-            let (in_ch, out_ch, in_h, in_w) = (get("in_ch")?, get("out_ch")?, get("in_h")?, get("in_w")?);
-            let (k, stride, pad) = (get("k")?, get("stride")?, get("pad")?);
-            let geom = Conv2d {
-                in_ch,
-                in_h,
-                in_w,
-                out_ch,
-                k,
-                stride,
-                pad,
-                mode: Padding::Zeros,
-                act: Activation::Relu,
-            };
-            let rule = if k == 1 { RoundingRule::DoubleRounding } else { RoundingRule::SingleRoundHalfUp };
-            let p = Conv2dI8 { geom, input_zero_point: -7, output_zero_point: 3, rule };
-            let input: Vec<i8> = (0..in_ch * in_h * in_w).map(|_| rng.int8()).collect();
-            let weight: Vec<i8> = (0..out_ch * in_ch * k * k).map(|_| rng.int8()).collect();
-            let bias: Vec<i32> = (0..out_ch).map(|_| rng.bias()).collect();
-            let requant: Vec<_> = (0..out_ch).map(|_| rng.requant()).collect();
-            let (oh, ow) = geom.out_hw();
-            let mut out = vec![0i8; out_ch * oh * ow];
-            let w = Conv2dI8Weights { weight: &weight, bias: &bias, requant: &requant };
-            conv2d_i8_spec(&p, &input, &w, &mut out).map_err(|e| format!("host conv: {e:?}"))?;
-            Ok(crn_core::weights::blob::crc32(&bytes(&out)))
-        }
-        Some("linear") => {
-            let (n_in, n_out) = (get("n_in")?, get("n_out")?);
-            let p = LinearI8 {
-                input_zero_point: -7,
-                output_zero_point: 3,
-                act: Activation::None,
-                rule: RoundingRule::SingleRoundHalfUp,
-            };
-            let x: Vec<i8> = (0..n_in).map(|_| rng.int8()).collect();
-            let weight: Vec<i8> = (0..n_in * n_out).map(|_| rng.int8()).collect();
-            let bias: Vec<i32> = (0..n_out).map(|_| rng.bias()).collect();
-            let requant: Vec<_> = (0..n_out).map(|_| rng.requant()).collect();
-            let mut y = vec![0i8; n_out];
-            linear_i8_spec(&p, &x, &weight, &bias, &requant, &mut y)
-                .map_err(|e| format!("host linear: {e:?}"))?;
-            Ok(crn_core::weights::blob::crc32(&bytes(&y)))
-        }
-        other => Err(format!("LAYER kind {other:?}")),
+    if !shape_ok || field("macs") != Some(s.macs) {
+        return Err(format!("LAYER fields {f:?} differ from the shared definition {kind:?}"));
     }
+    let seed = field("seed").ok_or("LAYER without seed")? as u64;
+    let (mut input, mut weight) = (vec![0i8; s.input], vec![0i8; s.weight]);
+    let (mut bias, mut requant) = (vec![0i32; s.channels], vec![Requant::ZERO; s.channels]);
+    bench_fill(seed, &mut input, &mut weight, &mut bias, &mut requant).map_err(|e| format!("{e:?}"))?;
+    let mut out = vec![0i8; s.output];
+    let r = match (kind.conv(), kind.linear()) {
+        (Some(p), _) => {
+            let w = Conv2dI8Weights { weight: &weight, bias: &bias, requant: &requant };
+            conv2d_i8_spec(&p, &input, &w, &mut out)
+        }
+        (None, Some(p)) => linear_i8_spec(&p, &input, &weight, &bias, &requant, &mut out),
+        (None, None) => return Err("neither conv nor linear".into()),
+    };
+    r.map_err(|e| format!("host spec: {e:?}"))?;
+    let bytes: Vec<u8> = out.iter().map(|&b| b as u8).collect();
+    Ok(crn_core::weights::blob::crc32(&bytes))
 }
 
 /// Builds and runs the kernel benchmark of `m`; returns the failures. Prints the
@@ -671,17 +647,7 @@ fn check_kernel_bench(
         Err(e) => return vec![format!("{tag}: {e}")],
     };
     let stem = format!("{}-kernels", m.name);
-    let plugin_out = results.join(format!("{stem}.insns.txt"));
-    let _ = fs::remove_file(&plugin_out);
-    let fill = |a: &String| {
-        a.replace("{elf}", &elf.display().to_string())
-            .replace("{plugin}", &plugin.map(|p| p.display().to_string()).unwrap_or_default())
-            .replace("{plugin_out}", &plugin_out.display().to_string())
-    };
-    let mut cmd: Vec<String> = m.qemu.iter().map(fill).collect();
-    if plugin.is_some() {
-        cmd.extend(m.plugin.iter().map(fill));
-    }
+    let (cmd, plugin_out, _) = qemu_command(m, &elf, plugin, results, &stem);
     let (code, stdout, stderr, wall) = match run_with_timeout(&cmd, timeout, &results.join(&stem)) {
         Ok(r) => r,
         Err(e) => return vec![format!("{tag}: {e}")],
@@ -715,7 +681,7 @@ fn check_kernel_bench(
             Some("LAYER") => {
                 let name = words.next().unwrap_or("?").to_string();
                 let f = fields(words);
-                let host = bench_host_crc(&f).map_err(|e| fail(format!("{name}: {e}"))).ok();
+                let host = bench_host_crc(&name, &f).map_err(|e| fail(format!("{name}: {e}"))).ok();
                 layers.push((name, num(f.get("macs")).unwrap_or(0), host));
             }
             Some("RUN") => {

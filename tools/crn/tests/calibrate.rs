@@ -3,24 +3,15 @@
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
-use std::process::Command;
 
 use crn_harness::calibration::{CalibrationFile, HISTOGRAM_BINS};
 use crn_harness::tensor::read_safetensors;
 
-fn crn(args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_crn")).args(args).output().expect("run crn");
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stdout).into(),
-        String::from_utf8_lossy(&out.stderr).into(),
-    )
-}
+mod common;
+use common::crn;
 
 fn tmp(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("crn-calibrate-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir.join(name)
+    common::tmp_in("crn-calibrate", name)
 }
 
 /// Exact nearest-rank percentiles (`k = ⌈p/100·n⌉`, `p_hi = x_(k)`, `p_lo = x_(n+1−k)`).

@@ -2,23 +2,14 @@
 //! stage, and the error messages users see.
 
 use std::path::PathBuf;
-use std::process::Command;
 
 use crn_harness::tensor::{read_safetensors, write_safetensors};
 
-fn crn(args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_crn")).args(args).output().expect("run crn");
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stdout).into(),
-        String::from_utf8_lossy(&out.stderr).into(),
-    )
-}
+mod common;
+use common::crn;
 
 fn tmp(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("crn-cli-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir.join(name)
+    common::tmp_in("crn-cli", name)
 }
 
 #[test]

@@ -7,6 +7,7 @@
 //! conv weights IOHW, linear weights `[out][in]`.
 
 pub mod activation;
+pub mod bench;
 pub mod bilinear;
 pub mod conv2d;
 pub mod conv2d_i8;
