@@ -20,7 +20,7 @@ use std::time::{Duration, Instant};
 
 use crn_core::pipeline::{Stage, StageRange};
 use crn_core::plan::plan;
-use crn_harness::fixture::{fixture, host_crcs};
+use crn_harness::fixture::{fixture_with, host_crcs, parse_fw_config, precision_name};
 use serde_json::{json, Value};
 
 /// Seed of the embedded fixture (the firmware build scripts use the same).
@@ -381,8 +381,8 @@ fn qemu_command(
 /// Builds, runs and checks one target/config; writes its JSON. Returns the failures.
 fn check(m: &Manifest, config: &str, plugin: Option<&Path>, results: &Path) -> Vec<String> {
     let tag = format!("{}/{config}", m.name);
-    let Some(cfg) = crn_core::config::by_name(config) else {
-        return vec![format!("{tag}: unknown configuration {config}")];
+    let Some((cfg, precision)) = parse_fw_config(config) else {
+        return vec![format!("{tag}: unknown configuration {config} (a name, optionally @f16)")];
     };
     let to_name = m.to.get(config).map(String::as_str).unwrap_or("decode");
     let Some(to) = Stage::from_name(to_name) else {
@@ -392,7 +392,7 @@ fn check(m: &Manifest, config: &str, plugin: Option<&Path>, results: &Path) -> V
     let Ok(range) = StageRange::new(from, to) else {
         return vec![format!("{tag}: empty stage range {from:?}..{to:?}")];
     };
-    let host: Vec<(String, u32)> = match host_crcs(&fixture(cfg, SEED), range) {
+    let host: Vec<(String, u32)> = match host_crcs(&fixture_with(cfg, SEED, precision), range) {
         Ok(c) => c,
         Err(e) => return vec![format!("{tag}: host run failed: {e}")],
     };
@@ -425,7 +425,9 @@ fn check(m: &Manifest, config: &str, plugin: Option<&Path>, results: &Path) -> V
     if proto.done != Some(0) {
         fail(format!("no `DONE status=0` (got {:?})", proto.done));
     }
-    for (k, want) in [("target", m.name.as_str()), ("config", config), ("precision", "f32")] {
+    for (k, want) in
+        [("target", m.name.as_str()), ("config", cfg.name), ("precision", precision_name(precision))]
+    {
         if proto.banner.get(k).map(String::as_str) != Some(want) {
             fail(format!("banner {k}={:?}, expected {want}", proto.banner.get(k)));
         }

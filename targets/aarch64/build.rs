@@ -15,26 +15,30 @@ fn main() {
     println!("cargo:rerun-if-changed=build.rs");
     println!("cargo:rerun-if-changed=link.x");
 
+    // A configuration name, optionally `@f16` for the f16 blob of the same weights.
     let name = env::var("CRN_FW_CONFIG").unwrap_or_else(|_| "tiny".to_string());
-    let Some(index) = ALL_CONFIGS.iter().position(|c| c.name == name) else {
+    let Some((cfg, precision)) = crn_harness::fixture::parse_fw_config(&name) else {
         let names: Vec<&str> = ALL_CONFIGS.iter().map(|c| c.name).collect();
-        panic!("CRN_FW_CONFIG={name:?} is not a configuration; one of {names:?}");
+        panic!("CRN_FW_CONFIG={name:?} is not a configuration (optionally @f16); one of {names:?}");
     };
-    let cfg = ALL_CONFIGS[index];
+    let index = ALL_CONFIGS.iter().position(|c| c.name == cfg.name).expect("listed configuration");
+    let precision_name = crn_harness::fixture::precision_name(precision);
 
     // The last stage the firmware runs (`CRN_FW_TO`, a stage name; default decode).
     let to_name = env::var("CRN_FW_TO").unwrap_or_else(|_| "decode".to_string());
     let to = crn_core::pipeline::Stage::from_name(&to_name)
         .unwrap_or_else(|| panic!("CRN_FW_TO={to_name}: not a stage name"));
     let out = PathBuf::from(env::var_os("OUT_DIR").expect("OUT_DIR"));
-    let fixture = crn_harness::fixture::fixture(cfg, 0);
+    let fixture = crn_harness::fixture::fixture_with(cfg, 0, precision);
     crn_harness::fixture::write_fixture(&fixture, &out, to)
         .unwrap_or_else(|e| panic!("writing the {name} fixture into {}: {e}", out.display()));
     let config_rs = format!(
         "/// The configuration this firmware runs (`CRN_FW_CONFIG={name}`).\n\
          pub const CFG: crn_core::ModelConfig = *crn_core::config::ALL_CONFIGS[{index}];\n\
          /// The last stage run (`CRN_FW_TO`).\n\
-         pub const TO: crn_core::pipeline::Stage = crn_core::pipeline::Stage::{to:?};\n"
+         pub const TO: crn_core::pipeline::Stage = crn_core::pipeline::Stage::{to:?};\n\
+         /// The blob's precision (`CRN_FW_CONFIG` suffix `@f16`).\n\
+         pub const PRECISION: &str = {precision_name:?};\n"
     );
     fs::write(out.join("config.rs"), config_rs).expect("writing config.rs");
 

@@ -20,6 +20,7 @@ use crn_core::config::ModelConfig;
 use crn_core::input::{CameraCalib, RadarPoint};
 use crn_core::pipeline::{CrcObserver, Engine, FrameInputs, ImageInput, Stage, StageRange};
 use crn_core::plan::plan;
+use crn_core::weights::blob::Precision;
 
 use crate::aligned::AlignedBuf;
 use crate::{checkpoint, scene, synthetic_weights};
@@ -41,11 +42,38 @@ pub struct Fixture {
     pub raw_images: Vec<u8>,
 }
 
-/// The built-in synthetic weights and scene of `seed`.
+/// The built-in synthetic weights (f32 blob) and scene of `seed`.
 pub fn fixture(cfg: &ModelConfig, seed: u64) -> Fixture {
+    fixture_with(cfg, seed, Precision::F32)
+}
+
+/// A firmware configuration string: a configuration name, optionally with `@f16` for the f16
+/// blob of the same weights (`tiny@f16`). `None` for an unknown name or precision.
+pub fn parse_fw_config(s: &str) -> Option<(&'static ModelConfig, Precision)> {
+    let (name, precision) = match s.split_once('@') {
+        None => (s, Precision::F32),
+        Some((n, "f32")) => (n, Precision::F32),
+        Some((n, "f16")) => (n, Precision::F16),
+        Some(_) => return None,
+    };
+    crn_core::config::by_name(name).map(|c| (c, precision))
+}
+
+/// `f32` or `f16` (the firmware banner's word for the blob's precision).
+pub fn precision_name(p: Precision) -> &'static str {
+    match p {
+        Precision::F32 => "f32",
+        Precision::F16 => "f16",
+        Precision::Int8 => "int8",
+    }
+}
+
+/// Like [`fixture`], with the weights converted to a float `precision` (f32 or f16).
+pub fn fixture_with(cfg: &ModelConfig, seed: u64, precision: Precision) -> Fixture {
     let sd = synthetic_weights::synthetic_state_dict(cfg, seed);
     // The synthetic state dict always matches the manifest; a failure is a harness bug.
-    let blob = checkpoint::convert(cfg, &sd).unwrap_or_else(|r| panic!("synthetic weights: {r}"));
+    let blob =
+        checkpoint::convert_to(cfg, &sd, precision).unwrap_or_else(|r| panic!("synthetic weights: {r}"));
     let sc = scene::synthetic_scene(cfg, seed);
     let raw_images = crate::images::raw_images(cfg, seed);
     Fixture { cfg: *cfg, blob, neck: sc.neck.data, points: sc.radar_points, calib: sc.calib, raw_images }

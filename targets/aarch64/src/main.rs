@@ -5,7 +5,7 @@
 //! UART (see README.md):
 //!
 //! ```text
-//! CRN-FW target=aarch64 config=<name> precision=f32
+//! CRN-FW target=aarch64 config=<name> precision=<f32|f16>
 //! ARENA bytes=<n>
 //! STAGE <lut|image|camera|…|decode> insns=<n>
 //! CRC <tensor> <crc32, 8 hex digits>
@@ -160,7 +160,7 @@ impl core::fmt::Display for Failure {
 /// The firmware's main: prints the protocol and returns the exit status.
 fn run(arena: &'static mut [u8]) -> u32 {
     let mut out = Uart;
-    let _ = writeln!(out, "CRN-FW target=aarch64 config={} precision=f32", CFG.name);
+    let _ = writeln!(out, "CRN-FW target=aarch64 config={} precision={}", CFG.name, config::PRECISION);
     let _ = writeln!(out, "ARENA bytes={}", plan(&CFG).arena_bytes);
     match frame(arena, &mut out) {
         Ok(()) => {

@@ -7,7 +7,7 @@
 //! semihosting (one line each; see `targets/README.md`):
 //!
 //! ```text
-//! CRN-FW target=cortex-m7 config=tiny precision=f32
+//! CRN-FW target=cortex-m7 config=tiny precision=f32   (f16 for a `tiny@f16` build)
 //! ARENA bytes=<n>
 //! CRC <tensor> <crc32, 8 hex digits>      one per stage output, production order
 //! CRC detections <crc32>                  the decoded detections (CrcObserver byte layout)
@@ -129,7 +129,7 @@ fn calibration() -> Result<[CameraCalib; MAX_CAMERAS], FwError> {
 }
 
 fn run() -> Result<(), FwError> {
-    line!("CRN-FW target={TARGET} config={CONFIG_NAME} precision=f32");
+    line!("CRN-FW target={TARGET} config={CONFIG_NAME} precision={}", config::PRECISION);
     line!("ARENA bytes={}", PLAN.arena_bytes);
 
     let neck: &[f32] = bytemuck::try_cast_slice(&NECK.0).map_err(|_| FwError::Fixture("neck.bin"))?;
