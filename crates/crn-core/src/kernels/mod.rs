@@ -12,6 +12,7 @@ pub mod bilinear;
 pub mod conv2d;
 pub mod conv2d_i8;
 pub mod conv_transpose2d;
+pub mod conv_transpose2d_i8;
 // The one module of crn-core allowed `unsafe` (inline assembly of the DSP instructions).
 #[allow(unsafe_code)]
 pub mod dsp;

@@ -17,6 +17,7 @@
 //! The scale floats ([`QParams::scale`], [`Requant::from_scale`]) are host-side only: they are
 //! used when weights are converted, never by a kernel at run time.
 
+pub mod add;
 pub mod sampling;
 pub mod tables;
 
@@ -28,7 +29,8 @@ pub enum QuantError {
     ScaleInvalid,
     /// A real multiplier is ≥ 2^31: no (M, shift) pair with shift ≥ −31 represents it.
     ScaleTooLarge,
-    /// A multiplier outside {0} ∪ [2^30, 2^31), or a shift outside [−31, 31].
+    /// A multiplier outside {0} ∪ [2^30, 2^31), or a shift outside [−31, 31]; for
+    /// [`add::AddI8`], a negative multiplier or a shift above 62.
     RequantInvalid,
     /// A zero point outside [−128, 127].
     ZeroPointInvalid,
