@@ -8,9 +8,11 @@
 //! stage, GMAC, median ms, GMAC/s (median of the per-iteration times of all criterion calls,
 //! warm-up included; each time is the stage's own, between its begin and end hooks). `CRN_BENCH_QUICK=1` takes shorter samples.
 //!
-//! Every stage is timed in f32 and in f16 (the same weights converted, `docs/f16-contract.md`)
-//! back to back, and the table has the f16 / f32 ratio. `CRN_BENCH_CONFIG=<name>` benches
-//! another configuration (default `crn-r18`).
+//! Every stage is timed in f32, f16 (the same weights converted, `docs/f16-contract.md`) and
+//! int8 (the same weights quantized, calibrated on the synthetic sequence of seed 1;
+//! `docs/int8-contract.md` §14: only the head is int8 today, the stages before it run f16) back
+//! to back, and the table has the f16 / f32 and int8 / f32 ratios. `CRN_BENCH_CONFIG=<name>`
+//! benches another configuration (default `crn-r18`).
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use crn_benches::{Keep, Setup};
@@ -68,10 +70,10 @@ fn frame(c: &mut Criterion) {
     };
     let quick = std::env::var_os("CRN_BENCH_QUICK").is_some();
     let images = crn_harness::images::raw_images(&cfg, 0);
-    let precisions = [Precision::F32, Precision::F16];
+    let precisions = [Precision::F32, Precision::F16, Precision::Int8];
     let setups = precisions.map(|p| Setup::with_precision(&cfg, p));
     let mut arenas = precisions.map(|_| AlignedBuf::zeroed(plan(&cfg).arena_bytes));
-    let mut full_ms = [0.0f64; 2];
+    let mut full_ms = [0.0f64; 3];
     let mut keeps = Vec::new();
     let mut engines = Vec::new();
     for ((setup, arena), ms) in setups.iter().zip(arenas.iter_mut()).zip(full_ms.iter_mut()) {
@@ -104,7 +106,7 @@ fn frame(c: &mut Criterion) {
         let from = if stage == Stage::Temporal { Stage::Pool } else { stage };
         let range = StageRange::new(from, stage).expect("range");
         let image = if stage == Stage::Image { Some(ImageInput::Raw(&images)) } else { None };
-        let mut pair = [f64::NAN; 2];
+        let mut pair = [f64::NAN; 3];
         for (k, ((engine, inputs), p)) in engines.iter_mut().zip(&inputs).zip(precisions).enumerate() {
             let mut times = Vec::new();
             g.bench_function(format!("{} {p:?}", stage.name()), |b| {
@@ -125,34 +127,39 @@ fn frame(c: &mut Criterion) {
     g.finish();
 
     println!(
-        "\n{}, one frame, {} cameras (medians of the criterion samples; first full run f32 {:.0} ms, f16 {:.0} ms)",
-        cfg.name, cfg.cameras, full_ms[0], full_ms[1]
+        "\n{}, one frame, {} cameras (medians of the criterion samples; first full run f32 {:.0} ms, f16 {:.0} ms, int8 {:.0} ms)",
+        cfg.name, cfg.cameras, full_ms[0], full_ms[1], full_ms[2]
     );
-    println!("| stage | GMAC | f32 median ms | f32 GMAC/s | f16 median ms | f16 / f32 |");
-    println!("|---|---:|---:|---:|---:|---:|");
-    let (mut total, mut total_macs) = ([0.0f64; 2], 0u64);
+    println!("| stage | GMAC | f32 median ms | f32 GMAC/s | f16 median ms | f16 / f32 | int8 median ms | int8 / f32 |");
+    println!("|---|---:|---:|---:|---:|---:|---:|---:|");
+    let (mut total, mut total_macs) = ([0.0f64; 3], 0u64);
     for (s, ms) in medians {
         let m = stage_macs(&cfg, s);
-        total[0] += ms[0];
-        total[1] += ms[1];
+        for (t, v) in total.iter_mut().zip(ms) {
+            *t += v;
+        }
         total_macs += m;
         let rate = if m == 0 { "—".to_string() } else { format!("{:.2}", m as f64 / 1e9 / (ms[0] / 1e3)) };
         println!(
-            "| {} | {:.2} | {:.1} | {rate} | {:.1} | {:.2} |",
+            "| {} | {:.2} | {:.1} | {rate} | {:.1} | {:.2} | {:.1} | {:.2} |",
             s.name(),
             m as f64 / 1e9,
             ms[0],
             ms[1],
-            ms[1] / ms[0]
+            ms[1] / ms[0],
+            ms[2],
+            ms[2] / ms[0]
         );
     }
     println!(
-        "| sum | {:.2} | {:.1} | {:.2} | {:.1} | {:.2} |",
+        "| sum | {:.2} | {:.1} | {:.2} | {:.1} | {:.2} | {:.1} | {:.2} |",
         total_macs as f64 / 1e9,
         total[0],
         total_macs as f64 / 1e9 / (total[0] / 1e3),
         total[1],
-        total[1] / total[0]
+        total[1] / total[0],
+        total[2],
+        total[2] / total[0]
     );
 }
 

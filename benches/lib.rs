@@ -27,7 +27,15 @@ impl Setup {
     /// The same weights converted to a float `precision` (f32 or f16).
     pub fn with_precision(cfg: &ModelConfig, precision: crn_core::weights::blob::Precision) -> Self {
         let sd = synthetic_weights::synthetic_state_dict(cfg, 0);
-        let blob = AlignedBuf::new(&checkpoint::convert_to(cfg, &sd, precision).expect("convert"));
+        let bytes = match precision {
+            // int8: calibrated on the synthetic sequence of seed 1 (docs/int8-contract.md §14).
+            crn_core::weights::blob::Precision::Int8 => {
+                crn_harness::int8::convert_with_default_calibration(cfg, &sd, None, 0, Default::default())
+                    .expect("int8 convert")
+            }
+            p => checkpoint::convert_to(cfg, &sd, p).expect("convert"),
+        };
+        let blob = AlignedBuf::new(&bytes);
         Setup { blob, scene: scene::synthetic_scene(cfg, 0) }
     }
 

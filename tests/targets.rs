@@ -382,7 +382,7 @@ fn qemu_command(
 fn check(m: &Manifest, config: &str, plugin: Option<&Path>, results: &Path) -> Vec<String> {
     let tag = format!("{}/{config}", m.name);
     let Some((cfg, precision)) = parse_fw_config(config) else {
-        return vec![format!("{tag}: unknown configuration {config} (a name, optionally @f16)")];
+        return vec![format!("{tag}: unknown configuration {config} (a name, optionally @f16 or @int8)")];
     };
     let to_name = m.to.get(config).map(String::as_str).unwrap_or("decode");
     let Some(to) = Stage::from_name(to_name) else {

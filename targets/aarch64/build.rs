@@ -15,11 +15,11 @@ fn main() {
     println!("cargo:rerun-if-changed=build.rs");
     println!("cargo:rerun-if-changed=link.x");
 
-    // A configuration name, optionally `@f16` for the f16 blob of the same weights.
+    // A configuration name, optionally `@f16` or `@int8` for the f16 or int8 blob of the same weights.
     let name = env::var("CRN_FW_CONFIG").unwrap_or_else(|_| "tiny".to_string());
     let Some((cfg, precision)) = crn_harness::fixture::parse_fw_config(&name) else {
         let names: Vec<&str> = ALL_CONFIGS.iter().map(|c| c.name).collect();
-        panic!("CRN_FW_CONFIG={name:?} is not a configuration (optionally @f16); one of {names:?}");
+        panic!("CRN_FW_CONFIG={name:?} is not a configuration (optionally @f16 or @int8); one of {names:?}");
     };
     let index = ALL_CONFIGS.iter().position(|c| c.name == cfg.name).expect("listed configuration");
     let precision_name = crn_harness::fixture::precision_name(precision);
@@ -37,7 +37,7 @@ fn main() {
          pub const CFG: crn_core::ModelConfig = *crn_core::config::ALL_CONFIGS[{index}];\n\
          /// The last stage run (`CRN_FW_TO`).\n\
          pub const TO: crn_core::pipeline::Stage = crn_core::pipeline::Stage::{to:?};\n\
-         /// The blob's precision (`CRN_FW_CONFIG` suffix `@f16`).\n\
+         /// The blob's precision (`CRN_FW_CONFIG` suffix `@f16` / `@int8`).\n\
          pub const PRECISION: &str = {precision_name:?};\n"
     );
     fs::write(out.join("config.rs"), config_rs).expect("writing config.rs");

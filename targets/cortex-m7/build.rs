@@ -19,7 +19,7 @@ fn main() {
     println!("cargo::rerun-if-changed=memory.x");
     println!("cargo::rerun-if-changed=build.rs");
 
-    // A configuration name, optionally `@f16` for the f16 blob of the same weights.
+    // A configuration name, optionally `@f16` or `@int8` for the f16 or int8 blob of the same weights.
     let name = env::var("CRN_FW_CONFIG").unwrap_or_else(|_| "tiny".to_string());
     let (cfg, precision) = crn_harness::fixture::parse_fw_config(&name)
         .unwrap_or_else(|| panic!("CRN_FW_CONFIG={name}: unknown configuration or precision"));
@@ -46,7 +46,7 @@ fn main() {
          pub const CONFIG_NAME: &str = {cfg_name:?};\n\
          /// The last stage run (`CRN_FW_TO`).\n\
          pub const TO: crn_core::pipeline::Stage = crn_core::pipeline::Stage::{to:?};\n\
-         /// The blob's precision (`CRN_FW_CONFIG` suffix `@f16`).\n\
+         /// The blob's precision (`CRN_FW_CONFIG` suffix `@f16` / `@int8`).\n\
          pub const PRECISION: &str = {precision_name:?};\n"
     );
     fs::write(out.join("config.rs"), config_rs).expect("write config.rs");

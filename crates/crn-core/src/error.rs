@@ -66,6 +66,12 @@ pub enum Error {
     WeightShape,
     /// The requested stage range is empty or unknown.
     StageRange,
+    /// An int8 kernel or quantization parameter rejected its input (int8 path).
+    Quant(crate::quant::QuantError),
+    /// Two int8 layers disagree on the quantization of the tensor between them (the producer's
+    /// output zero point is not the consumer's input zero point): a blob the converter did not
+    /// write consistently.
+    QuantChain,
     /// An ego pose (ego → global) is not finite, not rigid-shaped (last row ≠ 0 0 0 1) or
     /// singular (temporal fusion, CRN-SPEC §6).
     EgoPoseInvalid,
@@ -110,6 +116,12 @@ impl From<ConfigError> for Error {
     }
 }
 
+impl From<crate::quant::QuantError> for Error {
+    fn from(e: crate::quant::QuantError) -> Self {
+        Error::Quant(e)
+    }
+}
+
 impl core::fmt::Display for Error {
     fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
         match self {
@@ -141,6 +153,8 @@ impl core::fmt::Display for Error {
             Error::WeightMissing => write!(f, "weight tensor missing"),
             Error::WeightShape => write!(f, "weight tensor has the wrong shape"),
             Error::StageRange => write!(f, "empty or unknown stage range"),
+            Error::Quant(e) => write!(f, "int8: {e:?}"),
+            Error::QuantChain => write!(f, "int8 layers disagree on a tensor's zero point"),
             Error::EgoPoseInvalid => write!(f, "ego pose not finite, not rigid or singular"),
         }
     }

@@ -491,6 +491,19 @@ pub trait Observer {
     /// observer that needs the whole list concatenates them, or reads
     /// [`Engine::detections`] after the run.
     fn detections(&mut self, _dets: &[Detection]) {}
+    /// True when the observer wants the outputs of individual layers inside a stage
+    /// ([`Observer::layer_output`]; default false, so the engine does not name them).
+    fn wants_layers(&self) -> bool {
+        false
+    }
+    /// The output of one layer inside a stage (f32 path; today the head's layers and residual
+    /// sums, named by `stages::head::layer_name` / `add_name`): what int8 calibration needs
+    /// beyond the stage tensors. Only called when [`Observer::wants_layers`] is true.
+    fn layer_output(&mut self, _name: &str, _data: &[f32]) {}
+    /// The int8 output of one layer inside a stage (int8 path; names as
+    /// [`Observer::layer_output`]) with its parameters, `real = scale · (q − zero_point)`
+    /// (host diagnostics). Only called when [`Observer::wants_layers`] is true.
+    fn layer_output_i8(&mut self, _name: &str, _data: &[i8], _q: crate::quant::QParams) {}
 }
 
 /// Largest chunk handed to [`Observer::detections`] (the chunk lives on the stack).
@@ -619,7 +632,7 @@ impl<'w, 'a> Engine<'w, 'a> {
     /// `plan(cfg).arena_bytes` bytes aligned to 64.
     pub fn new(cfg: &ModelConfig, blob: &'w [u8], arena: &'a mut [u8]) -> Result<Self> {
         let blob = Blob::parse(blob, cfg)?;
-        let weights = ModelWeights::from_lookup(cfg, |name, shape| blob.float(name, shape))?;
+        let weights = ModelWeights::from_blob(cfg, &blob)?;
         Self::with_weights(cfg, weights, arena)
     }
 
@@ -873,7 +886,7 @@ impl<'w, 'a> Engine<'w, 'a> {
                 self.copy_in(inputs, TensorName::TemporalBev)?;
             }
             obs.stage_begin(Stage::Head, None);
-            head::run(&cfg, &self.weights, &mut self.arena)?;
+            head::run(&cfg, &self.weights, &mut self.arena, obs)?;
             obs.stage_end(Stage::Head, None);
             for &t in Stage::Head.outputs() {
                 let buf = self.arena.f32(t.buffer())?;

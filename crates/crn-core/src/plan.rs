@@ -354,6 +354,10 @@ pub enum BufferId {
     TemporalStack,
     /// `temporal.bev` (E × Y × X): the temporal reduce_conv output, input of the head.
     TemporalBev,
+    /// int8 model: `temporal.bev` quantized with the head's input parameters (E × Y × X i8),
+    /// read by the stem and neck branch 0 (`docs/int8-contract.md` §14). Sized in every plan
+    /// (the plan is not specialised per precision yet).
+    HeadInputQ,
     /// Stem output and trunk layer1 (B0 × Y/2 × X/2).
     HeadLayer1,
     /// Trunk layer2 (2·B0 × Y/4 × X/4).
@@ -743,6 +747,7 @@ pub const fn buffers(cfg: &ModelConfig) -> [BufferSpec; BUFFER_COUNT] {
             S::TemporalReduce,
         ),
         spec(B::TemporalBev, "temporal.bev", F32, [e, by, bx, 1], 3, S::TemporalReduce, S::HeadNeck),
+        spec(B::HeadInputQ, "head.input_q", U8, [e, by, bx, 1], 3, S::HeadStem, S::HeadNeck),
         spec(B::HeadLayer1, "head.layer1", F32, level_shape(cfg, 1), 3, S::HeadStem, S::HeadNeck),
         spec(B::HeadLayer2, "head.layer2", F32, level_shape(cfg, 2), 3, S::HeadLayer2, S::HeadNeck),
         spec(B::HeadLayer3, "head.layer3", F32, level_shape(cfg, 3), 3, S::HeadLayer3, S::HeadNeck),

@@ -358,6 +358,12 @@ impl Observer for RangeCollector {
         }
         self.add(name.name(), data);
     }
+    fn wants_layers(&self) -> bool {
+        true
+    }
+    fn layer_output(&mut self, name: &str, data: &[f32]) {
+        self.add(name, data);
+    }
 }
 
 /// `format` of a calibration file.

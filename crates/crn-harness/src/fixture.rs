@@ -47,19 +47,21 @@ pub fn fixture(cfg: &ModelConfig, seed: u64) -> Fixture {
     fixture_with(cfg, seed, Precision::F32)
 }
 
-/// A firmware configuration string: a configuration name, optionally with `@f16` for the f16
-/// blob of the same weights (`tiny@f16`). `None` for an unknown name or precision.
+/// A firmware configuration string: a configuration name, optionally with `@f16` or `@int8`
+/// for the f16 or int8 blob of the same weights (`tiny@f16`, `tiny@int8`). `None` for an
+/// unknown name or precision.
 pub fn parse_fw_config(s: &str) -> Option<(&'static ModelConfig, Precision)> {
     let (name, precision) = match s.split_once('@') {
         None => (s, Precision::F32),
         Some((n, "f32")) => (n, Precision::F32),
         Some((n, "f16")) => (n, Precision::F16),
+        Some((n, "int8")) => (n, Precision::Int8),
         Some(_) => return None,
     };
     crn_core::config::by_name(name).map(|c| (c, precision))
 }
 
-/// `f32` or `f16` (the firmware banner's word for the blob's precision).
+/// `f32`, `f16` or `int8` (the firmware banner's word for the blob's precision).
 pub fn precision_name(p: Precision) -> &'static str {
     match p {
         Precision::F32 => "f32",
@@ -68,12 +70,18 @@ pub fn precision_name(p: Precision) -> &'static str {
     }
 }
 
-/// Like [`fixture`], with the weights converted to a float `precision` (f32 or f16).
+/// Like [`fixture`], with the weights converted to `precision` (int8: calibrated on the
+/// synthetic sequence of `seed + 1`, [`crate::int8::default_calibration_run`]).
 pub fn fixture_with(cfg: &ModelConfig, seed: u64, precision: Precision) -> Fixture {
     let sd = synthetic_weights::synthetic_state_dict(cfg, seed);
     // The synthetic state dict always matches the manifest; a failure is a harness bug.
-    let blob =
-        checkpoint::convert_to(cfg, &sd, precision).unwrap_or_else(|r| panic!("synthetic weights: {r}"));
+    let blob = match precision {
+        Precision::Int8 => {
+            crate::int8::convert_with_default_calibration(cfg, &sd, None, seed, Default::default())
+                .unwrap_or_else(|r| panic!("synthetic weights, int8: {r}"))
+        }
+        _ => checkpoint::convert_to(cfg, &sd, precision).unwrap_or_else(|r| panic!("synthetic weights: {r}")),
+    };
     let sc = scene::synthetic_scene(cfg, seed);
     let raw_images = crate::images::raw_images(cfg, seed);
     Fixture { cfg: *cfg, blob, neck: sc.neck.data, points: sc.radar_points, calib: sc.calib, raw_images }

@@ -10,6 +10,7 @@ pub mod fidelity;
 pub mod fixture;
 pub mod images;
 pub mod inputs;
+pub mod int8;
 pub mod metrics;
 pub mod nuscenes;
 pub mod reference;

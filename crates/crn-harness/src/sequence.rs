@@ -10,6 +10,7 @@ use crn_core::plan::plan;
 use crn_core::stages::decode::Detection;
 
 use crate::aligned::AlignedBuf;
+use crate::calibration::{CalibrationFile, RangeCollector};
 use crate::scene;
 
 /// Every stage output (all cameras, by dotted name) and the detections of one frame.
@@ -98,7 +99,25 @@ pub fn run_sequence(
 ) -> Result<Vec<FrameOutputs>, String> {
     let from = if run.images { Stage::Image } else { Stage::Camera };
     let range = StageRange::new(from, run.to).map_err(|e| e.to_string())?;
-    drive(cfg, blob, run, range, |_| Vec::new(), |_| true, progress)
+    collect(cfg, blob, run, range, |_| Vec::new(), |_| true, progress)
+}
+
+/// Runs `blob` (normally f32) over the sequence with a [`RangeCollector`] that also records the
+/// layer outputs inside the stages ([`Observer::layer_output`]): the calibration of an int8
+/// conversion ([`crate::int8::convert_int8`]). Stage inputs the engine reads but does not
+/// produce (the supplied neck features when the run starts at the camera stage) are not added.
+pub fn calibrate_sequence(
+    cfg: &ModelConfig,
+    blob: &[u8],
+    run: &SequenceRun,
+    percentile: Option<f64>,
+) -> Result<CalibrationFile, String> {
+    let from = if run.images { Stage::Image } else { Stage::Camera };
+    let range = StageRange::new(from, run.to).map_err(|e| e.to_string())?;
+    let mut rc = RangeCollector::new(percentile).map_err(|e| e.to_string())?;
+    drive(cfg, blob, run, range, |_| Vec::new(), &mut rc, |_, _| {})?;
+    let source = format!("synthetic sequence seed {}", run.seed);
+    Ok(rc.to_file(cfg, run.frames, &source))
 }
 
 /// Runs `stage` of `blob` alone on every frame of the sequence, its inputs taken from
@@ -129,18 +148,16 @@ pub fn run_stage_alone(
     };
     // Only the stage's own outputs (a temporal run also reports its pool and MFA).
     let own = |name: &str| TENSORS.iter().any(|t| t.name() == name && t.producer() == stage);
-    let out = drive(cfg, blob, run, range, supplied, own, |_| {})?;
+    let out = collect(cfg, blob, run, range, supplied, own, |_| {})?;
     if out.len() != reference.len() {
         return Err(format!("{} reference frames for a {}-frame run", reference.len(), out.len()));
     }
     Ok(out)
 }
 
-/// One engine over the sequence of `run` for `range`: raw images when the image stage runs,
-/// the scene's neck features when the camera stage starts the range, ego poses when temporal
-/// fusion runs, plus the tensors `supplied(frame)` (which override the scene's); keeps the
-/// outputs whose name passes `keep`.
-fn drive<'r>(
+/// [`drive`] with a [`Collector`]: one [`FrameOutputs`] per frame, keeping the outputs whose
+/// name passes `keep`.
+fn collect<'r>(
     cfg: &ModelConfig,
     blob: &[u8],
     run: &SequenceRun,
@@ -149,6 +166,30 @@ fn drive<'r>(
     keep: impl Fn(&str) -> bool,
     mut progress: impl FnMut(usize),
 ) -> Result<Vec<FrameOutputs>, String> {
+    let mut out = Vec::with_capacity(run.frames);
+    let mut c = Collector::new(cfg);
+    drive(cfg, blob, run, range, supplied, &mut c, |i, c| {
+        let mut f = std::mem::take(&mut c.out);
+        f.tensors.retain(|name, _| keep(name));
+        out.push(f);
+        progress(i);
+    })?;
+    Ok(out)
+}
+
+/// One engine over the sequence of `run` for `range`: raw images when the image stage runs,
+/// the scene's neck features when the camera stage starts the range, ego poses when temporal
+/// fusion runs, plus the tensors `supplied(frame)` (which override the scene's); `obs` sees
+/// every frame, `frame_done(frame, obs)` is called after each.
+fn drive<'r, O: Observer>(
+    cfg: &ModelConfig,
+    blob: &[u8],
+    run: &SequenceRun,
+    range: StageRange,
+    supplied: impl Fn(usize) -> Vec<(TensorName, &'r [f32])>,
+    obs: &mut O,
+    mut frame_done: impl FnMut(usize, &mut O),
+) -> Result<(), String> {
     let p = plan(cfg);
     let mut arena = AlignedBuf::zeroed(p.arena_bytes);
     let blob = AlignedBuf::new(blob);
@@ -156,7 +197,6 @@ fn drive<'r>(
         Engine::new(cfg, blob.as_bytes(), arena.as_bytes_mut()).map_err(|e| format!("weights: {e}"))?;
     let seq = scene::synthetic_sequence(cfg, run.seed, run.frames.max(1));
     engine.set_calibration(&seq[0].scene.calib).map_err(|e| format!("calibration: {e}"))?;
-    let mut out = Vec::with_capacity(seq.len());
     for (i, f) in seq.iter().enumerate() {
         let raw;
         let images = if range.runs(Stage::Image) {
@@ -175,13 +215,10 @@ fn drive<'r>(
         for &(t, d) in &extra {
             inputs = inputs.with_tensor(t, d);
         }
-        let mut c = Collector::new(cfg);
-        engine.run_with_images(&inputs, images, range, &mut c).map_err(|e| format!("frame {i}: {e}"))?;
-        c.out.tensors.retain(|name, _| keep(name));
-        out.push(c.out);
-        progress(i);
+        engine.run_with_images(&inputs, images, range, obs).map_err(|e| format!("frame {i}: {e}"))?;
+        frame_done(i, obs);
     }
-    Ok(out)
+    Ok(())
 }
 
 /// The tensor names a run over `range` produces, in stage order.
@@ -265,8 +302,13 @@ pub fn fidelity_report(
         Comparison::EndToEnd => "end to end",
         Comparison::StageAlone => "each stage alone on the f32 inputs",
     };
+    let mixed = if precision == crate::fidelity::Precision::Int8 {
+        "; int8 stages: head (the stages before it run f16, docs/int8-contract.md §14)"
+    } else {
+        ""
+    };
     let scenes = format!(
-        "{}, synthetic sequence seed {}, {} frames, {} → {}, {how}",
+        "{}, synthetic sequence seed {}, {} frames, {} → {}, {how}{mixed}",
         cfg.name,
         run.seed,
         run.frames,

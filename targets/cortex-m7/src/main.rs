@@ -7,7 +7,7 @@
 //! semihosting (one line each; see `targets/README.md`):
 //!
 //! ```text
-//! CRN-FW target=cortex-m7 config=tiny precision=f32   (f16 for a `tiny@f16` build)
+//! CRN-FW target=cortex-m7 config=tiny precision=f32   (f16 / int8 for a `tiny@f16` / `tiny@int8` build)
 //! ARENA bytes=<n>
 //! CRC <tensor> <crc32, 8 hex digits>      one per stage output, production order
 //! CRC detections <crc32>                  the decoded detections (CrcObserver byte layout)

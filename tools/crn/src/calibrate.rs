@@ -101,7 +101,13 @@ pub(crate) fn calibrate(a: CalibrateArgs) -> Res<()> {
         &apply_top_k(config_by_name(&a.config)?, a.top_k.as_deref())?,
         a.temporal.as_deref(),
     )?;
-    let blob = load_blob(cfg, a.weights.as_ref(), a.seed, crn_core::weights::blob::Precision::F32)?;
+    let blob = load_blob(
+        cfg,
+        a.weights.as_ref(),
+        a.seed,
+        crn_core::weights::blob::Precision::F32,
+        &Default::default(),
+    )?;
     let (source, described) = match &a.inputs {
         Some(dir) => (Source::Files(input_files(dir)?), format!("input files in {}", dir.display())),
         None => {

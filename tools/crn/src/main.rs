@@ -58,10 +58,22 @@ enum Cmd {
         /// Output blob.
         #[arg(long)]
         out: PathBuf,
-        /// Blob precision: `f32` or `f16` (weights rounded once to the nearest f16). `int8`
-        /// needs the int8 stages, which are not built yet.
+        /// Blob precision: `f32`, `f16` (weights rounded once to the nearest f16) or `int8`
+        /// (the head quantized with `--calibration`, the other stages f16:
+        /// docs/int8-contract.md §14).
         #[arg(long, default_value = "f32")]
         precision: String,
+        /// int8: the calibration file (`crn calibrate`) of the activation ranges.
+        #[arg(long)]
+        calibration: Option<PathBuf>,
+        /// int8: quantize to the calibrated percentile range instead of min/max (the file must
+        /// record percentiles: `crn calibrate --percentile P`).
+        #[arg(long)]
+        percentile: bool,
+        /// int8: requantization rounding, `single` (one rounding, ties toward +∞) or `double`
+        /// (TFLite / CMSIS-NN).
+        #[arg(long, default_value = "single")]
+        rounding: String,
     },
     /// Write the built-in synthetic weights (reference names) and/or scene inputs to files.
     Synth {
@@ -94,7 +106,8 @@ enum Cmd {
         /// fidelity: configuration name.
         #[arg(long, default_value = "tiny")]
         config: String,
-        /// fidelity: precision compared with f32 (`f16`).
+        /// fidelity: precision compared with f32 (`f16` or `int8`; int8 is calibrated on the
+        /// synthetic sequence of `--seed` + 1, 4 keyframes).
         #[arg(long, default_value = "f16")]
         precision: String,
         /// fidelity: keyframes of the synthetic sequence.
@@ -131,10 +144,15 @@ struct RunArgs {
     /// the built-in synthetic weights of `--seed`.
     #[arg(long)]
     weights: Option<PathBuf>,
-    /// Precision of the run: `f32` or `f16` (the synthetic or safetensors weights are converted
-    /// to it; a blob must already be of it).
+    /// Precision of the run: `f32`, `f16` or `int8` (the synthetic or safetensors weights are
+    /// converted to it; a blob must already be of it).
     #[arg(long, default_value = "f32")]
     precision: String,
+    /// int8 from synthetic or safetensors weights: the calibration file (`crn calibrate`).
+    /// Default: calibrate the f32 model on the built-in synthetic sequence of `--seed` + 1
+    /// (4 keyframes) first.
+    #[arg(long)]
+    calibration: Option<PathBuf>,
     /// Inputs safetensors (calibration, radar points, neck features, `camera.image`, `ego.pose`
     /// or any stage tensor). Repeat for a sequence (one file per keyframe, in order). Default:
     /// `--frames` frames of the built-in synthetic sequence of `--seed`.
@@ -210,8 +228,11 @@ fn main() -> ExitCode {
         Cmd::Plan { config, json, top_k, temporal } => {
             cmd_plan(&config, json, top_k.as_deref(), temporal.as_deref())
         }
-        Cmd::Convert { config, weights, out, precision } => {
-            parse_precision(&precision).and_then(|p| convert(&config, &weights, &out, p))
+        Cmd::Convert { config, weights, out, precision, calibration, percentile, rounding } => {
+            parse_precision(&precision).and_then(|p| {
+                let int8 = Int8Choice { calibration, percentile, rounding };
+                convert(&config, &weights, &out, p, &int8)
+            })
         }
         Cmd::Synth { config, seed, weights_out, inputs_out } => synth(&config, seed, weights_out, inputs_out),
         Cmd::Report {
@@ -376,14 +397,66 @@ fn cmd_plan(name: &str, as_json: bool, top_k: Option<&str>, temporal: Option<&st
 
 /// Loads weights as an engine blob: a file that starts with the blob magic is used as is,
 /// anything else is read as a safetensors checkpoint with reference names and converted.
-/// `f32`, `f16` or `int8` (int8: not built yet, an error).
+/// `f32`, `f16` or `int8`.
 fn parse_precision(s: &str) -> Res<blob::Precision> {
     match s {
         "f32" => Ok(blob::Precision::F32),
         "f16" => Ok(blob::Precision::F16),
-        "int8" => Err("precision int8: the int8 stages are not built yet (issue 6); use f32 or f16".into()),
+        "int8" => Ok(blob::Precision::Int8),
         other => Err(format!("unknown precision {other:?}; known: f32, f16, int8")),
     }
+}
+
+/// How an int8 blob is made: calibration file, percentile or min/max, rounding rule.
+#[derive(Default)]
+pub(crate) struct Int8Choice {
+    calibration: Option<PathBuf>,
+    percentile: bool,
+    rounding: String,
+}
+
+impl Int8Choice {
+    fn options(&self) -> Res<crn_harness::int8::Int8Options> {
+        let rounding = match self.rounding.as_str() {
+            "" | "single" => blob::Rounding::SingleTiesUp,
+            "double" => blob::Rounding::Double,
+            other => return Err(format!("--rounding {other:?}: expected `single` or `double`")),
+        };
+        Ok(crn_harness::int8::Int8Options { rounding, use_percentile: self.percentile })
+    }
+    fn calibration(&self) -> Res<Option<crn_harness::calibration::CalibrationFile>> {
+        self.calibration
+            .as_ref()
+            .map(|p| {
+                let text = std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?;
+                crn_harness::calibration::CalibrationFile::from_json(&text)
+                    .map_err(|e| format!("{}: {e}", p.display()))
+            })
+            .transpose()
+    }
+}
+
+/// A state dict converted to `precision` (int8: calibrated as `int8` says, by default on the
+/// synthetic sequence of `seed + 1`).
+fn convert_state_dict(
+    cfg: &ModelConfig,
+    sd: &crn_harness::TensorMap,
+    precision: blob::Precision,
+    seed: u64,
+    int8: &Int8Choice,
+) -> Res<Vec<u8>> {
+    if precision != blob::Precision::Int8 {
+        return checkpoint::convert_to(cfg, sd, precision).map_err(|r| r.to_string());
+    }
+    let calib = int8.calibration()?;
+    if calib.is_none() {
+        let run = crn_harness::int8::default_calibration_run(seed);
+        eprintln!(
+            "note: int8 without --calibration: calibrating the f32 model on the synthetic sequence of seed {} ({} frames)",
+            run.seed, run.frames
+        );
+    }
+    crn_harness::int8::convert_with_default_calibration(cfg, sd, calib.as_ref(), seed, int8.options()?)
 }
 
 fn load_blob(
@@ -391,11 +464,13 @@ fn load_blob(
     path: Option<&PathBuf>,
     seed: u64,
     precision: blob::Precision,
+    int8: &Int8Choice,
 ) -> Res<AlignedBuf> {
     let bytes = match path {
         None => {
             let sd = synthetic_weights::synthetic_state_dict(cfg, seed);
-            checkpoint::convert_to(cfg, &sd, precision).map_err(|r| format!("synthetic weights: {r}"))?
+            convert_state_dict(cfg, &sd, precision, seed, int8)
+                .map_err(|r| format!("synthetic weights: {r}"))?
         }
         Some(p) => {
             let raw = std::fs::read(p).map_err(|e| format!("{}: {e}", p.display()))?;
@@ -421,7 +496,8 @@ fn load_blob(
                         report.unexpected[0]
                     );
                 }
-                checkpoint::convert_to(cfg, &sd, precision).map_err(|r| format!("{}: {r}", p.display()))?
+                convert_state_dict(cfg, &sd, precision, seed, int8)
+                    .map_err(|r| format!("{}: {r}", p.display()))?
             }
         }
     };
@@ -562,7 +638,8 @@ fn run(a: RunArgs) -> Res<()> {
     )?;
     let t0 = Instant::now();
     let precision = parse_precision(&a.precision)?;
-    let blob = load_blob(cfg, a.weights.as_ref(), a.seed, precision)?;
+    let int8 = Int8Choice { calibration: a.calibration.clone(), ..Int8Choice::default() };
+    let blob = load_blob(cfg, a.weights.as_ref(), a.seed, precision, &int8)?;
     let frames = load_frames(cfg, &a)?;
     let default_from = if a.images { Stage::Image } else { Stage::Camera };
     let from = a.from.as_deref().map(|s| parse_stage(s, true)).transpose()?.unwrap_or(default_from);
@@ -885,12 +962,15 @@ fn frame_inputs<'i>(
     Ok(f)
 }
 
-fn convert(name: &str, weights: &Path, out: &Path, precision: blob::Precision) -> Res<()> {
+fn convert(name: &str, weights: &Path, out: &Path, precision: blob::Precision, int8: &Int8Choice) -> Res<()> {
     let cfg = config_by_name(name)?;
+    if precision == blob::Precision::Int8 && int8.calibration.is_none() {
+        return Err("--precision int8 needs --calibration FILE (write one with `crn calibrate`)".into());
+    }
     let sd = read_safetensors(weights).map_err(|e| format!("{}: {e}", weights.display()))?;
     let report = checkpoint::check_state_dict(cfg, &sd);
     print!("{report}");
-    let bytes = checkpoint::convert_to(cfg, &sd, precision)
+    let bytes = convert_state_dict(cfg, &sd, precision, 0, int8)
         .map_err(|r| format!("{}: not converted:\n{r}", weights.display()))?;
     std::fs::write(out, &bytes).map_err(|e| format!("{}: {e}", out.display()))?;
     println!(
@@ -932,6 +1012,7 @@ fn fidelity(a: &FidelityArgs) -> Res<()> {
     let cfg = config_by_name(&a.config)?;
     let (precision, fp) = match parse_precision(&a.precision)? {
         blob::Precision::F16 => (blob::Precision::F16, FP::F16),
+        blob::Precision::Int8 => (blob::Precision::Int8, FP::Int8),
         p => {
             return Err(format!(
                 "the fidelity report compares f16 or int8 with f32, not {}",
@@ -941,7 +1022,8 @@ fn fidelity(a: &FidelityArgs) -> Res<()> {
     };
     let sd = synthetic_weights::synthetic_state_dict(cfg, a.seed);
     let reference = checkpoint::convert_to(cfg, &sd, blob::Precision::F32).map_err(|r| r.to_string())?;
-    let candidate = checkpoint::convert_to(cfg, &sd, precision).map_err(|r| r.to_string())?;
+    // int8: calibrated on the sequence of seed + 1, evaluated on the sequence of seed.
+    let candidate = convert_state_dict(cfg, &sd, precision, a.seed, &Int8Choice::default())?;
     let run =
         SequenceRun { seed: a.seed, frames: a.frames.max(1), images: !a.from_camera, to: Stage::Decode };
     let mut modes = vec![Comparison::EndToEnd];
@@ -958,8 +1040,18 @@ fn fidelity(a: &FidelityArgs) -> Res<()> {
     }
     bar.finish_and_clear();
     let thresholds = Thresholds::default();
-    let violations: Vec<String> =
-        reports.iter().flat_map(|r| thresholds.check(r)).map(|v| v.to_string()).collect();
+    // Detections are matched end to end only (the first report): a stage-alone report has none.
+    let violations: Vec<String> = reports
+        .iter()
+        .enumerate()
+        .flat_map(|(i, r)| {
+            thresholds
+                .check(r)
+                .into_iter()
+                .filter(move |v| i == 0 || !(v.tensor.is_none() && v.metric == "missing"))
+        })
+        .map(|v| v.to_string())
+        .collect();
     if a.json {
         let rs: Vec<serde_json::Value> = reports
             .iter()

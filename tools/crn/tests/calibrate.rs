@@ -47,7 +47,27 @@ fn ranges_match_an_independent_pass_over_the_dumps() {
             }
         }
     }
-    let names: Vec<&str> = file.tensors.iter().map(|t| t.name.as_str()).collect();
+    // Stage tensors first, in production order; then the head's layer outputs and residual
+    // sums (what the int8 converter also needs), by name.
+    let is_stage = |n: &str| crn_core::pipeline::TensorName::from_name(n).is_some();
+    let names: Vec<&str> = file.tensors.iter().map(|t| t.name.as_str()).filter(|n| is_stage(n)).collect();
+    let layers: Vec<&str> = file.tensors.iter().map(|t| t.name.as_str()).filter(|n| !is_stage(n)).collect();
+    assert_eq!(file.tensors.iter().position(|t| !is_stage(&t.name)), Some(names.len()));
+    let cfg = &crn_core::config::TINY;
+    let head_layers = crn_core::weights::manifest::layer_ids(cfg)
+        .into_iter()
+        .filter(|&id| crn_core::weights::model::int8_layer(id))
+        .count();
+    // Every head layer plus the 6 residual sums (3 levels × 2 blocks).
+    assert_eq!(layers.len(), head_layers + 6, "{layers:?}");
+    for id in
+        [crn_core::weights::manifest::LayerId::HeadStem, crn_core::weights::manifest::LayerId::HeadShared]
+    {
+        let n = crn_core::stages::head::layer_name(cfg, id);
+        let t = file.get(&n).unwrap_or_else(|| panic!("{n} missing"));
+        // ReLU outputs, two frames of a non-empty map.
+        assert!(t.count > 0 && t.min == Some(0.0) && t.max.unwrap() > 0.0, "{t:?}");
+    }
     let expected: Vec<&str> =
         crn_core::pipeline::TENSORS.iter().map(|t| t.name()).filter(|n| pooled.contains_key(*n)).collect();
     assert_eq!(names, expected);
@@ -55,8 +75,7 @@ fn ranges_match_an_independent_pass_over_the_dumps() {
         assert!(names.contains(&name), "{name} missing");
     }
 
-    let cfg = &crn_core::config::TINY;
-    for t in &file.tensors {
+    for t in file.tensors.iter().filter(|t| is_stage(&t.name)) {
         let data = &pooled[&t.name];
         let finite: Vec<f32> = data.iter().copied().filter(|v| v.is_finite()).collect();
         assert_eq!(t.count as usize, finite.len(), "{}", t.name);
@@ -131,4 +150,82 @@ fn inputs_directory_and_bad_arguments() {
     assert!(!ok && err.contains("(50, 100]"), "{err}");
     let (ok, _, err) = crn(&["calibrate", "--config", "tiny", "--frames", "0"]);
     assert!(!ok && err.contains("at least one frame"), "{err}");
+}
+
+/// calibrate → convert --precision int8 → run: the blob written from a calibration file runs,
+/// equals the blob the run builds on the fly from the same file, and the errors users see.
+#[test]
+fn int8_convert_from_a_calibration_file_and_run() {
+    let s = |p: &PathBuf| p.to_str().unwrap().to_string();
+    let (calib, w, blob, dump, dump2) = (
+        tmp("int8-calib.json"),
+        tmp("int8-w.safetensors"),
+        tmp("int8.crnw"),
+        tmp("i8a.safetensors"),
+        tmp("i8b.safetensors"),
+    );
+    let (ok, _, err) =
+        crn(&["calibrate", "--config", "tiny", "--frames", "2", "--seed", "1", "--out", &s(&calib)]);
+    assert!(ok, "{err}");
+    let (ok, _, err) = crn(&["synth", "--config", "tiny", "--weights-out", &s(&w)]);
+    assert!(ok, "{err}");
+    // int8 conversion needs the calibration file.
+    let (ok, _, err) =
+        crn(&["convert", "--config", "tiny", "--weights", &s(&w), "--out", &s(&blob), "--precision", "int8"]);
+    assert!(!ok && err.contains("--calibration"), "{err}");
+    let (ok, out, err) = crn(&[
+        "convert",
+        "--config",
+        "tiny",
+        "--weights",
+        &s(&w),
+        "--out",
+        &s(&blob),
+        "--precision",
+        "int8",
+        "--calibration",
+        &s(&calib),
+    ]);
+    assert!(ok, "{err}");
+    assert!(out.contains("precision int8"), "{out}");
+    let bytes = std::fs::read(&blob).unwrap();
+    assert_eq!(bytes[crn_core::weights::blob::header::PRECISION], 2);
+    let (ok, _, err) =
+        crn(&["run", "--config", "tiny", "--weights", &s(&blob), "--precision", "int8", "--dump", &s(&dump)]);
+    assert!(ok, "{err}");
+    let (ok, _, err) = crn(&[
+        "run",
+        "--config",
+        "tiny",
+        "--weights",
+        &s(&w),
+        "--precision",
+        "int8",
+        "--calibration",
+        &s(&calib),
+        "--dump",
+        &s(&dump2),
+    ]);
+    assert!(ok, "{err}");
+    let (a, b) = (read_safetensors(&dump).unwrap(), read_safetensors(&dump2).unwrap());
+    assert_eq!(a, b);
+    assert!(a.contains_key("head.heatmap"));
+    // An int8 blob is not an f32 blob.
+    let (ok, _, err) = crn(&["run", "--config", "tiny", "--weights", &s(&blob)]);
+    assert!(!ok && err.contains("--precision"), "{err}");
+    // A calibration of another configuration is refused.
+    let (ok, _, err) = crn(&[
+        "convert",
+        "--config",
+        "crn-r18",
+        "--weights",
+        &s(&w),
+        "--out",
+        &s(&blob),
+        "--precision",
+        "int8",
+        "--calibration",
+        &s(&calib),
+    ]);
+    assert!(!ok && err.contains("calibration is for configuration tiny"), "{err}");
 }

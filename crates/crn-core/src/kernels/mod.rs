@@ -11,6 +11,7 @@ pub mod bench;
 pub mod bilinear;
 pub mod conv2d;
 pub mod conv2d_i8;
+pub mod conv2d_i8_acc;
 pub mod conv_transpose2d;
 pub mod conv_transpose2d_i8;
 // The one module of crn-core allowed `unsafe` (inline assembly of the DSP instructions).

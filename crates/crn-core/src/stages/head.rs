@@ -17,13 +17,27 @@
 //!
 //! Every conv is `kernels::conv2d` / `kernels::conv_transpose2d` (zero padding), so each output
 //! element's summation order is the kernel contract's. All activations are plan buffers.
+//!
+//! In an int8 model ([`run_i8`], `docs/int8-contract.md` §14) the same graph runs on int8
+//! activations: `temporal.bev` is quantized once into `head.input_q`, every conv is
+//! `kernels::conv2d_i8` / `conv_transpose2d_i8`, each block's residual sum is
+//! `quant::add::add_i8_in_place`, and each task's output conv writes real values made from its
+//! i32 accumulators (`LayerW::run_conv_i8_real`) into the f32 output buffers the decoder reads.
+//! The i8 activations use the first quarter of the f32 buffers' bytes.
+//!
+//! For calibration the f32 path hands every layer output to
+//! [`Observer::layer_output`] (named [`layer_name`] / [`add_name`]) when the observer asks
+//! for them ([`Observer::wants_layers`]).
 
-use crate::arena::Arena;
+use crate::arena::{cast_mut, Arena};
 use crate::config::ModelConfig;
 use crate::error::{Error, Result};
 use crate::kernels::{check_len, Activation};
+use crate::pipeline::Observer;
 use crate::plan::BufferId;
-use crate::weights::manifest::LayerId;
+use crate::quant::residual::residual_relu_i8;
+use crate::quant::QParams;
+use crate::weights::manifest::{layer_spec, LayerId, Name};
 use crate::weights::ModelWeights;
 
 /// Number of CenterHead tasks.
@@ -366,6 +380,20 @@ fn conv(
     w.layer(id)?.run_conv(input, in_hw.0, in_hw.1, act, out, out_hw)
 }
 
+/// The name under which a layer's output is observed and calibrated (its manifest name).
+pub fn layer_name(cfg: &ModelConfig, id: LayerId) -> Name {
+    layer_spec(cfg, id).name
+}
+
+/// The name of the residual sum that follows BasicBlock conv2 `conv2` (`<conv2 name>.add`):
+/// the calibration key of the block's output and the blob name of its int8 add parameters.
+pub fn add_name(cfg: &ModelConfig, conv2: LayerId) -> Name {
+    let mut n = layer_name(cfg, conv2);
+    // A manifest name is far shorter than the name buffer; a failed push only shortens the key.
+    let _ = n.push_str(".add");
+    n
+}
+
 /// `x = relu(x + c)` element by element (a stored value: rounded to f16 in an f16 model).
 fn add_relu(w: &ModelWeights, x: &mut [f32], c: &[f32]) -> Result<()> {
     check_len(x.len(), c.len())?;
@@ -376,27 +404,60 @@ fn add_relu(w: &ModelWeights, x: &mut [f32], c: &[f32]) -> Result<()> {
     Ok(())
 }
 
-/// Runs the whole head: reads `TemporalBev`, writes the six `head.*` output buffers.
-pub fn run(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena) -> Result<()> {
-    cfg.check()?;
-    stem(cfg, w, arena)?;
-    for level in 1..=3 {
-        layer(cfg, w, level, arena)?;
+/// Hands a layer output to the observer when it asks for layer outputs.
+fn observe(cfg: &ModelConfig, obs: &mut dyn Observer, name: impl FnOnce(&ModelConfig) -> Name, data: &[f32]) {
+    if obs.wants_layers() {
+        obs.layer_output(&name(cfg), data);
     }
-    neck(cfg, w, arena)?;
-    shared(cfg, w, arena)?;
-    tasks(cfg, w, arena)
+}
+
+/// Hands an int8 layer output (and its parameters) to the observer when it asks for layer
+/// outputs.
+fn observe_i8(
+    cfg: &ModelConfig,
+    obs: &mut dyn Observer,
+    name: impl FnOnce(&ModelConfig) -> Name,
+    data: &[i8],
+    q: QParams,
+) {
+    if obs.wants_layers() {
+        obs.layer_output_i8(&name(cfg), data, q);
+    }
+}
+
+/// Runs the whole head: reads `TemporalBev`, writes the six `head.*` output buffers (int8
+/// layers: [`run_i8`]).
+pub fn run(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena, obs: &mut dyn Observer) -> Result<()> {
+    cfg.check()?;
+    if w.layer(LayerId::HeadStem)?.q.is_some() {
+        return run_i8(cfg, w, arena, obs);
+    }
+    stem(cfg, w, arena, obs)?;
+    for level in 1..=3 {
+        layer(cfg, w, level, arena, obs)?;
+    }
+    neck(cfg, w, arena, obs)?;
+    shared(cfg, w, arena, obs)?;
+    tasks(cfg, w, arena, obs)
 }
 
 /// [`Step::HeadStem`](crate::plan::Step::HeadStem): `head.layer1` = relu(conv1(temporal.bev)).
-pub fn stem(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena) -> Result<()> {
+pub fn stem(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena, obs: &mut dyn Observer) -> Result<()> {
     let [bev, l1] = arena.f32s([BufferId::TemporalBev, BufferId::HeadLayer1])?;
-    conv(w, LayerId::HeadStem, bev, trunk_hw(cfg, 0), Activation::Relu, l1, trunk_hw(cfg, 1))
+    conv(w, LayerId::HeadStem, bev, trunk_hw(cfg, 0), Activation::Relu, l1, trunk_hw(cfg, 1))?;
+    observe(cfg, obs, |c| layer_name(c, LayerId::HeadStem), l1);
+    Ok(())
 }
 
 /// [`Step::HeadLayer1`](crate::plan::Step::HeadLayer1) … `HeadLayer3`: the two BasicBlocks of
 /// trunk layer `level` (1..=3), in place in `head.layer{level}`.
-pub fn layer(cfg: &ModelConfig, w: &ModelWeights, level: usize, arena: &mut Arena) -> Result<()> {
+pub fn layer(
+    cfg: &ModelConfig,
+    w: &ModelWeights,
+    level: usize,
+    arena: &mut Arena,
+    obs: &mut dyn Observer,
+) -> Result<()> {
     let l8 = level as u8;
     let hw = trunk_hw(cfg, level);
     let n = trunk_channels(cfg, level) * hw.0 * hw.1;
@@ -404,8 +465,9 @@ pub fn layer(cfg: &ModelConfig, w: &ModelWeights, level: usize, arena: &mut Aren
     match level {
         1 => {
             let [x, a, b] = arena.f32s([BufferId::HeadLayer1, BufferId::HeadTmpA, BufferId::HeadTmpB])?;
-            block_in_place(w, [id(0, 0), id(0, 1)], hw, x, prefix(a, n)?, prefix(b, n)?)?;
-            block_in_place(w, [id(1, 0), id(1, 1)], hw, x, prefix(a, n)?, prefix(b, n)?)
+            let (a, b) = (prefix(a, n)?, prefix(b, n)?);
+            block_in_place(cfg, w, [id(0, 0), id(0, 1)], hw, x, a, b, obs)?;
+            block_in_place(cfg, w, [id(1, 0), id(1, 1)], hw, x, a, b, obs)
         }
         2 | 3 => {
             let (src, dst) = if level == 2 {
@@ -417,33 +479,45 @@ pub fn layer(cfg: &ModelConfig, w: &ModelWeights, level: usize, arena: &mut Aren
             let [input, x, a, b] = arena.f32s([src, dst, BufferId::HeadTmpA, BufferId::HeadTmpB])?;
             let (a, b) = (prefix(a, n)?, prefix(b, n)?);
             // Block 0: identity = downsample(input) into the layer's buffer, then the convs.
-            conv(w, LayerId::HeadDownsample { layer: l8 }, input, in_hw, Activation::None, x, hw)?;
+            let down = LayerId::HeadDownsample { layer: l8 };
+            conv(w, down, input, in_hw, Activation::None, x, hw)?;
+            observe(cfg, obs, |c| layer_name(c, down), x);
             conv(w, id(0, 0), input, in_hw, Activation::Relu, a, hw)?;
+            observe(cfg, obs, |c| layer_name(c, id(0, 0)), a);
             conv(w, id(0, 1), a, hw, Activation::None, b, hw)?;
+            observe(cfg, obs, |c| layer_name(c, id(0, 1)), b);
             add_relu(w, x, b)?;
-            block_in_place(w, [id(1, 0), id(1, 1)], hw, x, a, b)
+            observe(cfg, obs, |c| add_name(c, id(0, 1)), x);
+            block_in_place(cfg, w, [id(1, 0), id(1, 1)], hw, x, a, b, obs)
         }
         _ => Err(short(3, level)),
     }
 }
 
 /// A stride-1 BasicBlock without downsample on `x` in place (`a`, `b`: scratch of x's size).
+#[allow(clippy::too_many_arguments)]
 fn block_in_place(
+    cfg: &ModelConfig,
     w: &ModelWeights,
     ids: [LayerId; 2],
     hw: (usize, usize),
     x: &mut [f32],
     a: &mut [f32],
     b: &mut [f32],
+    obs: &mut dyn Observer,
 ) -> Result<()> {
     conv(w, ids[0], x, hw, Activation::Relu, a, hw)?;
+    observe(cfg, obs, |c| layer_name(c, ids[0]), a);
     conv(w, ids[1], a, hw, Activation::None, b, hw)?;
-    add_relu(w, x, b)
+    observe(cfg, obs, |c| layer_name(c, ids[1]), b);
+    add_relu(w, x, b)?;
+    observe(cfg, obs, |c| add_name(c, ids[1]), x);
+    Ok(())
 }
 
 /// [`Step::HeadNeck`](crate::plan::Step::HeadNeck): the four upsampling branches into
 /// `head.neck`.
-pub fn neck(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena) -> Result<()> {
+pub fn neck(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena, obs: &mut dyn Observer) -> Result<()> {
     let plane = cfg.bev_cells();
     let nc = cfg.head.neck_channels;
     let out_hw = trunk_hw(cfg, 0);
@@ -459,20 +533,23 @@ pub fn neck(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena) -> Result<()
     for (b, (input, dst)) in inputs.iter().zip(out.chunks_exact_mut(nc * plane)).enumerate() {
         let id = LayerId::HeadNeck { branch: b as u8 };
         conv(w, id, input, trunk_hw(cfg, b), Activation::Relu, dst, out_hw)?;
+        observe(cfg, obs, |c| layer_name(c, id), dst);
     }
     Ok(())
 }
 
 /// [`Step::HeadShared`](crate::plan::Step::HeadShared): `head.shared` = shared_conv(neck).
-pub fn shared(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena) -> Result<()> {
+pub fn shared(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena, obs: &mut dyn Observer) -> Result<()> {
     let hw = trunk_hw(cfg, 0);
     let [neck, out] = arena.f32s([BufferId::HeadNeck, BufferId::HeadShared])?;
-    conv(w, LayerId::HeadShared, neck, hw, Activation::Relu, out, hw)
+    conv(w, LayerId::HeadShared, neck, hw, Activation::Relu, out, hw)?;
+    observe(cfg, obs, |c| layer_name(c, LayerId::HeadShared), out);
+    Ok(())
 }
 
 /// [`Step::HeadTasks`](crate::plan::Step::HeadTasks): every task branch into the output
 /// tensors.
-pub fn tasks(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena) -> Result<()> {
+pub fn tasks(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena, obs: &mut dyn Observer) -> Result<()> {
     let hw = trunk_hw(cfg, 0);
     let plane = cfg.bev_cells();
     for t in 0..HEAD_TASKS {
@@ -481,12 +558,216 @@ pub fn tasks(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena) -> Result<(
             let ch = o.channels(cfg.head.task_classes[t]);
             let first = cfg.head.output_offset(o, t);
             let [shared, mid, out] = arena.f32s([BufferId::HeadShared, BufferId::HeadTaskMid, o.buffer()])?;
-            conv(w, LayerId::HeadTaskConv { task: t8, out: o8 }, shared, hw, Activation::Relu, mid, hw)?;
+            let mid_id = LayerId::HeadTaskConv { task: t8, out: o8 };
+            conv(w, mid_id, shared, hw, Activation::Relu, mid, hw)?;
+            observe(cfg, obs, |c| layer_name(c, mid_id), mid);
             let got = out.len();
             let dst =
                 out.get_mut(first * plane..(first + ch) * plane).ok_or(short((first + ch) * plane, got))?;
-            conv(w, LayerId::HeadTaskOut { task: t8, out: o8 }, mid, hw, Activation::None, dst, hw)?;
+            let out_id = LayerId::HeadTaskOut { task: t8, out: o8 };
+            conv(w, out_id, mid, hw, Activation::None, dst, hw)?;
+            observe(cfg, obs, |c| layer_name(c, out_id), dst);
         }
     }
     Ok(())
+}
+
+/// `buf[..len]` of an arena buffer's bytes viewed as i8 (int8 activations in the first
+/// quarter of an f32 buffer's bytes).
+fn i8_prefix(buf: &mut [u8], len: usize) -> Result<&mut [i8]> {
+    let got = buf.len();
+    cast_mut::<i8>(buf.get_mut(..len).ok_or(short(len, got))?)
+}
+
+/// `buf[..len]` of an arena buffer's bytes.
+fn bytes_prefix(buf: &mut [u8], len: usize) -> Result<&mut [u8]> {
+    let got = buf.len();
+    buf.get_mut(..len).ok_or(short(len, got))
+}
+
+/// Boundary of the int8 head: `q = clamp(⌊x / s + ½⌋ + z, −128, 127)` (f64 division, the
+/// host's [`QParams::quantize`], so every target gives the same bytes).
+pub fn quantize_into(x: &[f32], q: QParams, out: &mut [i8]) -> Result<()> {
+    check_len(x.len(), out.len())?;
+    for (o, &v) in out.iter_mut().zip(x) {
+        *o = q.quantize(v);
+    }
+    Ok(())
+}
+
+/// The int8 head (`docs/int8-contract.md` §14): the graph of [`run`] on int8 activations, one
+/// zero point per tensor checked along the chain ([`Error::QuantChain`]).
+pub fn run_i8(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena, obs: &mut dyn Observer) -> Result<()> {
+    let plane = cfg.bev_cells();
+    let e = cfg.mfa_embed;
+    // Quantize the input once; the stem and neck branch 0 read it.
+    let stem = w.layer(LayerId::HeadStem)?;
+    let input_q = stem.int8()?.input;
+    {
+        let [bev, q] = arena.views([BufferId::TemporalBev, BufferId::HeadInputQ])?;
+        let bev = crate::arena::cast::<f32>(bev)?;
+        let n = e * plane;
+        quantize_into(bev.get(..n).ok_or(short(n, bev.len()))?, input_q, i8_prefix(q, n)?)?;
+    }
+    let mut zp = [0i32; 4];
+    zp[0] = input_q.zero_point;
+    // Stem.
+    {
+        let (h1, w1) = trunk_hw(cfg, 1);
+        let [q, l1] = arena.views([BufferId::HeadInputQ, BufferId::HeadLayer1])?;
+        let out = i8_prefix(l1, trunk_channels(cfg, 1) * h1 * w1)?;
+        stem.run_conv_i8(
+            i8_prefix(q, e * plane)?,
+            zp[0],
+            cfg.bev_y,
+            cfg.bev_x,
+            Activation::Relu,
+            out,
+            (h1, w1),
+        )?;
+        zp[1] = stem.output_q()?.zero_point;
+        observe_i8(cfg, obs, |c| layer_name(c, LayerId::HeadStem), out, stem.output_q()?);
+    }
+    // Trunk.
+    for level in 1..=3usize {
+        let l8 = level as u8;
+        let hw = trunk_hw(cfg, level);
+        let n = trunk_channels(cfg, level) * hw.0 * hw.1;
+        let id = |block: u8, conv: u8| LayerId::HeadBlock { layer: l8, block, conv };
+        if level == 1 {
+            let [x, a, b] = arena.views([BufferId::HeadLayer1, BufferId::HeadTmpA, BufferId::HeadTmpB])?;
+            let (x, a, b) = (i8_prefix(x, n)?, i8_prefix(a, n)?, bytes_prefix(b, 4 * n)?);
+            zp[1] = block_i8(cfg, obs, w, [id(0, 0), id(0, 1)], hw, None, x, zp[1], a, b)?;
+            zp[1] = block_i8(cfg, obs, w, [id(1, 0), id(1, 1)], hw, None, x, zp[1], a, b)?;
+        } else {
+            let (src, dst) = if level == 2 {
+                (BufferId::HeadLayer1, BufferId::HeadLayer2)
+            } else {
+                (BufferId::HeadLayer2, BufferId::HeadLayer3)
+            };
+            let (ih, iw) = trunk_hw(cfg, level - 1);
+            let m = trunk_channels(cfg, level - 1) * ih * iw;
+            let [input, x, a, b] = arena.views([src, dst, BufferId::HeadTmpA, BufferId::HeadTmpB])?;
+            let (input, x, a, b) =
+                (i8_prefix(input, m)?, i8_prefix(x, n)?, i8_prefix(a, n)?, bytes_prefix(b, 4 * n)?);
+            let down = LayerId::HeadDownsample { layer: l8 };
+            let source = Some((down, &*input, (ih, iw)));
+            zp[level] = block_i8(cfg, obs, w, [id(0, 0), id(0, 1)], hw, source, x, zp[level - 1], a, b)?;
+            zp[level] = block_i8(cfg, obs, w, [id(1, 0), id(1, 1)], hw, None, x, zp[level], a, b)?;
+        }
+    }
+    // Neck: four branches into one tensor of one zero point.
+    let nc = cfg.head.neck_channels;
+    let out_hw = trunk_hw(cfg, 0);
+    let mut neck_zp = None;
+    {
+        let [q, l1, l2, l3, out] = arena.views([
+            BufferId::HeadInputQ,
+            BufferId::HeadLayer1,
+            BufferId::HeadLayer2,
+            BufferId::HeadLayer3,
+            BufferId::HeadNeck,
+        ])?;
+        let out = i8_prefix(out, 4 * nc * plane)?;
+        let mut inputs: [&mut [u8]; 4] = [q, l1, l2, l3];
+        for (b, (input, dst)) in inputs.iter_mut().zip(out.chunks_exact_mut(nc * plane)).enumerate() {
+            let layer = w.layer(LayerId::HeadNeck { branch: b as u8 })?;
+            let (ih, iw) = trunk_hw(cfg, b);
+            let x = i8_prefix(input, trunk_channels(cfg, b) * ih * iw)?;
+            layer.run_conv_i8(x, zp[b], ih, iw, Activation::Relu, dst, out_hw)?;
+            observe_i8(
+                cfg,
+                obs,
+                |c| layer_name(c, LayerId::HeadNeck { branch: b as u8 }),
+                dst,
+                layer.output_q()?,
+            );
+            let z = layer.output_q()?.zero_point;
+            if neck_zp.is_some_and(|n| n != z) {
+                return Err(Error::QuantChain);
+            }
+            neck_zp = Some(z);
+        }
+    }
+    // Shared conv.
+    let shared = w.layer(LayerId::HeadShared)?;
+    let shared_ch = cfg.head.shared_channels;
+    {
+        let [neck, out] = arena.views([BufferId::HeadNeck, BufferId::HeadShared])?;
+        let x = i8_prefix(neck, 4 * nc * plane)?;
+        let out = i8_prefix(out, shared_ch * plane)?;
+        shared.run_conv_i8(x, neck_zp.unwrap_or(0), out_hw.0, out_hw.1, Activation::Relu, out, out_hw)?;
+        observe_i8(cfg, obs, |c| layer_name(c, LayerId::HeadShared), out, shared.output_q()?);
+    }
+    let shared_zp = shared.output_q()?.zero_point;
+    // Task branches; each output conv writes real values into its slice of the f32 buffer.
+    let mid_ch = cfg.head.task_mid_channels;
+    for t in 0..HEAD_TASKS {
+        for o in HEAD_OUTPUTS {
+            let (t8, o8) = (t as u8, o as u8);
+            let ch = o.channels(cfg.head.task_classes[t]);
+            let first = cfg.head.output_offset(o, t);
+            let [sh, mid, out] = arena.views([BufferId::HeadShared, BufferId::HeadTaskMid, o.buffer()])?;
+            let mid_layer = w.layer(LayerId::HeadTaskConv { task: t8, out: o8 })?;
+            let mid = i8_prefix(mid, mid_ch * plane)?;
+            let x = i8_prefix(sh, shared_ch * plane)?;
+            mid_layer.run_conv_i8(x, shared_zp, out_hw.0, out_hw.1, Activation::Relu, mid, out_hw)?;
+            let mid_id = LayerId::HeadTaskConv { task: t8, out: o8 };
+            observe_i8(cfg, obs, |c| layer_name(c, mid_id), mid, mid_layer.output_q()?);
+            let out_layer = w.layer(LayerId::HeadTaskOut { task: t8, out: o8 })?;
+            let out = crate::arena::cast_mut::<f32>(out)?;
+            let got = out.len();
+            let dst =
+                out.get_mut(first * plane..(first + ch) * plane).ok_or(short((first + ch) * plane, got))?;
+            let mid_zp = mid_layer.output_q()?.zero_point;
+            out_layer.run_conv_i8_real(mid, mid_zp, out_hw, dst, out_hw)?;
+            observe(cfg, obs, |c| layer_name(c, LayerId::HeadTaskOut { task: t8, out: o8 }), dst);
+        }
+    }
+    Ok(())
+}
+
+/// One int8 BasicBlock: `x = relu(conv2(relu(conv1(src))) ⊕ identity)` where `src` and the
+/// identity are `x` itself (`source = None`), or the level's input and its downsample; `a` is
+/// conv1's output, `b` the bytes of conv2's i32 accumulators. Returns the zero point of the new
+/// `x`.
+#[allow(clippy::too_many_arguments)]
+fn block_i8(
+    cfg: &ModelConfig,
+    obs: &mut dyn Observer,
+    w: &ModelWeights,
+    ids: [LayerId; 2],
+    hw: (usize, usize),
+    source: Option<(LayerId, &[i8], (usize, usize))>,
+    x: &mut [i8],
+    x_zp: i32,
+    a: &mut [i8],
+    b: &mut [u8],
+) -> Result<i32> {
+    let (c1, c2) = (w.layer(ids[0])?, w.layer(ids[1])?);
+    let identity_zp = match source {
+        Some((down, input, (ih, iw))) => {
+            let d = w.layer(down)?;
+            let down: LayerId = down;
+            d.run_conv_i8(input, x_zp, ih, iw, Activation::None, x, hw)?;
+            observe_i8(cfg, obs, |c| layer_name(c, down), x, d.output_q()?);
+            c1.run_conv_i8(input, x_zp, ih, iw, Activation::Relu, a, hw)?;
+            d.output_q()?.zero_point
+        }
+        None => {
+            c1.run_conv_i8(x, x_zp, hw.0, hw.1, Activation::Relu, a, hw)?;
+            x_zp
+        }
+    };
+    observe_i8(cfg, obs, |c| layer_name(c, ids[0]), a, c1.output_q()?);
+    // conv2's accumulators, fused with the identity in one rounding (§16).
+    let acc = cast_mut::<i32>(b)?;
+    c2.run_conv_i8_acc(a, c1.output_q()?.zero_point, hw, acc, hw)?;
+    let (res, res_q) = c2.int8()?.residual.ok_or(Error::WeightMissing)?;
+    if res.identity_zero_point != identity_zp {
+        return Err(Error::QuantChain);
+    }
+    residual_relu_i8(&res, acc, x, hw.0 * hw.1)?;
+    observe_i8(cfg, obs, |c| add_name(c, ids[1]), x, res_q);
+    Ok(res.output_zero_point)
 }

@@ -498,13 +498,43 @@ impl<'a> Blob<'a> {
     }
 
     /// The float tensor `name` of the blob's precision: f32 in an f32 blob, f16 in an f16 blob
-    /// ([`Error::WeightShape`] for another dtype, [`Error::BlobPrecision`] for an int8 blob,
-    /// which the float layers cannot read).
+    /// and in an int8 blob (whose layers that are not int8 yet are stored in f16:
+    /// `docs/int8-contract.md` §14); [`Error::WeightShape`] for another dtype.
     pub fn float(&self, name: &str, shape: &[usize]) -> Result<super::model::Wt<'a>> {
         match self.precision {
             Precision::F32 => self.f32(name, shape).map(super::model::Wt::F32),
-            Precision::F16 => self.f16(name, shape).map(super::model::Wt::F16),
-            Precision::Int8 => Err(Error::BlobPrecision),
+            Precision::F16 | Precision::Int8 => self.f16(name, shape).map(super::model::Wt::F16),
+        }
+    }
+
+    /// The i8 tensor `name` with exactly `shape`, viewed in place (as [`Blob::f32`]).
+    pub fn i8(&self, name: &str, shape: &[usize]) -> Result<&'a [i8]> {
+        let e = self.find(name).ok_or(Error::WeightMissing)?;
+        if e.dtype != DType::I8 || e.dims() != shape {
+            return Err(Error::WeightShape);
+        }
+        Ok(bytemuck::cast_slice(e.data))
+    }
+
+    /// The i32 tensor `name` with exactly `shape`, viewed in place (as [`Blob::f32`]).
+    pub fn i32(&self, name: &str, shape: &[usize]) -> Result<&'a [i32]> {
+        let e = self.find(name).ok_or(Error::WeightMissing)?;
+        if e.dtype != DType::I32 || e.dims() != shape {
+            return Err(Error::WeightShape);
+        }
+        bytemuck::try_cast_slice(e.data).map_err(|_| Error::BlobMisaligned)
+    }
+
+    /// The activation parameters held by the per-tensor quantization fields of the scalar
+    /// (rank 0) i8 tensor `name` (`docs/int8-contract.md` §14): [`Error::WeightShape`] if it is
+    /// not such a tensor, [`Error::Quant`] if the scale or zero point is out of range.
+    pub fn qparams(&self, name: &str) -> Result<crate::quant::QParams> {
+        let e = self.find(name).ok_or(Error::WeightMissing)?;
+        match (e.dtype, e.rank, e.quant) {
+            (DType::I8, 0, Quant::PerTensor { scale, zero_point }) => {
+                Ok(crate::quant::QParams::new(scale, zero_point)?)
+            }
+            _ => Err(Error::WeightShape),
         }
     }
 }

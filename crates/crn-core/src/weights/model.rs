@@ -9,12 +9,18 @@
 use super::manifest::{layer_ids, layer_spec, LayerId, LayerKind, MAX_LAYERS};
 use crate::config::ModelConfig;
 use crate::error::{Error, Result};
+use crate::kernels::check_len;
 use crate::kernels::conv2d::{conv2d, Conv2d};
+use crate::kernels::conv2d_i8::{conv2d_i8, Conv2dI8, Conv2dI8Weights};
+use crate::kernels::conv2d_i8_acc::conv2d_i8_acc;
 use crate::kernels::conv_transpose2d::{conv_transpose2d, ConvTranspose2d};
+use crate::kernels::conv_transpose2d_i8::{conv_transpose2d_i8, ConvTranspose2dI8};
 use crate::kernels::layernorm::{layer_norm, layer_norm_cols};
 use crate::kernels::linear::{linear, linear_cols};
 use crate::kernels::{narrow_f16, Activation};
-use crate::weights::blob::Precision;
+use crate::quant::residual::ResidualI8;
+use crate::quant::{QParams, Requant, RoundingRule};
+use crate::weights::blob::{Blob, Precision, Rounding};
 use half::f16;
 
 /// One stored tensor of a layer: f32 or f16 elements, borrowed in place.
@@ -93,6 +99,35 @@ macro_rules! with_wt {
     };
 }
 
+/// The int8 numbers of one layer (`docs/int8-contract.md` §14), borrowed from the blob.
+#[derive(Clone, Copy, Debug)]
+pub struct LayerQ<'a> {
+    /// Weight in the manifest layout, symmetric per output channel.
+    pub weight: &'a [i8],
+    /// Bias `[out_ch]` in units of `s_x · s_w[oc]`.
+    pub bias: &'a [i32],
+    /// Requantization pairs `[out_ch][2]` = (M, shift), checked when used (empty for an
+    /// accumulator-output layer).
+    pub requant: &'a [i32],
+    /// Parameters of the input activation.
+    pub input: QParams,
+    /// Parameters of the output activation (`None` for an accumulator-output layer).
+    pub output: Option<QParams>,
+    /// Accumulator-output layers (the head's task output convs, §15): the real value of one
+    /// accumulator unit per output channel, `s_x · s_w[oc]` (f32); empty otherwise.
+    pub acc_scale: &'a [f32],
+    /// Requantization rounding (the blob's).
+    pub rule: RoundingRule,
+    /// The residual sum fused with this layer's accumulators (head BasicBlock conv2:
+    /// `<name>.add`, §16) and the parameters of its output (`<name>.add.output`).
+    pub residual: Option<(ResidualI8<'a>, QParams)>,
+}
+
+/// Output channels requantized per kernel call: the (M, shift) pairs of one chunk are checked
+/// into a stack array of this many [`Requant`] values (a convolution with more output channels
+/// runs chunk by chunk: its weights, biases and outputs are channel-major).
+pub const REQUANT_CHUNK: usize = 64;
+
 /// One folded layer: kind, channels and its weight and bias.
 #[derive(Clone, Copy, Debug)]
 pub struct LayerW<'a> {
@@ -106,8 +141,11 @@ pub struct LayerW<'a> {
     pub out_ch: usize,
     /// Folded weight (manifest layout).
     pub weight: Wt<'a>,
-    /// Folded bias, `out_ch` values (LayerNorm: β; an embedding: zeros, unused).
+    /// Folded bias, `out_ch` values (LayerNorm: β; an embedding: zeros, unused). Empty for an
+    /// int8 layer.
     pub bias: Wt<'a>,
+    /// The int8 numbers, for a layer stored in int8 (then `weight` and `bias` are empty).
+    pub q: Option<LayerQ<'a>>,
 }
 
 impl LayerW<'_> {
@@ -218,6 +256,167 @@ impl LayerW<'_> {
         }
     }
 
+    /// The int8 numbers ([`Error::BlobPrecision`] for a float layer).
+    pub fn int8(&self) -> Result<&LayerQ<'_>> {
+        self.q.as_ref().ok_or(Error::BlobPrecision)
+    }
+
+    /// The int8 output parameters ([`Error::WeightMissing`] for an accumulator-output layer).
+    pub fn output_q(&self) -> Result<QParams> {
+        self.int8()?.output.ok_or(Error::WeightMissing)
+    }
+
+    /// Runs an int8 conv layer to real outputs (`docs/int8-contract.md` §15): the i32
+    /// accumulators ([`LayerW::run_conv_i8_acc`]) written into `out`'s bytes, then each turned
+    /// in place into the f32 value `acc as f32 · acc_scale[oc]` (`out` holds
+    /// `out_ch · out_h · out_w` f32 values afterwards).
+    pub fn run_conv_i8_real(
+        &self,
+        input: &[i8],
+        input_zero_point: i32,
+        in_hw: (usize, usize),
+        out: &mut [f32],
+        out_hw: (usize, usize),
+    ) -> Result<()> {
+        let q = self.int8()?;
+        check_len(self.out_ch, q.acc_scale.len())?;
+        self.run_conv_i8_acc(input, input_zero_point, in_hw, bytemuck::cast_slice_mut(&mut *out), out_hw)?;
+        let plane = out_hw.0 * out_hw.1;
+        for (ch, &s) in out.chunks_exact_mut(plane.max(1)).zip(q.acc_scale) {
+            for v in ch {
+                *v = v.to_bits() as i32 as f32 * s;
+            }
+        }
+        Ok(())
+    }
+
+    /// Runs an int8 conv layer to its i32 accumulators ([`conv2d_i8_acc`], bias included, no
+    /// requantization). The input zero point must be the layer's ([`Error::QuantChain`]).
+    pub fn run_conv_i8_acc(
+        &self,
+        input: &[i8],
+        input_zero_point: i32,
+        in_hw: (usize, usize),
+        out: &mut [i32],
+        out_hw: (usize, usize),
+    ) -> Result<()> {
+        let q = self.int8()?;
+        if q.input.zero_point != input_zero_point {
+            return Err(Error::QuantChain);
+        }
+        let LayerKind::Conv2d { k, stride, pad, mode } = self.kind else { return Err(Error::WeightShape) };
+        let geom = Conv2d {
+            in_ch: self.in_ch,
+            in_h: in_hw.0,
+            in_w: in_hw.1,
+            out_ch: self.out_ch,
+            k,
+            stride,
+            pad,
+            mode,
+            act: Activation::None,
+        };
+        if geom.out_hw() != out_hw {
+            return Err(Error::ShapeMismatch { expected: geom.out_hw().0, got: out_hw.0 });
+        }
+        Ok(conv2d_i8_acc(&geom, input_zero_point, input, q.weight, q.bias, out)?)
+    }
+
+    /// Runs an int8 conv or transposed-conv layer (`kernels::conv2d_i8`,
+    /// `kernels::conv_transpose2d_i8`) on a CHW i8 input quantized with `input_zero_point`,
+    /// which must be the layer's ([`Error::QuantChain`] otherwise). Output zero point: the
+    /// layer's. Output channels run in chunks of [`REQUANT_CHUNK`] (a transposed conv: at most
+    /// that many, [`Error::WeightShape`] otherwise).
+    #[allow(clippy::too_many_arguments)]
+    pub fn run_conv_i8(
+        &self,
+        input: &[i8],
+        input_zero_point: i32,
+        in_h: usize,
+        in_w: usize,
+        act: Activation,
+        out: &mut [i8],
+        out_hw: (usize, usize),
+    ) -> Result<()> {
+        let q = self.int8()?;
+        if q.input.zero_point != input_zero_point {
+            return Err(Error::QuantChain);
+        }
+        let plane = out_hw.0.checked_mul(out_hw.1).ok_or(Error::WeightShape)?;
+        let per_oc = self.weight_per_out_channel();
+        let mut rq = [Requant::ZERO; REQUANT_CHUNK];
+        let mut first = 0;
+        while first < self.out_ch {
+            let n = (self.out_ch - first).min(REQUANT_CHUNK);
+            let pairs = q.requant.get(2 * first..2 * (first + n)).ok_or(Error::WeightShape)?;
+            for (r, p) in rq.iter_mut().zip(pairs.chunks_exact(2)) {
+                if let [m, sh] = *p {
+                    *r = Requant::new(m, sh)?;
+                }
+            }
+            let bias = q.bias.get(first..first + n).ok_or(Error::WeightShape)?;
+            let dst = out.get_mut(first * plane..(first + n) * plane).ok_or(Error::WeightShape)?;
+            match self.kind {
+                LayerKind::Conv2d { k, stride, pad, mode } => {
+                    let geom = Conv2d { in_ch: self.in_ch, in_h, in_w, out_ch: n, k, stride, pad, mode, act };
+                    if geom.out_hw() != out_hw {
+                        return Err(Error::ShapeMismatch { expected: geom.out_hw().0, got: out_hw.0 });
+                    }
+                    let weight =
+                        q.weight.get(first * per_oc..(first + n) * per_oc).ok_or(Error::WeightShape)?;
+                    let w = Conv2dI8Weights { weight, bias, requant: rq.get(..n).ok_or(Error::WeightShape)? };
+                    let p = Conv2dI8 {
+                        geom,
+                        input_zero_point,
+                        output_zero_point: self.output_q()?.zero_point,
+                        rule: q.rule,
+                    };
+                    conv2d_i8(&p, input, &w, dst)?;
+                }
+                LayerKind::ConvTranspose2d { k } => {
+                    if n != self.out_ch {
+                        return Err(Error::WeightShape);
+                    }
+                    let geom = ConvTranspose2d {
+                        in_ch: self.in_ch,
+                        in_h,
+                        in_w,
+                        out_ch: n,
+                        k,
+                        out_h: out_hw.0,
+                        out_w: out_hw.1,
+                        act,
+                    };
+                    let w = Conv2dI8Weights {
+                        weight: q.weight,
+                        bias,
+                        requant: rq.get(..n).ok_or(Error::WeightShape)?,
+                    };
+                    let p = ConvTranspose2dI8 {
+                        geom,
+                        input_zero_point,
+                        output_zero_point: self.output_q()?.zero_point,
+                        rule: q.rule,
+                    };
+                    conv_transpose2d_i8(&p, input, &w, dst)?;
+                }
+                LayerKind::Linear | LayerKind::LayerNorm | LayerKind::Embedding => {
+                    return Err(Error::WeightShape)
+                }
+            }
+            first += n;
+        }
+        Ok(())
+    }
+
+    /// Weight elements per output channel (conv: `in·k²`; other kinds: `in`).
+    fn weight_per_out_channel(&self) -> usize {
+        match self.kind {
+            LayerKind::Conv2d { k, .. } | LayerKind::ConvTranspose2d { k } => self.in_ch * k * k,
+            _ => self.in_ch,
+        }
+    }
+
     /// Output size of a conv layer on `in_h × in_w` (transposed: `k·in`).
     pub fn out_hw(&self, in_h: usize, in_w: usize) -> (usize, usize) {
         match self.kind {
@@ -239,6 +438,59 @@ impl LayerW<'_> {
     }
 }
 
+/// True for the layers an int8 blob stores in int8: today the BEV trunk, neck and CenterHead
+/// (every `Head*` layer); the other stages of an int8 model run f16 (`docs/int8-contract.md`
+/// §14).
+pub const fn int8_layer(id: LayerId) -> bool {
+    matches!(
+        id,
+        LayerId::HeadStem
+            | LayerId::HeadBlock { .. }
+            | LayerId::HeadDownsample { .. }
+            | LayerId::HeadNeck { .. }
+            | LayerId::HeadShared
+            | LayerId::HeadTaskConv { .. }
+            | LayerId::HeadTaskOut { .. }
+    )
+}
+
+/// The fused residual sum `<layer>.add`: i32 `[4 + out_ch]` = (identity zero point, B,
+/// shift, output zero point, A[0..out_ch]), and its output parameters `<layer>.add.output`
+/// (the same zero point, [`Error::QuantChain`] otherwise; `docs/int8-contract.md` §16).
+fn residual<'a>(blob: &Blob<'a>, spec: &super::manifest::LayerSpec) -> Result<(ResidualI8<'a>, QParams)> {
+    let out = blob.qparams(&tensor_name(spec, ".add.output")?)?;
+    let data = blob.i32(&tensor_name(spec, ".add")?, &[4 + spec.out_ch])?;
+    let (&[zx, b, t, zy], a) = data.split_first_chunk::<4>().ok_or(Error::WeightShape)?;
+    let shift = u32::try_from(t).map_err(|_| Error::Quant(crate::quant::QuantError::RequantInvalid))?;
+    let r = ResidualI8 {
+        acc_multiplier: a,
+        identity_zero_point: zx,
+        identity_multiplier: b,
+        shift,
+        output_zero_point: zy,
+    };
+    r.check()?;
+    if zy != out.zero_point {
+        return Err(Error::QuantChain);
+    }
+    Ok((r, out))
+}
+
+/// True for the int8 layers whose i32 accumulators are not requantized to int8: the head's
+/// task output convs (real outputs for the f32 decoder, `docs/int8-contract.md` §15) and each
+/// BasicBlock's conv2 (fused with the residual sum, §16).
+pub const fn acc_output_layer(id: LayerId) -> bool {
+    matches!(id, LayerId::HeadTaskOut { .. } | LayerId::HeadBlock { conv: 1, .. })
+}
+
+/// `<layer name><suffix>` ([`Error::WeightMissing`] when it does not fit the name buffer).
+fn tensor_name(spec: &super::manifest::LayerSpec, suffix: &str) -> Result<heapless::String<128>> {
+    let mut name = heapless::String::new();
+    name.push_str(&spec.name).map_err(|_| Error::WeightMissing)?;
+    name.push_str(suffix).map_err(|_| Error::WeightMissing)?;
+    Ok(name)
+}
+
 /// All layers of a configuration, in manifest order.
 #[derive(Clone, Debug)]
 pub struct ModelWeights<'a> {
@@ -253,25 +505,84 @@ impl<'a> ModelWeights<'a> {
         cfg: &ModelConfig,
         mut lookup: impl FnMut(&str, &[usize]) -> Result<Wt<'a>>,
     ) -> Result<Self> {
-        let ids = layer_ids(cfg);
-        let mut layers = heapless::Vec::new();
-        for &id in &ids {
-            let spec = layer_spec(cfg, id);
-            let mut name = spec.name.clone();
+        Self::build(cfg, |id, spec| {
             let (shape, rank) = spec.weight_shape();
-            name.push_str(".weight").map_err(|_| Error::WeightMissing)?;
-            let weight = lookup(&name, &shape[..rank])?;
-            let mut name = spec.name.clone();
-            name.push_str(".bias").map_err(|_| Error::WeightMissing)?;
-            let bias = lookup(&name, &[spec.out_ch])?;
+            let shape = shape.get(..rank).ok_or(Error::WeightShape)?;
+            let weight = lookup(&tensor_name(spec, ".weight")?, shape)?;
+            let bias = lookup(&tensor_name(spec, ".bias")?, &[spec.out_ch])?;
             if weight.len() != spec.weight_len()
                 || bias.len() != spec.out_ch
                 || weight.precision() != bias.precision()
             {
                 return Err(Error::WeightShape);
             }
-            let l = LayerW { id, kind: spec.kind, in_ch: spec.in_ch, out_ch: spec.out_ch, weight, bias };
-            layers.push(l).map_err(|_| Error::WeightShape)?;
+            Ok(LayerW { id, kind: spec.kind, in_ch: spec.in_ch, out_ch: spec.out_ch, weight, bias, q: None })
+        })
+    }
+
+    /// The layer table of a parsed blob: float layers ([`Blob::float`]) and, in an int8 blob,
+    /// the layers [`int8_layer`] names read as int8 (`docs/int8-contract.md` §14:
+    /// `<layer>.weight` i8, `.bias` i32, `.requant` i32 `[out, 2]`, `.input` / `.output`
+    /// activation parameters).
+    pub fn from_blob(cfg: &ModelConfig, blob: &Blob<'a>) -> Result<Self> {
+        let rule = match blob.rounding() {
+            Rounding::SingleTiesUp => RoundingRule::SingleRoundHalfUp,
+            Rounding::Double => RoundingRule::DoubleRounding,
+        };
+        let int8 = blob.precision() == Precision::Int8;
+        Self::build(cfg, |id, spec| {
+            let (shape, rank) = spec.weight_shape();
+            let shape = shape.get(..rank).ok_or(Error::WeightShape)?;
+            if int8 && int8_layer(id) {
+                let acc = acc_output_layer(id);
+                let real = matches!(id, LayerId::HeadTaskOut { .. });
+                let q = LayerQ {
+                    weight: blob.i8(&tensor_name(spec, ".weight")?, shape)?,
+                    bias: blob.i32(&tensor_name(spec, ".bias")?, &[spec.out_ch])?,
+                    requant: if acc {
+                        &[]
+                    } else {
+                        blob.i32(&tensor_name(spec, ".requant")?, &[spec.out_ch, 2])?
+                    },
+                    input: blob.qparams(&tensor_name(spec, ".input")?)?,
+                    output: if acc { None } else { Some(blob.qparams(&tensor_name(spec, ".output")?)?) },
+                    acc_scale: if real {
+                        blob.f32(&tensor_name(spec, ".scale")?, &[spec.out_ch])?
+                    } else {
+                        &[]
+                    },
+                    rule,
+                    residual: if acc && !real { Some(residual(blob, spec)?) } else { None },
+                };
+                let (weight, bias) = (Wt::F32(&[]), Wt::F32(&[]));
+                return Ok(LayerW {
+                    id,
+                    kind: spec.kind,
+                    in_ch: spec.in_ch,
+                    out_ch: spec.out_ch,
+                    weight,
+                    bias,
+                    q: Some(q),
+                });
+            }
+            let weight = blob.float(&tensor_name(spec, ".weight")?, shape)?;
+            let bias = blob.float(&tensor_name(spec, ".bias")?, &[spec.out_ch])?;
+            if weight.len() != spec.weight_len() || bias.len() != spec.out_ch {
+                return Err(Error::WeightShape);
+            }
+            Ok(LayerW { id, kind: spec.kind, in_ch: spec.in_ch, out_ch: spec.out_ch, weight, bias, q: None })
+        })
+    }
+
+    fn build(
+        cfg: &ModelConfig,
+        mut layer: impl FnMut(LayerId, &super::manifest::LayerSpec) -> Result<LayerW<'a>>,
+    ) -> Result<Self> {
+        let ids = layer_ids(cfg);
+        let mut layers = heapless::Vec::new();
+        for &id in &ids {
+            let spec = layer_spec(cfg, id);
+            layers.push(layer(id, &spec)?).map_err(|_| Error::WeightShape)?;
         }
         Ok(ModelWeights { ids, layers })
     }
@@ -285,6 +596,11 @@ impl<'a> ModelWeights<'a> {
     /// one precision to all, [`crate::pipeline::Engine::new`] checks it against the blob's).
     pub fn precision(&self) -> Precision {
         self.layers.first().map_or(Precision::F32, |l| l.precision())
+    }
+
+    /// True when any layer is stored in int8 (an int8 blob).
+    pub fn has_int8(&self) -> bool {
+        self.layers.iter().any(|l| l.q.is_some())
     }
 
     /// Rounds `out` to f16 when the model is f16: for stored values that no layer method writes

@@ -1,0 +1,309 @@
+//! The int8 converter (host): folded f32 weights plus a calibration file → an int8 blob
+//! (`docs/int8-contract.md` §14).
+//!
+//! - Layers [`int8_layer`] names (the head) are quantized: weights symmetric per output channel
+//!   (`s_w[oc] = max |w[oc]| / 127`, a zero channel gets `s_w = 1`), biases to i32 at
+//!   `s_x · s_w[oc]`, one (M, shift) pair per output channel for `s_x · s_w[oc] / s_y`, and the
+//!   input and output activation parameters of every layer from the calibrated range of the
+//!   tensor ([`qparams_from_range`]). Every other layer is stored in f16.
+//! - A layer's input parameters are its producer's output parameters ([`input_key`]), so the
+//!   engine's zero-point chain check holds. The four neck branches, concatenated into the shared
+//!   conv's input, keep their own scales with one zero point: the shared conv's input scale is
+//!   the largest, and the other branches' scale ratios are folded into its weights.
+//! - Each BasicBlock's conv2 is fused with its residual sum (§16): its accumulators and the
+//!   identity go to the block output in one rounding, [`residual_multipliers`] stored as
+//!   `<conv2>.add` with the output parameters `<conv2>.add.output`.
+
+use crate::calibration::{qparams_from_range, CalibrationFile};
+use crate::checkpoint::{fold, BlobWriter};
+use crate::TensorMap;
+use crn_core::quant::residual::residual_multipliers;
+use crn_core::quant::{QParams, WeightScales};
+use crn_core::stages::head::{add_name, layer_name};
+use crn_core::weights::blob::{DType, Precision, Quant, Rounding};
+use crn_core::weights::manifest::{layer_ids, layer_spec, LayerId, LayerKind};
+use crn_core::weights::model::{acc_output_layer, int8_layer};
+use crn_core::ModelConfig;
+use std::collections::BTreeMap;
+
+/// Calibration key of the neck's concatenated output (the union of the four branches).
+const NECK_UNION: &str = "(neck union)";
+
+/// Options of [`convert_int8`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Int8Options {
+    /// Requantization rounding rule written to the header.
+    pub rounding: Rounding,
+    /// Quantize to the calibrated percentile range instead of min/max (when recorded).
+    pub use_percentile: bool,
+}
+
+impl Default for Int8Options {
+    fn default() -> Self {
+        Int8Options { rounding: Rounding::SingleTiesUp, use_percentile: false }
+    }
+}
+
+/// The calibration key of an int8 layer's input tensor: the output of the layer (or residual
+/// sum) that produces it, or `temporal.bev` for the stem and neck branch 0.
+pub fn input_key(cfg: &ModelConfig, id: LayerId) -> String {
+    let block_out =
+        |layer: u8, block: u8| add_name(cfg, LayerId::HeadBlock { layer, block, conv: 1 }).to_string();
+    match id {
+        LayerId::HeadStem | LayerId::HeadNeck { branch: 0 } => "temporal.bev".to_string(),
+        LayerId::HeadBlock { layer: 1, block: 0, conv: 0 } => layer_name(cfg, LayerId::HeadStem).to_string(),
+        LayerId::HeadBlock { layer, block: 0, conv: 0 } | LayerId::HeadDownsample { layer } => {
+            block_out(layer.saturating_sub(1), 1)
+        }
+        LayerId::HeadBlock { layer, block, conv: 0 } => block_out(layer, block.saturating_sub(1)),
+        LayerId::HeadBlock { layer, block, .. } => {
+            layer_name(cfg, LayerId::HeadBlock { layer, block, conv: 0 }).to_string()
+        }
+        LayerId::HeadNeck { branch } => block_out(branch, 1),
+        LayerId::HeadShared => NECK_UNION.to_string(),
+        LayerId::HeadTaskConv { .. } => layer_name(cfg, LayerId::HeadShared).to_string(),
+        LayerId::HeadTaskOut { task, out } => {
+            layer_name(cfg, LayerId::HeadTaskConv { task, out }).to_string()
+        }
+        other => layer_spec(cfg, other).name.to_string(),
+    }
+}
+
+/// The calibration key of an int8 layer's output.
+pub fn output_key(cfg: &ModelConfig, id: LayerId) -> String {
+    layer_name(cfg, id).to_string()
+}
+
+/// The shared conv's weights with the input channels of neck branch b scaled by `s_b / s_in`,
+/// where `s_b` is the branch's output scale and `s_in` the shared conv's input scale (the
+/// largest `s_b`): then `Σ w·s_b·(q − z) = s_in · Σ (w·s_b/s_in)·(q − z)` holds with one input
+/// scale, so every branch keeps its own resolution. Needs one zero point for all branches (the
+/// engine checks it; ReLU outputs calibrated from 0 all have −128).
+fn fold_branch_scales(
+    cfg: &ModelConfig,
+    weight: &crate::Tensor,
+    input: QParams,
+    get: &dyn Fn(&str) -> Result<QParams, String>,
+) -> Result<crate::Tensor, String> {
+    let nc = cfg.head.neck_channels;
+    let in_ch = 4 * nc;
+    let per_ic = 9;
+    let mut out = weight.clone();
+    for b in 0..4u8 {
+        let q = get(&output_key(cfg, LayerId::HeadNeck { branch: b }))?;
+        if q.zero_point != input.zero_point {
+            return Err(format!("neck branch {b}: zero point {} ≠ {}", q.zero_point, input.zero_point));
+        }
+        let ratio = f64::from(q.scale) / f64::from(input.scale);
+        for (i, v) in out.data.iter_mut().enumerate() {
+            if (i / per_ic) % in_ch / nc == b as usize {
+                *v = (f64::from(*v) * ratio) as f32;
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// Activation parameters per calibration key, from `calib` (plus the neck union).
+pub fn activation_params(
+    cfg: &ModelConfig,
+    calib: &CalibrationFile,
+    use_percentile: bool,
+) -> Result<BTreeMap<String, QParams>, String> {
+    let mut ranges: BTreeMap<String, (f32, f32)> = BTreeMap::new();
+    for t in &calib.tensors {
+        if let Some(r) = t.range(use_percentile) {
+            ranges.insert(t.name.clone(), r);
+        }
+    }
+    // The shared conv's input: the widest branch range (every branch is a ReLU output from 0,
+    // so this is the branch with the largest scale; fold_branch_scales rescales the others).
+    let mut union: Option<(f32, f32)> = None;
+    for b in 0..4u8 {
+        let name = layer_name(cfg, LayerId::HeadNeck { branch: b }).to_string();
+        let (lo, hi) = *ranges.get(&name).ok_or_else(|| missing(&name))?;
+        union = Some(union.map_or((lo, hi), |(a, z)| (a.min(lo), z.max(hi))));
+    }
+    if let Some(u) = union {
+        ranges.insert(NECK_UNION.to_string(), u);
+    }
+    ranges
+        .into_iter()
+        .map(|(name, (lo, hi))| {
+            let q = qparams_from_range(lo, hi).map_err(|e| format!("calibration of {name}: {e}"))?;
+            Ok((name, q))
+        })
+        .collect()
+}
+
+fn missing(name: &str) -> String {
+    format!("calibration has no range for {name} (run `crn calibrate` with this configuration)")
+}
+
+/// Checks, folds and writes the int8 blob of state dict `sd` with the activation ranges of
+/// `calib` (which must be for `cfg` and contain every head layer output).
+pub fn convert_int8(
+    cfg: &ModelConfig,
+    sd: &TensorMap,
+    calib: &CalibrationFile,
+    opts: Int8Options,
+) -> Result<Vec<u8>, String> {
+    if calib.config != cfg.name {
+        return Err(format!("calibration is for configuration {}, not {}", calib.config, cfg.name));
+    }
+    let folded = fold(cfg, sd).map_err(|r| format!("checkpoint: {r}"))?;
+    write_int8(cfg, &folded, calib, opts)
+}
+
+/// [`convert_int8`] on already folded tensors.
+pub fn write_int8(
+    cfg: &ModelConfig,
+    folded: &TensorMap,
+    calib: &CalibrationFile,
+    opts: Int8Options,
+) -> Result<Vec<u8>, String> {
+    let act = activation_params(cfg, calib, opts.use_percentile)?;
+    let get = |key: &str| act.get(key).copied().ok_or_else(|| missing(key));
+    let mut w = BlobWriter::new(cfg, Precision::Int8, opts.rounding);
+    let e = |e: crate::checkpoint::BlobWriteError| e.to_string();
+    for id in layer_ids(cfg) {
+        let spec = layer_spec(cfg, id);
+        let wname = format!("{}.weight", spec.name);
+        let bname = format!("{}.bias", spec.name);
+        let weight = folded.get(&wname).ok_or_else(|| format!("folded weights lack {wname}"))?;
+        let bias = folded.get(&bname).ok_or_else(|| format!("folded weights lack {bname}"))?;
+        if !int8_layer(id) {
+            w.push_f16(&wname, weight).map_err(e)?;
+            w.push_f16(&bname, bias).map_err(e)?;
+            continue;
+        }
+        let input = get(&input_key(cfg, id))?;
+        // Accumulator-output layers (§15: real outputs; §16: fused with the residual sum) have
+        // no output parameters of their own.
+        let real = matches!(id, LayerId::HeadTaskOut { .. });
+        let output = if acc_output_layer(id) { input } else { get(&output_key(cfg, id))? };
+        // Output-channel axis and elements per (input, output) channel pair.
+        let (axis, kk) = match spec.kind {
+            LayerKind::Conv2d { k, .. } => (0, k * k),
+            LayerKind::ConvTranspose2d { k } => (1, k * k),
+            _ => return Err(format!("{}: int8 layers are convolutions", spec.name)),
+        };
+        let oc_of = |i: usize| if axis == 0 { i / (spec.in_ch * kk) } else { (i / kk) % spec.out_ch };
+        // The shared conv reads the four neck branches, each quantized with its own scale and
+        // the common zero point: the branch's scale ratio is folded into its weights.
+        let folded_weight;
+        let weight = if id == LayerId::HeadShared {
+            folded_weight = fold_branch_scales(cfg, weight, input, &get)?;
+            &folded_weight
+        } else {
+            weight
+        };
+        let mut max_abs = vec![0f32; spec.out_ch];
+        for (i, &v) in weight.data.iter().enumerate() {
+            let m = &mut max_abs[oc_of(i)];
+            *m = m.max(v.abs());
+        }
+        let scales: Vec<f32> = max_abs.iter().map(|&m| if m > 0.0 { m / 127.0 } else { 1.0 }).collect();
+        let ws = WeightScales { scales: &scales };
+        let wq: Vec<u8> =
+            weight.data.iter().enumerate().map(|(i, &v)| ws.quantize(oc_of(i), v) as u8).collect();
+        let bq: Vec<u8> =
+            bias.data.iter().enumerate().flat_map(|(oc, &b)| ws.bias(oc, b, input).to_le_bytes()).collect();
+        // The per-channel parameters follow the weight, so their table index is the weight's + 1.
+        let params = w.entries.len() + 1;
+        w.push(&wname, DType::I8, &weight.shape, Quant::PerChannel { axis, params }, wq).map_err(e)?;
+        let fused = matches!(id, LayerId::HeadBlock { conv: 1, .. });
+        if fused {
+            // §16: conv2's accumulators and the identity → the block output, one rounding.
+            let LayerId::HeadBlock { layer, block, .. } = id else { unreachable!() };
+            let identity = if block == 0 && layer > 1 {
+                get(&layer_name(cfg, LayerId::HeadDownsample { layer }))?
+            } else {
+                get(&input_key(cfg, LayerId::HeadBlock { layer, block, conv: 0 }))?
+            };
+            let sum = get(&add_name(cfg, id))?;
+            let acc: Vec<f64> = scales.iter().map(|&sw| f64::from(input.scale) * f64::from(sw)).collect();
+            let (a, b, t) = residual_multipliers(&acc, identity, sum)
+                .map_err(|err| format!("{}: residual sum {err:?}", spec.name))?;
+            let mut vals = vec![identity.zero_point, b, t as i32, sum.zero_point];
+            vals.extend_from_slice(&a);
+            let data = vals.iter().flat_map(|v| v.to_le_bytes()).collect();
+            w.push(&format!("{}.add", spec.name), DType::I32, &[vals.len()], Quant::None, data).map_err(e)?;
+            let quant = Quant::PerTensor { scale: sum.scale, zero_point: sum.zero_point };
+            w.push(
+                &format!("{}.add.output", spec.name),
+                DType::I8,
+                &[],
+                quant,
+                vec![sum.zero_point as i8 as u8],
+            )
+            .map_err(e)?;
+        } else if real {
+            // One accumulator unit per channel, s_x · s_w[oc] in f64 rounded once to f32.
+            let unit: Vec<u8> = scales
+                .iter()
+                .flat_map(|&sw| ((f64::from(input.scale) * f64::from(sw)) as f32).to_le_bytes())
+                .collect();
+            w.push(&format!("{}.scale", spec.name), DType::F32, &[spec.out_ch], Quant::None, unit)
+                .map_err(e)?;
+        } else {
+            let mut rq = Vec::with_capacity(8 * spec.out_ch);
+            for oc in 0..spec.out_ch {
+                let r =
+                    ws.requant(oc, input, output).map_err(|err| format!("{}: requant {err:?}", spec.name))?;
+                rq.extend_from_slice(&r.multiplier().to_le_bytes());
+                rq.extend_from_slice(&r.shift().to_le_bytes());
+            }
+            w.push(&format!("{}.requant", spec.name), DType::I32, &[spec.out_ch, 2], Quant::None, rq)
+                .map_err(e)?;
+        }
+        w.push(&bname, DType::I32, &[spec.out_ch], Quant::None, bq).map_err(e)?;
+        let act = if real || fused {
+            vec![(".input", input)]
+        } else {
+            vec![(".input", input), (".output", output)]
+        };
+        for (suffix, q) in act {
+            let quant = Quant::PerTensor { scale: q.scale, zero_point: q.zero_point };
+            w.push(&format!("{}{suffix}", spec.name), DType::I8, &[], quant, vec![q.zero_point as i8 as u8])
+                .map_err(e)?;
+        }
+    }
+    w.to_bytes().map_err(e)
+}
+
+/// The calibration run [`convert_with_default_calibration`] uses when no calibration file is
+/// given: the synthetic sequence of `seed + 1` (other scenes than the default evaluation
+/// sequence of `seed`), 4 keyframes, raw images through the head. (Measured on `tiny`: 2
+/// keyframes leave the trunk's last residual sum saturating on the evaluation scenes and match
+/// 86.5 % of the f32 detections, 4 keyframes 91.0 %; `docs/int8-contract.md` §14.)
+pub fn default_calibration_run(seed: u64) -> crate::sequence::SequenceRun {
+    crate::sequence::SequenceRun {
+        seed: seed.wrapping_add(1),
+        frames: 4,
+        images: true,
+        to: crn_core::pipeline::Stage::Head,
+    }
+}
+
+/// Converts `sd` to an int8 blob, calibrated with `calib` or, when `None`, by running its f32
+/// blob over [`default_calibration_run`]`(seed)`.
+pub fn convert_with_default_calibration(
+    cfg: &ModelConfig,
+    sd: &TensorMap,
+    calib: Option<&CalibrationFile>,
+    seed: u64,
+    opts: Int8Options,
+) -> Result<Vec<u8>, String> {
+    let own;
+    let calib = match calib {
+        Some(c) => c,
+        None => {
+            let f32_blob = crate::checkpoint::convert(cfg, sd).map_err(|r| format!("checkpoint: {r}"))?;
+            let run = default_calibration_run(seed);
+            own = crate::sequence::calibrate_sequence(cfg, &f32_blob, &run, None)?;
+            &own
+        }
+    };
+    convert_int8(cfg, sd, calib, opts)
+}

@@ -1,0 +1,252 @@
+//! The int8 model against the f32 model on the built-in synthetic sequence (same synthetic
+//! weights; int8 blob calibrated on the sequence of seed 1, evaluated on seed 0): the issue's
+//! int8 fidelity targets, the integer grid of the int8 head's outputs, repeatability, the
+//! rounding-rule field, golden CRC32s and the blob consistency checks.
+//!
+//! In today's int8 model the head (trunk, neck, CenterHead) is int8 and the stages before it
+//! run f16 (`docs/int8-contract.md` §14). So `pool.bev` and `mfa.out`, two of the tensors the
+//! issue's cosine target names, carry only f16 error here; the head's own int8 error is
+//! measured by running the head alone on the f32 run's `temporal.bev`.
+
+use crn_core::config::{ModelConfig, TINY};
+use crn_core::pipeline::Stage;
+use crn_core::stages::head::{layer_name, HEAD_OUTPUTS, HEAD_TASKS};
+use crn_core::weights::blob::{self, Precision, Rounding};
+use crn_core::weights::manifest::LayerId;
+use crn_harness::checkpoint;
+use crn_harness::fidelity::{compare_tensor, Precision as FP, Thresholds};
+use crn_harness::int8::{convert_with_default_calibration, Int8Options};
+use crn_harness::sequence::{
+    fidelity_report, run_sequence, run_stage_alone, Comparison, FrameOutputs, SequenceRun,
+};
+use crn_harness::synthetic_weights::synthetic_state_dict;
+
+fn f32_blob(cfg: &ModelConfig) -> Vec<u8> {
+    checkpoint::convert(cfg, &synthetic_state_dict(cfg, 0)).expect("convert")
+}
+
+fn int8_blob(cfg: &ModelConfig, rounding: Rounding) -> Vec<u8> {
+    let opts = Int8Options { rounding, ..Int8Options::default() };
+    convert_with_default_calibration(cfg, &synthetic_state_dict(cfg, 0), None, 0, opts).expect("int8 convert")
+}
+
+fn run(cfg: &ModelConfig, blob: &[u8], frames: usize) -> Vec<FrameOutputs> {
+    run_sequence(cfg, blob, &SequenceRun { frames, ..SequenceRun::default() }, |_| {}).expect("run")
+}
+
+#[test]
+fn int8_fidelity_targets() {
+    let cfg = &TINY;
+    let seq = SequenceRun { frames: 3, ..SequenceRun::default() };
+    let (a, q) = (f32_blob(cfg), int8_blob(cfg, Rounding::SingleTiesUp));
+    let r = fidelity_report(cfg, &a, &q, FP::Int8, &seq, Comparison::EndToEnd, |_| {}).expect("report");
+    println!("{}", r.to_text());
+    assert!(r.scenes.contains("int8 stages: head"), "{}", r.scenes);
+    assert_eq!(r.rows.len(), 16);
+    for row in &r.rows {
+        let c = row.result.as_ref().unwrap_or_else(|e| panic!("{}: {e:?}", row.name));
+        assert!(c.ref_norm > 0.0 && c.rel_l2.is_finite(), "{}", row.name);
+        if row.name.starts_with("head.") {
+            // The int8 head: far from f16's error (it ran), but close (cosine ≥ 0.998).
+            assert!(c.rel_l2 > 1e-2 && c.cosine > 0.998, "{}: {c:?}", row.name);
+        } else {
+            // The f16 stages of today's int8 model.
+            assert!(c.rel_l2 < 1e-2 && c.cosine > 0.9999, "{}: {c:?}", row.name);
+        }
+    }
+    // The heatmap cosine target (≥ 0.99) is met; the detection target (≥ 95 % of the f32
+    // detections with score > 0.3 matched within 0.5 m) is not: measured 91.0 % (1613 / 1773).
+    // The synthetic head's sub-cell offsets span ±45 cells, so the int8 path's 3.5 % relative
+    // error on head.reg moves many centres by more than 0.5 m (docs/int8-contract.md §14). The
+    // test pins the miss: it fails if another target is missed, or if this one starts being met
+    // (then the docs and the closing note must say so).
+    let violations: Vec<String> = Thresholds::default()
+        .check(&r)
+        .into_iter()
+        .map(|v| format!("{}:{}", v.tensor.unwrap_or_else(|| "detections".into()), v.metric))
+        .collect();
+    assert_eq!(violations, ["detections:detection_match"]);
+    let d = r.detections.as_ref().expect("detections compared");
+    println!("int8 detections matched {} / {} = {:.4}", d.matched, d.total, d.ratio);
+    assert!(d.total > 1000 && d.ratio >= 0.90 && d.ratio < 0.95, "{d:?}");
+
+    // The head's own int8 error: the int8 head alone on the f32 run's temporal.bev.
+    let reference = run_sequence(cfg, &a, &seq, |_| {}).expect("f32");
+    let alone = run_stage_alone(cfg, &q, &seq, &reference, Stage::Head).expect("head alone");
+    for o in HEAD_OUTPUTS {
+        let name = format!("head.{}", o.name());
+        let (x, y): (Vec<f32>, Vec<f32>) = reference
+            .iter()
+            .zip(&alone)
+            .flat_map(|(r, c)| {
+                r.tensors[name.as_str()].iter().copied().zip(c.tensors[name.as_str()].iter().copied())
+            })
+            .unzip();
+        let c = compare_tensor(&x, &y, None).expect("compare");
+        println!("head alone {name:<13} cosine {:.6} rel_l2 {:.3e}", c.cosine, c.rel_l2);
+        assert!(c.cosine >= 0.99, "{name}: {c:?}");
+        // Not the f32 values: the int8 head ran.
+        assert!(c.rel_l2 > 1e-4, "{name}: {c:?}");
+    }
+}
+
+/// Every head output value is `acc · s[c]` for an integer accumulator `acc` and its channel's
+/// accumulator unit `s[c]` (the real-output boundary of §15), the f32 path's are not, and two
+/// runs are byte-identical.
+#[test]
+fn int8_head_outputs_come_from_integer_accumulators_and_repeat() {
+    let cfg = &TINY;
+    let q = int8_blob(cfg, Rounding::SingleTiesUp);
+    let aligned = checkpoint::AlignedBlob::new(&q);
+    let b = blob::Blob::parse(aligned.as_bytes(), cfg).expect("parse");
+    assert_eq!(b.precision(), Precision::Int8);
+    let on_grid = |f: &FrameOutputs| -> (usize, usize) {
+        let (mut on, mut off) = (0, 0);
+        let plane = cfg.bev_cells();
+        for o in HEAD_OUTPUTS {
+            let data = &f.tensors[format!("head.{}", o.name()).as_str()];
+            for t in 0..HEAD_TASKS {
+                let id = LayerId::HeadTaskOut { task: t as u8, out: o as u8 };
+                let ch = o.channels(cfg.head.task_classes[t]);
+                let unit = b.f32(&format!("{}.scale", layer_name(cfg, id)), &[ch]).expect("scale");
+                let first = cfg.head.output_offset(o, t);
+                for (c, &s) in unit.iter().enumerate() {
+                    for &v in &data[(first + c) * plane..(first + c + 1) * plane] {
+                        let acc = (v / s).round();
+                        if acc.abs() < 16_777_216.0 && (acc * s).to_bits() == v.to_bits() {
+                            on += 1;
+                        } else {
+                            off += 1;
+                        }
+                    }
+                }
+            }
+        }
+        (on, off)
+    };
+    let x = run(cfg, &q, 2);
+    for f in &x {
+        let (on, off) = on_grid(f);
+        assert!(on > 10_000 && off == 0, "{on} on the grid, {off} off");
+    }
+    let (_, off) = on_grid(&run(cfg, &f32_blob(cfg), 1)[0]);
+    assert!(off > 10_000, "the f32 head is not on the accumulator grid ({off})");
+    assert_eq!(x, run(cfg, &q, 2), "two int8 runs differ");
+}
+
+/// The blob's rounding field selects the requantization rule: the double-rounding blob differs
+/// from the single-rounding one in some head bytes, and both meet the fidelity target.
+#[test]
+fn int8_rounding_rule_is_honoured() {
+    let cfg = &TINY;
+    let single = run(cfg, &int8_blob(cfg, Rounding::SingleTiesUp), 1);
+    let double_blob = int8_blob(cfg, Rounding::Double);
+    assert_eq!(double_blob[blob::header::ROUNDING], Rounding::Double as u8);
+    let double = run(cfg, &double_blob, 1);
+    let reference = run(cfg, &f32_blob(cfg), 1);
+    let mut differ = 0;
+    for name in ["head.heatmap", "head.reg", "head.dim"] {
+        let (s, d) = (&single[0].tensors[name], &double[0].tensors[name]);
+        differ += s.iter().zip(d).filter(|(a, b)| a.to_bits() != b.to_bits()).count();
+        let c = compare_tensor(&reference[0].tensors[name], d, None).expect("compare");
+        assert!(c.cosine >= 0.99, "{name} double rounding: {c:?}");
+    }
+    assert!(differ > 0, "single and double rounding gave the same bytes");
+    // The stages before the head are f16 in both, so identical.
+    assert_eq!(single[0].tensors["temporal.bev"], double[0].tensors["temporal.bev"]);
+}
+
+/// The table offset of entry `name`.
+fn entry_base(bytes: &[u8], name: &str) -> usize {
+    let count = u32::from_le_bytes(bytes[28..32].try_into().unwrap()) as usize;
+    (0..count)
+        .map(|i| 64 + 160 * i)
+        .find(|&base| {
+            let n = &bytes[base..base + 96];
+            let len = n.iter().position(|&c| c == 0).unwrap_or(96);
+            &n[..len] == name.as_bytes()
+        })
+        .unwrap_or_else(|| panic!("no entry {name}"))
+}
+
+/// Rewrites the zero point of table entry `name` (a per-tensor parameter) and reseals the CRC.
+fn patch_zero_point(bytes: &mut [u8], name: &str, zp: i32) {
+    let at = entry_base(bytes, name) + blob::entry::ZERO_POINT;
+    bytes[at..at + 4].copy_from_slice(&zp.to_le_bytes());
+    checkpoint::reseal(bytes);
+}
+
+/// A blob whose layers disagree on a tensor's zero point is an error, not wrong numbers; a
+/// missing residual-add tensor is a missing weight.
+#[test]
+fn int8_blob_consistency_is_checked() {
+    use crn_core::pipeline::{Engine, FrameInputs, NoObserver, StageRange};
+    let cfg = &TINY;
+    let good = int8_blob(cfg, Rounding::SingleTiesUp);
+    let shared = layer_name(cfg, LayerId::HeadShared);
+    let bev = vec![0.25f32; cfg.mfa_embed * cfg.bev_cells()];
+    let run_head = |bytes: &[u8]| -> crn_core::Result<()> {
+        let aligned = checkpoint::AlignedBlob::new(bytes);
+        let mut arena = crn_harness::aligned::AlignedBuf::zeroed(crn_core::plan::plan(cfg).arena_bytes);
+        let mut e = Engine::new(cfg, aligned.as_bytes(), arena.as_bytes_mut())?;
+        let inputs = FrameInputs { temporal_bev: Some(&bev), ..FrameInputs::default() };
+        let range = StageRange::new(Stage::Head, Stage::Head)?;
+        e.run(&inputs, range, &mut NoObserver).map(|_| ())
+    };
+    run_head(&good).expect("the converter's blob runs");
+    let mut bad = good.clone();
+    let input = format!("{shared}.input");
+    let aligned = checkpoint::AlignedBlob::new(&good);
+    let zp = blob::Blob::parse(aligned.as_bytes(), cfg).unwrap().qparams(&input).unwrap().zero_point;
+    patch_zero_point(&mut bad, &input, if zp == 0 { 1 } else { 0 });
+    assert_eq!(run_head(&bad), Err(crn_core::Error::QuantChain));
+    // An out-of-range zero point is rejected when the weights are read.
+    let mut bad = good.clone();
+    patch_zero_point(&mut bad, &input, 300);
+    assert!(matches!(run_head(&bad), Err(crn_core::Error::Quant(_))));
+    // Renaming a block's residual-add tensor leaves the layer without it.
+    let mut bad = good.clone();
+    let add = format!("{}.add", layer_name(cfg, LayerId::HeadBlock { layer: 2, block: 1, conv: 1 }));
+    let at = entry_base(&bad, &add) + add.len() - 1;
+    bad[at] = b'X';
+    checkpoint::reseal(&mut bad);
+    assert_eq!(run_head(&bad), Err(crn_core::Error::WeightMissing));
+}
+
+/// CRC32 of every stage output of frame 1 of the 2-frame sequence (tiny, seed 0, raw images →
+/// decode) of the int8 model (calibrated by default: 4 keyframes of seed 1), and of the
+/// detections. The ten tensors before the head equal `tests/precision.rs`'s GOLDEN_F16 (the
+/// int8 blob's f16 part is the f16 blob's). A change of any output byte shows here.
+#[test]
+fn golden_crcs_int8() {
+    let cfg = &TINY;
+    let out = run(cfg, &int8_blob(cfg, Rounding::SingleTiesUp), 2);
+    let f = &out[1];
+    let mut got: Vec<(&str, u32)> =
+        crn_core::pipeline::TENSORS.iter().filter_map(|t| f.crc(t.name()).map(|c| (t.name(), c))).collect();
+    got.push(("detections", f.detections_crc()));
+    for (n, c) in &got {
+        println!("int8 {n:<16} {c:08x}");
+    }
+    assert_eq!(got, GOLDEN_INT8);
+}
+
+const GOLDEN_INT8: &[(&str, u32)] = &[
+    ("camera.image", 0xde0e7a93),
+    ("camera.neck", 0x3389b814),
+    ("camera.context", 0xa99febbb),
+    ("camera.depth", 0x42abc83c),
+    ("radar.context", 0xfef99944),
+    ("radar.occupancy", 0x780be521),
+    ("rvt.frustum", 0x236811ea),
+    ("pool.bev", 0x36a9c8e1),
+    ("mfa.out", 0xd9c0e5b2),
+    ("temporal.bev", 0x823917f2),
+    ("head.heatmap", 0x4a8526d1),
+    ("head.reg", 0xddb4b3a0),
+    ("head.height", 0x5aaceb05),
+    ("head.dim", 0x0aa82c54),
+    ("head.rot", 0xdb17d72e),
+    ("head.vel", 0xc7405a7d),
+    ("detections", 0x82cd141e),
+];
