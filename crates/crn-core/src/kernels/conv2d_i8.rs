@@ -304,13 +304,17 @@ fn tiles(p: &Conv2dI8, k: usize, input: &[i8], w: &Conv2dI8Weights<'_>, out: &mu
 /// specification's (ic, ky, kx) order, padding written out) are gathered once and packed: each
 /// group of 4 terms `x₀…x₃` of a pixel becomes 2 words of 16-bit lanes, `(x₀ − z_x, x₂ − z_x)`
 /// and `(x₁ − z_x, x₃ − z_x)`, by `SXTAB16` with the offset `−z_x` in both lanes (one
-/// instruction per word). Then every output channel runs over the groups: one 4-byte load of its
+/// instruction per word); 3×3 stride-1 blocks read each kernel row once for the 4 pixels (8
+/// bytes, the pixels' taps byte windows of it), 4 input channels at a time where the rows are
+/// inside the input, zero-padded left/right edges shifted and masked (`docs/int8-m7.md`).
+/// Then every output channel runs over the groups: one 4-byte load of its
 /// weights, `SXTB16` and `SXTB16 ROR #8` give `(w₀, w₂)` and `(w₁, w₃)`, and 8 `SMLAD` add the 16
 /// products into the 4 pixels' accumulators (started at the bias). The columns are reused by
 /// every output channel, the widened weights by 4 pixels. A last partial group is zero-filled
 /// (weights 0, inputs `z_x`); a row's last block repeats its last pixel and stores only the
-/// real ones. Under the validated accumulator bound every order of summation is exact, hence
-/// the same bytes as the specification.
+/// real ones. The requantization form is chosen once per call for all channels (`epi_mode`).
+/// Under the validated accumulator bound every order of summation is exact, hence the same
+/// bytes as the specification.
 pub fn conv2d_i8_dsp(
     p: &Conv2dI8,
     input: &[i8],
@@ -339,9 +343,19 @@ pub fn conv2d_i8_dsp_using<D: Dsp>(
         return conv2d_i8_spec(p, input, w, out);
     }
     match g.k {
-        1 => dsp_blocks::<D, 1>(p, input, w, cols, out),
-        3 => dsp_blocks::<D, 3>(p, input, w, cols, out),
-        _ => dsp_blocks::<D, 0>(p, input, w, cols, out),
+        // The requantization form decided once for all channels (the epilogue then needs no
+        // per-block branch on it).
+        1 => match epi_mode(p.rule, w.requant) {
+            EPI_SINGLE => dsp_blocks::<D, 1, EPI_SINGLE>(p, input, w, cols, out),
+            EPI_DOUBLE => dsp_blocks::<D, 1, EPI_DOUBLE>(p, input, w, cols, out),
+            _ => dsp_blocks::<D, 1, EPI_GENERAL>(p, input, w, cols, out),
+        },
+        3 => match epi_mode(p.rule, w.requant) {
+            EPI_SINGLE => dsp_blocks::<D, 3, EPI_SINGLE>(p, input, w, cols, out),
+            EPI_DOUBLE => dsp_blocks::<D, 3, EPI_DOUBLE>(p, input, w, cols, out),
+            _ => dsp_blocks::<D, 3, EPI_GENERAL>(p, input, w, cols, out),
+        },
+        _ => dsp_blocks::<D, 0, EPI_GENERAL>(p, input, w, cols, out),
     }
     Ok(())
 }
@@ -395,9 +409,227 @@ fn dot_block<D: Dsp>(start: i32, weight: &[i8], cols: &[u32]) -> [i32; PX] {
     acc
 }
 
+/// Packs one quad of 3×3 kernel rows for 4 pixels: `sg[i]` holds the row's input bytes 0–7
+/// (2 words), pixel `px` sees bytes `dx[px]..dx[px] + 3` of each; the 12 terms become the 3
+/// groups' column words (`c[8j + 2px]`, `c[8j + 2px + 1]`, as [`pack_groups`]). Out of line:
+/// only a row's last, partial block takes it (full blocks take [`pack3_rows_full`]).
+#[inline(never)]
+fn pack3_rows<D: Dsp>(sg: &[(u32, u32); 4], dx: [usize; PX], offset: u32, c: &mut [u32; 6 * PX]) {
+    for (px, &d) in dx.iter().enumerate() {
+        pack3_pixel::<D>(sg, px, 8 * d as u32, offset, c);
+    }
+}
+
+/// Packs up to `units` units of 4 input channels (12 kernel rows, 3 quads, 9 groups) of a 3×3
+/// stride-1 block whose rows are inside the input: unit `u`'s row `j` starts at
+/// `base + u·4·plane + offs[j]` (`offs[9] = 3·plane`), 8 bytes read as one `u64` and passed
+/// through `fix` (padding). Returns the units packed (fewer if the input or `cols` ends).
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn pack3_units<D: Dsp>(
+    input: &[i8],
+    base: usize,
+    offs: &[usize; 10],
+    units: usize,
+    valid: usize,
+    dx: [usize; PX],
+    offset: u32,
+    zx4: u32,
+    fix: impl Fn(u64) -> u64,
+    cols: &mut [u32],
+) -> usize {
+    let (iw, span) = (offs[1], offs[9] + 2 * offs[1] + 8);
+    let mut done = 0;
+    for (u, c) in cols.chunks_exact_mut(18 * PX).take(units).enumerate() {
+        let at0 = base + u * (offs[9] + offs[9] / 3);
+        let Some(unit) = input.get(at0..at0 + span) else { break };
+        let Ok(c) = <&mut [u32; 18 * PX]>::try_from(c) else { break };
+        let row = |at: usize| match unit.get(at..at + 8) {
+            Some(&[b0, b1, b2, b3, b4, b5, b6, b7]) => {
+                let v = fix(u64::from_le_bytes([
+                    b0 as u8, b1 as u8, b2 as u8, b3 as u8, b4 as u8, b5 as u8, b6 as u8, b7 as u8,
+                ]));
+                (v as u32, (v >> 32) as u32)
+            }
+            _ => (zx4, zx4),
+        };
+        let quads = [
+            [row(0), row(offs[1]), row(offs[2]), row(offs[3])],
+            [row(offs[4]), row(offs[5]), row(offs[6]), row(offs[7])],
+            [row(offs[8]), row(offs[9]), row(offs[9] + iw), row(offs[9] + 2 * iw)],
+        ];
+        let (c0, rest) = c.split_at_mut(6 * PX);
+        let (c1, c2) = rest.split_at_mut(6 * PX);
+        for (sg, cq) in quads.iter().zip([c0, c1, c2]) {
+            let Ok(cq) = <&mut [u32; 6 * PX]>::try_from(cq) else { break };
+            if valid == PX {
+                pack3_rows_full::<D>(sg, offset, cq);
+            } else {
+                pack3_rows::<D>(sg, dx, offset, cq);
+            }
+        }
+        done += 1;
+    }
+    done
+}
+
+/// [`pack3_rows`] for a full block (`dx = [0, 1, 2, 3]`, constant shifts).
+#[inline(always)]
+fn pack3_rows_full<D: Dsp>(sg: &[(u32, u32); 4], offset: u32, c: &mut [u32; 6 * PX]) {
+    pack3_pixel::<D>(sg, 0, 0, offset, c);
+    pack3_pixel::<D>(sg, 1, 8, offset, c);
+    pack3_pixel::<D>(sg, 2, 16, offset, c);
+    pack3_pixel::<D>(sg, 3, 24, offset, c);
+}
+
+/// One pixel of [`pack3_rows`]: its taps start `sh` bits (0, 8, 16 or 24) into each row.
+#[inline(always)]
+fn pack3_pixel<D: Dsp>(sg: &[(u32, u32); 4], px: usize, sh: u32, offset: u32, c: &mut [u32; 6 * PX]) {
+    {
+        let win = |(lo, hi): (u32, u32)| if sh == 0 { lo } else { (lo >> sh) | (hi << (32 - sh)) };
+        let [r0, r1, r2, r3] = [win(sg[0]), win(sg[1]), win(sg[2]), win(sg[3])];
+        let g0 = (r0 & 0x00ff_ffff) | (r1 << 24);
+        let g1 = ((r1 >> 8) & 0xffff) | (r2 << 16);
+        let g2 = ((r2 >> 16) & 0xff) | (r3 << 8);
+        for (j, v) in [g0, g1, g2].into_iter().enumerate() {
+            c[j * 2 * PX + 2 * px] = D::sxtab16(offset, v);
+            c[j * 2 * PX + 2 * px + 1] = D::sxtab16_ror8(offset, v);
+        }
+    }
+}
+
+/// One output channel's requantization, zero point, saturation and fused ReLU with its
+/// constants computed once (the same function as [`Conv2dI8::finish`]: `requantize`, then
+/// `saturate_i8` / `saturate_i8_relu`).
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Epilogue {
+    kind: EpiKind,
+    zy: i32,
+    /// Lower clamp: −128, or `zy` with the fused ReLU (`max(clamp(r + zy), clamp(zy))` is
+    /// `clamp(r + zy, zy, 127)` for `zy ∈ [−128, 127]`).
+    lo: i32,
+}
+
+#[derive(Clone, Copy, Debug)]
+enum EpiKind {
+    /// Single rounding with shift ≥ 1 (total shift `t = 31 + shift ≥ 32`):
+    /// `(acc·M + 2^(t−1)) >> t = ((acc·M + 2^(t−1)) >> 32) >> (shift − 1)`, in i32 without a
+    /// clamp (`|acc·M + 2^(t−1)| < 2^63`, the result `< 2^31`).
+    SingleHigh { m: i32, rnd: i64, sh: u32 },
+    /// Double rounding with `M > 0` (so `M ≠ i32::MIN`): `x = acc << left` (wrapping);
+    /// gemmlowp's high multiply `(x·M + nudge) / 2^31` (truncating) equals
+    /// `⌊(x·M + 2^30) / 2^31⌋` for both signs of `x·M`; then the rounding divide by `2^right`.
+    Double { m: i32, left: u32, right: u32, mask: i32, half: i32 },
+    /// Every other pair: the general function.
+    General { rq: Requant, rule: RoundingRule },
+}
+
+/// [`Epilogue`] form of every channel: the general function.
+pub(crate) const EPI_GENERAL: u8 = 0;
+/// Every channel [`EpiKind::SingleHigh`].
+pub(crate) const EPI_SINGLE: u8 = 1;
+/// Every channel [`EpiKind::Double`].
+pub(crate) const EPI_DOUBLE: u8 = 2;
+
+/// The [`Epilogue`] form all of `requant` admit under `rule`.
+pub(crate) fn epi_mode(rule: RoundingRule, requant: &[Requant]) -> u8 {
+    match rule {
+        RoundingRule::SingleRoundHalfUp if requant.iter().all(|r| r.multiplier() != 0 && r.shift() >= 1) => {
+            EPI_SINGLE
+        }
+        RoundingRule::DoubleRounding if requant.iter().all(|r| r.multiplier() > 0) => EPI_DOUBLE,
+        _ => EPI_GENERAL,
+    }
+}
+
+impl Epilogue {
+    /// [`Epilogue::new`] when [`epi_mode`] returned `MODE` for this channel's pair and `rule`
+    /// (the form is then known without a test).
+    #[inline(always)]
+    pub(crate) fn with_mode<const MODE: u8>(
+        rq: Requant,
+        rule: RoundingRule,
+        act: Activation,
+        zy: i32,
+    ) -> Self {
+        let (m, shift) = (rq.multiplier(), rq.shift());
+        let kind = match MODE {
+            EPI_SINGLE => EpiKind::SingleHigh {
+                m,
+                rnd: if shift >= 2 { ((1i32 << ((shift - 2) & 31)) as i64) << 32 } else { 1i64 << 31 },
+                sh: (shift - 1).clamp(0, 31) as u32,
+            },
+            EPI_DOUBLE => {
+                let right = shift.clamp(0, 31) as u32;
+                let mask = ((1i64 << right) - 1) as i32;
+                EpiKind::Double { m, left: (-shift).clamp(0, 31) as u32, right, mask, half: mask >> 1 }
+            }
+            _ => return Epilogue::new(rq, rule, act, zy),
+        };
+        Epilogue { kind, zy, lo: Epilogue::lower(act, zy) }
+    }
+
+    #[inline(always)]
+    fn lower(act: Activation, zy: i32) -> i32 {
+        match act {
+            Activation::None => i8::MIN as i32,
+            Activation::Relu => zy,
+        }
+    }
+
+    #[inline(always)]
+    pub(crate) fn new(rq: Requant, rule: RoundingRule, act: Activation, zy: i32) -> Self {
+        let (m, shift) = (rq.multiplier(), rq.shift());
+        let kind = match rule {
+            RoundingRule::SingleRoundHalfUp if m != 0 && shift >= 1 => {
+                // 2^(30 + shift), built from one 32-bit shift (no 64-bit variable shift).
+                let rnd = if shift >= 2 { ((1i32 << (shift - 2)) as i64) << 32 } else { 1i64 << 31 };
+                EpiKind::SingleHigh { m, rnd, sh: (shift - 1) as u32 }
+            }
+            RoundingRule::DoubleRounding if m > 0 => {
+                let right = shift.clamp(0, 31) as u32;
+                let mask = ((1i64 << right) - 1) as i32;
+                EpiKind::Double { m, left: (-shift).clamp(0, 31) as u32, right, mask, half: mask >> 1 }
+            }
+            _ => EpiKind::General { rq, rule },
+        };
+        Epilogue { kind, zy, lo: Epilogue::lower(act, zy) }
+    }
+
+    #[inline(always)]
+    fn out(&self, r: i32) -> i8 {
+        // `clamp(−128, 127)` is one `SSAT`; then the ReLU bound (a no-op at −128).
+        r.saturating_add(self.zy).clamp(i8::MIN as i32, i8::MAX as i32).max(self.lo) as i8
+    }
+
+    /// `out[i] = f(acc[i])` for the first `out.len()` accumulators.
+    #[inline(always)]
+    pub(crate) fn store<const N: usize>(&self, acc: &[i32; N], out: &mut [i8]) {
+        match self.kind {
+            EpiKind::SingleHigh { m, rnd, sh } => {
+                for (o, &a) in out.iter_mut().zip(acc) {
+                    *o = self.out((((a as i64 * m as i64) + rnd) >> 32) as i32 >> sh);
+                }
+            }
+            EpiKind::Double { m, left, right, mask, half } => {
+                for (o, &a) in out.iter_mut().zip(acc) {
+                    let x = a.wrapping_shl(left);
+                    let v = ((x as i64 * m as i64 + (1 << 30)) >> 31) as i32;
+                    *o = self.out((v >> right) + i32::from((v & mask) > half + i32::from(v < 0)));
+                }
+            }
+            EpiKind::General { rq, rule } => {
+                for (o, &a) in out.iter_mut().zip(acc) {
+                    *o = self.out(requantize(a, rq, rule));
+                }
+            }
+        }
+    }
+}
+
 /// [`conv2d_i8_dsp`] for kernel size `KC` (0: the runtime `k`); geometry validated.
 #[inline(always)]
-fn dsp_blocks<D: Dsp, const KC: usize>(
+fn dsp_blocks<D: Dsp, const KC: usize, const MODE: u8>(
     p: &Conv2dI8,
     input: &[i8],
     w: &Conv2dI8Weights<'_>,
@@ -433,34 +665,137 @@ fn dsp_blocks<D: Dsp, const KC: usize>(
             // one word (4 bytes; the 4th is not used by 3×3, so a byte beyond the receptive field
             // must exist in the row), the 4 rows of a quad combined into the group words
             // directly.
-            let words_fit = s == 1 && inside && ix0 as usize + span < g.in_w;
             let read = |at: usize| match input.get(at..at + 4) {
                 Some(&[a, b, c, d]) => u32::from_le_bytes([a as u8, b as u8, c as u8, d as u8]),
                 _ => 0,
             };
-            while KC == 3 && words_fit && rows - r >= 4 {
-                let mut at = [0usize; 4];
-                for a in at.iter_mut() {
-                    *a = ic * plane + (iy0 as usize + ky) * g.in_w + ix0 as usize;
-                    ky += 1;
-                    if ky == k {
-                        (ic, ky) = (ic + 1, 0);
+            // 3×3, stride 1: the 6 input bytes the 4 pixels span in one kernel row, as 2 words
+            // (`seg`, padding written out; inside the input 2 word reads), each pixel's 3 taps a
+            // byte window of it, the 4 rows of a quad combined into its 3 group words.
+            if KC == 3 && s == 1 {
+                let cols_fast = ix0 >= 0 && ix0 as usize + 8 <= g.in_w;
+                let cmap: [Option<usize>; 6] =
+                    core::array::from_fn(|j| source(ix0 + j as isize, g.in_w, g.mode));
+                let zx4 = u32::from_le_bytes([zx_byte; 4]);
+                let seg = |ic: usize, ky: usize| -> (u32, u32) {
+                    let y = if rows_inside {
+                        Some(iy0 as usize + ky)
+                    } else {
+                        source(iy0 + ky as isize, g.in_h, g.mode)
+                    };
+                    let Some(y) = y else { return (zx4, zx4) };
+                    let base = ic * plane + y * g.in_w;
+                    if cols_fast {
+                        let at = base + ix0 as usize;
+                        (read(at), read(at + 4))
+                    } else {
+                        let b = |j: usize| match cmap[j] {
+                            Some(x) => input.get(base + x).map_or(zx_byte, |&v| v as u8),
+                            None => zx_byte,
+                        };
+                        (
+                            u32::from_le_bytes([b(0), b(1), b(2), b(3)]),
+                            u32::from_le_bytes([b(4), b(5), zx_byte, zx_byte]),
+                        )
                     }
-                }
-                let Some(c) = cols.get_mut(groups * 2 * PX..(groups + 3) * 2 * PX) else { break };
-                for (px, &d) in dx.iter().enumerate() {
-                    let [r0, r1, r2, r3] =
-                        [read(at[0] + d), read(at[1] + d), read(at[2] + d), read(at[3] + d)];
-                    let g0 = (r0 & 0x00ff_ffff) | (r1 << 24);
-                    let g1 = ((r1 >> 8) & 0xffff) | (r2 << 16);
-                    let g2 = ((r2 >> 16) & 0xff) | (r3 << 8);
-                    for (j, v) in [g0, g1, g2].into_iter().enumerate() {
-                        c[j * 2 * PX + 2 * px] = D::sxtab16(offset, v);
-                        c[j * 2 * PX + 2 * px + 1] = D::sxtab16_ror8(offset, v);
+                };
+                // Inside the input, 4 input channels (12 kernel rows, 3 quads) at a time: one
+                // bounds test for the unit, rows at fixed offsets from its start.
+                // Offsets of the 12 kernel rows of 4 channels from the unit's start.
+                let (iw, pl) = (g.in_w, plane);
+                let offs =
+                    [0, iw, 2 * iw, pl, pl + iw, pl + 2 * iw, 2 * pl, 2 * pl + iw, 2 * pl + 2 * iw, 3 * pl];
+                let units = (g.in_ch - ic) / 4;
+                let cols_at = groups * 2 * PX;
+                let done = if rows_inside && cols_fast {
+                    let base = ic * plane + iy0 as usize * iw + ix0 as usize;
+                    pack3_units::<D>(
+                        input,
+                        base,
+                        &offs,
+                        units,
+                        valid,
+                        dx,
+                        offset,
+                        zx4,
+                        |v| v,
+                        &mut cols[cols_at..],
+                    )
+                } else if rows_inside && g.mode == Padding::Zeros && ix0 >= -3 {
+                    // Zero padding at the left or right edge: read 8 bytes from the first column
+                    // inside, shift the left padding in and mask the columns past the row.
+                    let d = (-ix0).max(0) as u32;
+                    let inside = (g.in_w as isize - ix0).clamp(0, 8) as u32;
+                    let ones = |n: u32| if n >= 8 { u64::MAX } else { (1u64 << (8 * n)) - 1 };
+                    let keep = ones(inside) & !ones(d);
+                    let zx8 = (zx4 as u64) * 0x1_0000_0001;
+                    let base = ic * plane + iy0 as usize * iw + ix0.max(0) as usize;
+                    let fix = |v: u64| ((v << (8 * d)) & keep) | (zx8 & !keep);
+                    pack3_units::<D>(
+                        input,
+                        base,
+                        &offs,
+                        units,
+                        valid,
+                        dx,
+                        offset,
+                        zx4,
+                        fix,
+                        &mut cols[cols_at..],
+                    )
+                } else {
+                    0
+                };
+                ic += 4 * done;
+                groups += 9 * done;
+                r += 12 * done;
+                // Inside the input: one running index, one 8-byte read per kernel row.
+                let mut at = ic * plane + (iy0.max(0) as usize + ky) * g.in_w + ix0.max(0) as usize;
+                while rows_inside && cols_fast && rows - r >= 4 {
+                    let Some(c) = cols.get_mut(groups * 2 * PX..(groups + 3) * 2 * PX) else { break };
+                    let Ok(c) = <&mut [u32; 6 * PX]>::try_from(c) else { break };
+                    let mut sg = [(zx4, zx4); 4];
+                    for v in sg.iter_mut() {
+                        if let Some(&[b0, b1, b2, b3, b4, b5, b6, b7]) = input.get(at..at + 8) {
+                            let word = |a: i8, b: i8, c: i8, d: i8| {
+                                u32::from_le_bytes([a as u8, b as u8, c as u8, d as u8])
+                            };
+                            *v = (word(b0, b1, b2, b3), word(b4, b5, b6, b7));
+                        }
+                        ky += 1;
+                        at += g.in_w;
+                        if ky == 3 {
+                            (ic, ky) = (ic + 1, 0);
+                            at = at + plane - 3 * g.in_w;
+                        }
                     }
+                    if valid == PX {
+                        pack3_rows_full::<D>(&sg, offset, c);
+                    } else {
+                        pack3_rows::<D>(&sg, dx, offset, c);
+                    }
+                    groups += 3;
+                    r += 4;
                 }
-                groups += 3;
-                r += 4;
+                while rows - r >= 4 {
+                    let Some(c) = cols.get_mut(groups * 2 * PX..(groups + 3) * 2 * PX) else { break };
+                    let Ok(c) = <&mut [u32; 6 * PX]>::try_from(c) else { break };
+                    let mut sg = [(0u32, 0u32); 4];
+                    for v in sg.iter_mut() {
+                        *v = seg(ic, ky);
+                        ky += 1;
+                        if ky == 3 {
+                            (ic, ky) = (ic + 1, 0);
+                        }
+                    }
+                    if valid == PX {
+                        pack3_rows_full::<D>(&sg, offset, c);
+                    } else {
+                        pack3_rows::<D>(&sg, dx, offset, c);
+                    }
+                    groups += 3;
+                    r += 4;
+                }
             }
             // 1×1: 4 channels at the 4 (consecutive) pixels, one word per channel, transposed.
             let pos0 = (iy0.max(0) as usize) * g.in_w + ix0.max(0) as usize;
@@ -522,12 +857,17 @@ fn dsp_blocks<D: Dsp, const KC: usize>(
                 groups += words;
                 r += 4;
             }
-            for oc in 0..g.out_ch {
-                let acc = dot_block::<D>(w.bias[oc], &w.weight[oc * terms..][..terms], cols);
-                let rq = w.requant[oc];
-                let at = (oc * oh + oy) * ow + ox0;
-                for (o, &a) in out[at..at + valid].iter_mut().zip(&acc) {
-                    *o = p.finish(a, rq);
+            let channels = w.weight.chunks_exact(terms).zip(w.bias.iter().zip(w.requant));
+            for ((wc, (&bias, &rq)), plane_out) in channels.zip(out.chunks_exact_mut(oh * ow)) {
+                let acc = dot_block::<D>(bias, wc, cols);
+                let epi = Epilogue::with_mode::<MODE>(rq, p.rule, g.act, p.output_zero_point);
+                let at = oy * ow + ox0;
+                if valid == PX {
+                    if let Some(o) = plane_out.get_mut(at..at + PX) {
+                        epi.store(&acc, o);
+                    }
+                } else if let Some(o) = plane_out.get_mut(at..at + valid) {
+                    epi.store(&acc, o);
                 }
             }
             ox0 += PX;
@@ -671,16 +1011,23 @@ pub(crate) mod tests {
     #[test]
     fn dsp_matches_spec_on_wide_layers() {
         // Interior word-read paths (3×3 and 1×1, stride 1) need rows wider than the proptest's.
-        for (k, pad, stride, in_ch) in
-            [(3, 1, 1, 16), (3, 0, 1, 5), (1, 0, 1, 12), (3, 1, 2, 8), (1, 0, 1, 7)]
-        {
-            let g = Conv2d { act: Activation::Relu, ..geom(in_ch, 9, 23, 6, k, stride, pad) };
-            let p = Conv2dI8 {
-                geom: g,
-                input_zero_point: 127,
-                output_zero_point: -4,
-                rule: RoundingRule::SingleRoundHalfUp,
-            };
+        // Also both paddings at the 3×3 edge blocks (left pad up to 3, right edges), and each
+        // hoisted requantization form (uniform shift 8: single and double rounding).
+        let cases = [
+            (3, 1, 1, 16, Padding::Zeros, RoundingRule::SingleRoundHalfUp),
+            (3, 0, 1, 5, Padding::Zeros, RoundingRule::SingleRoundHalfUp),
+            (1, 0, 1, 12, Padding::Zeros, RoundingRule::SingleRoundHalfUp),
+            (3, 1, 2, 8, Padding::Zeros, RoundingRule::SingleRoundHalfUp),
+            (1, 0, 1, 7, Padding::Zeros, RoundingRule::SingleRoundHalfUp),
+            (3, 1, 1, 9, Padding::Zeros, RoundingRule::DoubleRounding),
+            (3, 2, 1, 8, Padding::Zeros, RoundingRule::SingleRoundHalfUp),
+            (3, 3, 1, 4, Padding::Zeros, RoundingRule::DoubleRounding),
+            (3, 1, 1, 8, Padding::Reflect, RoundingRule::SingleRoundHalfUp),
+            (3, 2, 1, 12, Padding::Reflect, RoundingRule::DoubleRounding),
+        ];
+        for (k, pad, stride, in_ch, mode, rule) in cases {
+            let g = Conv2d { act: Activation::Relu, mode, ..geom(in_ch, 9, 23, 6, k, stride, pad) };
+            let p = Conv2dI8 { geom: g, input_zero_point: 127, output_zero_point: -4, rule };
             let mut rng = Rng(7 + k as u64);
             let input: Vec<i8> = (0..in_ch * 9 * 23).map(|_| rng.int8()).collect();
             let weight: Vec<i8> = (0..6 * in_ch * k * k).map(|_| rng.int8()).collect();
@@ -693,7 +1040,10 @@ pub(crate) mod tests {
             let mut dsp = std::vec![0i8; 6 * oh * ow];
             let mut scratch = std::vec![0u32; p.dsp_scratch_words()];
             conv2d_i8_dsp(&p, &input, &w, &mut scratch, &mut dsp).unwrap();
-            assert_eq!(spec, dsp, "k={k} pad={pad} stride={stride} in_ch={in_ch}");
+            assert_eq!(spec, dsp, "k={k} pad={pad} stride={stride} in_ch={in_ch} {mode:?} {rule:?}");
+            conv2d_i8_dsp_using::<super::super::dsp::Portable>(&p, &input, &w, &mut scratch, &mut dsp)
+                .unwrap();
+            assert_eq!(spec, dsp, "portable: k={k} pad={pad} stride={stride} in_ch={in_ch}");
             assert!(spec.iter().any(|&v| v != spec[0]), "degenerate output");
             // Too little scratch is a typed error.
             let short = p.dsp_scratch_words() - 1;

@@ -53,6 +53,20 @@ pub trait Dsp: Copy {
             }
         }
     }
+
+    /// The inner loop of the DSP linear layer: for each group `j` of 4 inputs (column words
+    /// `cols[2j]`, `cols[2j+1]`) and each row `r` of 2 with its 4 weights `w_r[4j..4j+4]` (one
+    /// word `w`): `acc[r] = smlad(smlad(acc[r], sxtb16(w), cols[2j]), sxtb16_ror8(w),
+    /// cols[2j+1])`. Runs `min(w0.len()/4, w1.len()/4, cols.len()/2)` groups.
+    #[inline(always)]
+    fn mac_rows_x2(acc: &mut [i32; 2], w0: &[i8], w1: &[i8], cols: &[u32]) {
+        for ((q0, q1), c) in w0.chunks_exact(4).zip(w1.chunks_exact(4)).zip(cols.chunks_exact(2)) {
+            for (a, q) in acc.iter_mut().zip([q0, q1]) {
+                let w = u32::from_le_bytes([q[0] as u8, q[1] as u8, q[2] as u8, q[3] as u8]);
+                *a = Self::smlad(Self::smlad(*a, Self::sxtb16(w), c[0]), Self::sxtb16_ror8(w), c[1]);
+            }
+        }
+    }
 }
 
 /// Plain Rust: the specification of each operation, on every target.
@@ -174,44 +188,132 @@ impl Dsp for Native {
     #[inline(always)]
     fn mac_groups_x4(acc: &mut [i32; 4], weight: &[i8], cols: &[u32]) {
         let groups = (weight.len() / 4).min(cols.len() / 8);
-        if groups == 0 {
-            return;
-        }
+        let pairs = groups / 2;
         let [mut a0, mut a1, mut a2, mut a3] = *acc;
-        // SAFETY: the loop runs `groups ≥ 1` times (count tested before the loop, decremented
-        // at its end) and reads 4 bytes at `wp` and 32 bytes at `cp` per pass, so it reads
-        // `weight[..4·groups]` and `cols[..8·groups]`, inside both slices. `LDR` may be
-        // unaligned on Armv7-M (the weights are bytes); `LDRD` needs word alignment, which
-        // `cols` (a `u32` slice) has. It writes only its register operands (the pointers and the
-        // counter are scratch copies) and the condition flags (`subs`); no stack.
-        unsafe {
-            core::arch::asm!(
-                "2:",
-                "ldr    {w}, [{wp}], #4",
-                "ldrd   {x0}, {x1}, [{cp}], #8",
-                "sxtb16 {lo}, {w}",
-                "sxtb16 {w}, {w}, ror #8",
-                "smlad  {a0}, {lo}, {x0}, {a0}",
-                "smlad  {a0}, {w}, {x1}, {a0}",
-                "ldrd   {x0}, {x1}, [{cp}], #8",
-                "smlad  {a1}, {lo}, {x0}, {a1}",
-                "smlad  {a1}, {w}, {x1}, {a1}",
-                "ldrd   {x0}, {x1}, [{cp}], #8",
-                "smlad  {a2}, {lo}, {x0}, {a2}",
-                "smlad  {a2}, {w}, {x1}, {a2}",
-                "ldrd   {x0}, {x1}, [{cp}], #8",
-                "smlad  {a3}, {lo}, {x0}, {a3}",
-                "smlad  {a3}, {w}, {x1}, {a3}",
-                "subs   {n}, {n}, #1",
-                "bne    2b",
-                a0 = inout(reg) a0, a1 = inout(reg) a1, a2 = inout(reg) a2, a3 = inout(reg) a3,
-                wp = inout(reg) weight.as_ptr() => _, cp = inout(reg) cols.as_ptr() => _,
-                n = inout(reg) groups => _,
-                w = out(reg) _, lo = out(reg) _, x0 = out(reg) _, x1 = out(reg) _,
-                options(nostack, readonly),
-            );
+        if pairs > 0 {
+            // SAFETY: the loop runs `pairs ≥ 1` times (count tested before the loop, decremented
+            // at its end) and reads 8 bytes at `wp` and 64 bytes at `cp` per pass, so it reads
+            // `weight[..8·pairs]` and `cols[..16·pairs]`, inside both slices (`2·pairs ≤
+            // groups`). `LDR` may be unaligned on Armv7-M (the weights are bytes); `LDRD` needs
+            // word alignment, which `cols` (a `u32` slice) has. It writes only its register
+            // operands (the pointers and the counter are scratch copies) and the condition flags
+            // (`subs`); no stack.
+            unsafe {
+                core::arch::asm!(
+                    "2:",
+                    "ldr    {w}, [{wp}], #4",
+                    "ldrd   {x0}, {x1}, [{cp}], #8",
+                    "sxtb16 {lo}, {w}",
+                    "sxtb16 {w}, {w}, ror #8",
+                    "smlad  {a0}, {lo}, {x0}, {a0}",
+                    "smlad  {a0}, {w}, {x1}, {a0}",
+                    "ldrd   {x0}, {x1}, [{cp}], #8",
+                    "smlad  {a1}, {lo}, {x0}, {a1}",
+                    "smlad  {a1}, {w}, {x1}, {a1}",
+                    "ldrd   {x0}, {x1}, [{cp}], #8",
+                    "smlad  {a2}, {lo}, {x0}, {a2}",
+                    "smlad  {a2}, {w}, {x1}, {a2}",
+                    "ldrd   {x0}, {x1}, [{cp}], #8",
+                    "smlad  {a3}, {lo}, {x0}, {a3}",
+                    "smlad  {a3}, {w}, {x1}, {a3}",
+                    "ldr    {w}, [{wp}], #4",
+                    "ldrd   {x0}, {x1}, [{cp}], #8",
+                    "sxtb16 {lo}, {w}",
+                    "sxtb16 {w}, {w}, ror #8",
+                    "smlad  {a0}, {lo}, {x0}, {a0}",
+                    "smlad  {a0}, {w}, {x1}, {a0}",
+                    "ldrd   {x0}, {x1}, [{cp}], #8",
+                    "smlad  {a1}, {lo}, {x0}, {a1}",
+                    "smlad  {a1}, {w}, {x1}, {a1}",
+                    "ldrd   {x0}, {x1}, [{cp}], #8",
+                    "smlad  {a2}, {lo}, {x0}, {a2}",
+                    "smlad  {a2}, {w}, {x1}, {a2}",
+                    "ldrd   {x0}, {x1}, [{cp}], #8",
+                    "smlad  {a3}, {lo}, {x0}, {a3}",
+                    "smlad  {a3}, {w}, {x1}, {a3}",
+                    "subs   {n}, {n}, #1",
+                    "bne    2b",
+                    a0 = inout(reg) a0, a1 = inout(reg) a1, a2 = inout(reg) a2, a3 = inout(reg) a3,
+                    wp = inout(reg) weight.as_ptr() => _, cp = inout(reg) cols.as_ptr() => _,
+                    n = inout(reg) pairs => _,
+                    w = out(reg) _, lo = out(reg) _, x0 = out(reg) _, x1 = out(reg) _,
+                    options(nostack, readonly),
+                );
+            }
+        }
+        if groups % 2 == 1 {
+            // The last (odd) group, on the single instructions.
+            let j = groups - 1;
+            if let (Some(q), Some(c)) = (weight.get(4 * j..4 * j + 4), cols.get(8 * j..8 * j + 8)) {
+                let w = u32::from_le_bytes([q[0] as u8, q[1] as u8, q[2] as u8, q[3] as u8]);
+                let (w02, w13) = (Self::sxtb16(w), Self::sxtb16_ror8(w));
+                for (a, pair) in [&mut a0, &mut a1, &mut a2, &mut a3].into_iter().zip(c.chunks_exact(2)) {
+                    *a = Self::smlad(Self::smlad(*a, w02, pair[0]), w13, pair[1]);
+                }
+            }
         }
         *acc = [a0, a1, a2, a3];
+    }
+
+    #[inline(always)]
+    fn mac_rows_x2(acc: &mut [i32; 2], w0: &[i8], w1: &[i8], cols: &[u32]) {
+        let groups = (w0.len() / 4).min(w1.len() / 4).min(cols.len() / 2);
+        let pairs = groups / 2;
+        let [mut a0, mut a1] = *acc;
+        if pairs > 0 {
+            // SAFETY: the loop runs `pairs ≥ 1` times (count tested before the loop, decremented
+            // at its end) and reads 8 bytes at each of `p0`, `p1` and 16 bytes at `cp` per pass,
+            // so it reads `w0[..8·pairs]`, `w1[..8·pairs]` and `cols[..4·pairs]`, inside the
+            // slices (`2·pairs ≤ groups`). `LDR` may be unaligned on Armv7-M; `LDRD` needs word
+            // alignment, which `cols` (a `u32` slice) has. It writes only its register operands
+            // (pointers and counter are scratch copies) and the condition flags; no stack.
+            unsafe {
+                core::arch::asm!(
+                    "2:",
+                    "ldrd   {x0}, {x1}, [{cp}], #8",
+                    "ldr    {w}, [{p0}], #4",
+                    "sxtb16 {lo}, {w}",
+                    "sxtb16 {w}, {w}, ror #8",
+                    "smlad  {a0}, {lo}, {x0}, {a0}",
+                    "smlad  {a0}, {w}, {x1}, {a0}",
+                    "ldr    {w}, [{p1}], #4",
+                    "sxtb16 {lo}, {w}",
+                    "sxtb16 {w}, {w}, ror #8",
+                    "smlad  {a1}, {lo}, {x0}, {a1}",
+                    "smlad  {a1}, {w}, {x1}, {a1}",
+                    "ldrd   {x0}, {x1}, [{cp}], #8",
+                    "ldr    {w}, [{p0}], #4",
+                    "sxtb16 {lo}, {w}",
+                    "sxtb16 {w}, {w}, ror #8",
+                    "smlad  {a0}, {lo}, {x0}, {a0}",
+                    "smlad  {a0}, {w}, {x1}, {a0}",
+                    "ldr    {w}, [{p1}], #4",
+                    "sxtb16 {lo}, {w}",
+                    "sxtb16 {w}, {w}, ror #8",
+                    "smlad  {a1}, {lo}, {x0}, {a1}",
+                    "smlad  {a1}, {w}, {x1}, {a1}",
+                    "subs   {n}, {n}, #1",
+                    "bne    2b",
+                    a0 = inout(reg) a0, a1 = inout(reg) a1,
+                    p0 = inout(reg) w0.as_ptr() => _, p1 = inout(reg) w1.as_ptr() => _,
+                    cp = inout(reg) cols.as_ptr() => _, n = inout(reg) pairs => _,
+                    w = out(reg) _, lo = out(reg) _, x0 = out(reg) _, x1 = out(reg) _,
+                    options(nostack, readonly),
+                );
+            }
+        }
+        if groups % 2 == 1 {
+            let j = groups - 1;
+            if let (Some(q0), Some(q1), Some(c)) =
+                (w0.get(4 * j..4 * j + 4), w1.get(4 * j..4 * j + 4), cols.get(2 * j..2 * j + 2))
+            {
+                for (a, q) in [&mut a0, &mut a1].into_iter().zip([q0, q1]) {
+                    let w = u32::from_le_bytes([q[0] as u8, q[1] as u8, q[2] as u8, q[3] as u8]);
+                    *a = Self::smlad(Self::smlad(*a, Self::sxtb16(w), c[0]), Self::sxtb16_ror8(w), c[1]);
+                }
+            }
+        }
+        *acc = [a0, a1];
     }
 
     #[inline(always)]

@@ -8,7 +8,7 @@
 //! order of summation gives the same exact sum, so [`linear_i8`] matches [`linear_i8_spec`]
 //! byte for byte (property-tested).
 
-use super::conv2d_i8::smlad;
+use super::conv2d_i8::{epi_mode, smlad, Epilogue, EPI_DOUBLE, EPI_GENERAL, EPI_SINGLE};
 use super::dsp::{splat16, Dsp, Native};
 use super::Activation;
 use crate::quant::{
@@ -121,9 +121,6 @@ pub fn linear_i8(
     Ok(())
 }
 
-/// Output rows per block of [`linear_i8_dsp`].
-const ROWS: usize = 4;
-
 /// Scratch words [`linear_i8_dsp`] needs for `n_in` inputs: the packed input vector, 2 words
 /// per group of 4 inputs, `2·⌈n_in/4⌉`.
 pub const fn linear_i8_dsp_scratch_words(n_in: usize) -> usize {
@@ -138,11 +135,11 @@ pub const fn linear_i8_dsp_scratch_words(n_in: usize) -> usize {
 /// [`QuantError::ShapeMismatch`]); its contents on return are unspecified.
 ///
 /// The input is packed once: each group of 4 inputs becomes the 16-bit lane pairs
-/// `(x₀ − z_x, x₂ − z_x)`, `(x₁ − z_x, x₃ − z_x)` (`SXTAB16` with the offset `−z_x`). Then 4
-/// output rows at a time run over the groups: per row one 4-byte load of its weights,
-/// `SXTB16` / `SXTB16 ROR #8`, and 2 `SMLAD`, the accumulators started at the bias. A last
-/// partial group is zero-filled; the last block repeats its last row and stores only the real
-/// ones.
+/// `(x₀ − z_x, x₂ − z_x)`, `(x₁ − z_x, x₃ − z_x)` (`SXTAB16` with the offset `−z_x`). Then 2
+/// output rows at a time run over the groups ([`Dsp::mac_rows_x2`]): per row one 4-byte load of
+/// its weights, `SXTB16` / `SXTB16 ROR #8`, and 2 `SMLAD`, the accumulators started at the bias.
+/// A last partial group is zero-filled; an odd last row is computed twice and stored once. The
+/// requantization form is chosen once per call for all rows.
 pub fn linear_i8_dsp(
     p: &LinearI8,
     x: &[i8],
@@ -199,41 +196,61 @@ pub fn linear_i8_dsp_using<D: Dsp>(
         pair[0] = D::sxtab16(offset, v);
         pair[1] = D::sxtab16_ror8(offset, v);
     }
-    let mut o0 = 0;
-    while o0 < n_out {
-        let valid = (n_out - o0).min(ROWS);
-        let row = |i: usize| {
-            let o = o0 + i.min(valid - 1);
-            (o, &weight[o * n_in..][..n_in])
-        };
-        let (r0, r1, r2, r3) = (row(0), row(1), row(2), row(3));
-        let mut acc = [bias[r0.0], bias[r1.0], bias[r2.0], bias[r3.0]];
-        let full = n_in / 4 * 4;
-        let groups = r0.1[..full]
-            .chunks_exact(4)
-            .zip(r1.1[..full].chunks_exact(4))
-            .zip(r2.1[..full].chunks_exact(4).zip(r3.1[..full].chunks_exact(4)))
-            .zip(cols.chunks_exact(2));
-        for (((w0, w1), (w2, w3)), c) in groups {
-            for (a, w) in acc.iter_mut().zip([word4(w0), word4(w1), word4(w2), word4(w3)]) {
+    // The requantization form decided once for all rows.
+    match epi_mode(p.rule, requant) {
+        EPI_SINGLE => dsp_rows::<D, EPI_SINGLE>(p, weight, bias, requant, cols, y),
+        EPI_DOUBLE => dsp_rows::<D, EPI_DOUBLE>(p, weight, bias, requant, cols, y),
+        _ => dsp_rows::<D, EPI_GENERAL>(p, weight, bias, requant, cols, y),
+    }
+    Ok(())
+}
+
+/// The row blocks of [`linear_i8_dsp_using`] (validated, `n_in ≥ 1`, `cols` packed), with the
+/// requantization form `MODE` of [`epi_mode`].
+#[inline(always)]
+fn dsp_rows<D: Dsp, const MODE: u8>(
+    p: &LinearI8,
+    weight: &[i8],
+    bias: &[i32],
+    requant: &[Requant],
+    cols: &[u32],
+    y: &mut [i8],
+) {
+    let (n_in, n_out) = (weight.len() / y.len(), y.len());
+    let full = n_in / 4 * 4;
+    // Whole pairs of rows, then a last single row (computed twice, stored once).
+    let pairs = weight.chunks_exact(2 * n_in).zip(bias.chunks_exact(2)).zip(requant.chunks_exact(2));
+    for (((w, b), rq), out) in pairs.zip(y.chunks_exact_mut(2)) {
+        let (w0, w1) = w.split_at(n_in);
+        let acc = rows_x2::<D>([b[0], b[1]], w0, w1, full, cols);
+        for ((o, &a), &r) in out.iter_mut().zip(&acc).zip(rq) {
+            Epilogue::with_mode::<MODE>(r, p.rule, p.act, p.output_zero_point)
+                .store(&[a], core::slice::from_mut(o));
+        }
+    }
+    if n_out % 2 == 1 {
+        let o = n_out - 1;
+        let w0 = &weight[o * n_in..][..n_in];
+        let acc = rows_x2::<D>([bias[o], bias[o]], w0, w0, full, cols);
+        Epilogue::with_mode::<MODE>(requant[o], p.rule, p.act, p.output_zero_point)
+            .store(&[acc[0]], &mut y[o..o + 1]);
+    }
+}
+
+/// Two rows' accumulators over the packed input (`full` = inputs in whole groups of 4).
+#[inline(always)]
+fn rows_x2<D: Dsp>(start: [i32; 2], w0: &[i8], w1: &[i8], full: usize, cols: &[u32]) -> [i32; 2] {
+    let mut acc = start;
+    D::mac_rows_x2(&mut acc, &w0[..full], &w1[..full], cols);
+    if full < w0.len() {
+        if let Some(c) = cols.get(full / 2..full / 2 + 2) {
+            for (a, t) in acc.iter_mut().zip([&w0[full..], &w1[full..]]) {
+                let w = word4(t);
                 *a = D::smlad(D::smlad(*a, D::sxtb16(w), c[0]), D::sxtb16_ror8(w), c[1]);
             }
         }
-        if full < n_in {
-            if let Some(c) = cols.get(full / 2..full / 2 + 2) {
-                let tails = [&r0.1[full..], &r1.1[full..], &r2.1[full..], &r3.1[full..]];
-                for (a, t) in acc.iter_mut().zip(tails) {
-                    let w = word4(t);
-                    *a = D::smlad(D::smlad(*a, D::sxtb16(w), c[0]), D::sxtb16_ror8(w), c[1]);
-                }
-            }
-        }
-        for (i, &a) in acc.iter().enumerate().take(valid) {
-            y[o0 + i] = p.finish(a, requant[o0 + i]);
-        }
-        o0 += ROWS;
     }
-    Ok(())
+    acc
 }
 
 #[cfg(test)]
