@@ -250,3 +250,47 @@ const GOLDEN_INT8: &[(&str, u32)] = &[
     ("head.vel", 0xc7405a7d),
     ("detections", 0x82cd141e),
 ];
+
+/// The per-layer report: a row for every int8 output of the head (conv2 outputs are fused into
+/// the residual sums, so not among them), errors growing along the trunk, the stem within its
+/// input's and own rounding, little saturation with the default calibration.
+#[test]
+fn int8_layer_report() {
+    use crn_harness::int8::{layer_report, layer_report_text};
+    let cfg = &TINY;
+    let run = SequenceRun { frames: 2, ..SequenceRun::default() };
+    let rows =
+        layer_report(cfg, &f32_blob(cfg), &int8_blob(cfg, Rounding::SingleTiesUp), &run).expect("layers");
+    println!("{}", layer_report_text(&rows));
+    let row = |id: LayerId| {
+        let n = layer_name(cfg, id).to_string();
+        rows.iter().find(|r| r.name == n).unwrap_or_else(|| panic!("{n} missing"))
+    };
+    let add = |layer: u8, block: u8| {
+        let n =
+            crn_core::stages::head::add_name(cfg, LayerId::HeadBlock { layer, block, conv: 1 }).to_string();
+        rows.iter().find(|r| r.name == n).unwrap_or_else(|| panic!("{n} missing"))
+    };
+    let head_layers = crn_core::weights::manifest::layer_ids(cfg)
+        .into_iter()
+        .filter(|&id| crn_core::weights::model::int8_layer(id))
+        .count();
+    // Every head layer but the 6 conv2s, plus the 6 residual sums.
+    assert_eq!(rows.len(), head_layers);
+    assert!(rows.iter().all(|r| !r.name.ends_with("conv2")));
+    let stem = row(LayerId::HeadStem);
+    let own = stem.own_rounding.expect("int8 output");
+    // The stem carries the input's rounding and its own (both ≈ 0.5 %), nothing else.
+    assert!(stem.comparison.rel_l2 < 3.0 * own && own > 1e-3 && own < 1e-2, "{stem:?}");
+    let h = stem.comparison.lsb.as_ref().expect("LSB histogram");
+    assert!(h.bins[0] + h.bins[1] > 95 * h.bins.iter().sum::<u64>() / 100, "{h:?}");
+    // The error accumulates along the trunk.
+    assert!(add(3, 1).comparison.rel_l2 > 2.0 * add(1, 0).comparison.rel_l2);
+    for r in &rows {
+        assert!(r.saturated.unwrap_or(0.0) < 1e-2, "{}: {:?}", r.name, r.saturated);
+        assert!(r.comparison.cosine > 0.998, "{}: {:?}", r.name, r.comparison);
+        // Real outputs have no int8 grid.
+        let real = r.name.contains("task_heads") && !r.name.ends_with(".0.conv");
+        assert_eq!(r.own_rounding.is_none(), real, "{}", r.name);
+    }
+}

@@ -307,3 +307,123 @@ pub fn convert_with_default_calibration(
     };
     convert_int8(cfg, sd, calib, opts)
 }
+
+/// One int8 layer output compared with the f32 model's (the head run alone on the same
+/// `temporal.bev`), pooled over frames: [`layer_report`].
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct LayerRow {
+    /// Layer (or residual sum) name, as calibrated.
+    pub name: String,
+    /// The int8 output against the f32 output, with the LSB histogram in the output's step
+    /// (real-output layers: no histogram).
+    pub comparison: crate::fidelity::TensorComparison,
+    /// Relative L2 of the f32 output rounded onto the int8 grid (the layer's own rounding and
+    /// saturation, without what earlier layers added); `None` for real-output layers.
+    pub own_rounding: Option<f64>,
+    /// Share of f32 output values outside the int8 grid's range (they saturate).
+    pub saturated: Option<f64>,
+}
+
+/// Layer outputs of one head run, f32 or int8 (dequantized, with the parameters).
+#[derive(Default)]
+struct Layers {
+    f32: BTreeMap<String, Vec<f32>>,
+    int8: BTreeMap<String, (Vec<f32>, QParams)>,
+}
+
+impl crn_core::pipeline::Observer for Layers {
+    fn stage_output(&mut self, _: crn_core::pipeline::TensorName, _: Option<usize>, _: &[f32]) {}
+    fn wants_layers(&self) -> bool {
+        true
+    }
+    fn layer_output(&mut self, name: &str, data: &[f32]) {
+        self.f32.entry(name.to_string()).or_default().extend_from_slice(data);
+    }
+    fn layer_output_i8(&mut self, name: &str, data: &[i8], q: QParams) {
+        let e = self.int8.entry(name.to_string()).or_insert_with(|| (Vec::new(), q));
+        e.0.extend(data.iter().map(|&v| q.dequantize(v) as f32));
+    }
+}
+
+/// Runs the head of `blob` alone on each `temporal.bev` of `bevs`, collecting its layer outputs.
+fn head_layers(cfg: &ModelConfig, blob: &[u8], bevs: &[&[f32]]) -> Result<Layers, String> {
+    use crn_core::pipeline::{Engine, FrameInputs, Stage, StageRange};
+    let mut arena = crate::aligned::AlignedBuf::zeroed(crn_core::plan::plan(cfg).arena_bytes);
+    let blob = crate::aligned::AlignedBuf::new(blob);
+    let mut e = Engine::new(cfg, blob.as_bytes(), arena.as_bytes_mut()).map_err(|e| e.to_string())?;
+    let range = StageRange::new(Stage::Head, Stage::Head).map_err(|e| e.to_string())?;
+    let mut layers = Layers::default();
+    for bev in bevs {
+        let inputs = FrameInputs { temporal_bev: Some(bev), ..FrameInputs::default() };
+        e.run(&inputs, range, &mut layers).map_err(|e| e.to_string())?;
+    }
+    Ok(layers)
+}
+
+/// Every int8 layer of the head against the f32 model's, layer by layer: both heads run alone
+/// on the f32 run's `temporal.bev` of every frame of `run`, so each row shows the error
+/// accumulated up to that layer, next to the layer's own rounding and saturation. Rows in
+/// calibration-name order.
+pub fn layer_report(
+    cfg: &ModelConfig,
+    f32_blob: &[u8],
+    int8_blob: &[u8],
+    run: &crate::sequence::SequenceRun,
+) -> Result<Vec<LayerRow>, String> {
+    use crate::fidelity::compare_tensor;
+    let to_temporal = crate::sequence::SequenceRun { to: crn_core::pipeline::Stage::Temporal, ..*run };
+    let frames = crate::sequence::run_sequence(cfg, f32_blob, &to_temporal, |_| {})?;
+    let bevs: Vec<&[f32]> = frames
+        .iter()
+        .map(|f| f.tensors.get("temporal.bev").map(Vec::as_slice).ok_or("no temporal.bev".to_string()))
+        .collect::<Result<_, _>>()?;
+    let reference = head_layers(cfg, f32_blob, &bevs)?;
+    let candidate = head_layers(cfg, int8_blob, &bevs)?;
+    let mut rows = Vec::new();
+    for (name, r) in &reference.f32 {
+        let (data, q) = match (candidate.int8.get(name), candidate.f32.get(name)) {
+            (Some((d, q)), _) => (d, Some(*q)),
+            (None, Some(d)) => (d, None),
+            (None, None) => continue,
+        };
+        let comparison = compare_tensor(r, data, q.map(|q| f64::from(q.scale)))
+            .ok_or_else(|| format!("{name}: {} f32 values, {} int8", r.len(), data.len()))?;
+        let (own_rounding, saturated) = match q {
+            Some(q) => {
+                let own: Vec<f32> = r.iter().map(|&v| q.dequantize(q.quantize(v)) as f32).collect();
+                let own = compare_tensor(r, &own, None).map(|c| c.rel_l2);
+                let (lo, hi) = (
+                    q.dequantize(-128) - 0.5 * f64::from(q.scale),
+                    q.dequantize(127) + 0.5 * f64::from(q.scale),
+                );
+                let out = r.iter().filter(|&&v| f64::from(v) < lo || f64::from(v) > hi).count();
+                (own, Some(out as f64 / r.len().max(1) as f64))
+            }
+            None => (None, None),
+        };
+        rows.push(LayerRow { name: name.clone(), comparison, own_rounding, saturated });
+    }
+    Ok(rows)
+}
+
+/// The rows of [`layer_report`] as a text table (errors in LSBs of each layer's output).
+pub fn layer_report_text(rows: &[LayerRow]) -> String {
+    use std::fmt::Write;
+    let mut s = String::from(
+        "int8 head layers alone on the f32 temporal.bev (error accumulated up to each layer)\n\
+         layer                                          rel L2    cosine  own round  saturated   LSB 0      1      2    >=3\n",
+    );
+    for r in rows {
+        let c = &r.comparison;
+        let opt = |v: Option<f64>, f: &dyn Fn(f64) -> String| v.map_or("—".to_string(), f);
+        let own = opt(r.own_rounding, &|v| format!("{v:.2e}"));
+        let sat = opt(r.saturated, &|v| format!("{:.4}%", 100.0 * v));
+        let lsb = c.lsb.as_ref().map_or(String::new(), |h| {
+            let rest: u64 = h.bins[3..].iter().sum();
+            format!("{:>7} {:>6} {:>6} {:>6}", h.bins[0], h.bins[1], h.bins[2], rest)
+        });
+        let name = r.name.strip_prefix("model.head.").unwrap_or(&r.name);
+        let _ = writeln!(s, "{name:<44} {:>9.3e} {:>9.6} {own:>10} {sat:>10} {lsb}", c.rel_l2, c.cosine);
+    }
+    s
+}

@@ -122,6 +122,10 @@ enum Cmd {
         /// fidelity: also run every stage alone on the f32 path's inputs (its own error).
         #[arg(long)]
         stage_alone: bool,
+        /// fidelity, int8: also compare every int8 layer of the head with the f32 model's
+        /// (error accumulated up to the layer, its own rounding, saturation, LSB histogram).
+        #[arg(long)]
+        layers: bool,
         /// fidelity: exit with status 1 when a target of the issue is violated.
         #[arg(long)]
         check: bool,
@@ -245,11 +249,21 @@ fn main() -> ExitCode {
             seed,
             from_camera,
             stage_alone,
+            layers,
             check,
         } => {
             if which == "fidelity" {
-                let f =
-                    FidelityArgs { config, precision, frames, seed, from_camera, stage_alone, check, json };
+                let f = FidelityArgs {
+                    config,
+                    precision,
+                    frames,
+                    seed,
+                    from_camera,
+                    stage_alone,
+                    layers,
+                    check,
+                    json,
+                };
                 fidelity(&f)
             } else {
                 report(&which, json, results)
@@ -1000,6 +1014,7 @@ struct FidelityArgs {
     seed: u64,
     from_camera: bool,
     stage_alone: bool,
+    layers: bool,
     check: bool,
     json: bool,
 }
@@ -1038,6 +1053,15 @@ fn fidelity(a: &FidelityArgs) -> Res<()> {
         })?;
         reports.push(r);
     }
+    let layers = if a.layers {
+        if precision != blob::Precision::Int8 {
+            return Err("--layers compares int8 layers: use it with --precision int8".into());
+        }
+        bar.set_message("int8 layers");
+        Some(crn_harness::int8::layer_report(cfg, &reference, &candidate, &run)?)
+    } else {
+        None
+    };
     bar.finish_and_clear();
     let thresholds = Thresholds::default();
     // Detections are matched end to end only (the first report): a stage-alone report has none.
@@ -1057,11 +1081,15 @@ fn fidelity(a: &FidelityArgs) -> Res<()> {
             .iter()
             .map(|r| serde_json::from_str(&r.to_json()).unwrap_or(serde_json::Value::Null))
             .collect();
-        let out = json!({ "reports": rs, "thresholds": thresholds, "violations": violations });
+        let out =
+            json!({ "reports": rs, "layers": layers, "thresholds": thresholds, "violations": violations });
         println!("{}", serde_json::to_string_pretty(&out).map_err(|e| e.to_string())?);
     } else {
         for r in &reports {
             println!("{}", r.to_text());
+        }
+        if let Some(rows) = &layers {
+            println!("{}", crn_harness::int8::layer_report_text(rows));
         }
         if violations.is_empty() {
             println!("all targets met");
