@@ -25,7 +25,7 @@ use crate::config::{ModelConfig, MAX_CAMERAS};
 use crate::error::{Error, InputName, Result};
 use crate::geometry::{self, CameraProjection, LutStats};
 use crate::input::{CameraCalib, EgoPose, RadarPoint, IDENTITY_POSE};
-use crate::plan::{plan, BufferId};
+use crate::plan::{plan_for, BufferId};
 use crate::stages::decode::{DecodeDiag, Detection, DetectionList};
 use crate::stages::head::HeadOutput;
 use crate::stages::mfa::MfaDiag;
@@ -639,7 +639,9 @@ impl<'w, 'a> Engine<'w, 'a> {
     /// An engine over already resolved weights.
     pub fn with_weights(cfg: &ModelConfig, weights: ModelWeights<'w>, arena: &'a mut [u8]) -> Result<Self> {
         cfg.check()?;
-        let arena = Arena::new(arena, plan(cfg))?;
+        // An int8 model's head buffers hold int8 values ([`crate::plan::buffers_for`]).
+        let precision = if weights.has_int8() { Precision::Int8 } else { weights.precision() };
+        let arena = Arena::new(arena, plan_for(cfg, precision))?;
         Ok(Engine {
             cfg: *cfg,
             weights,

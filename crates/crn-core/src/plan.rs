@@ -23,6 +23,7 @@
 
 use crate::config::ModelConfig;
 use crate::stages::image;
+use crate::weights::blob::Precision;
 
 /// Alignment of the arena start and of every buffer in it, bytes.
 pub const ALIGN: usize = 64;
@@ -40,6 +41,8 @@ pub enum DType {
     U16,
     /// 8-bit unsigned integer.
     U8,
+    /// 8-bit signed integer (int8 activations).
+    I8,
 }
 
 impl DType {
@@ -48,7 +51,7 @@ impl DType {
         match self {
             DType::F32 | DType::I32 | DType::U32 => 4,
             DType::U16 => 2,
-            DType::U8 => 1,
+            DType::U8 | DType::I8 => 1,
         }
     }
     /// Name as printed by `crn plan`.
@@ -59,6 +62,7 @@ impl DType {
             DType::U32 => "u32",
             DType::U16 => "u16",
             DType::U8 => "u8",
+            DType::I8 => "i8",
         }
     }
 }
@@ -747,7 +751,7 @@ pub const fn buffers(cfg: &ModelConfig) -> [BufferSpec; BUFFER_COUNT] {
             S::TemporalReduce,
         ),
         spec(B::TemporalBev, "temporal.bev", F32, [e, by, bx, 1], 3, S::TemporalReduce, S::HeadNeck),
-        spec(B::HeadInputQ, "head.input_q", U8, [e, by, bx, 1], 3, S::HeadStem, S::HeadNeck),
+        spec(B::HeadInputQ, "head.input_q", I8, [e, by, bx, 1], 3, S::HeadStem, S::HeadNeck),
         spec(B::HeadLayer1, "head.layer1", F32, level_shape(cfg, 1), 3, S::HeadStem, S::HeadNeck),
         spec(B::HeadLayer2, "head.layer2", F32, level_shape(cfg, 2), 3, S::HeadLayer2, S::HeadNeck),
         spec(B::HeadLayer3, "head.layer3", F32, level_shape(cfg, 3), 3, S::HeadLayer3, S::HeadNeck),
@@ -865,9 +869,51 @@ pub const fn buffers(cfg: &ModelConfig) -> [BufferSpec; BUFFER_COUNT] {
     ]
 }
 
-/// Places every buffer of `cfg` (greedy by size over lifetimes) and computes the lower bound.
+/// The head's buffers that hold one int8 value per element in an int8 model
+/// (`stages::head::run_i8`); `head.tmp_b` holds conv2's i32 accumulators there.
+pub const INT8_HEAD_BUFFERS: [BufferId; 7] = [
+    BufferId::HeadLayer1,
+    BufferId::HeadLayer2,
+    BufferId::HeadLayer3,
+    BufferId::HeadTmpA,
+    BufferId::HeadNeck,
+    BufferId::HeadShared,
+    BufferId::HeadTaskMid,
+];
+
+/// The buffers of `cfg` with the element types a weight blob of `precision` runs with:
+/// - int8: the head's activations ([`INT8_HEAD_BUFFERS`]) are i8 and `head.tmp_b` i32
+///   (`docs/int8-contract.md` §14); every other buffer as in f32 (the stages before the head run
+///   f16 in an int8 model);
+/// - f32 and f16: `head.input_q` is empty (f16 values still occupy f32 slots, so the f16
+///   buffers are the f32 ones).
+pub const fn buffers_for(cfg: &ModelConfig, precision: Precision) -> [BufferSpec; BUFFER_COUNT] {
+    let mut specs = buffers(cfg);
+    match precision {
+        Precision::Int8 => {
+            let mut i = 0;
+            while i < INT8_HEAD_BUFFERS.len() {
+                specs[INT8_HEAD_BUFFERS[i] as usize].dtype = DType::I8;
+                i += 1;
+            }
+            specs[BufferId::HeadTmpB as usize].dtype = DType::I32;
+        }
+        Precision::F32 | Precision::F16 => {
+            specs[BufferId::HeadInputQ as usize].shape = [0, 1, 1, 1];
+        }
+    }
+    specs
+}
+
+/// Places every buffer of `cfg` for an f32 model ([`plan_for`] with f32).
 pub const fn plan(cfg: &ModelConfig) -> Plan {
-    let specs = buffers(cfg);
+    plan_for(cfg, Precision::F32)
+}
+
+/// Places every buffer of `cfg` with the element types of `precision` ([`buffers_for`]),
+/// greedy by size over lifetimes, and computes the lower bound.
+pub const fn plan_for(cfg: &ModelConfig, precision: Precision) -> Plan {
+    let specs = buffers_for(cfg, precision);
     let empty = Placement { spec: specs[0], offset: 0, bytes: 0 };
     let mut placed = [empty; BUFFER_COUNT];
     let mut i = 0;
@@ -973,10 +1019,12 @@ mod tests {
         }
     }
 
+    const PRECISIONS: [Precision; 3] = [Precision::F32, Precision::F16, Precision::Int8];
+
     #[test]
     fn no_two_live_buffers_share_bytes() {
-        for cfg in ALL_CONFIGS {
-            let p = plan(cfg);
+        for (cfg, precision) in ALL_CONFIGS.iter().flat_map(|c| PRECISIONS.map(|p| (c, p))) {
+            let p = plan_for(cfg, precision);
             for a in &p.buffers {
                 assert_eq!(a.offset % ALIGN, 0);
                 assert!(a.offset + a.bytes <= p.arena_bytes);
@@ -991,14 +1039,40 @@ mod tests {
         }
     }
 
+    /// The int8 plan's head buffers hold one byte per element (i32 for the accumulators), the
+    /// f32 plan's four; `head.input_q` only exists in the int8 plan; no arena is larger than the
+    /// f32 one (callers may size every arena by [`plan`]).
+    #[test]
+    fn element_sizes_follow_the_precision() {
+        for cfg in ALL_CONFIGS {
+            let (f, q) = (plan(cfg), plan_for(cfg, Precision::Int8));
+            assert_eq!(f, plan_for(cfg, Precision::F16), "{}", cfg.name);
+            for id in INT8_HEAD_BUFFERS {
+                let (a, b) = (f.get(id).spec, q.get(id).spec);
+                assert_eq!((a.dtype, b.dtype), (DType::F32, DType::I8), "{}", a.name);
+                assert_eq!(a.bytes(), 4 * b.bytes(), "{}", a.name);
+            }
+            assert_eq!(q.get(BufferId::HeadTmpB).spec.dtype, DType::I32);
+            assert_eq!(f.get(BufferId::HeadInputQ).spec.bytes(), 0);
+            assert_eq!(q.get(BufferId::HeadInputQ).spec.bytes(), cfg.mfa_embed * cfg.bev_cells());
+            assert!(
+                q.arena_bytes <= f.arena_bytes,
+                "{}: int8 {} > f32 {}",
+                cfg.name,
+                q.arena_bytes,
+                f.arena_bytes
+            );
+        }
+    }
+
     #[test]
     fn plan_is_within_ten_percent_of_the_lower_bound() {
-        for cfg in ALL_CONFIGS {
-            let p = plan(cfg);
+        for (cfg, precision) in ALL_CONFIGS.iter().flat_map(|c| PRECISIONS.map(|p| (c, p))) {
+            let p = plan_for(cfg, precision);
             assert!(p.arena_bytes >= p.lower_bound);
             assert!(
                 p.ratio_milli() <= 1100,
-                "{}: arena {} / lower bound {} = {}",
+                "{} {precision:?}: arena {} / lower bound {} = {}",
                 cfg.name,
                 p.arena_bytes,
                 p.lower_bound,

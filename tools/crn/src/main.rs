@@ -9,7 +9,7 @@ use clap::{Parser, Subcommand};
 use crn_core::config::TemporalMode;
 use crn_core::config::{self, ModelConfig};
 use crn_core::pipeline::{Engine, FrameInputs, ImageInput, Observer, Stage, StageRange, TensorName};
-use crn_core::plan::{plan, Plan};
+use crn_core::plan::{plan, plan_for, Plan};
 use crn_core::stages::decode::Detection;
 use crn_core::weights::blob;
 use crn_harness::aligned::AlignedBuf;
@@ -31,11 +31,15 @@ enum Cmd {
     /// Run the stages of one frame or a sequence of frames (default: camera features to
     /// detections on the built-in synthetic scene) and print a summary of every stage output.
     Run(Box<RunArgs>),
-    /// Print the arena plan of a configuration.
+    /// Print the arena plan of a configuration (buffers of `--precision`) and its arena in f32,
+    /// f16 and int8 side by side.
     Plan {
         /// Configuration name (see `crn configs`).
         #[arg(long, default_value = "crn-r18")]
         config: String,
+        /// Precision whose buffers are listed: `f32`, `f16` or `int8`.
+        #[arg(long, default_value = "f32")]
+        precision: String,
         /// MFA queries: a number N_k (sparse top-k) or `all` (dense). Default: the
         /// configuration's own.
         #[arg(long)]
@@ -229,9 +233,8 @@ fn main() -> ExitCode {
     let res = match cli.cmd {
         Cmd::Run(a) => run(*a),
         Cmd::Calibrate(a) => calibrate::calibrate(*a),
-        Cmd::Plan { config, json, top_k, temporal } => {
-            cmd_plan(&config, json, top_k.as_deref(), temporal.as_deref())
-        }
+        Cmd::Plan { config, precision, json, top_k, temporal } => parse_precision(&precision)
+            .and_then(|p| cmd_plan(&config, p, json, top_k.as_deref(), temporal.as_deref())),
         Cmd::Convert { config, weights, out, precision, calibration, percentile, rounding } => {
             parse_precision(&precision).and_then(|p| {
                 let int8 = Int8Choice { calibration, percentile, rounding };
@@ -373,16 +376,37 @@ fn apply_temporal(cfg: &ModelConfig, mode: Option<&str>) -> Res<ModelConfig> {
     }
 }
 
-fn cmd_plan(name: &str, as_json: bool, top_k: Option<&str>, temporal: Option<&str>) -> Res<()> {
+/// The three precisions of `crn plan`'s side-by-side arenas.
+const PLAN_PRECISIONS: [blob::Precision; 3] =
+    [blob::Precision::F32, blob::Precision::F16, blob::Precision::Int8];
+
+fn cmd_plan(
+    name: &str,
+    precision: blob::Precision,
+    as_json: bool,
+    top_k: Option<&str>,
+    temporal: Option<&str>,
+) -> Res<()> {
     let cfg = &apply_temporal(&apply_top_k(config_by_name(name)?, top_k)?, temporal)?;
-    let p = plan(cfg);
+    let p = plan_for(cfg, precision);
+    let arenas: Vec<(blob::Precision, usize)> =
+        PLAN_PRECISIONS.iter().map(|&q| (q, plan_for(cfg, q).arena_bytes)).collect();
     if as_json {
-        println!("{}", serde_json::to_string_pretty(&plan_json(cfg, &p)).map_err(|e| e.to_string())?);
+        let mut v = plan_json(cfg, &p);
+        v["precision"] = json!(precision_name(precision));
+        v["arena_bytes_by_precision"] =
+            arenas.iter().map(|&(q, b)| (precision_name(q).to_string(), json!(b))).collect();
+        println!("{}", serde_json::to_string_pretty(&v).map_err(|e| e.to_string())?);
         return Ok(());
     }
     let mode =
         if cfg.mfa_sparse() { format!("sparse MFA, top-k {}", cfg.mfa_top_k) } else { "dense MFA".into() };
-    println!("plan for {} ({mode}; fingerprint {:016x})", cfg.name, cfg.fingerprint());
+    println!(
+        "plan for {} ({mode}; {} buffers; fingerprint {:016x})",
+        cfg.name,
+        precision_name(precision),
+        cfg.fingerprint()
+    );
     println!("{:<24} {:<20} {:>5} {:>12} {:>12}  lifetime", "buffer", "shape", "dtype", "bytes", "offset");
     let mut order: Vec<_> = p.buffers.iter().collect();
     order.sort_by_key(|b| (b.offset, b.spec.first));
@@ -406,6 +430,19 @@ fn cmd_plan(name: &str, as_json: bool, top_k: Option<&str>, temporal: Option<&st
         p.lower_bound,
         p.arena_bytes as f64 / p.lower_bound.max(1) as f64
     );
+    let f32_bytes = arenas[0].1.max(1) as f64;
+    let side: Vec<String> = arenas
+        .iter()
+        .map(|&(q, b)| {
+            format!(
+                "{} {:.2} MiB ({:.1} %)",
+                precision_name(q),
+                b as f64 / (1 << 20) as f64,
+                100.0 * b as f64 / f32_bytes
+            )
+        })
+        .collect();
+    println!("arena by precision: {} (f16 values sit in f32 slots; int8: the head only, docs/int8-contract.md §14)", side.join(", "));
     Ok(())
 }
 

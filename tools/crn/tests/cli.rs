@@ -31,6 +31,21 @@ fn plan_json_lists_every_buffer_within_the_bound() {
     }
     let (ok, out, _) = crn(&["plan", "--config", "crn-r18"]);
     assert!(ok && out.contains("arena / lower bound"), "{out}");
+    assert!(out.contains("arena by precision: f32 155.41 MiB (100.0 %), f16"), "{out}");
+    // The int8 plan: the head's activations are i8, the arenas side by side in JSON.
+    let (ok, out, err) = crn(&["plan", "--config", "tiny", "--precision", "int8", "--json"]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["precision"], "int8");
+    let by = &v["arena_bytes_by_precision"];
+    let f32_bytes = by["f32"].as_u64().unwrap();
+    assert_eq!(by["f16"].as_u64(), Some(f32_bytes));
+    assert!(by["int8"].as_u64().unwrap() <= f32_bytes);
+    let layer1 =
+        v["buffers"].as_array().unwrap().iter().find(|b| b["name"] == "head.layer1").unwrap().clone();
+    assert_eq!((layer1["dtype"].as_str(), layer1["bytes"].as_u64()), (Some("i8"), Some(16 * 16 * 16)));
+    let (ok, _, err) = crn(&["plan", "--config", "tiny", "--precision", "int4"]);
+    assert!(!ok && err.contains("unknown precision"), "{err}");
 }
 
 #[test]

@@ -20,10 +20,10 @@
 //!
 //! In an int8 model ([`run_i8`], `docs/int8-contract.md` §14) the same graph runs on int8
 //! activations: `temporal.bev` is quantized once into `head.input_q`, every conv is
-//! `kernels::conv2d_i8` / `conv_transpose2d_i8`, each block's residual sum is
-//! `quant::add::add_i8_in_place`, and each task's output conv writes real values made from its
-//! i32 accumulators (`LayerW::run_conv_i8_real`) into the f32 output buffers the decoder reads.
-//! The i8 activations use the first quarter of the f32 buffers' bytes.
+//! `kernels::conv2d_i8` / `conv_transpose2d_i8`, each block's conv2 is fused with its residual
+//! sum (`quant::residual`), and each task's output conv writes real values made from its i32
+//! accumulators (`LayerW::run_conv_i8_real`) into the f32 output buffers the decoder reads. The
+//! i8 activations live in the int8 plan's i8 buffers (`plan::plan_for`).
 //!
 //! For calibration the f32 path hands every layer output to
 //! [`Observer::layer_output`] (named [`layer_name`] / [`add_name`]) when the observer asks
@@ -572,8 +572,7 @@ pub fn tasks(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena, obs: &mut d
     Ok(())
 }
 
-/// `buf[..len]` of an arena buffer's bytes viewed as i8 (int8 activations in the first
-/// quarter of an f32 buffer's bytes).
+/// `buf[..len]` of an arena buffer's bytes viewed as i8.
 fn i8_prefix(buf: &mut [u8], len: usize) -> Result<&mut [i8]> {
     let got = buf.len();
     cast_mut::<i8>(buf.get_mut(..len).ok_or(short(len, got))?)
