@@ -41,13 +41,13 @@ fn int8_fidelity_targets() {
     let (a, q) = (f32_blob(cfg), int8_blob(cfg, Rounding::SingleTiesUp));
     let r = fidelity_report(cfg, &a, &q, FP::Int8, &seq, Comparison::EndToEnd, |_| {}).expect("report");
     println!("{}", r.to_text());
-    assert!(r.scenes.contains("int8 stages: head"), "{}", r.scenes);
+    assert!(r.scenes.contains("int8 stages: temporal reduce_conv and head"), "{}", r.scenes);
     assert_eq!(r.rows.len(), 16);
     for row in &r.rows {
         let c = row.result.as_ref().unwrap_or_else(|e| panic!("{}: {e:?}", row.name));
         assert!(c.ref_norm > 0.0 && c.rel_l2.is_finite(), "{}", row.name);
-        if row.name.starts_with("head.") {
-            // The int8 head: far from f16's error (it ran), but close (cosine ≥ 0.998).
+        if row.name.starts_with("head.") || row.name == "temporal.bev" {
+            // The int8 stages: far from f16's error (they ran), but close (cosine ≥ 0.998).
             assert!(c.rel_l2 > 1e-2 && c.cosine > 0.998, "{}: {c:?}", row.name);
         } else {
             // The f16 stages of today's int8 model.
@@ -55,7 +55,7 @@ fn int8_fidelity_targets() {
         }
     }
     // The heatmap cosine target (≥ 0.99) is met; the detection target (≥ 95 % of the f32
-    // detections with score > 0.3 matched within 0.5 m) is not: measured 91.0 % (1613 / 1773).
+    // detections with score > 0.3 matched within 0.5 m) is not: measured 89.7 % (1591 / 1773).
     // The synthetic head's sub-cell offsets span ±45 cells, so the int8 path's 3.5 % relative
     // error on head.reg moves many centres by more than 0.5 m (docs/int8-contract.md §14). The
     // test pins the miss: it fails if another target is missed, or if this one starts being met
@@ -68,7 +68,7 @@ fn int8_fidelity_targets() {
     assert_eq!(violations, ["detections:detection_match"]);
     let d = r.detections.as_ref().expect("detections compared");
     println!("int8 detections matched {} / {} = {:.4}", d.matched, d.total, d.ratio);
-    assert!(d.total > 1000 && d.ratio >= 0.90 && d.ratio < 0.95, "{d:?}");
+    assert!(d.total > 1000 && d.ratio >= 0.88 && d.ratio < 0.95, "{d:?}");
 
     // The head's own int8 error: the int8 head alone on the f32 run's temporal.bev.
     let reference = run_sequence(cfg, &a, &seq, |_| {}).expect("f32");
@@ -131,6 +131,17 @@ fn int8_head_outputs_come_from_integer_accumulators_and_repeat() {
     }
     let (_, off) = on_grid(&run(cfg, &f32_blob(cfg), 1)[0]);
     assert!(off > 10_000, "the f32 head is not on the accumulator grid ({off})");
+    // temporal.bev is the int8 reduce_conv's output on its grid, `(q − z)·s` exactly, so the
+    // head quantizes it back without loss (§14).
+    let reduce = b.qparams(&format!("{}.output", layer_name(cfg, LayerId::TemporalReduce))).expect("qparams");
+    let stem = b.qparams(&format!("{}.input", layer_name(cfg, LayerId::HeadStem))).expect("qparams");
+    assert_eq!(reduce, stem, "the head's input parameters are the reduce_conv's output parameters");
+    for f in &x {
+        for &v in &f.tensors["temporal.bev"] {
+            let q = reduce.quantize(v);
+            assert_eq!(((q as i32 - reduce.zero_point) as f32 * reduce.scale).to_bits(), v.to_bits(), "{v}");
+        }
+    }
     assert_eq!(x, run(cfg, &q, 2), "two int8 runs differ");
 }
 
@@ -152,8 +163,8 @@ fn int8_rounding_rule_is_honoured() {
         assert!(c.cosine >= 0.99, "{name} double rounding: {c:?}");
     }
     assert!(differ > 0, "single and double rounding gave the same bytes");
-    // The stages before the head are f16 in both, so identical.
-    assert_eq!(single[0].tensors["temporal.bev"], double[0].tensors["temporal.bev"]);
+    // The stages before temporal fusion are f16 in both, so identical.
+    assert_eq!(single[0].tensors["mfa.out"], double[0].tensors["mfa.out"]);
 }
 
 /// The table offset of entry `name`.
@@ -215,8 +226,8 @@ fn int8_blob_consistency_is_checked() {
 
 /// CRC32 of every stage output of frame 1 of the 2-frame sequence (tiny, seed 0, raw images →
 /// decode) of the int8 model (calibrated by default: 4 keyframes of seed 1), and of the
-/// detections. The ten tensors before the head equal `tests/precision.rs`'s GOLDEN_F16 (the
-/// int8 blob's f16 part is the f16 blob's). A change of any output byte shows here.
+/// detections. The nine tensors before temporal fusion equal `tests/precision.rs`'s GOLDEN_F16
+/// (the int8 blob's f16 part is the f16 blob's). A change of any output byte shows here.
 #[test]
 fn golden_crcs_int8() {
     let cfg = &TINY;
@@ -241,14 +252,14 @@ const GOLDEN_INT8: &[(&str, u32)] = &[
     ("rvt.frustum", 0x236811ea),
     ("pool.bev", 0x36a9c8e1),
     ("mfa.out", 0xd9c0e5b2),
-    ("temporal.bev", 0x823917f2),
-    ("head.heatmap", 0x4a8526d1),
-    ("head.reg", 0xddb4b3a0),
-    ("head.height", 0x5aaceb05),
-    ("head.dim", 0x0aa82c54),
-    ("head.rot", 0xdb17d72e),
-    ("head.vel", 0xc7405a7d),
-    ("detections", 0x82cd141e),
+    ("temporal.bev", 0xcf780124),
+    ("head.heatmap", 0x3ab1ef48),
+    ("head.reg", 0x701cf278),
+    ("head.height", 0x52876d38),
+    ("head.dim", 0x7aaa7bff),
+    ("head.rot", 0x263e48d8),
+    ("head.vel", 0x64bf3952),
+    ("detections", 0xa08c197a),
 ];
 
 /// The per-layer report: a row for every int8 output of the head (conv2 outputs are fused into
@@ -273,7 +284,7 @@ fn int8_layer_report() {
     };
     let head_layers = crn_core::weights::manifest::layer_ids(cfg)
         .into_iter()
-        .filter(|&id| crn_core::weights::model::int8_layer(id))
+        .filter(|&id| crn_core::weights::model::int8_layer(id) && id != LayerId::TemporalReduce)
         .count();
     // Every head layer but the 6 conv2s, plus the 6 residual sums.
     assert_eq!(rows.len(), head_layers);

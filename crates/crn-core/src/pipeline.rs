@@ -874,7 +874,7 @@ impl<'w, 'a> Engine<'w, 'a> {
         }
         if temporal_on {
             obs.stage_begin(Stage::Temporal, None);
-            diag.temporal = self.temporal(frame, &pose, &pose_inv)?;
+            diag.temporal = self.temporal(frame, &pose, &pose_inv, obs)?;
             obs.stage_end(Stage::Temporal, None);
             self.seq.poses[frame % exact_slots] = (pose, pose_inv);
             self.seq.next = frame + 1;
@@ -1003,7 +1003,13 @@ impl<'w, 'a> Engine<'w, 'a> {
     }
 
     /// The temporal stage of sequence frame `frame` (current `mfa.out` in the arena).
-    fn temporal(&mut self, frame: usize, pose: &EgoPose, pose_inv: &EgoPose) -> Result<TemporalDiag> {
+    fn temporal(
+        &mut self,
+        frame: usize,
+        pose: &EgoPose,
+        pose_inv: &EgoPose,
+        obs: &mut dyn Observer,
+    ) -> Result<TemporalDiag> {
         let cfg = self.cfg;
         let t = cfg.temporal;
         let frames = t.frames.min(MAX_TEMPORAL_FRAMES);
@@ -1048,7 +1054,7 @@ impl<'w, 'a> Engine<'w, 'a> {
             }
             diag.recomputed += 1;
         }
-        temporal::reduce(&cfg, &self.weights, &mut self.arena)?;
+        temporal::reduce(&cfg, &self.weights, &mut self.arena, obs)?;
         if t.mode == TemporalMode::Streaming && t.streaming_slots() > 0 {
             temporal::store_mfa(&cfg, frame % t.streaming_slots(), &mut self.arena)?;
         }

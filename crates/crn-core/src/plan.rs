@@ -356,6 +356,9 @@ pub enum BufferId {
     TemporalLutRecip,
     /// The stacked MFA outputs `[t, t−1, …]` (S·E × Y × X), the reduce_conv input.
     TemporalStack,
+    /// int8 model: the stack quantized with the reduce_conv's input parameters (S·E × Y × X
+    /// i8; empty in the f32 and f16 plans).
+    TemporalStackQ,
     /// `temporal.bev` (E × Y × X): the temporal reduce_conv output, input of the head.
     TemporalBev,
     /// int8 model: `temporal.bev` quantized with the head's input parameters (E × Y × X i8),
@@ -750,6 +753,15 @@ pub const fn buffers(cfg: &ModelConfig) -> [BufferSpec; BUFFER_COUNT] {
             S::MfaSelect,
             S::TemporalReduce,
         ),
+        spec(
+            B::TemporalStackQ,
+            "temporal.stack_q",
+            I8,
+            [t.frames * e, by, bx, 1],
+            3,
+            S::TemporalReduce,
+            S::TemporalReduce,
+        ),
         spec(B::TemporalBev, "temporal.bev", F32, [e, by, bx, 1], 3, S::TemporalReduce, S::HeadNeck),
         spec(B::HeadInputQ, "head.input_q", I8, [e, by, bx, 1], 3, S::HeadStem, S::HeadNeck),
         spec(B::HeadLayer1, "head.layer1", F32, level_shape(cfg, 1), 3, S::HeadStem, S::HeadNeck),
@@ -883,10 +895,10 @@ pub const INT8_HEAD_BUFFERS: [BufferId; 7] = [
 
 /// The buffers of `cfg` with the element types a weight blob of `precision` runs with:
 /// - int8: the head's activations ([`INT8_HEAD_BUFFERS`]) are i8 and `head.tmp_b` i32
-///   (`docs/int8-contract.md` §14); every other buffer as in f32 (the stages before the head run
-///   f16 in an int8 model);
-/// - f32 and f16: `head.input_q` is empty (f16 values still occupy f32 slots, so the f16
-///   buffers are the f32 ones).
+///   (`docs/int8-contract.md` §14), `temporal.stack_q` holds the quantized stack; every other
+///   buffer as in f32 (the stages before temporal fusion run f16 in an int8 model);
+/// - f32 and f16: `head.input_q` and `temporal.stack_q` are empty (f16 values still occupy f32
+///   slots, so the f16 buffers are the f32 ones).
 pub const fn buffers_for(cfg: &ModelConfig, precision: Precision) -> [BufferSpec; BUFFER_COUNT] {
     let mut specs = buffers(cfg);
     match precision {
@@ -900,6 +912,7 @@ pub const fn buffers_for(cfg: &ModelConfig, precision: Precision) -> [BufferSpec
         }
         Precision::F32 | Precision::F16 => {
             specs[BufferId::HeadInputQ as usize].shape = [0, 1, 1, 1];
+            specs[BufferId::TemporalStackQ as usize].shape = [0, 1, 1, 1];
         }
     }
     specs

@@ -1,7 +1,7 @@
 //! The int8 converter (host): folded f32 weights plus a calibration file → an int8 blob
 //! (`docs/int8-contract.md` §14).
 //!
-//! - Layers [`int8_layer`] names (the head) are quantized: weights symmetric per output channel
+//! - Layers [`int8_layer`] names (the reduce_conv and the head) are quantized: weights symmetric per output channel
 //!   (`s_w[oc] = max |w[oc]| / 127`, a zero channel gets `s_w = 1`), biases to i32 at
 //!   `s_x · s_w[oc]`, one (M, shift) pair per output channel for `s_x · s_w[oc] / s_y`, and the
 //!   input and output activation parameters of every layer from the calibrated range of the
@@ -45,7 +45,8 @@ impl Default for Int8Options {
 }
 
 /// The calibration key of an int8 layer's input tensor: the output of the layer (or residual
-/// sum) that produces it, or `temporal.bev` for the stem and neck branch 0.
+/// sum) that produces it, `temporal.bev` for the stem and neck branch 0, the stack
+/// (`temporal.stack`) for the reduce_conv.
 pub fn input_key(cfg: &ModelConfig, id: LayerId) -> String {
     let block_out =
         |layer: u8, block: u8| add_name(cfg, LayerId::HeadBlock { layer, block, conv: 1 }).to_string();
@@ -65,13 +66,17 @@ pub fn input_key(cfg: &ModelConfig, id: LayerId) -> String {
         LayerId::HeadTaskOut { task, out } => {
             layer_name(cfg, LayerId::HeadTaskConv { task, out }).to_string()
         }
+        LayerId::TemporalReduce => crn_core::stages::temporal::STACK_NAME.to_string(),
         other => layer_spec(cfg, other).name.to_string(),
     }
 }
 
-/// The calibration key of an int8 layer's output.
+/// The calibration key of an int8 layer's output (the reduce_conv's: `temporal.bev`).
 pub fn output_key(cfg: &ModelConfig, id: LayerId) -> String {
-    layer_name(cfg, id).to_string()
+    match id {
+        LayerId::TemporalReduce => "temporal.bev".to_string(),
+        _ => layer_name(cfg, id).to_string(),
+    }
 }
 
 /// The shared conv's weights with the input channels of neck branch b scaled by `s_b / s_in`,

@@ -299,6 +299,25 @@ impl QParams {
     }
 }
 
+/// The real-value boundary of an int8 stage: the first `n` bytes of `buf` hold i8 values with
+/// parameters `q`; rewrites `buf` as `n` little-endian f32 values `(v − z) as f32 · s` (one f32
+/// multiply of two exact values), in place, last element first, so each i8 is read before its
+/// bytes are overwritten. `buf` needs `4·n` bytes ([`QuantError::ShapeMismatch`]).
+pub fn dequantize_in_place(buf: &mut [u8], n: usize, q: QParams) -> Result<()> {
+    let need = n.checked_mul(4).ok_or(QuantError::ShapeMismatch { expected: n, got: buf.len() })?;
+    if buf.len() < need {
+        return Err(QuantError::ShapeMismatch { expected: need, got: buf.len() });
+    }
+    for i in (0..n).rev() {
+        let v = buf.get(i).map_or(0, |&b| b as i8 as i32);
+        let f = (v - q.zero_point) as f32 * q.scale;
+        if let Some(dst) = buf.get_mut(4 * i..4 * i + 4) {
+            dst.copy_from_slice(&f.to_le_bytes());
+        }
+    }
+    Ok(())
+}
+
 /// Checks a zero point is in [−128, 127].
 pub const fn check_zero_point(zero_point: i32) -> Result<()> {
     if zero_point < i8::MIN as i32 || zero_point > i8::MAX as i32 {

@@ -32,6 +32,7 @@ use crate::error::{Error, Result};
 use crate::geometry::{self, invert4, mul4, mul4v, v_bit};
 use crate::input::{CameraCalib, EgoPose};
 use crate::kernels::{check_len, Activation};
+use crate::pipeline::Observer;
 use crate::plan::{mask_words, BufferId};
 use crate::weights::manifest::LayerId;
 use crate::weights::ModelWeights;
@@ -400,12 +401,46 @@ pub fn warp(
     Ok(())
 }
 
+/// Calibration key of the reduce_conv's input (the stack), handed to
+/// [`Observer::layer_output`] by the f32 path.
+pub const STACK_NAME: &str = "temporal.stack";
+
 /// [`Step::TemporalReduce`](crate::plan::Step::TemporalReduce): reduce_conv on the stack →
-/// `temporal.bev`.
-pub fn reduce(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena) -> Result<()> {
+/// `temporal.bev` (an int8 layer: [`reduce_i8`]).
+pub fn reduce(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena, obs: &mut dyn Observer) -> Result<()> {
+    let layer = w.layer(LayerId::TemporalReduce)?;
+    if layer.q.is_some() {
+        return reduce_i8(cfg, w, arena);
+    }
     let [stack, out] = arena.f32s([BufferId::TemporalStack, BufferId::TemporalBev])?;
+    if obs.wants_layers() {
+        obs.layer_output(STACK_NAME, stack);
+    }
     let (by, bx) = (cfg.bev_y, cfg.bev_x);
-    w.layer(LayerId::TemporalReduce)?.run_conv(stack, by, bx, Activation::Relu, out, (by, bx))
+    layer.run_conv(stack, by, bx, Activation::Relu, out, (by, bx))
+}
+
+/// The int8 reduce_conv (`docs/int8-contract.md` §14): the stack (f16 values in an int8 model)
+/// quantized with the layer's input parameters into `temporal.stack_q`, `conv2d_i8` with ReLU
+/// into the first bytes of `temporal.bev`, which are then rewritten as the f32 values
+/// `(q − z) · s` ([`crate::quant::dequantize_in_place`]): `temporal.bev` holds exactly the int8
+/// grid's values, which the int8 head quantizes back without loss.
+pub fn reduce_i8(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena) -> Result<()> {
+    let layer = w.layer(LayerId::TemporalReduce)?;
+    let q = layer.int8()?;
+    let (by, bx) = (cfg.bev_y, cfg.bev_x);
+    let [stack, stack_q, out] =
+        arena.views([BufferId::TemporalStack, BufferId::TemporalStackQ, BufferId::TemporalBev])?;
+    let stack = crate::arena::cast::<f32>(stack)?;
+    let stack_q = crate::arena::cast_mut::<i8>(stack_q)?;
+    crate::stages::head::quantize_into(stack, q.input, stack_q)?;
+    let n = cfg.mfa_embed * by * bx;
+    let got = out.len();
+    let dst =
+        crate::arena::cast_mut::<i8>(out.get_mut(..n).ok_or(Error::ShapeMismatch { expected: n, got })?)?;
+    layer.run_conv_i8(stack_q, q.input.zero_point, by, bx, Activation::Relu, dst, (by, bx))?;
+    crate::quant::dequantize_in_place(out, n, layer.output_q()?)?;
+    Ok(())
 }
 
 #[cfg(test)]

@@ -438,9 +438,9 @@ impl LayerW<'_> {
     }
 }
 
-/// True for the layers an int8 blob stores in int8: today the BEV trunk, neck and CenterHead
-/// (every `Head*` layer); the other stages of an int8 model run f16 (`docs/int8-contract.md`
-/// §14).
+/// True for the layers an int8 blob stores in int8: today temporal fusion's reduce_conv and
+/// the BEV trunk, neck and CenterHead (every `Head*` layer); the other stages of an int8 model
+/// run f16 (`docs/int8-contract.md` §14).
 pub const fn int8_layer(id: LayerId) -> bool {
     matches!(
         id,
@@ -451,6 +451,7 @@ pub const fn int8_layer(id: LayerId) -> bool {
             | LayerId::HeadShared
             | LayerId::HeadTaskConv { .. }
             | LayerId::HeadTaskOut { .. }
+            | LayerId::TemporalReduce
     )
 }
 
