@@ -79,9 +79,10 @@ impl Conv2d {
     }
 }
 
-/// Maps a padded coordinate to an input index, or `None` for a skipped (zero) tap.
+/// Maps a padded coordinate to an input index, or `None` for a skipped (zero) tap (shared
+/// with the int8 convolutions).
 #[inline(always)]
-fn source(i: isize, n: usize, mode: Padding) -> Option<usize> {
+pub(crate) fn source(i: isize, n: usize, mode: Padding) -> Option<usize> {
     let n = n as isize;
     if (0..n).contains(&i) {
         return Some(i as usize);

@@ -16,7 +16,7 @@
 //! - Output: `y = saturate_i8(requantize(acc, rq[oc], rule), zy)`; with [`Activation::Relu`]
 //!   the result is clamped from below at `zy` ([`saturate_i8_relu`]).
 
-use super::conv2d::Conv2d;
+use super::conv2d::{source, Conv2d};
 use super::dsp::{splat16, Dsp, Native};
 use super::{Activation, Padding};
 use crate::quant::{
@@ -95,21 +95,6 @@ impl Conv2dI8 {
     }
 }
 
-/// Maps a padded coordinate to an input index, or `None` for a zero-padded tap.
-#[inline(always)]
-fn source(i: isize, n: usize, mode: Padding) -> Option<usize> {
-    let n = n as isize;
-    if (0..n).contains(&i) {
-        return Some(i as usize);
-    }
-    match mode {
-        Padding::Zeros => None,
-        Padding::Reflect => {
-            let r = if i < 0 { -i } else { 2 * (n - 1) - i };
-            (0..n).contains(&r).then_some(r as usize)
-        }
-    }
-}
 
 /// The scalar specification: one output element at a time, terms in (ic, ky, kx) order.
 pub fn conv2d_i8_spec(p: &Conv2dI8, input: &[i8], w: &Conv2dI8Weights<'_>, out: &mut [i8]) -> Result<()> {

@@ -11,25 +11,10 @@
 //! i32 bound is checked first, so the order of the terms does not matter). The caller turns an
 //! accumulator into a real value with the channel's scale `s_x · s_w[oc]`.
 
-use super::conv2d::Conv2d;
-use super::{Activation, Padding};
+use super::conv2d::{source, Conv2d};
+use super::Activation;
 use crate::quant::{check_accumulator, check_len, check_zero_point, QuantError, Result};
 
-/// The padded coordinate `i` of an axis of `n`, or `None` for a zero-padded tap.
-#[inline(always)]
-fn source(i: isize, n: usize, mode: Padding) -> Option<usize> {
-    let n = n as isize;
-    if (0..n).contains(&i) {
-        return Some(i as usize);
-    }
-    match mode {
-        Padding::Zeros => None,
-        Padding::Reflect => {
-            let r = if i < 0 { -i } else { 2 * (n - 1) - i };
-            (0..n).contains(&r).then_some(r as usize)
-        }
-    }
-}
 
 /// [`conv2d_i8_acc`]'s checks: geometry (the f32 rules, `act` must be `None`), zero point,
 /// lengths and the i32 accumulator bound.
@@ -92,6 +77,7 @@ pub fn conv2d_i8_acc(
 #[allow(clippy::indexing_slicing, clippy::unwrap_used, clippy::arithmetic_side_effects)]
 mod tests {
     use super::*;
+    use crate::kernels::Padding;
     use crate::kernels::conv2d_i8::{conv2d_i8_spec, Conv2dI8, Conv2dI8Weights};
     use crate::quant::{requantize, saturate_i8, Requant, RoundingRule};
     use proptest::prelude::*;
