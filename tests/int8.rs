@@ -41,21 +41,30 @@ fn int8_fidelity_targets() {
     let (a, q) = (f32_blob(cfg), int8_blob(cfg, Rounding::SingleTiesUp));
     let r = fidelity_report(cfg, &a, &q, FP::Int8, &seq, Comparison::EndToEnd, |_| {}).expect("report");
     println!("{}", r.to_text());
-    assert!(r.scenes.contains("int8 stages: temporal reduce_conv and head"), "{}", r.scenes);
+    assert!(
+        r.scenes.contains("int8 stages: image backbone and neck, temporal reduce_conv, head"),
+        "{}",
+        r.scenes
+    );
     assert_eq!(r.rows.len(), 16);
     for row in &r.rows {
         let c = row.result.as_ref().unwrap_or_else(|e| panic!("{}: {e:?}", row.name));
         assert!(c.ref_norm > 0.0 && c.rel_l2.is_finite(), "{}", row.name);
-        if row.name.starts_with("head.") || row.name == "temporal.bev" {
-            // The int8 stages: far from f16's error (they ran), but close (cosine ≥ 0.998).
+        let int8_stage =
+            row.name.starts_with("head.") || ["camera.neck", "temporal.bev"].contains(&row.name.as_str());
+        if int8_stage {
+            // The int8 stages: far from f16's error (they ran), but close.
             assert!(c.rel_l2 > 1e-2 && c.cosine > 0.998, "{}: {c:?}", row.name);
-        } else {
-            // The f16 stages of today's int8 model.
+        } else if ["camera.image", "radar.context", "radar.occupancy"].contains(&row.name.as_str()) {
+            // f16 stages with no int8 stage before them.
             assert!(c.rel_l2 < 1e-2 && c.cosine > 0.9999, "{}: {c:?}", row.name);
+        } else {
+            // f16 stages downstream of the int8 backbone carry its error.
+            assert!(c.rel_l2 < 5e-2 && c.cosine > 0.999, "{}: {c:?}", row.name);
         }
     }
     // The heatmap cosine target (≥ 0.99) is met; the detection target (≥ 95 % of the f32
-    // detections with score > 0.3 matched within 0.5 m) is not: measured 89.7 % (1591 / 1773).
+    // detections with score > 0.3 matched within 0.5 m) is not: measured 90.6 % (1607 / 1773).
     // The synthetic head's sub-cell offsets span ±45 cells, so the int8 path's 3.5 % relative
     // error on head.reg moves many centres by more than 0.5 m (docs/int8-contract.md §14). The
     // test pins the miss: it fails if another target is missed, or if this one starts being met
@@ -136,6 +145,22 @@ fn int8_head_outputs_come_from_integer_accumulators_and_repeat() {
     let reduce = b.qparams(&format!("{}.output", layer_name(cfg, LayerId::TemporalReduce))).expect("qparams");
     let stem = b.qparams(&format!("{}.input", layer_name(cfg, LayerId::HeadStem))).expect("qparams");
     assert_eq!(reduce, stem, "the head's input parameters are the reduce_conv's output parameters");
+    // camera.neck: each branch's slice is its int8 output on the branch's grid (§14).
+    let slice = cfg.feat_h() * cfg.feat_w() * cfg.image.neck_branch_channels;
+    for f in &x {
+        for (i, chunk) in f.tensors["camera.neck"].chunks_exact(slice).enumerate() {
+            let id = LayerId::ImgNeck { branch: (i % 4) as u8 };
+            let p = b.qparams(&format!("{}.output", layer_name(cfg, id))).expect("qparams");
+            for &v in chunk {
+                let q = p.quantize(v);
+                assert_eq!(
+                    ((q as i32 - p.zero_point) as f32 * p.scale).to_bits(),
+                    v.to_bits(),
+                    "branch {i}: {v}"
+                );
+            }
+        }
+    }
     for f in &x {
         for &v in &f.tensors["temporal.bev"] {
             let q = reduce.quantize(v);
@@ -163,8 +188,8 @@ fn int8_rounding_rule_is_honoured() {
         assert!(c.cosine >= 0.99, "{name} double rounding: {c:?}");
     }
     assert!(differ > 0, "single and double rounding gave the same bytes");
-    // The stages before temporal fusion are f16 in both, so identical.
-    assert_eq!(single[0].tensors["mfa.out"], double[0].tensors["mfa.out"]);
+    // The radar stream is f16 in both, so identical.
+    assert_eq!(single[0].tensors["radar.context"], double[0].tensors["radar.context"]);
 }
 
 /// The table offset of entry `name`.
@@ -226,8 +251,9 @@ fn int8_blob_consistency_is_checked() {
 
 /// CRC32 of every stage output of frame 1 of the 2-frame sequence (tiny, seed 0, raw images →
 /// decode) of the int8 model (calibrated by default: 4 keyframes of seed 1), and of the
-/// detections. The nine tensors before temporal fusion equal `tests/precision.rs`'s GOLDEN_F16
-/// (the int8 blob's f16 part is the f16 blob's). A change of any output byte shows here.
+/// detections. `camera.image` and the radar stream (no int8 stage before them) equal
+/// `tests/precision.rs`'s GOLDEN_F16 (the int8 blob's f16 part is the f16 blob's). A change of
+/// any output byte shows here.
 #[test]
 fn golden_crcs_int8() {
     let cfg = &TINY;
@@ -244,22 +270,22 @@ fn golden_crcs_int8() {
 
 const GOLDEN_INT8: &[(&str, u32)] = &[
     ("camera.image", 0xde0e7a93),
-    ("camera.neck", 0x3389b814),
-    ("camera.context", 0xa99febbb),
-    ("camera.depth", 0x42abc83c),
+    ("camera.neck", 0x00598e15),
+    ("camera.context", 0xd9b3cb90),
+    ("camera.depth", 0x9e957555),
     ("radar.context", 0xfef99944),
     ("radar.occupancy", 0x780be521),
-    ("rvt.frustum", 0x236811ea),
-    ("pool.bev", 0x36a9c8e1),
-    ("mfa.out", 0xd9c0e5b2),
-    ("temporal.bev", 0xcf780124),
-    ("head.heatmap", 0x3ab1ef48),
-    ("head.reg", 0x701cf278),
-    ("head.height", 0x52876d38),
-    ("head.dim", 0x7aaa7bff),
-    ("head.rot", 0x263e48d8),
-    ("head.vel", 0x64bf3952),
-    ("detections", 0xa08c197a),
+    ("rvt.frustum", 0x335949f2),
+    ("pool.bev", 0x70e54c35),
+    ("mfa.out", 0x879da64b),
+    ("temporal.bev", 0x451aeb88),
+    ("head.heatmap", 0x469ce54b),
+    ("head.reg", 0x30092570),
+    ("head.height", 0x0af7d40c),
+    ("head.dim", 0x890824b3),
+    ("head.rot", 0xc7b53250),
+    ("head.vel", 0x55474c5c),
+    ("detections", 0x48619d51),
 ];
 
 /// The per-layer report: a row for every int8 output of the head (conv2 outputs are fused into
@@ -284,7 +310,9 @@ fn int8_layer_report() {
     };
     let head_layers = crn_core::weights::manifest::layer_ids(cfg)
         .into_iter()
-        .filter(|&id| crn_core::weights::model::int8_layer(id) && id != LayerId::TemporalReduce)
+        .filter(|&id| {
+            crn_core::weights::model::int8_layer(cfg, id) && layer_name(cfg, id).starts_with("model.head.")
+        })
         .count();
     // Every head layer but the 6 conv2s, plus the 6 residual sums.
     assert_eq!(rows.len(), head_layers);

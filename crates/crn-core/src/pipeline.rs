@@ -779,7 +779,7 @@ impl<'w, 'a> Engine<'w, 'a> {
             if range.runs(Stage::Image) {
                 obs.stage_begin(Stage::Image, Some(n));
                 let preprocessed = self.image_input(images, n)?;
-                image::run(&cfg, &self.weights, &mut self.arena)?;
+                image::run(&cfg, &self.weights, &mut self.arena, obs)?;
                 obs.stage_end(Stage::Image, Some(n));
                 if preprocessed {
                     let buf = self.arena.f32(BufferId::CameraImage)?;

@@ -231,6 +231,9 @@ pub enum BufferId {
     /// `camera.image` of one camera (3 × image_h × image_w), B, G, R normalised; kept alive
     /// through the backbone so the observer sees it after the stage.
     CameraImage,
+    /// int8 model: `camera.image` quantized with the stem's input parameters (3 × H × W i8;
+    /// empty in the f32 and f16 plans).
+    ImgInputQ,
     /// Backbone conv1 output (base × H/2 × W/2).
     ImgStem,
     /// Backbone block buffers (largest block tensor), four rotating buffers.
@@ -582,6 +585,7 @@ pub const fn buffers(cfg: &ModelConfig) -> [BufferSpec; BUFFER_COUNT] {
         ),
         spec(B::ImgResized, "image.resized", U8, [ih, iw, 3, 1], 3, S::ImgResize, S::ImgNormalize),
         spec(B::CameraImage, "camera.image", F32, [3, ih, iw, 1], 3, S::ImgNormalize, S::ImgLayers),
+        spec(B::ImgInputQ, "image.input_q", I8, [3, ih, iw, 1], 3, S::ImgStem, S::ImgStem),
         spec(B::ImgStem, "image.stem", F32, [cfg.image.base_width, sh, sw, 1], 3, S::ImgStem, S::ImgMaxPool),
         spec(B::ImgA, "image.act_a", F32, [blk, 1, 1, 1], 1, S::ImgMaxPool, S::ImgLayers),
         spec(B::ImgB, "image.act_b", F32, [blk, 1, 1, 1], 1, S::ImgLayers, S::ImgLayers),
@@ -893,6 +897,12 @@ pub const INT8_HEAD_BUFFERS: [BufferId; 7] = [
     BufferId::HeadTaskMid,
 ];
 
+/// The image backbone's buffers that hold one int8 value per element in an int8 model of a
+/// ResNet-18 configuration (`stages::image::run_i8`); `image.act_c` holds the i32 accumulators
+/// of each block's last conv there.
+pub const INT8_IMAGE_BUFFERS: [BufferId; 4] =
+    [BufferId::ImgStem, BufferId::ImgA, BufferId::ImgB, BufferId::ImgD];
+
 /// The buffers of `cfg` with the element types a weight blob of `precision` runs with:
 /// - int8: the head's activations ([`INT8_HEAD_BUFFERS`]) are i8 and `head.tmp_b` i32
 ///   (`docs/int8-contract.md` §14), `temporal.stack_q` holds the quantized stack; every other
@@ -909,10 +919,21 @@ pub const fn buffers_for(cfg: &ModelConfig, precision: Precision) -> [BufferSpec
                 i += 1;
             }
             specs[BufferId::HeadTmpB as usize].dtype = DType::I32;
+            if crate::weights::model::int8_image(cfg) {
+                let mut i = 0;
+                while i < INT8_IMAGE_BUFFERS.len() {
+                    specs[INT8_IMAGE_BUFFERS[i] as usize].dtype = DType::I8;
+                    i += 1;
+                }
+                specs[BufferId::ImgC as usize].dtype = DType::I32;
+            } else {
+                specs[BufferId::ImgInputQ as usize].shape = [0, 1, 1, 1];
+            }
         }
         Precision::F32 | Precision::F16 => {
             specs[BufferId::HeadInputQ as usize].shape = [0, 1, 1, 1];
             specs[BufferId::TemporalStackQ as usize].shape = [0, 1, 1, 1];
+            specs[BufferId::ImgInputQ as usize].shape = [0, 1, 1, 1];
         }
     }
     specs

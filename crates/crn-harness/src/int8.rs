@@ -67,8 +67,54 @@ pub fn input_key(cfg: &ModelConfig, id: LayerId) -> String {
             layer_name(cfg, LayerId::HeadTaskConv { task, out }).to_string()
         }
         LayerId::TemporalReduce => crn_core::stages::temporal::STACK_NAME.to_string(),
+        LayerId::ImgStem => "camera.image".to_string(),
+        // The max pool keeps the stem's parameters.
+        LayerId::ImgBlock { layer: 0, block: 0, conv: 0 } | LayerId::ImgDownsample { layer: 0 } => {
+            layer_name(cfg, LayerId::ImgStem).to_string()
+        }
+        LayerId::ImgBlock { layer, block: 0, conv: 0 } | LayerId::ImgDownsample { layer } => {
+            image_layer_out(cfg, layer - 1)
+        }
+        LayerId::ImgBlock { layer, block, conv: 0 } => image_block_out(cfg, layer, block - 1),
+        LayerId::ImgBlock { layer, block, conv } => {
+            layer_name(cfg, LayerId::ImgBlock { layer, block, conv: conv - 1 }).to_string()
+        }
+        LayerId::ImgNeck { branch } => image_layer_out(cfg, branch),
         other => layer_spec(cfg, other).name.to_string(),
     }
+}
+
+/// The calibration key of the identity of the residual sum fused with `id` (a block's last
+/// conv): the downsample's output in a downsampled block, else the block's input.
+pub fn identity_key(cfg: &ModelConfig, id: LayerId) -> String {
+    match id {
+        LayerId::HeadBlock { layer, block: 0, .. } if layer > 1 => {
+            layer_name(cfg, LayerId::HeadDownsample { layer }).to_string()
+        }
+        LayerId::HeadBlock { layer, block, .. } => {
+            input_key(cfg, LayerId::HeadBlock { layer, block, conv: 0 })
+        }
+        LayerId::ImgBlock { layer, block: 0, .. }
+            if crn_core::stages::image::has_downsample(cfg, layer as usize) =>
+        {
+            layer_name(cfg, LayerId::ImgDownsample { layer }).to_string()
+        }
+        LayerId::ImgBlock { layer, block, .. } => input_key(cfg, LayerId::ImgBlock { layer, block, conv: 0 }),
+        other => input_key(cfg, other),
+    }
+}
+
+/// The output of image block `(layer, block)` (its residual sum), a calibration key.
+fn image_block_out(cfg: &ModelConfig, layer: u8, block: u8) -> String {
+    let last = cfg.image.backbone.convs_per_block() as u8 - 1;
+    add_name(cfg, LayerId::ImgBlock { layer, block, conv: last }).to_string()
+}
+
+/// The output of image layer `layer` (its last block's sum).
+fn image_layer_out(cfg: &ModelConfig, layer: u8) -> String {
+    let blocks = cfg.image.backbone.blocks();
+    let n = blocks.get(layer as usize).copied().unwrap_or(1).max(1);
+    image_block_out(cfg, layer, n as u8 - 1)
 }
 
 /// The calibration key of an int8 layer's output (the reduce_conv's: `temporal.bev`).
@@ -177,7 +223,7 @@ pub fn write_int8(
         let bname = format!("{}.bias", spec.name);
         let weight = folded.get(&wname).ok_or_else(|| format!("folded weights lack {wname}"))?;
         let bias = folded.get(&bname).ok_or_else(|| format!("folded weights lack {bname}"))?;
-        if !int8_layer(id) {
+        if !int8_layer(cfg, id) {
             w.push_f16(&wname, weight).map_err(e)?;
             w.push_f16(&bname, bias).map_err(e)?;
             continue;
@@ -186,7 +232,7 @@ pub fn write_int8(
         // Accumulator-output layers (§15: real outputs; §16: fused with the residual sum) have
         // no output parameters of their own.
         let real = matches!(id, LayerId::HeadTaskOut { .. });
-        let output = if acc_output_layer(id) { input } else { get(&output_key(cfg, id))? };
+        let output = if acc_output_layer(cfg, id) { input } else { get(&output_key(cfg, id))? };
         // Output-channel axis and elements per (input, output) channel pair.
         let (axis, kk) = match spec.kind {
             LayerKind::Conv2d { k, .. } => (0, k * k),
@@ -217,15 +263,10 @@ pub fn write_int8(
         // The per-channel parameters follow the weight, so their table index is the weight's + 1.
         let params = w.entries.len() + 1;
         w.push(&wname, DType::I8, &weight.shape, Quant::PerChannel { axis, params }, wq).map_err(e)?;
-        let fused = matches!(id, LayerId::HeadBlock { conv: 1, .. });
+        let fused = acc_output_layer(cfg, id) && !real;
         if fused {
-            // §16: conv2's accumulators and the identity → the block output, one rounding.
-            let LayerId::HeadBlock { layer, block, .. } = id else { unreachable!() };
-            let identity = if block == 0 && layer > 1 {
-                get(&layer_name(cfg, LayerId::HeadDownsample { layer }))?
-            } else {
-                get(&input_key(cfg, LayerId::HeadBlock { layer, block, conv: 0 }))?
-            };
+            // §16: the last conv's accumulators and the identity → the block output, one rounding.
+            let identity = get(&identity_key(cfg, id))?;
             let sum = get(&add_name(cfg, id))?;
             let acc: Vec<f64> = scales.iter().map(|&sw| f64::from(input.scale) * f64::from(sw)).collect();
             let (a, b, t) = residual_multipliers(&acc, identity, sum)

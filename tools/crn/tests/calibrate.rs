@@ -56,10 +56,13 @@ fn ranges_match_an_independent_pass_over_the_dumps() {
     let cfg = &crn_core::config::TINY;
     let head_layers = crn_core::weights::manifest::layer_ids(cfg)
         .into_iter()
-        .filter(|&id| crn_core::weights::model::int8_layer(id))
+        .filter(|&id| crn_core::weights::model::int8_layer(cfg, id))
         .count();
-    // Every head layer plus the 6 residual sums (3 levels × 2 blocks).
-    assert_eq!(layers.len(), head_layers + 6, "{layers:?}");
+    // Every int8 layer (image backbone and neck, reduce_conv, head), the residual sums of the
+    // image backbone's 8 and the head trunk's 6 blocks, and the reduce_conv's input stack
+    // instead of its output (temporal.bev, a stage tensor).
+    assert_eq!(layers.len(), head_layers + 8 + 6, "{layers:?}");
+    assert!(layers.contains(&"temporal.stack"));
     for id in
         [crn_core::weights::manifest::LayerId::HeadStem, crn_core::weights::manifest::LayerId::HeadShared]
     {

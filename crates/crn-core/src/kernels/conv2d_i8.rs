@@ -95,7 +95,6 @@ impl Conv2dI8 {
     }
 }
 
-
 /// The scalar specification: one output element at a time, terms in (ic, ky, kx) order.
 pub fn conv2d_i8_spec(p: &Conv2dI8, input: &[i8], w: &Conv2dI8Weights<'_>, out: &mut [i8]) -> Result<()> {
     p.validate(input.len(), w, out.len())?;

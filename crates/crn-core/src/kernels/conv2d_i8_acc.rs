@@ -15,7 +15,6 @@ use super::conv2d::{source, Conv2d};
 use super::Activation;
 use crate::quant::{check_accumulator, check_len, check_zero_point, QuantError, Result};
 
-
 /// [`conv2d_i8_acc`]'s checks: geometry (the f32 rules, `act` must be `None`), zero point,
 /// lengths and the i32 accumulator bound.
 fn validate(g: &Conv2d, zx: i32, input: usize, weight: usize, bias: &[i32], out: usize) -> Result<()> {
@@ -77,8 +76,8 @@ pub fn conv2d_i8_acc(
 #[allow(clippy::indexing_slicing, clippy::unwrap_used, clippy::arithmetic_side_effects)]
 mod tests {
     use super::*;
-    use crate::kernels::Padding;
     use crate::kernels::conv2d_i8::{conv2d_i8_spec, Conv2dI8, Conv2dI8Weights};
+    use crate::kernels::Padding;
     use crate::quant::{requantize, saturate_i8, Requant, RoundingRule};
     use proptest::prelude::*;
     use std::vec::Vec;

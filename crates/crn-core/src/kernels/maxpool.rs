@@ -88,8 +88,11 @@ pub fn maxpool2d_spec(p: &MaxPool2d, input: &[f32], out: &mut [f32]) -> Result<(
 }
 
 /// The engine's max pooling, byte-identical to [`maxpool2d_spec`] (tested): the window is
-/// clipped to the input once per output, so the tap loops need no bounds test.
-pub fn maxpool2d(p: &MaxPool2d, input: &[f32], out: &mut [f32]) -> Result<()> {
+/// clipped to the input once per output, so the tap loops need no bounds test. Generic over the
+/// element: f32, and i8 for the int8 path (the maximum of int8 values of one tensor's
+/// parameters is the int8 value of the maximum, so the output keeps the input's parameters;
+/// `docs/int8-contract.md` §14). `T::default()` is only written for an impossible empty window.
+pub fn maxpool2d<T: Copy + PartialOrd + Default>(p: &MaxPool2d, input: &[T], out: &mut [T]) -> Result<()> {
     p.validate(input.len(), out.len())?;
     let (oh, ow) = p.out_hw();
     let clip = |o: usize, n: usize| -> (usize, usize) {
@@ -106,7 +109,7 @@ pub fn maxpool2d(p: &MaxPool2d, input: &[f32], out: &mut [f32]) -> Result<()> {
             let (y0, y1) = clip(oy, p.in_h);
             for ox in 0..ow {
                 let (x0, x1) = clip(ox, p.in_w);
-                let mut m = f32::NAN;
+                let mut m = T::default();
                 let mut first = true;
                 for row in src.get(y0 * p.in_w..y1 * p.in_w).unwrap_or(&[]).chunks_exact(p.in_w) {
                     for &v in row.get(x0..x1).unwrap_or(&[]) {
@@ -117,7 +120,7 @@ pub fn maxpool2d(p: &MaxPool2d, input: &[f32], out: &mut [f32]) -> Result<()> {
                     }
                 }
                 if let Some(o) = out_plane.get_mut(oy * ow + ox) {
-                    *o = if first { 0.0 } else { m };
+                    *o = if first { T::default() } else { m };
                 }
             }
         }
@@ -129,6 +132,24 @@ pub fn maxpool2d(p: &MaxPool2d, input: &[f32], out: &mut [f32]) -> Result<()> {
 mod tests {
     use super::*;
     use std::vec::Vec;
+
+    /// The i8 instance equals the f32 specification on the same values (exactly: every i8 is
+    /// an f32), for the stem's geometry and odd sizes.
+    #[test]
+    fn i8_pooling_equals_the_f32_specification() {
+        for (h, w, k, s, pad) in [(9, 7, 3, 2, 1), (8, 8, 3, 2, 1), (5, 11, 2, 2, 0), (3, 3, 3, 1, 2)] {
+            let p = MaxPool2d { ch: 3, in_h: h, in_w: w, k, stride: s, pad };
+            let x: Vec<i8> = (0..3 * h * w).map(|i| ((i * 73 + 11) % 256) as u8 as i8).collect();
+            let xf: Vec<f32> = x.iter().map(|&v| f32::from(v)).collect();
+            let (oh, ow) = p.out_hw();
+            let mut a = std::vec![0i8; 3 * oh * ow];
+            let mut b = std::vec![0f32; 3 * oh * ow];
+            maxpool2d(&p, &x, &mut a).unwrap();
+            maxpool2d_spec(&p, &xf, &mut b).unwrap();
+            let a: Vec<f32> = a.iter().map(|&v| f32::from(v)).collect();
+            assert_eq!(a, b, "{p:?}");
+        }
+    }
 
     fn lcg(seed: u64, n: usize) -> Vec<f32> {
         let mut s = seed;

@@ -126,7 +126,7 @@ pub struct LayerQ<'a> {
 /// Output channels requantized per kernel call: the (M, shift) pairs of one chunk are checked
 /// into a stack array of this many [`Requant`] values (a convolution with more output channels
 /// runs chunk by chunk: its weights, biases and outputs are channel-major).
-pub const REQUANT_CHUNK: usize = 64;
+pub const REQUANT_CHUNK: usize = 256;
 
 /// One folded layer: kind, channels and its weight and bias.
 #[derive(Clone, Copy, Debug)]
@@ -438,21 +438,37 @@ impl LayerW<'_> {
     }
 }
 
-/// True for the layers an int8 blob stores in int8: today temporal fusion's reduce_conv and
-/// the BEV trunk, neck and CenterHead (every `Head*` layer); the other stages of an int8 model
-/// run f16 (`docs/int8-contract.md` §14).
-pub const fn int8_layer(id: LayerId) -> bool {
-    matches!(
-        id,
-        LayerId::HeadStem
-            | LayerId::HeadBlock { .. }
-            | LayerId::HeadDownsample { .. }
-            | LayerId::HeadNeck { .. }
-            | LayerId::HeadShared
-            | LayerId::HeadTaskConv { .. }
-            | LayerId::HeadTaskOut { .. }
-            | LayerId::TemporalReduce
-    )
+/// True when an int8 model of `cfg` runs the image backbone and neck in int8 (ResNet-18; a
+/// ResNet-50 backbone stays f16 in an int8 blob).
+pub const fn int8_image(cfg: &ModelConfig) -> bool {
+    matches!(cfg.image.backbone, crate::stages::image::Backbone::ResNet18)
+}
+
+/// True for the layers an int8 blob of `cfg` stores in int8: the image backbone and neck of a
+/// ResNet-18 configuration (`Img*`), temporal fusion's reduce_conv and the BEV trunk, neck and
+/// CenterHead (every `Head*` layer); the other stages of an int8 model run f16
+/// (`docs/int8-contract.md` §14).
+pub const fn int8_layer(cfg: &ModelConfig, id: LayerId) -> bool {
+    let image = int8_image(cfg)
+        && matches!(
+            id,
+            LayerId::ImgStem
+                | LayerId::ImgBlock { .. }
+                | LayerId::ImgDownsample { .. }
+                | LayerId::ImgNeck { .. }
+        );
+    image
+        || matches!(
+            id,
+            LayerId::HeadStem
+                | LayerId::HeadBlock { .. }
+                | LayerId::HeadDownsample { .. }
+                | LayerId::HeadNeck { .. }
+                | LayerId::HeadShared
+                | LayerId::HeadTaskConv { .. }
+                | LayerId::HeadTaskOut { .. }
+                | LayerId::TemporalReduce
+        )
 }
 
 /// The fused residual sum `<layer>.add`: i32 `[4 + out_ch]` = (identity zero point, B,
@@ -478,10 +494,17 @@ fn residual<'a>(blob: &Blob<'a>, spec: &super::manifest::LayerSpec) -> Result<(R
 }
 
 /// True for the int8 layers whose i32 accumulators are not requantized to int8: the head's
-/// task output convs (real outputs for the f32 decoder, `docs/int8-contract.md` §15) and each
-/// BasicBlock's conv2 (fused with the residual sum, §16).
-pub const fn acc_output_layer(id: LayerId) -> bool {
-    matches!(id, LayerId::HeadTaskOut { .. } | LayerId::HeadBlock { conv: 1, .. })
+/// task output convs (real outputs for the f32 decoder, `docs/int8-contract.md` §15) and the
+/// last conv of each BasicBlock of the head trunk and the image backbone (fused with the
+/// residual sum, §16).
+pub const fn acc_output_layer(cfg: &ModelConfig, id: LayerId) -> bool {
+    match id {
+        LayerId::HeadTaskOut { .. } | LayerId::HeadBlock { conv: 1, .. } => true,
+        LayerId::ImgBlock { conv, .. } => {
+            int8_layer(cfg, id) && conv as usize + 1 == cfg.image.backbone.convs_per_block()
+        }
+        _ => false,
+    }
 }
 
 /// `<layer name><suffix>` ([`Error::WeightMissing`] when it does not fit the name buffer).
@@ -534,8 +557,8 @@ impl<'a> ModelWeights<'a> {
         Self::build(cfg, |id, spec| {
             let (shape, rank) = spec.weight_shape();
             let shape = shape.get(..rank).ok_or(Error::WeightShape)?;
-            if int8 && int8_layer(id) {
-                let acc = acc_output_layer(id);
+            if int8 && int8_layer(cfg, id) {
+                let acc = acc_output_layer(cfg, id);
                 let real = matches!(id, LayerId::HeadTaskOut { .. });
                 let q = LayerQ {
                     weight: blob.i8(&tensor_name(spec, ".weight")?, shape)?,
@@ -593,10 +616,11 @@ impl<'a> ModelWeights<'a> {
         self.ids.iter().position(|&l| l == id).and_then(|i| self.layers.get(i)).ok_or(Error::WeightMissing)
     }
 
-    /// The precision of the layers (of the first; [`ModelWeights::from_lookup`] callers give
-    /// one precision to all, [`crate::pipeline::Engine::new`] checks it against the blob's).
+    /// The precision of the float layers (of the first that is not int8; every float layer of
+    /// a blob has the same: f32 in an f32 blob, f16 in an f16 or int8 blob). It decides whether
+    /// [`ModelWeights::narrow`] rounds.
     pub fn precision(&self) -> Precision {
-        self.layers.first().map_or(Precision::F32, |l| l.precision())
+        self.layers.iter().find(|l| l.q.is_none()).map_or(Precision::F32, |l| l.precision())
     }
 
     /// True when any layer is stored in int8 (an int8 blob).

@@ -31,13 +31,17 @@
 
 pub mod resize;
 
-use crate::arena::{cast_mut, Arena};
+use crate::arena::{cast, cast_mut, Arena};
 use crate::config::ModelConfig;
 use crate::error::{Error, Result};
 use crate::kernels::activation::add_relu_inplace;
 use crate::kernels::maxpool::{maxpool2d, MaxPool2d};
 use crate::kernels::Activation;
+use crate::pipeline::Observer;
 use crate::plan::BufferId;
+use crate::quant::residual::residual_relu_i8;
+use crate::quant::QParams;
+use crate::stages::head::{add_name, layer_name};
 use crate::weights::manifest::LayerId;
 use crate::weights::ModelWeights;
 use resize::{resize_rgb8, Resize, ResizeBuffers};
@@ -356,9 +360,30 @@ pub fn preprocess(cfg: &ModelConfig, raw: &[u8], arena: &mut Arena) -> Result<()
     normalize(resized, cfg.image_h, cfg.image_w, cast_mut(image)?)
 }
 
+/// Hands a layer output to the observer when it asks for layer outputs (calibration).
+fn observe(cfg: &ModelConfig, obs: &mut dyn Observer, id: LayerId, sum: bool, data: &[f32]) {
+    if obs.wants_layers() {
+        let name = if sum { add_name(cfg, id) } else { layer_name(cfg, id) };
+        obs.layer_output(&name, data);
+    }
+}
+
+/// Hands an int8 layer output to the observer when it asks for layer outputs.
+fn observe_i8(cfg: &ModelConfig, obs: &mut dyn Observer, id: LayerId, sum: bool, data: &[i8], q: QParams) {
+    if obs.wants_layers() {
+        let name = if sum { add_name(cfg, id) } else { layer_name(cfg, id) };
+        obs.layer_output_i8(&name, data, q);
+    }
+}
+
 /// Stem, max pool, the four layers and the neck on `CameraImage` → `CameraNeck`
 /// ([`Step::ImgStem`](crate::plan::Step::ImgStem) .. [`Step::ImgLayers`](crate::plan::Step::ImgLayers)).
-pub fn run(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena) -> Result<()> {
+/// In an int8 model: [`run_i8`]. For calibration, the layer outputs go to
+/// [`Observer::layer_output`] (names as the head's: `stages::head::layer_name`, `add_name`).
+pub fn run(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena, obs: &mut dyn Observer) -> Result<()> {
+    if w.layer(LayerId::ImgStem)?.q.is_some() {
+        return run_i8(cfg, w, arena, obs);
+    }
     let (ih, iw) = (cfg.image_h, cfg.image_w);
     let stem = stem_hw(cfg);
     let pooled = pool_hw(cfg);
@@ -366,6 +391,7 @@ pub fn run(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena) -> Result<()>
     {
         let [image, s] = arena.f32s([BufferId::CameraImage, BufferId::ImgStem])?;
         w.layer(LayerId::ImgStem)?.run_conv(image, ih, iw, Activation::Relu, s, stem)?;
+        observe(cfg, obs, LayerId::ImgStem, false, s);
     }
     // Rotating buffers: x (block input), t, u, d (downsample / identity).
     let mut ids = [BufferId::ImgA, BufferId::ImgB, BufferId::ImgC, BufferId::ImgD];
@@ -398,6 +424,7 @@ pub fn run(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena) -> Result<()>
                     d,
                     out_hw,
                 )?;
+                observe(cfg, obs, LayerId::ImgDownsample { layer: l as u8 }, false, d);
                 d
             } else {
                 x
@@ -407,8 +434,10 @@ pub fn run(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena) -> Result<()>
                 Backbone::ResNet18 => {
                     let t = sub(t, mid * out_hw.0 * out_hw.1)?;
                     w.layer(id(0))?.run_conv(x, hw.0, hw.1, Activation::Relu, t, out_hw)?;
+                    observe(cfg, obs, id(0), false, t);
                     let y = sub(u, out_len)?;
                     w.layer(id(1))?.run_conv(t, out_hw.0, out_hw.1, Activation::None, y, out_hw)?;
+                    observe(cfg, obs, id(1), false, y);
                     y
                 }
                 Backbone::ResNet50 => {
@@ -423,6 +452,7 @@ pub fn run(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena) -> Result<()>
             };
             add_relu_inplace(y, identity)?;
             w.narrow(y);
+            observe(cfg, obs, id(cfg.image.backbone.convs_per_block() as u8 - 1), true, y);
             // The block output becomes the next input.
             let out_slot = match cfg.image.backbone {
                 Backbone::ResNet18 => 2,
@@ -447,8 +477,113 @@ pub fn run(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena) -> Result<()>
             dst,
             (fh, fw),
         )?;
+        observe(cfg, obs, LayerId::ImgNeck { branch: l as u8 }, false, dst);
     }
     Ok(())
+}
+
+/// The int8 backbone and neck of a ResNet-18 configuration (`docs/int8-contract.md` §14):
+/// `camera.image` quantized once into `image.input_q` with the stem's input parameters, the
+/// stem `conv2d_i8`, the i8 max pool (the input's parameters), each BasicBlock's conv1
+/// requantized and conv2 fused with its residual sum (§16: accumulators in `image.act_c`, the
+/// sum written over the identity), each neck branch requantized with its own output parameters
+/// into the first bytes of its slice of `camera.neck` and rewritten there as the f32 values
+/// `(q − z)·s` (the stage output stays f32 for DepthNet, which runs f16). Fixed buffer roles:
+/// `act_a` the block input, `act_b` conv1's output, `act_c` the accumulators, `act_d` the
+/// downsample (after a downsampled block the roles of `act_a` and `act_d` swap).
+pub fn run_i8(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena, obs: &mut dyn Observer) -> Result<()> {
+    if cfg.image.backbone != Backbone::ResNet18 {
+        return Err(Error::BlobPrecision);
+    }
+    let (ih, iw) = (cfg.image_h, cfg.image_w);
+    let stem_out = stem_hw(cfg);
+    let pooled = pool_hw(cfg);
+    let base = cfg.image.base_width;
+    let stem = w.layer(LayerId::ImgStem)?;
+    let stem_in = stem.int8()?.input;
+    let stem_q = stem.output_q()?;
+    {
+        let [image, q, s] = arena.views([BufferId::CameraImage, BufferId::ImgInputQ, BufferId::ImgStem])?;
+        let image = cast::<f32>(image)?;
+        let q = i8s(q, 3 * ih * iw)?;
+        crate::stages::head::quantize_into(image, stem_in, q)?;
+        let s = i8s(s, base * stem_out.0 * stem_out.1)?;
+        stem.run_conv_i8(q, stem_in.zero_point, ih, iw, Activation::Relu, s, stem_out)?;
+        observe_i8(cfg, obs, LayerId::ImgStem, false, s, stem_q);
+    }
+    let mut ids = [BufferId::ImgA, BufferId::ImgB, BufferId::ImgC, BufferId::ImgD];
+    {
+        let [s, x] = arena.views([BufferId::ImgStem, ids[0]])?;
+        let p = MaxPool2d { ch: base, in_h: stem_out.0, in_w: stem_out.1, k: 3, stride: 2, pad: 1 };
+        let s = i8s(s, base * stem_out.0 * stem_out.1)?;
+        maxpool2d(&p, s, i8s(x, base * pooled.0 * pooled.1)?)?;
+    }
+    let mut x_zp = stem_q.zero_point;
+    let (fh, fw) = (cfg.feat_h(), cfg.feat_w());
+    let nb = cfg.image.neck_branch_channels;
+    let mut hw = pooled;
+    for (l, &n_blocks) in cfg.image.backbone.blocks().iter().enumerate() {
+        for b in 0..n_blocks {
+            let cin = if b == 0 { layer_in(cfg, l) } else { layer_out(cfg, l) };
+            let out_hw = layer_hw(cfg, l);
+            let id = |conv: u8| LayerId::ImgBlock { layer: l as u8, block: b as u8, conv };
+            let plane = out_hw.0 * out_hw.1;
+            let out_len = layer_out(cfg, l) * plane;
+            let [x, t, acc, d] = arena.views(ids)?;
+            let x = i8s(x, cin * hw.0 * hw.1)?;
+            let down = b == 0 && has_downsample(cfg, l);
+            let identity_zp = if down {
+                let dl = w.layer(LayerId::ImgDownsample { layer: l as u8 })?;
+                let d = i8s(d, out_len)?;
+                dl.run_conv_i8(x, x_zp, hw.0, hw.1, Activation::None, d, out_hw)?;
+                observe_i8(cfg, obs, LayerId::ImgDownsample { layer: l as u8 }, false, d, dl.output_q()?);
+                dl.output_q()?.zero_point
+            } else {
+                x_zp
+            };
+            let (c0, c1) = (w.layer(id(0))?, w.layer(id(1))?);
+            let t = i8s(t, layer_mid(cfg, l) * plane)?;
+            c0.run_conv_i8(x, x_zp, hw.0, hw.1, Activation::Relu, t, out_hw)?;
+            observe_i8(cfg, obs, id(0), false, t, c0.output_q()?);
+            let got = acc.len();
+            let acc = cast_mut::<i32>(
+                acc.get_mut(..4 * out_len).ok_or(Error::ShapeMismatch { expected: 4 * out_len, got })?,
+            )?;
+            c1.run_conv_i8_acc(t, c0.output_q()?.zero_point, out_hw, acc, out_hw)?;
+            let (res, res_q) = c1.int8()?.residual.ok_or(Error::WeightMissing)?;
+            if res.identity_zero_point != identity_zp {
+                return Err(Error::QuantChain);
+            }
+            let identity = if down { i8s(d, out_len)? } else { x };
+            residual_relu_i8(&res, acc, identity, plane)?;
+            observe_i8(cfg, obs, id(1), true, identity, res_q);
+            x_zp = res.output_zero_point;
+            if down {
+                ids.swap(0, 3);
+            }
+            hw = out_hw;
+        }
+        // Neck branch l on C_{l+2}: int8, then real values in its slice of camera.neck.
+        let branch = w.layer(LayerId::ImgNeck { branch: l as u8 })?;
+        let [x, neck] = arena.views([ids[0], BufferId::CameraNeck])?;
+        let x = i8s(x, layer_out(cfg, l) * hw.0 * hw.1)?;
+        let slice = fh * fw * nb;
+        let total = neck.len();
+        let bytes = neck
+            .get_mut(4 * l * slice..4 * (l + 1) * slice)
+            .ok_or(Error::ShapeMismatch { expected: 16 * slice, got: total })?;
+        let dst = i8s(bytes, slice)?;
+        branch.run_conv_i8(x, x_zp, hw.0, hw.1, Activation::Relu, dst, (fh, fw))?;
+        observe_i8(cfg, obs, LayerId::ImgNeck { branch: l as u8 }, false, dst, branch.output_q()?);
+        crate::quant::dequantize_in_place(bytes, slice, branch.output_q()?)?;
+    }
+    Ok(())
+}
+
+/// The first `n` bytes of a planned buffer as i8.
+fn i8s(buf: &mut [u8], n: usize) -> Result<&mut [i8]> {
+    let len = buf.len();
+    cast_mut::<i8>(buf.get_mut(..n).ok_or(Error::ShapeMismatch { expected: n, got: len })?)
 }
 
 /// The first `n` elements of a planned buffer.
