@@ -12,8 +12,18 @@
 //! accumulator into a real value with the channel's scale `s_x · s_w[oc]`.
 
 use super::conv2d::{source, Conv2d};
-use super::Activation;
+use super::{Activation, Padding};
 use crate::quant::{check_accumulator, check_len, check_zero_point, QuantError, Result};
+
+/// The output columns `[lo, hi)` (within `0..ow`) whose input column `ox·s + off` lies in
+/// `0..n`.
+fn inside(off: isize, s: isize, n: usize, ow: usize) -> (usize, usize) {
+    let lo = if off >= 0 { 0 } else { ((-off + s - 1) / s) as usize };
+    let last = n as isize - 1 - off;
+    let hi = if last < 0 { 0 } else { (last / s + 1) as usize };
+    let lo = lo.min(ow);
+    (lo, hi.clamp(lo, ow))
+}
 
 /// [`conv2d_i8_acc`]'s checks: geometry (the f32 rules, `act` must be `None`), zero point,
 /// lengths and the i32 accumulator bound.
@@ -35,7 +45,8 @@ fn validate(g: &Conv2d, zx: i32, input: usize, weight: usize, bias: &[i32], out:
 
 /// The accumulators of an int8 convolution (module documentation). Loop order: output
 /// channel, input channel, kernel row, kernel column, output row, output column, so each tap's
-/// weight is loaded once per output plane.
+/// weight is loaded once per output plane and the columns whose tap lies inside the input run
+/// as one contiguous (or strided) slice; reflect padding adds the border columns separately.
 pub fn conv2d_i8_acc(
     g: &Conv2d,
     input_zero_point: i32,
@@ -55,14 +66,25 @@ pub fn conv2d_i8_acc(
             for (t, &wv) in w.iter().enumerate() {
                 let (ky, kx) = ((t / k) as isize, (t % k) as isize);
                 let wv = wv as i32;
+                // Output columns whose tap lies inside the row: [lo, hi).
+                let (lo, hi) = inside(kx - pad, s, g.in_w, ow);
                 for oy in 0..oh {
                     let Some(iy) = source(oy as isize * s + ky - pad, g.in_h, g.mode) else { continue };
                     let row = &x[iy * g.in_w..(iy + 1) * g.in_w];
                     let dst = &mut acc[oy * ow..(oy + 1) * ow];
-                    for (ox, a) in dst.iter_mut().enumerate() {
-                        if let Some(ix) = source(ox as isize * s + kx - pad, g.in_w, g.mode) {
-                            // Exact: the validated bound keeps every partial sum in i32.
-                            *a = a.wrapping_add(wv * (row[ix] as i32 - input_zero_point));
+                    // Exact: the validated bound keeps every partial sum in i32.
+                    let ix0 = (lo as isize * s + kx - pad) as usize;
+                    for (a, &v) in
+                        dst[lo..hi].iter_mut().zip(row[ix0.min(row.len())..].iter().step_by(s as usize))
+                    {
+                        *a = a.wrapping_add(wv * (v as i32 - input_zero_point));
+                    }
+                    if g.mode == Padding::Reflect {
+                        // Border columns read the mirrored input (zero padding adds nothing).
+                        for ox in (0..lo).chain(hi..ow) {
+                            if let Some(ix) = source(ox as isize * s + kx - pad, g.in_w, g.mode) {
+                                dst[ox] = dst[ox].wrapping_add(wv * (row[ix] as i32 - input_zero_point));
+                            }
                         }
                     }
                 }
