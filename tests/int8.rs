@@ -52,6 +52,15 @@ fn int8_fidelity_targets() {
         assert!(c.ref_norm > 0.0 && c.rel_l2.is_finite(), "{}", row.name);
         let int8_stage =
             row.name.starts_with("head.") || ["camera.neck", "temporal.bev"].contains(&row.name.as_str());
+        // The int8 stage outputs handed on as grid values (and only they) have an LSB histogram
+        // (camera.neck in the smallest branch step, so the others' errors count more LSBs).
+        let on_grid = ["camera.neck", "temporal.bev"].contains(&row.name.as_str());
+        assert_eq!(c.lsb.is_some(), on_grid, "{}", row.name);
+        if let Some(h) = &c.lsb {
+            let near: u64 = h.bins[..4].iter().sum();
+            assert!(near * 5 > 4 * h.bins.iter().sum::<u64>(), "{}: {h:?}", row.name);
+            assert!(h.max_lsb < 64, "{}: {h:?}", row.name);
+        }
         if int8_stage {
             // The int8 stages: far from f16's error (they ran), but close.
             assert!(c.rel_l2 > 1e-2 && c.cosine > 0.998, "{}: {c:?}", row.name);

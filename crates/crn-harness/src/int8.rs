@@ -473,3 +473,30 @@ pub fn layer_report_text(rows: &[LayerRow]) -> String {
     }
     s
 }
+
+/// The output step (LSB) of every stage tensor an int8 blob computes in int8 and hands on as
+/// its grid values: `temporal.bev` (the reduce_conv's output scale) and, when the image stream
+/// is int8, `camera.neck` (the smallest of the four branches' output scales, so an error is
+/// never understated in LSBs). Empty for a float blob.
+pub fn stage_output_lsb(cfg: &ModelConfig, blob_bytes: &[u8]) -> Result<BTreeMap<String, f64>, String> {
+    let aligned = crate::aligned::AlignedBuf::new(blob_bytes);
+    let blob = crn_core::weights::blob::Blob::parse(aligned.as_bytes(), cfg).map_err(|e| e.to_string())?;
+    let mut out = BTreeMap::new();
+    if blob.precision() != Precision::Int8 {
+        return Ok(out);
+    }
+    let scale = |id: LayerId| -> Result<f64, String> {
+        let q =
+            blob.qparams(&format!("{}.output", layer_name(cfg, id))).map_err(|e| format!("{id:?}: {e}"))?;
+        Ok(f64::from(q.scale))
+    };
+    out.insert("temporal.bev".to_string(), scale(LayerId::TemporalReduce)?);
+    if int8_layer(cfg, LayerId::ImgStem) {
+        let mut lsb = f64::INFINITY;
+        for branch in 0..4u8 {
+            lsb = lsb.min(scale(LayerId::ImgNeck { branch })?);
+        }
+        out.insert("camera.neck".to_string(), lsb);
+    }
+    Ok(out)
+}

@@ -285,7 +285,9 @@ pub fn fidelity_report(
             frames
         }
     };
-    let rows = compare_tensor_maps(&pooled(&reference), &pooled(&candidate), None);
+    // int8: the int8 stage outputs' errors also in their output LSBs.
+    let lsb = crate::int8::stage_output_lsb(cfg, blob)?;
+    let rows = compare_tensor_maps(&pooled(&reference), &pooled(&candidate), Some(&lsb));
     let detections = (comparison == Comparison::EndToEnd && run.to == Stage::Decode).then(|| {
         let rule = MatchRule::default();
         let mut total =
