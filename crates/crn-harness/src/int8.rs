@@ -188,7 +188,12 @@ pub fn activation_params(
 }
 
 fn missing(name: &str) -> String {
-    format!("calibration has no range for {name} (run `crn calibrate` with this configuration)")
+    let hint = if name == "camera.image" || name.starts_with("model.backbone_img") {
+        " with --images (the int8 image backbone needs its ranges)"
+    } else {
+        ""
+    };
+    format!("calibration has no range for {name} (run `crn calibrate` with this configuration{hint})")
 }
 
 /// Checks, folds and writes the int8 blob of state dict `sd` with the activation ranges of

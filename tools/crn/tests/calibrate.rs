@@ -56,12 +56,11 @@ fn ranges_match_an_independent_pass_over_the_dumps() {
     let cfg = &crn_core::config::TINY;
     let head_layers = crn_core::weights::manifest::layer_ids(cfg)
         .into_iter()
-        .filter(|&id| crn_core::weights::model::int8_layer(cfg, id))
+        .filter(|&id| crn_core::stages::head::layer_name(cfg, id).starts_with("model.head."))
         .count();
-    // Every int8 layer (image backbone and neck, reduce_conv, head), the residual sums of the
-    // image backbone's 8 and the head trunk's 6 blocks, and the reduce_conv's input stack
-    // instead of its output (temporal.bev, a stage tensor).
-    assert_eq!(layers.len(), head_layers + 8 + 6, "{layers:?}");
+    // From the neck features (no --images): every head layer, the head trunk's 6 residual
+    // sums and the reduce_conv's input stack (its output is temporal.bev, a stage tensor).
+    assert_eq!(layers.len(), head_layers + 6 + 1, "{layers:?}");
     assert!(layers.contains(&"temporal.stack"));
     for id in
         [crn_core::weights::manifest::LayerId::HeadStem, crn_core::weights::manifest::LayerId::HeadShared]
@@ -167,10 +166,39 @@ fn int8_convert_from_a_calibration_file_and_run() {
         tmp("i8a.safetensors"),
         tmp("i8b.safetensors"),
     );
+    // Without --images the calibration lacks the image backbone's ranges: conversion says so.
     let (ok, _, err) =
-        crn(&["calibrate", "--config", "tiny", "--frames", "2", "--seed", "1", "--out", &s(&calib)]);
+        crn(&["calibrate", "--config", "tiny", "--frames", "1", "--seed", "1", "--out", &s(&calib)]);
     assert!(ok, "{err}");
     let (ok, _, err) = crn(&["synth", "--config", "tiny", "--weights-out", &s(&w)]);
+    assert!(ok, "{err}");
+    let convert = [
+        "convert",
+        "--config",
+        "tiny",
+        "--weights",
+        &s(&w),
+        "--out",
+        &s(&blob),
+        "--precision",
+        "int8",
+        "--calibration",
+        &s(&calib),
+    ];
+    let (ok, _, err) = crn(&convert);
+    assert!(!ok && err.contains("camera.image") && err.contains("--images"), "{err}");
+    let (ok, _, err) = crn(&[
+        "calibrate",
+        "--config",
+        "tiny",
+        "--frames",
+        "2",
+        "--seed",
+        "1",
+        "--images",
+        "--out",
+        &s(&calib),
+    ]);
     assert!(ok, "{err}");
     // int8 conversion needs the calibration file.
     let (ok, _, err) =
