@@ -123,6 +123,27 @@ pub struct LayerQ<'a> {
     pub residual: Option<(ResidualI8<'a>, QParams)>,
 }
 
+/// Words of the stack scratch the Cortex-M DSP convolution gets (16 KiB; a layer that needs
+/// more runs the portable kernel, which gives the same bytes).
+#[cfg(all(target_arch = "arm", feature = "dsp"))]
+const DSP_SCRATCH_WORDS: usize = 4096;
+
+/// One int8 convolution: on Arm with crn-core's `dsp` feature the DSP kernel
+/// ([`crate::kernels::conv2d_i8::conv2d_i8_dsp`], byte-equal to the specification, tested on
+/// the target) when its scratch fits `DSP_SCRATCH_WORDS` (16 KiB); elsewhere the portable
+/// [`conv2d_i8`].
+#[inline]
+fn conv_i8(p: &Conv2dI8, input: &[i8], w: &Conv2dI8Weights<'_>, out: &mut [i8]) -> crate::quant::Result<()> {
+    #[cfg(all(target_arch = "arm", feature = "dsp"))]
+    {
+        let mut scratch = [0u32; DSP_SCRATCH_WORDS];
+        if p.dsp_scratch_words() <= scratch.len() {
+            return crate::kernels::conv2d_i8::conv2d_i8_dsp(p, input, w, &mut scratch, out);
+        }
+    }
+    conv2d_i8(p, input, w, out)
+}
+
 /// Output channels requantized per kernel call: the (M, shift) pairs of one chunk are checked
 /// into a stack array of this many [`Requant`] values (a convolution with more output channels
 /// runs chunk by chunk: its weights, biases and outputs are channel-major).
@@ -371,7 +392,7 @@ impl LayerW<'_> {
                         output_zero_point: self.output_q()?.zero_point,
                         rule: q.rule,
                     };
-                    conv2d_i8(&p, input, &w, dst)?;
+                    conv_i8(&p, input, &w, dst)?;
                 }
                 LayerKind::ConvTranspose2d { k } => {
                     if n != self.out_ch {
