@@ -107,35 +107,8 @@ enum Cmd {
     Report {
         /// Which report: `targets` or `fidelity`.
         which: String,
-        /// fidelity: configuration name.
-        #[arg(long, default_value = "tiny")]
-        config: String,
-        /// fidelity: precision compared with f32 (`f16` or `int8`; int8 is calibrated on the
-        /// synthetic sequence of `--seed` + 1, 4 keyframes).
-        #[arg(long, default_value = "f16")]
-        precision: String,
-        /// fidelity: keyframes of the synthetic sequence.
-        #[arg(long, default_value_t = 3)]
-        frames: usize,
-        /// fidelity: seed of the weights and the sequence.
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        /// fidelity: start at the camera stage (the scene's neck features) instead of raw images.
-        #[arg(long)]
-        from_camera: bool,
-        /// fidelity: also run every stage alone on the f32 path's inputs (its own error).
-        #[arg(long)]
-        stage_alone: bool,
-        /// fidelity, int8: also compare every int8 layer of the head with the f32 model's
-        /// (error accumulated up to the layer, its own rounding, saturation, LSB histogram).
-        #[arg(long)]
-        layers: bool,
-        /// fidelity: exit with status 1 when a target of the issue is violated.
-        #[arg(long)]
-        check: bool,
-        /// Print JSON instead of a Markdown table.
-        #[arg(long)]
-        json: bool,
+        #[command(flatten)]
+        fidelity: FidelityArgs,
         /// Directory of the `*.json` results (default: `$CARGO_TARGET_DIR/crn-targets` or
         /// `target/crn-targets`).
         #[arg(long)]
@@ -242,34 +215,11 @@ fn main() -> ExitCode {
             })
         }
         Cmd::Synth { config, seed, weights_out, inputs_out } => synth(&config, seed, weights_out, inputs_out),
-        Cmd::Report {
-            which,
-            json,
-            results,
-            config,
-            precision,
-            frames,
-            seed,
-            from_camera,
-            stage_alone,
-            layers,
-            check,
-        } => {
+        Cmd::Report { which, fidelity: f, results } => {
             if which == "fidelity" {
-                let f = FidelityArgs {
-                    config,
-                    precision,
-                    frames,
-                    seed,
-                    from_camera,
-                    stage_alone,
-                    layers,
-                    check,
-                    json,
-                };
                 fidelity(&f)
             } else {
-                report(&which, json, results)
+                report(&which, f.json, results)
             }
         }
         Cmd::Configs => {
@@ -1043,16 +993,37 @@ fn precision_name(p: blob::Precision) -> &'static str {
     }
 }
 
-/// Options of `crn report fidelity`.
+/// Options of `crn report fidelity` (and `--json` of every report).
+#[derive(clap::Args)]
 struct FidelityArgs {
+    /// fidelity: configuration name.
+    #[arg(long, default_value = "tiny")]
     config: String,
+    /// fidelity: precision compared with f32 (`f16` or `int8`; int8 is calibrated on the
+    /// synthetic sequence of `--seed` + 1, 4 keyframes).
+    #[arg(long, default_value = "f16")]
     precision: String,
+    /// fidelity: keyframes of the synthetic sequence.
+    #[arg(long, default_value_t = 3)]
     frames: usize,
+    /// fidelity: seed of the weights and the sequence.
+    #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// fidelity: start at the camera stage (the scene's neck features) instead of raw images.
+    #[arg(long)]
     from_camera: bool,
+    /// fidelity: also run every stage alone on the f32 path's inputs (its own error).
+    #[arg(long)]
     stage_alone: bool,
+    /// fidelity, int8: also compare every int8 layer of the head with the f32 model's
+    /// (error accumulated up to the layer, its own rounding, saturation, LSB histogram).
+    #[arg(long)]
     layers: bool,
+    /// fidelity: exit with status 1 when a target of the issue is violated.
+    #[arg(long)]
     check: bool,
+    /// Print JSON instead of a Markdown table.
+    #[arg(long)]
     json: bool,
 }
 

@@ -172,20 +172,24 @@ fn int8_convert_from_a_calibration_file_and_run() {
     assert!(ok, "{err}");
     let (ok, _, err) = crn(&["synth", "--config", "tiny", "--weights-out", &s(&w)]);
     assert!(ok, "{err}");
-    let convert = [
-        "convert",
-        "--config",
-        "tiny",
-        "--weights",
-        &s(&w),
-        "--out",
-        &s(&blob),
-        "--precision",
-        "int8",
-        "--calibration",
-        &s(&calib),
-    ];
-    let (ok, _, err) = crn(&convert);
+    // `crn convert --precision int8` of the synthetic weights for `config` with `calib`.
+    let (ws, bs, cs) = (s(&w), s(&blob), s(&calib));
+    let convert = |config: &'static str| {
+        crn(&[
+            "convert",
+            "--config",
+            config,
+            "--weights",
+            &ws,
+            "--out",
+            &bs,
+            "--precision",
+            "int8",
+            "--calibration",
+            &cs,
+        ])
+    };
+    let (ok, _, err) = convert("tiny");
     assert!(!ok && err.contains("camera.image") && err.contains("--images"), "{err}");
     let (ok, _, err) = crn(&[
         "calibrate",
@@ -204,19 +208,7 @@ fn int8_convert_from_a_calibration_file_and_run() {
     let (ok, _, err) =
         crn(&["convert", "--config", "tiny", "--weights", &s(&w), "--out", &s(&blob), "--precision", "int8"]);
     assert!(!ok && err.contains("--calibration"), "{err}");
-    let (ok, out, err) = crn(&[
-        "convert",
-        "--config",
-        "tiny",
-        "--weights",
-        &s(&w),
-        "--out",
-        &s(&blob),
-        "--precision",
-        "int8",
-        "--calibration",
-        &s(&calib),
-    ]);
+    let (ok, out, err) = convert("tiny");
     assert!(ok, "{err}");
     assert!(out.contains("precision int8"), "{out}");
     let bytes = std::fs::read(&blob).unwrap();
@@ -245,18 +237,6 @@ fn int8_convert_from_a_calibration_file_and_run() {
     let (ok, _, err) = crn(&["run", "--config", "tiny", "--weights", &s(&blob)]);
     assert!(!ok && err.contains("--precision"), "{err}");
     // A calibration of another configuration is refused.
-    let (ok, _, err) = crn(&[
-        "convert",
-        "--config",
-        "crn-r18",
-        "--weights",
-        &s(&w),
-        "--out",
-        &s(&blob),
-        "--precision",
-        "int8",
-        "--calibration",
-        &s(&calib),
-    ]);
+    let (ok, _, err) = convert("crn-r18");
     assert!(!ok && err.contains("calibration is for configuration tiny"), "{err}");
 }

@@ -866,7 +866,7 @@ pub(crate) mod tests {
     use proptest::prelude::*;
     use std::vec::Vec;
 
-    const P30: i32 = 1 << 30;
+    pub(crate) const P30: i32 = 1 << 30;
 
     fn geom(
         in_ch: usize,
@@ -973,6 +973,19 @@ pub(crate) mod tests {
     }
 
     /// xorshift64 test data; a quarter of the int8 values at the extremes.
+    /// Times `f` (5 runs on an output of `n` bytes) and prints `what` with ms and GMAC/s; the
+    /// output of the last run (timing tests compare specification and fast kernel with it).
+    pub(crate) fn time_kernel(what: &str, macs: f64, n: usize, f: &dyn Fn(&mut [i8])) -> Vec<i8> {
+        let mut out = std::vec![0i8; n];
+        let t = std::time::Instant::now();
+        for _ in 0..5 {
+            f(&mut out);
+        }
+        let s = t.elapsed().as_secs_f64() / 5.0;
+        std::println!("{what}: {:.2} ms, {:.2} GMAC/s", s * 1e3, macs / s / 1e9);
+        out
+    }
+
     pub(crate) struct Rng(pub(crate) u64);
 
     impl Rng {
@@ -1057,18 +1070,12 @@ pub(crate) mod tests {
             let requant = std::vec![Requant::new(P30 + 12345, 12).unwrap(); 64];
             let w = Conv2dI8Weights { weight: &weight, bias: &bias, requant: &requant };
             let macs = (64 * 64 * k * k * 32 * 44) as f64;
-            let time = |name: &str, f: &dyn Fn(&mut [i8])| {
-                let mut out = std::vec![0i8; 64 * 32 * 44];
-                let t = std::time::Instant::now();
-                for _ in 0..5 {
-                    f(&mut out);
-                }
-                let s = t.elapsed().as_secs_f64() / 5.0;
-                std::println!("k={k} {name}: {:.2} ms, {:.2} GMAC/s", s * 1e3, macs / s / 1e9);
-                out
-            };
-            let out = time("spec", &|o| conv2d_i8_spec(&p, &input, &w, o).unwrap());
-            let out2 = time("fast", &|o| conv2d_i8(&p, &input, &w, o).unwrap());
+            let n = 64 * 32 * 44;
+            let out = time_kernel(&std::format!("k={k} spec"), macs, n, &|o| {
+                conv2d_i8_spec(&p, &input, &w, o).unwrap()
+            });
+            let out2 =
+                time_kernel(&std::format!("k={k} fast"), macs, n, &|o| conv2d_i8(&p, &input, &w, o).unwrap());
             assert_eq!(out, out2);
         }
     }

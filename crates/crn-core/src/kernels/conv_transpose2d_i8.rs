@@ -185,13 +185,11 @@ fn rows(p: &ConvTranspose2dI8, k: usize, input: &[i8], w: &Conv2dI8Weights<'_>, 
 
 #[cfg(test)]
 mod tests {
-    use super::super::conv2d_i8::tests::Rng;
+    use super::super::conv2d_i8::tests::{time_kernel, Rng, P30};
     use super::*;
     use crate::quant::{QParams, WeightScales, MAX_TERMS_I32};
     use proptest::prelude::*;
     use std::vec::Vec;
-
-    const P30: i32 = 1 << 30;
 
     fn geom(
         in_ch: usize,
@@ -442,19 +440,13 @@ mod tests {
         let mut rng = Rng(99);
         let (input, weight, bias, requant) = random_case(&mut rng, g);
         let w = Conv2dI8Weights { weight: &weight, bias: &bias, requant: &requant };
-        let macs = (128 * 128 * 32 * 44) as f64;
-        let time = |name: &str, f: &dyn Fn(&mut [i8])| {
-            let mut out = std::vec![0i8; 128 * 32 * 44];
-            let t = std::time::Instant::now();
-            for _ in 0..5 {
-                f(&mut out);
-            }
-            let s = t.elapsed().as_secs_f64() / 5.0;
-            std::println!("conv_transpose2d_i8 {name}: {:.2} ms, {:.2} GMAC/s", s * 1e3, macs / s / 1e9);
-            out
-        };
-        let spec = time("spec", &|o| conv_transpose2d_i8_spec(&p, &input, &w, o).unwrap());
-        let fast = time("fast", &|o| conv_transpose2d_i8(&p, &input, &w, o).unwrap());
+        let (macs, n) = ((128 * 128 * 32 * 44) as f64, 128 * 32 * 44);
+        let spec = time_kernel("conv_transpose2d_i8 spec", macs, n, &|o| {
+            conv_transpose2d_i8_spec(&p, &input, &w, o).unwrap()
+        });
+        let fast = time_kernel("conv_transpose2d_i8 fast", macs, n, &|o| {
+            conv_transpose2d_i8(&p, &input, &w, o).unwrap()
+        });
         assert_eq!(spec, fast);
     }
 

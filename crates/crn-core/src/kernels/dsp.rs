@@ -124,6 +124,54 @@ pub struct Native;
 /// cargo feature `dsp`) rather than the portable twin.
 pub const NATIVE_IS_ASM: bool = cfg!(all(target_arch = "arm", feature = "dsp"));
 
+/// One group of 4 terms for 4 pixels in the `mac_groups_x4` loop: load a weight word, widen
+/// its lanes (SXTB16), SMLAD them with the pixels' packed column words (16 MACs in 15
+/// instructions). The loop runs two groups per pass.
+/// One group of 4 terms for 2 weight rows in the `mac_rows_x2` loop: load the packed input
+/// words once, widen each row's weight word (SXTB16) and SMLAD (8 MACs in 11 instructions).
+/// The loop runs two groups per pass.
+#[cfg(all(target_arch = "arm", feature = "dsp"))]
+macro_rules! mac_group_rows_x2 {
+    () => {
+        concat!(
+            "ldrd   {x0}, {x1}, [{cp}], #8\n",
+            "ldr    {w}, [{p0}], #4\n",
+            "sxtb16 {lo}, {w}\n",
+            "sxtb16 {w}, {w}, ror #8\n",
+            "smlad  {a0}, {lo}, {x0}, {a0}\n",
+            "smlad  {a0}, {w}, {x1}, {a0}\n",
+            "ldr    {w}, [{p1}], #4\n",
+            "sxtb16 {lo}, {w}\n",
+            "sxtb16 {w}, {w}, ror #8\n",
+            "smlad  {a1}, {lo}, {x0}, {a1}\n",
+            "smlad  {a1}, {w}, {x1}, {a1}",
+        )
+    };
+}
+
+#[cfg(all(target_arch = "arm", feature = "dsp"))]
+macro_rules! mac_group_x4 {
+    () => {
+        concat!(
+            "ldr    {w}, [{wp}], #4\n",
+            "ldrd   {x0}, {x1}, [{cp}], #8\n",
+            "sxtb16 {lo}, {w}\n",
+            "sxtb16 {w}, {w}, ror #8\n",
+            "smlad  {a0}, {lo}, {x0}, {a0}\n",
+            "smlad  {a0}, {w}, {x1}, {a0}\n",
+            "ldrd   {x0}, {x1}, [{cp}], #8\n",
+            "smlad  {a1}, {lo}, {x0}, {a1}\n",
+            "smlad  {a1}, {w}, {x1}, {a1}\n",
+            "ldrd   {x0}, {x1}, [{cp}], #8\n",
+            "smlad  {a2}, {lo}, {x0}, {a2}\n",
+            "smlad  {a2}, {w}, {x1}, {a2}\n",
+            "ldrd   {x0}, {x1}, [{cp}], #8\n",
+            "smlad  {a3}, {lo}, {x0}, {a3}\n",
+            "smlad  {a3}, {w}, {x1}, {a3}",
+        )
+    };
+}
+
 #[cfg(all(target_arch = "arm", feature = "dsp"))]
 impl Dsp for Native {
     #[inline(always)]
@@ -201,36 +249,8 @@ impl Dsp for Native {
             unsafe {
                 core::arch::asm!(
                     "2:",
-                    "ldr    {w}, [{wp}], #4",
-                    "ldrd   {x0}, {x1}, [{cp}], #8",
-                    "sxtb16 {lo}, {w}",
-                    "sxtb16 {w}, {w}, ror #8",
-                    "smlad  {a0}, {lo}, {x0}, {a0}",
-                    "smlad  {a0}, {w}, {x1}, {a0}",
-                    "ldrd   {x0}, {x1}, [{cp}], #8",
-                    "smlad  {a1}, {lo}, {x0}, {a1}",
-                    "smlad  {a1}, {w}, {x1}, {a1}",
-                    "ldrd   {x0}, {x1}, [{cp}], #8",
-                    "smlad  {a2}, {lo}, {x0}, {a2}",
-                    "smlad  {a2}, {w}, {x1}, {a2}",
-                    "ldrd   {x0}, {x1}, [{cp}], #8",
-                    "smlad  {a3}, {lo}, {x0}, {a3}",
-                    "smlad  {a3}, {w}, {x1}, {a3}",
-                    "ldr    {w}, [{wp}], #4",
-                    "ldrd   {x0}, {x1}, [{cp}], #8",
-                    "sxtb16 {lo}, {w}",
-                    "sxtb16 {w}, {w}, ror #8",
-                    "smlad  {a0}, {lo}, {x0}, {a0}",
-                    "smlad  {a0}, {w}, {x1}, {a0}",
-                    "ldrd   {x0}, {x1}, [{cp}], #8",
-                    "smlad  {a1}, {lo}, {x0}, {a1}",
-                    "smlad  {a1}, {w}, {x1}, {a1}",
-                    "ldrd   {x0}, {x1}, [{cp}], #8",
-                    "smlad  {a2}, {lo}, {x0}, {a2}",
-                    "smlad  {a2}, {w}, {x1}, {a2}",
-                    "ldrd   {x0}, {x1}, [{cp}], #8",
-                    "smlad  {a3}, {lo}, {x0}, {a3}",
-                    "smlad  {a3}, {w}, {x1}, {a3}",
+                    mac_group_x4!(),
+                    mac_group_x4!(),
                     "subs   {n}, {n}, #1",
                     "bne    2b",
                     a0 = inout(reg) a0, a1 = inout(reg) a1, a2 = inout(reg) a2, a3 = inout(reg) a3,
@@ -270,28 +290,8 @@ impl Dsp for Native {
             unsafe {
                 core::arch::asm!(
                     "2:",
-                    "ldrd   {x0}, {x1}, [{cp}], #8",
-                    "ldr    {w}, [{p0}], #4",
-                    "sxtb16 {lo}, {w}",
-                    "sxtb16 {w}, {w}, ror #8",
-                    "smlad  {a0}, {lo}, {x0}, {a0}",
-                    "smlad  {a0}, {w}, {x1}, {a0}",
-                    "ldr    {w}, [{p1}], #4",
-                    "sxtb16 {lo}, {w}",
-                    "sxtb16 {w}, {w}, ror #8",
-                    "smlad  {a1}, {lo}, {x0}, {a1}",
-                    "smlad  {a1}, {w}, {x1}, {a1}",
-                    "ldrd   {x0}, {x1}, [{cp}], #8",
-                    "ldr    {w}, [{p0}], #4",
-                    "sxtb16 {lo}, {w}",
-                    "sxtb16 {w}, {w}, ror #8",
-                    "smlad  {a0}, {lo}, {x0}, {a0}",
-                    "smlad  {a0}, {w}, {x1}, {a0}",
-                    "ldr    {w}, [{p1}], #4",
-                    "sxtb16 {lo}, {w}",
-                    "sxtb16 {w}, {w}, ror #8",
-                    "smlad  {a1}, {lo}, {x0}, {a1}",
-                    "smlad  {a1}, {w}, {x1}, {a1}",
+                    mac_group_rows_x2!(),
+                    mac_group_rows_x2!(),
                     "subs   {n}, {n}, #1",
                     "bne    2b",
                     a0 = inout(reg) a0, a1 = inout(reg) a1,

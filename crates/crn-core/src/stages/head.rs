@@ -547,16 +547,36 @@ pub fn shared(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena, obs: &mut 
     Ok(())
 }
 
+/// One task branch's output: task and output (as the layer ids number them), its channels
+/// and its first channel in the output tensor.
+struct TaskOutput {
+    t8: u8,
+    o8: u8,
+    o: HeadOutput,
+    ch: usize,
+    first: usize,
+}
+
+/// Every task branch in execution order (task by task, outputs in the reference's order).
+fn task_outputs(cfg: &ModelConfig) -> impl Iterator<Item = TaskOutput> + '_ {
+    (0..HEAD_TASKS).flat_map(move |t| {
+        HEAD_OUTPUTS.into_iter().map(move |o| TaskOutput {
+            t8: t as u8,
+            o8: o as u8,
+            o,
+            ch: o.channels(cfg.head.task_classes.get(t).copied().unwrap_or(1)),
+            first: cfg.head.output_offset(o, t),
+        })
+    })
+}
+
 /// [`Step::HeadTasks`](crate::plan::Step::HeadTasks): every task branch into the output
 /// tensors.
 pub fn tasks(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena, obs: &mut dyn Observer) -> Result<()> {
     let hw = trunk_hw(cfg, 0);
     let plane = cfg.bev_cells();
-    for t in 0..HEAD_TASKS {
-        for o in HEAD_OUTPUTS {
-            let (t8, o8) = (t as u8, o as u8);
-            let ch = o.channels(cfg.head.task_classes[t]);
-            let first = cfg.head.output_offset(o, t);
+    for TaskOutput { t8, o8, o, ch, first } in task_outputs(cfg) {
+        {
             let [shared, mid, out] = arena.f32s([BufferId::HeadShared, BufferId::HeadTaskMid, o.buffer()])?;
             let mid_id = LayerId::HeadTaskConv { task: t8, out: o8 };
             conv(w, mid_id, shared, hw, Activation::Relu, mid, hw)?;
@@ -701,11 +721,8 @@ pub fn run_i8(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena, obs: &mut 
     let shared_zp = shared.output_q()?.zero_point;
     // Task branches; each output conv writes real values into its slice of the f32 buffer.
     let mid_ch = cfg.head.task_mid_channels;
-    for t in 0..HEAD_TASKS {
-        for o in HEAD_OUTPUTS {
-            let (t8, o8) = (t as u8, o as u8);
-            let ch = o.channels(cfg.head.task_classes[t]);
-            let first = cfg.head.output_offset(o, t);
+    for TaskOutput { t8, o8, o, ch, first } in task_outputs(cfg) {
+        {
             let [sh, mid, out] = arena.views([BufferId::HeadShared, BufferId::HeadTaskMid, o.buffer()])?;
             let mid_layer = w.layer(LayerId::HeadTaskConv { task: t8, out: o8 })?;
             let mid = i8_prefix(mid, mid_ch * plane)?;
