@@ -3,9 +3,10 @@
 //! int8 fidelity targets, the integer grid of the int8 head's outputs, repeatability, the
 //! rounding-rule field, golden CRC32s and the blob consistency checks.
 //!
-//! In today's int8 model the head (trunk, neck, CenterHead) is int8 and the stages before it
-//! run f16 (`docs/int8-contract.md` §14). So `pool.bev` and `mfa.out`, two of the tensors the
-//! issue's cosine target names, carry only f16 error here; the head's own int8 error is
+//! In today's int8 model the image backbone, the BEV pooling (§9), temporal fusion's stack and
+//! reduce_conv and the head (trunk, neck, CenterHead) are int8; DepthNet, the radar stream, RVT
+//! and MFA run f16 (`docs/int8-contract.md` §14). So `mfa.out`, one of the tensors the issue's
+//! cosine target names, is computed in f16 here on int8 inputs; the head's own int8 error is
 //! measured by running the head alone on the f32 run's `temporal.bev`.
 
 use crn_core::config::{ModelConfig, TINY};
@@ -42,7 +43,7 @@ fn int8_fidelity_targets() {
     let r = fidelity_report(cfg, &a, &q, FP::Int8, &seq, Comparison::EndToEnd, |_| {}).expect("report");
     println!("{}", r.to_text());
     assert!(
-        r.scenes.contains("int8 stages: image backbone and neck, temporal reduce_conv, head"),
+        r.scenes.contains("int8 stages: image backbone and neck, BEV pooling, temporal reduce_conv, head"),
         "{}",
         r.scenes
     );
@@ -50,8 +51,8 @@ fn int8_fidelity_targets() {
     for row in &r.rows {
         let c = row.result.as_ref().unwrap_or_else(|e| panic!("{}: {e:?}", row.name));
         assert!(c.ref_norm > 0.0 && c.rel_l2.is_finite(), "{}", row.name);
-        let int8_stage =
-            row.name.starts_with("head.") || ["camera.neck", "temporal.bev"].contains(&row.name.as_str());
+        let int8_stage = row.name.starts_with("head.")
+            || ["camera.neck", "pool.bev", "temporal.bev"].contains(&row.name.as_str());
         // The int8 stage outputs handed on as grid values (and only they) have an LSB histogram
         // (camera.neck in the smallest branch step, so the others' errors count more LSBs).
         let on_grid = ["camera.neck", "temporal.bev"].contains(&row.name.as_str());
@@ -62,8 +63,9 @@ fn int8_fidelity_targets() {
             assert!(h.max_lsb < 64, "{}: {h:?}", row.name);
         }
         if int8_stage {
-            // The int8 stages: far from f16's error (they ran), but close.
-            assert!(c.rel_l2 > 1e-2 && c.cosine > 0.998, "{}: {c:?}", row.name);
+            // The int8 stages: far from f16's error (they ran), but close (measured with the
+            // int8 pooling: cosine ≥ 0.99788 at the head outputs, 0.99925 at temporal.bev).
+            assert!(c.rel_l2 > 1e-2 && c.cosine > 0.997, "{}: {c:?}", row.name);
         } else if ["camera.image", "radar.context", "radar.occupancy"].contains(&row.name.as_str()) {
             // f16 stages with no int8 stage before them.
             assert!(c.rel_l2 < 1e-2 && c.cosine > 0.9999, "{}: {c:?}", row.name);
@@ -73,9 +75,10 @@ fn int8_fidelity_targets() {
         }
     }
     // The heatmap cosine target (≥ 0.99) is met; the detection target (≥ 95 % of the f32
-    // detections with score > 0.3 matched within 0.5 m) is not: measured 90.6 % (1607 / 1773).
-    // The synthetic head's sub-cell offsets span ±45 cells, so the int8 path's 3.5 % relative
-    // error on head.reg moves many centres by more than 0.5 m (docs/int8-contract.md §14). The
+    // detections with score > 0.3 matched within 0.5 m) is not: measured 85.0 % (1507 / 1773;
+    // 90.6 % before the pooling became int8, §9). The synthetic head's sub-cell offsets span
+    // ±45 cells, so the int8 path's 5.6 % relative error on head.reg moves many centres by
+    // more than 0.5 m (docs/int8-contract.md §14). The
     // test pins the miss: it fails if another target is missed, or if this one starts being met
     // (then the docs and the closing note must say so).
     let violations: Vec<String> = Thresholds::default()
@@ -86,7 +89,7 @@ fn int8_fidelity_targets() {
     assert_eq!(violations, ["detections:detection_match"]);
     let d = r.detections.as_ref().expect("detections compared");
     println!("int8 detections matched {} / {} = {:.4}", d.matched, d.total, d.ratio);
-    assert!(d.total > 1000 && d.ratio >= 0.88 && d.ratio < 0.95, "{d:?}");
+    assert!(d.total > 1000 && d.ratio >= 0.82 && d.ratio < 0.95, "{d:?}");
 
     // The head's own int8 error: the int8 head alone on the f32 run's temporal.bev.
     let reference = run_sequence(cfg, &a, &seq, |_| {}).expect("f32");
@@ -256,6 +259,27 @@ fn int8_blob_consistency_is_checked() {
     bad[at] = b'X';
     checkpoint::reseal(&mut bad);
     assert_eq!(run_head(&bad), Err(crn_core::Error::WeightMissing));
+    // The pooling's parameters (§9): missing, or an invalid (M, shift) pair, or an invalid zero
+    // point, is an error when the weights are read.
+    use crn_core::weights::model::{POOL_OUTPUT, POOL_REQUANT};
+    let mut bad = good.clone();
+    let at = entry_base(&bad, POOL_REQUANT) + 1;
+    bad[at] = b'X';
+    checkpoint::reseal(&mut bad);
+    assert_eq!(run_head(&bad), Err(crn_core::Error::WeightMissing));
+    let mut bad = good.clone();
+    patch_zero_point(&mut bad, POOL_OUTPUT[1], -129);
+    assert!(matches!(run_head(&bad), Err(crn_core::Error::Quant(_))));
+    let mut bad = good.clone();
+    let aligned = checkpoint::AlignedBlob::new(&good);
+    let parsed = blob::Blob::parse(aligned.as_bytes(), cfg).unwrap();
+    let rq = (0..parsed.tensor_count()).map(|i| parsed.entry(i).unwrap()).find(|t| t.name == POOL_REQUANT);
+    let data_at =
+        rq.expect("pool.requant entry").data.as_ptr() as usize - aligned.as_bytes().as_ptr() as usize;
+    // M = 1 (below 2^30) for the image half.
+    bad[data_at..data_at + 4].copy_from_slice(&1i32.to_le_bytes());
+    checkpoint::reseal(&mut bad);
+    assert!(matches!(run_head(&bad), Err(crn_core::Error::Quant(_))));
 }
 
 /// CRC32 of every stage output of frame 1 of the 2-frame sequence (tiny, seed 0, raw images →
@@ -285,16 +309,16 @@ const GOLDEN_INT8: &[(&str, u32)] = &[
     ("radar.context", 0xfef99944),
     ("radar.occupancy", 0x780be521),
     ("rvt.frustum", 0x335949f2),
-    ("pool.bev", 0x70e54c35),
-    ("mfa.out", 0x879da64b),
-    ("temporal.bev", 0x451aeb88),
-    ("head.heatmap", 0x469ce54b),
-    ("head.reg", 0x30092570),
-    ("head.height", 0x0af7d40c),
-    ("head.dim", 0x890824b3),
-    ("head.rot", 0xc7b53250),
-    ("head.vel", 0x55474c5c),
-    ("detections", 0x48619d51),
+    ("pool.bev", 0xf000d2be),
+    ("mfa.out", 0xe5573bbe),
+    ("temporal.bev", 0x71ba9374),
+    ("head.heatmap", 0x6c132392),
+    ("head.reg", 0xc20dc8e9),
+    ("head.height", 0x702f50f5),
+    ("head.dim", 0xabb90205),
+    ("head.rot", 0xeee1f0a9),
+    ("head.vel", 0xb83e2ef2),
+    ("detections", 0xf310bb0d),
 ];
 
 /// The per-layer report: a row for every int8 output of the head (conv2 outputs are fused into

@@ -292,3 +292,82 @@ fn with_a_static_ego_both_modes_agree() {
     let d = compare(exact.frames[3].get(T::MfaOut), &f64s(exact.frames[0].get(T::MfaOut)));
     assert!(d.rel_l2 > 1e-3, "{d}");
 }
+
+/// Runs an int8 model of `cfg` over `seq` from the neck (camera → temporal), returning each
+/// frame's `temporal.bev`.
+fn run_int8(cfg: &ModelConfig, blob: &AlignedBuf, seq: &[SequenceFrame]) -> Vec<Vec<f32>> {
+    let mut arena = AlignedBuf::zeroed(
+        crn_core::plan::plan_for(cfg, crn_core::weights::blob::Precision::Int8).arena_bytes,
+    );
+    let mut engine = Engine::new(cfg, blob.as_bytes(), arena.as_bytes_mut()).expect("engine");
+    engine.set_calibration(&seq[0].scene.calib).expect("calibration");
+    seq.iter()
+        .map(|f| {
+            let inputs = FrameInputs {
+                radar_points: Some(&f.scene.radar_points),
+                camera_neck: Some(&f.scene.neck.data),
+                ego_pose: Some(f.ego_pose),
+                ..FrameInputs::default()
+            };
+            let mut c = Collect { cfg: *cfg, tensors: BTreeMap::new() };
+            engine.run(&inputs, StageRange::WITH_TEMPORAL, &mut c).expect("int8 run");
+            c.get(T::TemporalBev).to_vec()
+        })
+        .collect()
+}
+
+fn int8_weights(cfg: &ModelConfig) -> AlignedBuf {
+    let sd = synthetic_weights::synthetic_state_dict(cfg, 21);
+    let opts = crn_harness::int8::Int8Options::default();
+    let bytes =
+        crn_harness::int8::convert_with_default_calibration(cfg, &sd, None, 5, opts).expect("int8 convert");
+    AlignedBuf::new(&bytes)
+}
+
+/// int8 model, exact mode: the feature ring holds the columns quantized exactly as the current
+/// frame's pooling quantizes them (§9), so a past frame re-pooled from the ring adds the same
+/// integer terms. On a static sequence (one scene, one pose) frame 0 stacks copies of itself
+/// and the later frames stack re-pooled ring frames: every `temporal.bev` is byte-identical.
+/// Then the same for sparse MFA, and a moving sequence stays close to the f32 model.
+#[test]
+fn int8_exact_mode_repools_the_ring_like_the_current_frame() {
+    for cfg in [TINY, with_top_k(&TINY, 256)] {
+        let blob = int8_weights(&cfg);
+        let moving = synthetic_sequence(&cfg, 5, FRAMES);
+        let still: Vec<SequenceFrame> = (0..5).map(|_| moving[0].clone()).collect();
+        let bevs = run_int8(&cfg, &blob, &still);
+        assert!(bevs[0].iter().any(|&v| v != 0.0));
+        for (i, b) in bevs.iter().enumerate() {
+            assert!(b == &bevs[0], "{} frame {i}", cfg.name);
+        }
+        // A moving sequence: past frames re-pooled through the past tables, near the f32 model.
+        let got = run_int8(&cfg, &blob, &moving);
+        let (_, f32_blob) = weights(&cfg, 21);
+        let want = run_sequence(&cfg, &f32_blob, &moving);
+        for (i, g) in got.iter().enumerate() {
+            let c = compare(g, &f64s(want.frames[i].get(T::TemporalBev)));
+            println!("{} int8 exact frame {i}: cosine {:.6} rel_l2 {:.3e}", cfg.name, c.cosine, c.rel_l2);
+            // Sparse: a few cells near the k-th confidence are selected by one model only
+            // (measured ≥ 0.9984 sparse, ≥ 0.9993 dense).
+            let bound = if cfg.mfa_sparse() { 0.997 } else { 0.999 };
+            assert!(c.cosine > bound, "{} frame {i}: {c:?}", cfg.name);
+        }
+    }
+}
+
+/// int8 model, streaming mode: the warped past outputs are quantized into the i8 stack; each
+/// frame stays close to the f32 model in streaming mode.
+#[test]
+fn int8_streaming_mode_runs_on_the_i8_stack() {
+    let cfg = with_temporal_mode(&TINY, TemporalMode::Streaming);
+    let blob = int8_weights(&cfg);
+    let seq = synthetic_sequence(&cfg, 5, FRAMES);
+    let got = run_int8(&cfg, &blob, &seq);
+    let (_, f32_blob) = weights(&cfg, 21);
+    let want = run_sequence(&cfg, &f32_blob, &seq);
+    for (i, g) in got.iter().enumerate() {
+        let c = compare(g, &f64s(want.frames[i].get(T::TemporalBev)));
+        println!("int8 streaming frame {i}: cosine {:.6} rel_l2 {:.3e}", c.cosine, c.rel_l2);
+        assert!(c.cosine > 0.999 && c.rel_l2 > 1e-3, "frame {i}: {c:?}");
+    }
+}

@@ -822,11 +822,20 @@ impl<'w, 'a> Engine<'w, 'a> {
             }
             // Exact temporal mode: cache the camera's pre-pooling features for later frames.
             if temporal_on && exact {
-                temporal::store_features(&cfg, frame % exact_slots, n, &mut self.arena)?;
+                temporal::store_features(
+                    &cfg,
+                    self.weights.pool_q(),
+                    frame % exact_slots,
+                    n,
+                    &mut self.arena,
+                )?;
             }
             if range.runs(Stage::Pool) {
                 obs.stage_begin(Stage::Pool, Some(n));
-                pool::accumulate(&cfg, n, &mut self.arena)?;
+                match self.weights.pool_q() {
+                    Some(q) => pool::accumulate_i8(&cfg, n, q, &mut self.arena)?,
+                    None => pool::accumulate(&cfg, n, &mut self.arena)?,
+                }
                 if sparse {
                     pool::accumulate_confidence(&cfg, n, &mut self.arena)?;
                 }
@@ -835,8 +844,14 @@ impl<'w, 'a> Engine<'w, 'a> {
         }
         if range.runs(Stage::Pool) {
             obs.stage_begin(Stage::Pool, None);
-            pool::finish(&cfg, &mut self.arena)?;
-            self.weights.narrow(self.arena.f32(BufferId::Bev)?);
+            match self.weights.pool_q() {
+                // int8: the averages are written as exact grid values (not rounded to f16).
+                Some(q) => pool::finish_i8(&cfg, q, &mut self.arena)?,
+                None => {
+                    pool::finish(&cfg, &mut self.arena)?;
+                    self.weights.narrow(self.arena.f32(BufferId::Bev)?);
+                }
+            }
             if sparse {
                 pool::finish_confidence(&cfg, &mut self.arena)?;
                 self.weights.narrow(self.arena.f32(BufferId::PoolConfidence)?);
@@ -844,6 +859,12 @@ impl<'w, 'a> Engine<'w, 'a> {
             obs.stage_end(Stage::Pool, None);
             let bev = self.arena.f32(BufferId::Bev)?;
             obs.stage_output(TensorName::PoolBev, None, bev);
+            if obs.wants_layers() {
+                // The two halves' ranges, for the int8 pooling's output parameters (§9).
+                let (img, rad) = bev.split_at(bev.len() / 2);
+                obs.layer_output(pool::BEV_HALF_NAMES[0], img);
+                obs.layer_output(pool::BEV_HALF_NAMES[1], rad);
+            }
             if sparse {
                 let conf = self.arena.f32(BufferId::PoolConfidence)?;
                 obs.stage_output(TensorName::PoolConfidence, None, conf);
@@ -1016,7 +1037,7 @@ impl<'w, 'a> Engine<'w, 'a> {
         let mut diag = TemporalDiag { sequence_frame: frame as u32, ..TemporalDiag::default() };
         diag.stacked[0] = frame as u32;
         let mut indices = [frame; MAX_TEMPORAL_FRAMES];
-        temporal::stack_mfa(&cfg, 0, &mut self.arena)?;
+        temporal::stack_mfa(&cfg, &self.weights, 0, &mut self.arena)?;
         for k in 1..frames {
             let j = temporal::past_index(&cfg, frame, k);
             indices[k] = j;
@@ -1030,26 +1051,22 @@ impl<'w, 'a> Engine<'w, 'a> {
                 TemporalMode::Exact => {
                     let rel = temporal::past_to_now(pose_inv, &past_pose);
                     temporal::build_past_lut(&cfg, &self.calib, &rel, &mut self.arena)?;
-                    temporal::pool_past(&cfg, j % t.exact_slots(), &mut self.arena)?;
-                    self.weights.narrow(self.arena.f32(BufferId::Bev)?);
+                    let pool_q = self.weights.pool_q();
+                    temporal::pool_past(&cfg, pool_q, j % t.exact_slots(), &mut self.arena)?;
+                    if pool_q.is_none() {
+                        self.weights.narrow(self.arena.f32(BufferId::Bev)?);
+                    }
                     if cfg.mfa_sparse() {
                         self.weights.narrow(self.arena.f32(BufferId::PoolConfidence)?);
                     }
                     let mut d = MfaDiag::default();
                     mfa::run(&cfg, &self.weights, &mut self.arena, &mut d)?;
-                    temporal::stack_mfa(&cfg, k, &mut self.arena)?;
+                    temporal::stack_mfa(&cfg, &self.weights, k, &mut self.arena)?;
                 }
                 TemporalMode::Streaming => {
                     let now_to_past = temporal::past_to_now(&past_inv, pose);
                     let slot = j % t.streaming_slots().max(1);
-                    temporal::warp(&cfg, slot, &now_to_past, k, &mut self.arena)?;
-                    let len = TensorName::MfaOut.len(&cfg);
-                    let stack = self.arena.f32(BufferId::TemporalStack)?;
-                    let got = stack.len();
-                    let warped = stack
-                        .get_mut(k * len..(k + 1) * len)
-                        .ok_or(Error::ShapeMismatch { expected: (k + 1) * len, got })?;
-                    self.weights.narrow(warped);
+                    temporal::warp(&cfg, &self.weights, slot, &now_to_past, k, &mut self.arena)?;
                 }
             }
             diag.recomputed += 1;

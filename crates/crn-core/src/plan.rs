@@ -344,7 +344,8 @@ pub enum BufferId {
     /// head's partial sums (E/heads), so the per-head projection reads contiguous weights.
     MfaProjT,
     /// Exact temporal mode: per ring frame and camera `[rvt.frustum | radar.context]`
-    /// (2C × D × W); `stride·(S−1) + 1` frames, persists across frames.
+    /// (2C × D × W); `stride·(S−1) + 1` frames, persists across frames. i8 in an int8 model:
+    /// the columns quantized with the pooling's input parameters (§9).
     TemporalRingFeatures,
     /// Exact temporal mode, sparse MFA: per ring frame and camera the column confidences
     /// `[p_img | O_R]` (2 × D × W).
@@ -357,11 +358,9 @@ pub enum BufferId {
     TemporalLutCount,
     /// Exact mode: 1 / max(count, 1) of the past-frame table.
     TemporalLutRecip,
-    /// The stacked MFA outputs `[t, t−1, …]` (S·E × Y × X), the reduce_conv input.
+    /// The stacked MFA outputs `[t, t−1, …]` (S·E × Y × X), the reduce_conv input. i8 in an
+    /// int8 model: quantized with the reduce_conv's input parameters as each entry is stacked.
     TemporalStack,
-    /// int8 model: the stack quantized with the reduce_conv's input parameters (S·E × Y × X
-    /// i8; empty in the f32 and f16 plans).
-    TemporalStackQ,
     /// `temporal.bev` (E × Y × X): the temporal reduce_conv output, input of the head.
     TemporalBev,
     /// int8 model: `temporal.bev` quantized with the head's input parameters (E × Y × X i8),
@@ -757,15 +756,6 @@ pub const fn buffers(cfg: &ModelConfig) -> [BufferSpec; BUFFER_COUNT] {
             S::MfaSelect,
             S::TemporalReduce,
         ),
-        spec(
-            B::TemporalStackQ,
-            "temporal.stack_q",
-            I8,
-            [t.frames * e, by, bx, 1],
-            3,
-            S::TemporalReduce,
-            S::TemporalReduce,
-        ),
         spec(B::TemporalBev, "temporal.bev", F32, [e, by, bx, 1], 3, S::TemporalReduce, S::HeadNeck),
         spec(B::HeadInputQ, "head.input_q", I8, [e, by, bx, 1], 3, S::HeadStem, S::HeadNeck),
         spec(B::HeadLayer1, "head.layer1", F32, level_shape(cfg, 1), 3, S::HeadStem, S::HeadNeck),
@@ -905,9 +895,11 @@ pub const INT8_IMAGE_BUFFERS: [BufferId; 4] =
 
 /// The buffers of `cfg` with the element types a weight blob of `precision` runs with:
 /// - int8: the head's activations ([`INT8_HEAD_BUFFERS`]) are i8 and `head.tmp_b` i32
-///   (`docs/int8-contract.md` §14), `temporal.stack_q` holds the quantized stack; every other
-///   buffer as in f32 (the stages before temporal fusion run f16 in an int8 model);
-/// - f32 and f16: `head.input_q` and `temporal.stack_q` are empty (f16 values still occupy f32
+///   (`docs/int8-contract.md` §14); the exact-mode feature ring and the temporal stack are i8
+///   (§9, §14); a ResNet-18 image backbone's activations ([`INT8_IMAGE_BUFFERS`]) are i8 and
+///   `image.act_c` i32; every other buffer as in f32 (those stages run f16 in an int8 model,
+///   their values in f32 slots);
+/// - f32 and f16: `head.input_q` and `image.input_q` are empty (f16 values still occupy f32
 ///   slots, so the f16 buffers are the f32 ones).
 pub const fn buffers_for(cfg: &ModelConfig, precision: Precision) -> [BufferSpec; BUFFER_COUNT] {
     let mut specs = buffers(cfg);
@@ -919,6 +911,8 @@ pub const fn buffers_for(cfg: &ModelConfig, precision: Precision) -> [BufferSpec
                 i += 1;
             }
             specs[BufferId::HeadTmpB as usize].dtype = DType::I32;
+            specs[BufferId::TemporalRingFeatures as usize].dtype = DType::I8;
+            specs[BufferId::TemporalStack as usize].dtype = DType::I8;
             if crate::weights::model::int8_image(cfg) {
                 let mut i = 0;
                 while i < INT8_IMAGE_BUFFERS.len() {
@@ -932,7 +926,6 @@ pub const fn buffers_for(cfg: &ModelConfig, precision: Precision) -> [BufferSpec
         }
         Precision::F32 | Precision::F16 => {
             specs[BufferId::HeadInputQ as usize].shape = [0, 1, 1, 1];
-            specs[BufferId::TemporalStackQ as usize].shape = [0, 1, 1, 1];
             specs[BufferId::ImgInputQ as usize].shape = [0, 1, 1, 1];
         }
     }

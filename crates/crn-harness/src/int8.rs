@@ -18,11 +18,12 @@ use crate::calibration::{qparams_from_range, CalibrationFile};
 use crate::checkpoint::{fold, BlobWriter};
 use crate::TensorMap;
 use crn_core::quant::residual::residual_multipliers;
-use crn_core::quant::{QParams, WeightScales};
+use crn_core::quant::{QParams, Requant, WeightScales};
 use crn_core::stages::head::{add_name, layer_name};
+use crn_core::stages::pool::BEV_HALF_NAMES;
 use crn_core::weights::blob::{DType, Precision, Quant, Rounding};
 use crn_core::weights::manifest::{layer_ids, layer_spec, LayerId, LayerKind};
-use crn_core::weights::model::{acc_output_layer, int8_layer};
+use crn_core::weights::model::{acc_output_layer, int8_layer, POOL_INPUT, POOL_OUTPUT, POOL_REQUANT};
 use crn_core::ModelConfig;
 use std::collections::BTreeMap;
 
@@ -320,7 +321,29 @@ pub fn write_int8(
                 .map_err(e)?;
         }
     }
+    push_pool(&mut w, &get)?;
     w.to_bytes().map_err(e)
+}
+
+/// The int8 pooling's entries (`docs/int8-contract.md` §9): per half the column parameters
+/// (from the ranges of `rvt.frustum` and `radar.context`), the `pool.bev` half's parameters
+/// and the (M, shift) pair of `s_in / s_out`.
+fn push_pool(w: &mut BlobWriter, get: &dyn Fn(&str) -> Result<QParams, String>) -> Result<(), String> {
+    let e = |e: crate::checkpoint::BlobWriteError| e.to_string();
+    let inputs = [get("rvt.frustum")?, get("radar.context")?];
+    let outputs = [get(BEV_HALF_NAMES[0])?, get(BEV_HALF_NAMES[1])?];
+    let mut rq = Vec::with_capacity(16);
+    for (name, q) in POOL_INPUT.iter().zip(inputs).chain(POOL_OUTPUT.iter().zip(outputs)) {
+        let quant = Quant::PerTensor { scale: q.scale, zero_point: q.zero_point };
+        w.push(name, DType::I8, &[], quant, vec![q.zero_point as i8 as u8]).map_err(e)?;
+    }
+    for (i, o) in inputs.iter().zip(&outputs) {
+        let r = Requant::from_scale(f64::from(i.scale) / f64::from(o.scale))
+            .map_err(|err| format!("pool requant {err:?}"))?;
+        rq.extend_from_slice(&r.multiplier().to_le_bytes());
+        rq.extend_from_slice(&r.shift().to_le_bytes());
+    }
+    w.push(POOL_REQUANT, DType::I32, &[2, 2], Quant::None, rq).map_err(e)
 }
 
 /// The calibration run [`convert_with_default_calibration`] uses when no calibration file is

@@ -59,9 +59,23 @@ fn ranges_match_an_independent_pass_over_the_dumps() {
         .filter(|&id| crn_core::stages::head::layer_name(cfg, id).starts_with("model.head."))
         .count();
     // From the neck features (no --images): every head layer, the head trunk's 6 residual
-    // sums and the reduce_conv's input stack (its output is temporal.bev, a stage tensor).
-    assert_eq!(layers.len(), head_layers + 6 + 1, "{layers:?}");
+    // sums, the two halves of pool.bev (the int8 pooling's output ranges) and the
+    // reduce_conv's input stack (its output is temporal.bev, a stage tensor).
+    assert_eq!(layers.len(), head_layers + 6 + 2 + 1, "{layers:?}");
     assert!(layers.contains(&"temporal.stack"));
+    // The halves' ranges are those of the dumped pool.bev's channel halves.
+    let bev = &pooled["pool.bev"];
+    let per_frame = bev.len() / 2;
+    for (h, name) in crn_core::stages::pool::BEV_HALF_NAMES.iter().enumerate() {
+        let part: Vec<f32> = bev
+            .chunks_exact(per_frame)
+            .flat_map(|f| f[h * per_frame / 2..(h + 1) * per_frame / 2].iter().copied())
+            .collect();
+        let lo = part.iter().copied().fold(f32::INFINITY, f32::min);
+        let hi = part.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        let t = file.get(name).unwrap_or_else(|| panic!("{name} missing"));
+        assert_eq!((t.min, t.max, t.count), (Some(lo), Some(hi), part.len() as u64), "{name}");
+    }
     for id in
         [crn_core::weights::manifest::LayerId::HeadStem, crn_core::weights::manifest::LayerId::HeadShared]
     {

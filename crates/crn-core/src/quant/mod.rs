@@ -18,6 +18,7 @@
 //! used when weights are converted, never by a kernel at run time.
 
 pub mod add;
+pub mod pool;
 pub mod residual;
 pub mod sampling;
 pub mod tables;

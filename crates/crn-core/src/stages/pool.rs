@@ -17,6 +17,13 @@
 //! table and in the same order as the features; [`finish_confidence`] writes
 //! `pool.confidence = max(sum_img·recip, sum_rad·recip)` for cells with count > 0 and +0.0
 //! for empty cells (`max(a, b)` = `if a >= b { a } else { b }`).
+//!
+//! An int8 model pools in integers (`docs/int8-contract.md` §9, [`crate::quant::pool`]):
+//! [`accumulate_i8`] quantizes each column value with its half's input parameters and adds
+//! `q − z_in` to i32 sums held in the `pool.bev` buffer (same size as f32), in the same table
+//! order; [`finish_i8`] requantizes each sum with the cell's count folded in and writes the
+//! exact grid value `(q − z_out) · s_out` as f32, which the f16 MFA reads (so `pool.bev` is
+//! not rounded to f16 there). The confidence maps of sparse MFA stay f32.
 
 use crate::arena::{cast_mut, Arena};
 use crate::config::ModelConfig;
@@ -24,6 +31,12 @@ use crate::error::{Error, Result};
 use crate::geometry::v_bit;
 use crate::kernels::check_len;
 use crate::plan::{mask_words, BufferId};
+use crate::quant::pool::{count_requant, PoolQ};
+
+/// Calibration keys of `pool.bev`'s two halves (image channels, radar channels), handed to
+/// [`crate::pipeline::Observer::layer_output`] by the pipeline: the int8 pooling's output
+/// parameters come from their ranges.
+pub const BEV_HALF_NAMES: [&str; 2] = ["pool.bev.img", "pool.bev.rad"];
 
 /// Zeroes the BEV sums (start of a frame).
 pub fn clear(cfg: &ModelConfig, arena: &mut Arena) -> Result<()> {
@@ -196,6 +209,119 @@ pub fn finish(cfg: &ModelConfig, arena: &mut Arena) -> Result<()> {
     Ok(())
 }
 
+/// The table of camera `cam` (validated: every entry −1 or a cell; [`Error::LutMissing`]).
+fn camera_table(lut_all: &[i32], cam: usize, columns: usize, cells: usize) -> Result<&[i32]> {
+    let lut = lut_all.get(cam * columns..(cam + 1) * columns).ok_or(Error::LutMissing)?;
+    if lut.iter().any(|&c| c < -1 || c >= cells as i32) {
+        return Err(Error::LutMissing);
+    }
+    Ok(lut)
+}
+
+/// [`Step::Pool`](crate::plan::Step::Pool), int8 model: adds camera `cam`'s columns, quantized
+/// with `q` (module docs), to the i32 sums in `Bev`. Errors as [`accumulate`].
+pub fn accumulate_i8(cfg: &ModelConfig, cam: usize, q: &PoolQ, arena: &mut Arena) -> Result<()> {
+    if cam >= cfg.cameras {
+        return Err(Error::ShapeMismatch { expected: cfg.cameras, got: cam });
+    }
+    let (cn, columns, cells) = (cfg.context_channels, cfg.frustum_columns(), cfg.bev_cells());
+    let [bev_b, cell_b, frustum_b, radar_b] =
+        arena.views([BufferId::Bev, BufferId::LutCell, BufferId::RvtFrustum, BufferId::RadarContext])?;
+    let sums: &mut [i32] = cast_mut(bev_b)?;
+    let frustum: &[f32] = cast_mut(frustum_b)?;
+    let radar: &[f32] = cast_mut(radar_b)?;
+    check_len(2 * cn * cells, sums.len())?;
+    check_len(cn * columns, frustum.len())?;
+    check_len(cn * columns, radar.len())?;
+    let lut = camera_table(cast_mut(cell_b)?, cam, columns, cells)?;
+    let planes =
+        frustum.chunks_exact(columns).map(|p| (0, p)).chain(radar.chunks_exact(columns).map(|p| (1, p)));
+    for (plane, (h, features)) in sums.chunks_exact_mut(cells).zip(planes) {
+        for (&entry, &value) in lut.iter().zip(features) {
+            if let Ok(cell) = usize::try_from(entry) {
+                if let Some(sum) = plane.get_mut(cell) {
+                    *sum = sum.wrapping_add(q.term(h, value));
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Adds one frame of quantized columns (`[frustum | radar]` per camera, 2C × columns i8 each,
+/// as the exact-mode ring stores them) to the i32 sums through the per-camera tables.
+pub fn accumulate_frame_i8(
+    cfg: &ModelConfig,
+    q: &PoolQ,
+    lut_all: &[i32],
+    frame: &[i8],
+    sums: &mut [i32],
+) -> Result<()> {
+    let (cn, columns, cells) = (cfg.context_channels, cfg.frustum_columns(), cfg.bev_cells());
+    check_len(2 * cn * cells, sums.len())?;
+    check_len(cfg.cameras * 2 * cn * columns, frame.len())?;
+    // Every table is validated before any sum changes.
+    for cam in 0..cfg.cameras {
+        camera_table(lut_all, cam, columns, cells)?;
+    }
+    for (cam, features) in frame.chunks_exact(2 * cn * columns).enumerate() {
+        let lut = camera_table(lut_all, cam, columns, cells)?;
+        for (ch, (plane, col)) in sums.chunks_exact_mut(cells).zip(features.chunks_exact(columns)).enumerate()
+        {
+            let z = q.input[PoolQ::half(ch, cn)].zero_point;
+            for (&entry, &v) in lut.iter().zip(col) {
+                if let Ok(cell) = usize::try_from(entry) {
+                    if let Some(sum) = plane.get_mut(cell) {
+                        *sum = sum.wrapping_add(v as i32 - z);
+                    }
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Quantizes camera columns `[frustum | radar]` (f32, C × columns each) into `dst` (2C ×
+/// columns i8) with `q`'s input parameters: what [`accumulate_i8`] adds.
+pub fn quantize_columns(q: &PoolQ, frustum: &[f32], radar: &[f32], dst: &mut [i8]) -> Result<()> {
+    check_len(frustum.len() + radar.len(), dst.len())?;
+    let (a, b) = dst.split_at_mut(frustum.len());
+    for (o, &x) in a.iter_mut().zip(frustum) {
+        *o = q.input[0].quantize(x);
+    }
+    for (o, &x) in b.iter_mut().zip(radar) {
+        *o = q.input[1].quantize(x);
+    }
+    Ok(())
+}
+
+/// The averages of the i32 sums in `bev` (2C × cells) over `count` (per cell), in place: each
+/// sum becomes the f32 grid value of `q.average` (module docs).
+pub fn finish_sums_i8(cfg: &ModelConfig, q: &PoolQ, count: &[u32], bev: &mut [i32]) -> Result<()> {
+    let (cn, cells) = (cfg.context_channels, cfg.bev_cells());
+    check_len(2 * cn * cells, bev.len())?;
+    check_len(cells, count.len())?;
+    for h in 0..2 {
+        let planes = bev.get_mut(h * cn * cells..(h + 1) * cn * cells).ok_or(Error::WeightShape)?;
+        for (cell, &n) in count.iter().enumerate() {
+            let rq = count_requant(q.requant[h], n);
+            for plane in planes.chunks_exact_mut(cells) {
+                if let Some(v) = plane.get_mut(cell) {
+                    *v = q.grid_value(h, q.average(h, *v, rq)).to_bits() as i32;
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+/// [`Step::PoolFinish`](crate::plan::Step::PoolFinish), int8 model: `Bev` from the i32 sums
+/// and `LutCount` (module docs).
+pub fn finish_i8(cfg: &ModelConfig, q: &PoolQ, arena: &mut Arena) -> Result<()> {
+    let [bev_b, count_b] = arena.views([BufferId::Bev, BufferId::LutCount])?;
+    finish_sums_i8(cfg, q, cast_mut(count_b)?, cast_mut(bev_b)?)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -272,6 +398,89 @@ mod tests {
         }
         let image_total: f32 = bev[..cells].iter().sum();
         assert_eq!(image_total, 1.5 + 3.0 + 1001.5 + 1003.0 + 1011.0 + 1012.0 + 1013.0);
+    }
+
+    /// The int8 pooling (§9) on the MICRO tables of `averages_by_hand`, against the rule written
+    /// out in f64: quantize each column value, sum `q − z_in`, divide by the count, round half
+    /// up onto the output grid; the ring's path (pre-quantized frames) gives the same bytes.
+    #[test]
+    fn int8_averages_against_f64() {
+        use crate::quant::{QParams, Requant, RoundingRule};
+        let cfg = &MICRO;
+        let mut mem = AlignedBytes::for_config(cfg);
+        let mut arena = mem.arena(cfg);
+        build_luts(cfg, &micro_calib(), &mut arena).unwrap();
+        let qp = |s: f32, z: i32| QParams::new(s, z).unwrap();
+        // Columns up to 2 700 (feature()): s_in = 24 keeps them inside i8, the output grids differ.
+        let (input, output) = ([qp(24.0, -100), qp(23.0, -20)], [qp(17.0, -128), qp(25.0, 3)]);
+        let requant =
+            [0, 1].map(|h| Requant::from_scale(input[h].scale as f64 / output[h].scale as f64).unwrap());
+        let q = PoolQ { input, output, requant, rule: RoundingRule::SingleRoundHalfUp };
+        clear(cfg, &mut arena).unwrap();
+        let (cn, cells, columns) = (cfg.context_channels, cfg.bev_cells(), cfg.frustum_columns());
+        let mut frame = std::vec![0i8; cfg.cameras * 2 * cn * columns];
+        for cam in 0..2 {
+            fill(cfg, &mut arena, cam);
+            accumulate_i8(cfg, cam, &q, &mut arena).unwrap();
+            let [f, r] = arena.f32s([BufferId::RvtFrustum, BufferId::RadarContext]).unwrap();
+            let per = 2 * cn * columns;
+            quantize_columns(&q, f, r, &mut frame[cam * per..(cam + 1) * per]).unwrap();
+        }
+        finish_i8(cfg, &q, &mut arena).unwrap();
+        let bev = arena.f32(BufferId::Bev).unwrap().to_vec();
+        // The same cells as `averages_by_hand`.
+        type Column = (usize, usize, usize);
+        let hits: [(usize, &[Column]); 7] = [
+            (11, &[(0, 0, 0), (0, 0, 1)]),
+            (7, &[(0, 0, 2)]),
+            (8, &[(1, 0, 0), (1, 0, 1)]),
+            (4, &[(1, 0, 2)]),
+            (13, &[(1, 1, 0)]),
+            (9, &[(1, 1, 1)]),
+            (1, &[(1, 1, 2)]),
+        ];
+        let quantize = |x: f64, p: QParams| {
+            ((x / p.scale as f64 + 0.5).floor() + p.zero_point as f64).clamp(-128.0, 127.0)
+        };
+        let mut want = std::vec![0.0f32; 2 * cn * cells];
+        for (cell, cols) in hits {
+            for half in 0..2 {
+                let (pi, po) = (input[half], output[half]);
+                for c in 0..cn {
+                    let sum: f64 = cols
+                        .iter()
+                        .map(|&(n, d, w)| {
+                            quantize(feature(n, half == 1, c, d, w) as f64, pi) - pi.zero_point as f64
+                        })
+                        .sum();
+                    let real = sum * pi.scale as f64 / (po.scale as f64 * cols.len() as f64);
+                    assert!((real - real.floor() - 0.5).abs() > 1e-6, "a tie: pick other scales");
+                    let y = ((real + 0.5).floor() + po.zero_point as f64).clamp(-128.0, 127.0);
+                    want[(half * cn + c) * cells + cell] = (y as i32 - po.zero_point) as f32 * po.scale;
+                }
+            }
+        }
+        assert_eq!(bev, want);
+        // Not the f32 averages: the values moved onto the grids (cell 11, channel 0: (1 + 2)/2
+        // = 1.5 in f32; here q = −100 for both, sum 0 → 0).
+        assert_eq!(bev[11], 0.0);
+        // The ring's path: the pre-quantized frame through the same tables, same bytes.
+        let [cell_b] = arena.views([BufferId::LutCell]).unwrap();
+        let lut: Vec<i32> = crate::arena::cast::<i32>(cell_b).unwrap().to_vec();
+        let [count_b] = arena.views([BufferId::LutCount]).unwrap();
+        let count: Vec<u32> = crate::arena::cast::<u32>(count_b).unwrap().to_vec();
+        let mut sums = std::vec![0i32; 2 * cn * cells];
+        accumulate_frame_i8(cfg, &q, &lut, &frame, &mut sums).unwrap();
+        finish_sums_i8(cfg, &q, &count, &mut sums).unwrap();
+        let again: Vec<f32> = sums.iter().map(|&b| f32::from_bits(b as u32)).collect();
+        assert_eq!(again, bev);
+        // A bad table entry is an error before any sum changes.
+        let mut bad = lut.clone();
+        bad[columns] = cells as i32; // camera 1's first entry
+        let before = sums.clone();
+        assert_eq!(accumulate_frame_i8(cfg, &q, &bad, &frame, &mut sums), Err(Error::LutMissing));
+        assert!(accumulate_frame_i8(cfg, &q, &lut, &frame[1..], &mut sums).is_err());
+        assert_eq!(sums, before);
     }
 
     #[test]

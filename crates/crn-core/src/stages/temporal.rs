@@ -34,6 +34,9 @@ use crate::input::{CameraCalib, EgoPose};
 use crate::kernels::{check_len, Activation};
 use crate::pipeline::Observer;
 use crate::plan::{mask_words, BufferId};
+use crate::quant::pool::PoolQ;
+use crate::quant::QParams;
+use crate::stages::pool;
 use crate::weights::manifest::LayerId;
 use crate::weights::ModelWeights;
 
@@ -142,11 +145,32 @@ const fn feature_frame_len(cfg: &ModelConfig) -> usize {
 
 /// Exact mode, after camera `cam`'s RVT: copies `[rvt.frustum | radar.context]` (and for sparse
 /// MFA the column confidences `p_img = max_h V·P`, `O_R`) into ring frame `slot`.
-pub fn store_features(cfg: &ModelConfig, slot: usize, cam: usize, arena: &mut Arena) -> Result<()> {
+///
+/// In an int8 model (`pool` given) the ring is i8: the columns quantized as the pooling
+/// quantizes them ([`pool::quantize_columns`]), so a re-pooled frame adds the same terms.
+pub fn store_features(
+    cfg: &ModelConfig,
+    pool_q: Option<&PoolQ>,
+    slot: usize,
+    cam: usize,
+    arena: &mut Arena,
+) -> Result<()> {
     let cols = cfg.frustum_columns();
     let cn = cfg.context_channels;
     let per_cam = 2 * cn * cols;
-    {
+    if let Some(q) = pool_q {
+        let [ring_b, frustum_b, radar_b] =
+            arena.views([BufferId::TemporalRingFeatures, BufferId::RvtFrustum, BufferId::RadarContext])?;
+        let ring: &mut [i8] = cast_mut(ring_b)?;
+        let (frustum, radar): (&[f32], &[f32]) = (cast_mut(frustum_b)?, cast_mut(radar_b)?);
+        check_len(cfg.temporal.exact_slots() * feature_frame_len(cfg), ring.len())?;
+        check_len(cn * cols, frustum.len())?;
+        check_len(cn * cols, radar.len())?;
+        let start = slot * feature_frame_len(cfg) + cam * per_cam;
+        let dst =
+            ring.get_mut(start..start + per_cam).ok_or(Error::ShapeMismatch { expected: 0, got: slot })?;
+        pool::quantize_columns(q, frustum, radar, dst)?;
+    } else {
         let [ring, frustum, radar] =
             arena.f32s([BufferId::TemporalRingFeatures, BufferId::RvtFrustum, BufferId::RadarContext])?;
         check_len(cfg.temporal.exact_slots() * feature_frame_len(cfg), ring.len())?;
@@ -217,9 +241,28 @@ pub fn build_past_lut(
 /// [`Step::TemporalPool`](crate::plan::Step::TemporalPool): pools ring frame `slot` through the
 /// past table into `pool.bev` (and for sparse MFA `pool.confidence`), with the summation order
 /// and rounding of `stages::pool` (camera 0..N, then d, then w; sum × f32 reciprocal).
-pub fn pool_past(cfg: &ModelConfig, slot: usize, arena: &mut Arena) -> Result<()> {
+///
+/// int8 model (`pool_q` given): the i8 ring frame's terms are summed in i32 and averaged as
+/// `stages::pool::finish_i8` does, with the past table's counts.
+pub fn pool_past(cfg: &ModelConfig, pool_q: Option<&PoolQ>, slot: usize, arena: &mut Arena) -> Result<()> {
     let (cn, cols, cells, n) = (cfg.context_channels, cfg.frustum_columns(), cfg.bev_cells(), cfg.cameras);
-    {
+    if let Some(q) = pool_q {
+        let [bev_b, cell_b, count_b, ring_b] = arena.views([
+            BufferId::Bev,
+            BufferId::TemporalLutCell,
+            BufferId::TemporalLutCount,
+            BufferId::TemporalRingFeatures,
+        ])?;
+        let sums: &mut [i32] = cast_mut(bev_b)?;
+        let ring: &[i8] = cast_mut(ring_b)?;
+        let frame_len = feature_frame_len(cfg);
+        let frame = ring
+            .get(slot * frame_len..(slot + 1) * frame_len)
+            .ok_or(Error::ShapeMismatch { expected: cfg.temporal.exact_slots(), got: slot })?;
+        sums.fill(0);
+        pool::accumulate_frame_i8(cfg, q, cast_mut(cell_b)?, frame, sums)?;
+        pool::finish_sums_i8(cfg, q, cast_mut(count_b)?, sums)?;
+    } else {
         let [bev_b, cell_b, recip_b, ring_b] = arena.views([
             BufferId::Bev,
             BufferId::TemporalLutCell,
@@ -300,25 +343,49 @@ pub fn pool_past(cfg: &ModelConfig, slot: usize, arena: &mut Arena) -> Result<()
     Ok(())
 }
 
-/// [`Step::TemporalStack`](crate::plan::Step::TemporalStack): `mfa.out` → stack entry `k`.
-pub fn stack_mfa(cfg: &ModelConfig, k: usize, arena: &mut Arena) -> Result<()> {
+/// The stack's quantization in an int8 model: the reduce_conv's input parameters (`None`
+/// when the reduce_conv is a float layer, then the stack is f32).
+pub fn stack_q(w: &ModelWeights) -> Result<Option<QParams>> {
+    Ok(w.layer(LayerId::TemporalReduce)?.q.as_ref().map(|q| q.input))
+}
+
+/// [`Step::TemporalStack`](crate::plan::Step::TemporalStack): `mfa.out` → stack entry `k`
+/// (int8 model: quantized with [`stack_q`], §14).
+pub fn stack_mfa(cfg: &ModelConfig, w: &ModelWeights, k: usize, arena: &mut Arena) -> Result<()> {
     let len = cfg.mfa_embed * cfg.bev_cells();
-    let [stack, mfa] = arena.f32s([BufferId::TemporalStack, BufferId::MfaOut])?;
+    let [stack_b, mfa_b] = arena.views([BufferId::TemporalStack, BufferId::MfaOut])?;
+    let mfa: &[f32] = cast_mut(mfa_b)?;
     check_len(len, mfa.len())?;
-    let dst = stack.get_mut(k * len..(k + 1) * len).ok_or(Error::ShapeMismatch { expected: 0, got: k })?;
-    dst.copy_from_slice(mfa);
+    let range = k * len..(k + 1) * len;
+    match stack_q(w)? {
+        Some(q) => {
+            let stack: &mut [i8] = cast_mut(stack_b)?;
+            let dst = stack.get_mut(range).ok_or(Error::ShapeMismatch { expected: 0, got: k })?;
+            crate::stages::head::quantize_into(mfa, q, dst)?;
+        }
+        None => {
+            let stack: &mut [f32] = cast_mut(stack_b)?;
+            let dst = stack.get_mut(range).ok_or(Error::ShapeMismatch { expected: 0, got: k })?;
+            dst.copy_from_slice(mfa);
+        }
+    }
     Ok(())
 }
 
-/// Stack entry `from` → entry `to` (a repeated frame).
+/// Stack entry `from` → entry `to` (a repeated frame), in the stack's element type.
 pub fn copy_stack(cfg: &ModelConfig, from: usize, to: usize, arena: &mut Arena) -> Result<()> {
     let len = cfg.mfa_embed * cfg.bev_cells();
-    let stack = arena.f32(BufferId::TemporalStack)?;
-    check_len(cfg.temporal.frames * len, stack.len())?;
-    if from >= cfg.temporal.frames || to >= cfg.temporal.frames {
-        return Err(Error::ShapeMismatch { expected: cfg.temporal.frames, got: from.max(to) });
+    let frames = cfg.temporal.frames;
+    let [stack] = arena.views([BufferId::TemporalStack])?;
+    if from >= frames || to >= frames {
+        return Err(Error::ShapeMismatch { expected: frames, got: from.max(to) });
     }
-    stack.copy_within(from * len..(from + 1) * len, to * len);
+    // Bytes per element: 4 (f32) or 1 (i8), from the buffer's size.
+    let entry = stack.len() / frames.max(1);
+    if entry != len && entry != 4 * len {
+        return Err(Error::ShapeMismatch { expected: frames * len, got: stack.len() });
+    }
+    stack.copy_within(from * entry..(from + 1) * entry, to * entry);
     Ok(())
 }
 
@@ -369,9 +436,11 @@ pub fn warp_corners(cfg: &ModelConfig, now_to_past: &EgoPose, iy: usize, ix: usi
 }
 
 /// [`Step::TemporalStack`](crate::plan::Step::TemporalStack), streaming: warps output ring
-/// frame `slot` into the current ego frame (module docs) → stack entry `k`.
+/// frame `slot` into the current ego frame (module docs) → stack entry `k`, rounded to f16 in
+/// an f16 model, quantized with [`stack_q`] in an int8 model.
 pub fn warp(
     cfg: &ModelConfig,
+    w: &ModelWeights,
     slot: usize,
     now_to_past: &EgoPose,
     k: usize,
@@ -379,10 +448,38 @@ pub fn warp(
 ) -> Result<()> {
     let cells = cfg.bev_cells();
     let len = cfg.mfa_embed * cells;
-    let [stack, ring] = arena.f32s([BufferId::TemporalStack, BufferId::TemporalRingMfa])?;
+    let [stack_b, ring_b] = arena.views([BufferId::TemporalStack, BufferId::TemporalRingMfa])?;
+    let ring: &[f32] = cast_mut(ring_b)?;
     let src =
         ring.get(slot * len..(slot + 1) * len).ok_or(Error::ShapeMismatch { expected: 0, got: slot })?;
-    let dst = stack.get_mut(k * len..(k + 1) * len).ok_or(Error::ShapeMismatch { expected: 0, got: k })?;
+    let range = k * len..(k + 1) * len;
+    match stack_q(w)? {
+        // int8 model: each warped value rounded to f16 (the f16 model's stored value), then
+        // quantized with the stack's parameters.
+        Some(q) => {
+            let stack: &mut [i8] = cast_mut(stack_b)?;
+            let dst = stack.get_mut(range).ok_or(Error::ShapeMismatch { expected: 0, got: k })?;
+            warp_into(cfg, now_to_past, src, dst, |v| q.quantize(half::f16::from_f32(v).to_f32()));
+        }
+        None => {
+            let stack: &mut [f32] = cast_mut(stack_b)?;
+            let dst = stack.get_mut(range).ok_or(Error::ShapeMismatch { expected: 0, got: k })?;
+            warp_into(cfg, now_to_past, src, dst, |v| v);
+            w.narrow(dst);
+        }
+    }
+    Ok(())
+}
+
+/// The warp of one ring frame `src` into one stack entry `dst`, each value stored by `put`.
+fn warp_into<T>(
+    cfg: &ModelConfig,
+    now_to_past: &EgoPose,
+    src: &[f32],
+    dst: &mut [T],
+    put: impl Fn(f32) -> T,
+) {
+    let cells = cfg.bev_cells();
     for iy in 0..cfg.bev_y {
         for ix in 0..cfg.bev_x {
             let corners = warp_corners(cfg, now_to_past, iy, ix);
@@ -393,12 +490,11 @@ pub fn warp(
                     v += w * in_plane.get(c).copied().unwrap_or(0.0);
                 }
                 if let Some(o) = out_plane.get_mut(me) {
-                    *o = v;
+                    *o = put(v);
                 }
             }
         }
     }
-    Ok(())
 }
 
 /// Calibration key of the reduce_conv's input (the stack), handed to
@@ -420,25 +516,22 @@ pub fn reduce(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena, obs: &mut 
     layer.run_conv(stack, by, bx, Activation::Relu, out, (by, bx))
 }
 
-/// The int8 reduce_conv (`docs/int8-contract.md` §14): the stack (f16 values in an int8 model)
-/// quantized with the layer's input parameters into `temporal.stack_q`, `conv2d_i8` with ReLU
-/// into the first bytes of `temporal.bev`, which are then rewritten as the f32 values
-/// `(q − z) · s` ([`crate::quant::dequantize_in_place`]): `temporal.bev` holds exactly the int8
-/// grid's values, which the int8 head quantizes back without loss.
+/// The int8 reduce_conv (`docs/int8-contract.md` §14): the i8 stack (each entry quantized with
+/// the layer's input parameters when it was stacked, [`stack_mfa`]), `conv2d_i8` with ReLU into
+/// the first bytes of `temporal.bev`, which are then rewritten as the f32 values `(q − z) · s`
+/// ([`crate::quant::dequantize_in_place`]): `temporal.bev` holds exactly the int8 grid's
+/// values, which the int8 head quantizes back without loss.
 pub fn reduce_i8(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena) -> Result<()> {
     let layer = w.layer(LayerId::TemporalReduce)?;
     let q = layer.int8()?;
     let (by, bx) = (cfg.bev_y, cfg.bev_x);
-    let [stack, stack_q, out] =
-        arena.views([BufferId::TemporalStack, BufferId::TemporalStackQ, BufferId::TemporalBev])?;
-    let stack = crate::arena::cast::<f32>(stack)?;
-    let stack_q = crate::arena::cast_mut::<i8>(stack_q)?;
-    crate::stages::head::quantize_into(stack, q.input, stack_q)?;
+    let [stack, out] = arena.views([BufferId::TemporalStack, BufferId::TemporalBev])?;
+    let stack = crate::arena::cast::<i8>(stack)?;
     let n = cfg.mfa_embed * by * bx;
     let got = out.len();
     let dst =
         crate::arena::cast_mut::<i8>(out.get_mut(..n).ok_or(Error::ShapeMismatch { expected: n, got })?)?;
-    layer.run_conv_i8(stack_q, q.input.zero_point, by, bx, Activation::Relu, dst, (by, bx))?;
+    layer.run_conv_i8(stack, q.input.zero_point, by, bx, Activation::Relu, dst, (by, bx))?;
     crate::quant::dequantize_in_place(out, n, layer.output_q()?)?;
     Ok(())
 }

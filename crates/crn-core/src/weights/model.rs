@@ -18,6 +18,7 @@ use crate::kernels::conv_transpose2d_i8::{conv_transpose2d_i8, ConvTranspose2dI8
 use crate::kernels::layernorm::{layer_norm, layer_norm_cols};
 use crate::kernels::linear::{linear, linear_cols};
 use crate::kernels::{narrow_f16, Activation};
+use crate::quant::pool::PoolQ;
 use crate::quant::residual::ResidualI8;
 use crate::quant::{QParams, Requant, RoundingRule};
 use crate::weights::blob::{Blob, Precision, Rounding};
@@ -541,6 +542,31 @@ fn tensor_name(spec: &super::manifest::LayerSpec, suffix: &str) -> Result<heaple
 pub struct ModelWeights<'a> {
     ids: heapless::Vec<LayerId, MAX_LAYERS>,
     layers: heapless::Vec<LayerW<'a>, MAX_LAYERS>,
+    /// The int8 pooling parameters (an int8 blob; `docs/int8-contract.md` §9).
+    pool: Option<PoolQ>,
+}
+
+/// Blob entries of the int8 pooling (§9): per half (image, radar) the column and `pool.bev`
+/// parameters, and `pool.requant` i32 `[2, 2]` = (M, shift) of `s_in / s_out` per half.
+pub const POOL_INPUT: [&str; 2] = ["pool.img.input", "pool.rad.input"];
+/// See [`POOL_INPUT`].
+pub const POOL_OUTPUT: [&str; 2] = ["pool.img.output", "pool.rad.output"];
+/// See [`POOL_INPUT`].
+pub const POOL_REQUANT: &str = "pool.requant";
+
+/// The int8 pooling parameters of a blob.
+fn pool_q(blob: &Blob<'_>, rule: RoundingRule) -> Result<PoolQ> {
+    let rq = blob.i32(POOL_REQUANT, &[2, 2])?;
+    let pair = |h: usize| -> Result<Requant> {
+        let (m, s) = (rq.get(2 * h).copied().unwrap_or(0), rq.get(2 * h + 1).copied().unwrap_or(0));
+        Ok(Requant::new(m, s)?)
+    };
+    Ok(PoolQ {
+        input: [blob.qparams(POOL_INPUT[0])?, blob.qparams(POOL_INPUT[1])?],
+        output: [blob.qparams(POOL_OUTPUT[0])?, blob.qparams(POOL_OUTPUT[1])?],
+        requant: [pair(0)?, pair(1)?],
+        rule,
+    })
 }
 
 impl<'a> ModelWeights<'a> {
@@ -575,7 +601,8 @@ impl<'a> ModelWeights<'a> {
             Rounding::Double => RoundingRule::DoubleRounding,
         };
         let int8 = blob.precision() == Precision::Int8;
-        Self::build(cfg, |id, spec| {
+        let pool = if int8 { Some(pool_q(blob, rule)?) } else { None };
+        let mut w = Self::build(cfg, |id, spec| {
             let (shape, rank) = spec.weight_shape();
             let shape = shape.get(..rank).ok_or(Error::WeightShape)?;
             if int8 && int8_layer(cfg, id) {
@@ -616,7 +643,14 @@ impl<'a> ModelWeights<'a> {
                 return Err(Error::WeightShape);
             }
             Ok(LayerW { id, kind: spec.kind, in_ch: spec.in_ch, out_ch: spec.out_ch, weight, bias, q: None })
-        })
+        })?;
+        w.pool = pool;
+        Ok(w)
+    }
+
+    /// The int8 pooling parameters (`None` in an f32 or f16 model).
+    pub fn pool_q(&self) -> Option<&PoolQ> {
+        self.pool.as_ref()
     }
 
     fn build(
@@ -629,7 +663,7 @@ impl<'a> ModelWeights<'a> {
             let spec = layer_spec(cfg, id);
             layers.push(layer(id, &spec)?).map_err(|_| Error::WeightShape)?;
         }
-        Ok(ModelWeights { ids, layers })
+        Ok(ModelWeights { ids, layers, pool: None })
     }
 
     /// The layer `id`.
