@@ -55,7 +55,7 @@ fn int8_fidelity_targets() {
             || ["camera.neck", "pool.bev", "temporal.bev"].contains(&row.name.as_str());
         // The int8 stage outputs handed on as grid values (and only they) have an LSB histogram
         // (camera.neck in the smallest branch step, so the others' errors count more LSBs).
-        let on_grid = ["camera.neck", "temporal.bev"].contains(&row.name.as_str());
+        let on_grid = ["camera.neck", "pool.bev", "temporal.bev"].contains(&row.name.as_str());
         assert_eq!(c.lsb.is_some(), on_grid, "{}", row.name);
         if let Some(h) = &c.lsb {
             let near: u64 = h.bins[..4].iter().sum();

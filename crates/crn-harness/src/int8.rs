@@ -503,7 +503,8 @@ pub fn layer_report_text(rows: &[LayerRow]) -> String {
 }
 
 /// The output step (LSB) of every stage tensor an int8 blob computes in int8 and hands on as
-/// its grid values: `temporal.bev` (the reduce_conv's output scale) and, when the image stream
+/// its grid values: `temporal.bev` (the reduce_conv's output scale), `pool.bev` (the smaller of
+/// its two halves' output scales) and, when the image stream
 /// is int8, `camera.neck` (the smallest of the four branches' output scales, so an error is
 /// never understated in LSBs). Empty for a float blob.
 pub fn stage_output_lsb(cfg: &ModelConfig, blob_bytes: &[u8]) -> Result<BTreeMap<String, f64>, String> {
@@ -519,6 +520,10 @@ pub fn stage_output_lsb(cfg: &ModelConfig, blob_bytes: &[u8]) -> Result<BTreeMap
         Ok(f64::from(q.scale))
     };
     out.insert("temporal.bev".to_string(), scale(LayerId::TemporalReduce)?);
+    // pool.bev: the smaller of its two halves' output steps (§9).
+    let half =
+        |name: &str| blob.qparams(name).map(|q| f64::from(q.scale)).map_err(|e| format!("{name}: {e}"));
+    out.insert("pool.bev".to_string(), half(POOL_OUTPUT[0])?.min(half(POOL_OUTPUT[1])?));
     if int8_layer(cfg, LayerId::ImgStem) {
         let mut lsb = f64::INFINITY;
         for branch in 0..4u8 {
