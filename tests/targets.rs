@@ -19,7 +19,6 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use crn_core::pipeline::{Stage, StageRange};
-use crn_core::plan::plan;
 use crn_harness::fixture::{fixture_with, host_crcs, parse_fw_config, precision_name};
 use serde_json::{json, Value};
 
@@ -432,7 +431,7 @@ fn check(m: &Manifest, config: &str, plugin: Option<&Path>, results: &Path) -> V
             fail(format!("banner {k}={:?}, expected {want}", proto.banner.get(k)));
         }
     }
-    let arena = plan(cfg).arena_bytes as u64;
+    let arena = crn_core::plan::plan_for(cfg, precision).arena_bytes as u64;
     if proto.arena_bytes != Some(arena) {
         fail(format!("ARENA bytes={:?}, the plan says {arena}", proto.arena_bytes));
     }

@@ -47,7 +47,10 @@ fn main() {
          /// The last stage run (`CRN_FW_TO`).\n\
          pub const TO: crn_core::pipeline::Stage = crn_core::pipeline::Stage::{to:?};\n\
          /// The blob's precision (`CRN_FW_CONFIG` suffix `@f16` / `@int8`).\n\
-         pub const PRECISION: &str = {precision_name:?};\n"
+         pub const PRECISION: &str = {precision_name:?};\n\
+         /// The blob's precision, which decides the arena plan.\n\
+         pub const BLOB_PRECISION: crn_core::weights::blob::Precision = \
+         crn_core::weights::blob::Precision::{precision:?};\n"
     );
     fs::write(out.join("config.rs"), config_rs).expect("write config.rs");
 

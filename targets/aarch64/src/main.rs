@@ -34,7 +34,7 @@ use crn_core::input::{CameraCalib, RadarPoint};
 use crn_core::pipeline::{
     CrcObserver, Engine, FrameInputs, ImageInput, Observer, Stage, StageRange, TensorName, STAGES,
 };
-use crn_core::plan::plan;
+use crn_core::plan::plan_for;
 use crn_core::stages::decode::Detection;
 
 use config::CFG;
@@ -161,7 +161,7 @@ impl core::fmt::Display for Failure {
 fn run(arena: &'static mut [u8]) -> u32 {
     let mut out = Uart;
     let _ = writeln!(out, "CRN-FW target=aarch64 config={} precision={}", CFG.name, config::PRECISION);
-    let _ = writeln!(out, "ARENA bytes={}", plan(&CFG).arena_bytes);
+    let _ = writeln!(out, "ARENA bytes={}", plan_for(&CFG, config::BLOB_PRECISION).arena_bytes);
     match frame(arena, &mut out) {
         Ok(()) => {
             let (used, total) = rt::stack_used();

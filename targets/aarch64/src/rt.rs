@@ -12,9 +12,9 @@ use core::arch::{asm, global_asm};
 use core::fmt;
 use core::ptr::{addr_of, addr_of_mut};
 
-use crn_core::plan::plan;
+use crn_core::plan::plan_for;
 
-use crate::config::CFG;
+use crate::config::{self, CFG};
 
 /// Word painted over the whole stack before Rust runs; [`stack_used`] finds the deepest word
 /// that was overwritten.
@@ -95,9 +95,9 @@ __crn_exception:
 
 /// The arena, sized by the const plan; 64-byte aligned as [`crn_core::arena::Arena`] requires.
 #[repr(C, align(64))]
-struct ArenaStorage([u8; plan(&CFG).arena_bytes]);
+struct ArenaStorage([u8; plan_for(&CFG, config::BLOB_PRECISION).arena_bytes]);
 
-static mut ARENA: ArenaStorage = ArenaStorage([0; plan(&CFG).arena_bytes]);
+static mut ARENA: ArenaStorage = ArenaStorage([0; plan_for(&CFG, config::BLOB_PRECISION).arena_bytes]);
 
 /// Called once by `_start` with the stack set up, `.bss` zeroed and FP enabled.
 #[no_mangle]

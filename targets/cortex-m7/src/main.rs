@@ -31,7 +31,7 @@ use cortex_m_rt::entry;
 use crn_core::config::MAX_CAMERAS;
 use crn_core::input::{CameraCalib, RadarPoint};
 use crn_core::pipeline::{CrcObserver, Engine, FrameInputs, Observer, Stage, StageRange, TensorName};
-use crn_core::plan::{plan, Plan};
+use crn_core::plan::{plan_for, Plan};
 use crn_core::stages::decode::Detection;
 use static_cell::ConstStaticCell;
 
@@ -45,8 +45,8 @@ use config::{CFG, CONFIG_NAME};
 /// Name printed in the banner (the directory under `targets/`).
 const TARGET: &str = "cortex-m7";
 
-/// The arena layout of the embedded configuration, computed at compile time.
-const PLAN: Plan = plan(&CFG);
+/// The arena layout of the embedded configuration and blob precision, computed at compile time.
+const PLAN: Plan = plan_for(&CFG, config::BLOB_PRECISION);
 
 /// Bytes aligned to 64, the strictest alignment anything here needs (arena: 64, weight blob:
 /// 16, f32 data: 4).
