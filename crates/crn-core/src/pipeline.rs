@@ -793,7 +793,7 @@ impl<'w, 'a> Engine<'w, 'a> {
             // Camera stream.
             if range.runs(Stage::Camera) {
                 obs.stage_begin(Stage::Camera, Some(n));
-                camera::run(&cfg, &self.weights, &mut self.arena)?;
+                camera::run(&cfg, &self.weights, &mut self.arena, obs)?;
                 obs.stage_end(Stage::Camera, Some(n));
                 self.observe(obs, Stage::Camera, n)?;
             } else {

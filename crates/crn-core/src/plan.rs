@@ -903,10 +903,16 @@ pub const INT8_HEAD_BUFFERS: [BufferId; 7] = [
 pub const INT8_IMAGE_BUFFERS: [BufferId; 4] =
     [BufferId::ImgStem, BufferId::ImgA, BufferId::ImgB, BufferId::ImgD];
 
+/// DepthNet's buffers that hold one int8 value per element in an int8 model
+/// (`stages::camera::run_i8`: the block input and output, conv1's output and the int8 depth
+/// logits); `camera.act_c` holds the quantized `camera.neck` and then conv2's i32 accumulators
+/// there, so it lives from `CamReduce` on.
+pub const INT8_CAMERA_BUFFERS: [BufferId; 2] = [BufferId::CamA, BufferId::CamB];
+
 /// The buffers of `cfg` with the element types a weight blob of `precision` runs with:
 /// - int8: the head's activations ([`INT8_HEAD_BUFFERS`]) are i8 and `head.tmp_b` i32
-///   (`docs/int8-contract.md` §14), `temporal.stack_q` holds the quantized stack; every other
-///   buffer as in f32 (the stages before temporal fusion run f16 in an int8 model);
+///   (`docs/int8-contract.md` §14), DepthNet's ([`INT8_CAMERA_BUFFERS`]) i8 and `camera.act_c`
+///   i32 (§17), `temporal.stack_q` holds the quantized stack; every other buffer as in f32;
 /// - f32 and f16: `head.input_q` and `temporal.stack_q` are empty (f16 values still occupy f32
 ///   slots, so the f16 buffers are the f32 ones).
 pub const fn buffers_for(cfg: &ModelConfig, precision: Precision) -> [BufferSpec; BUFFER_COUNT] {
@@ -919,6 +925,13 @@ pub const fn buffers_for(cfg: &ModelConfig, precision: Precision) -> [BufferSpec
                 i += 1;
             }
             specs[BufferId::HeadTmpB as usize].dtype = DType::I32;
+            i = 0;
+            while i < INT8_CAMERA_BUFFERS.len() {
+                specs[INT8_CAMERA_BUFFERS[i] as usize].dtype = DType::I8;
+                i += 1;
+            }
+            specs[BufferId::CamC as usize].dtype = DType::I32;
+            specs[BufferId::CamC as usize].first = Step::CamReduce;
             if crate::weights::model::int8_image(cfg) {
                 let mut i = 0;
                 while i < INT8_IMAGE_BUFFERS.len() {

@@ -18,11 +18,12 @@ use crate::calibration::{qparams_from_range, CalibrationFile};
 use crate::checkpoint::{fold, BlobWriter};
 use crate::TensorMap;
 use crn_core::quant::residual::residual_multipliers;
+use crn_core::quant::tables::ExpTable;
 use crn_core::quant::{QParams, WeightScales};
 use crn_core::stages::head::{add_name, layer_name};
 use crn_core::weights::blob::{DType, Precision, Quant, Rounding};
 use crn_core::weights::manifest::{layer_ids, layer_spec, LayerId, LayerKind};
-use crn_core::weights::model::{acc_output_layer, int8_layer};
+use crn_core::weights::model::{acc_output_layer, int8_layer, real_output_layer};
 use crn_core::ModelConfig;
 use std::collections::BTreeMap;
 
@@ -80,6 +81,17 @@ pub fn input_key(cfg: &ModelConfig, id: LayerId) -> String {
             layer_name(cfg, LayerId::ImgBlock { layer, block, conv: conv - 1 }).to_string()
         }
         LayerId::ImgNeck { branch } => image_layer_out(cfg, branch),
+        // DepthNet (§17): the reduce_conv quantizes camera.neck at the stage boundary.
+        LayerId::DepthReduce => "camera.neck".to_string(),
+        LayerId::DepthContextConv | LayerId::DepthBlock { block: 0, conv: 0 } => {
+            layer_name(cfg, LayerId::DepthReduce).to_string()
+        }
+        LayerId::DepthContextOut => layer_name(cfg, LayerId::DepthContextConv).to_string(),
+        LayerId::DepthBlock { block, conv: 0 } => depth_block_out(cfg, block - 1),
+        LayerId::DepthBlock { block, .. } => {
+            layer_name(cfg, LayerId::DepthBlock { block, conv: 0 }).to_string()
+        }
+        LayerId::DepthOut => depth_block_out(cfg, 2),
         other => layer_spec(cfg, other).name.to_string(),
     }
 }
@@ -100,8 +112,14 @@ pub fn identity_key(cfg: &ModelConfig, id: LayerId) -> String {
             layer_name(cfg, LayerId::ImgDownsample { layer }).to_string()
         }
         LayerId::ImgBlock { layer, block, .. } => input_key(cfg, LayerId::ImgBlock { layer, block, conv: 0 }),
+        LayerId::DepthBlock { block, .. } => input_key(cfg, LayerId::DepthBlock { block, conv: 0 }),
         other => input_key(cfg, other),
     }
+}
+
+/// The output of DepthNet BasicBlock `block` (its residual sum), a calibration key.
+fn depth_block_out(cfg: &ModelConfig, block: u8) -> String {
+    add_name(cfg, LayerId::DepthBlock { block, conv: 1 }).to_string()
 }
 
 /// The output of image block `(layer, block)` (its residual sum), a calibration key.
@@ -236,7 +254,7 @@ pub fn write_int8(
         let input = get(&input_key(cfg, id))?;
         // Accumulator-output layers (§15: real outputs; §16: fused with the residual sum) have
         // no output parameters of their own.
-        let real = matches!(id, LayerId::HeadTaskOut { .. });
+        let real = real_output_layer(id);
         let output = if acc_output_layer(cfg, id) { input } else { get(&output_key(cfg, id))? };
         // Output-channel axis and elements per (input, output) channel pair.
         let (axis, kk) = match spec.kind {
@@ -309,6 +327,13 @@ pub fn write_int8(
                 .map_err(e)?;
         }
         w.push(&bname, DType::I32, &[spec.out_ch], Quant::None, bq).map_err(e)?;
+        if id == LayerId::DepthOut {
+            // §17: the depth softmax's exponential table for the logits' scale (§6).
+            let table =
+                ExpTable::build(output.scale).map_err(|err| format!("{}: exp table {err:?}", spec.name))?;
+            let data = table.entries.iter().flat_map(|&v| v.to_le_bytes()).collect();
+            w.push(&format!("{}.exp", spec.name), DType::I32, &[256], Quant::None, data).map_err(e)?;
+        }
         let act = if real || fused {
             vec![(".input", input)]
         } else {

@@ -156,6 +156,27 @@ impl ExpTable {
         }
         Ok(ExpTable { entries })
     }
+
+    /// Target side: the table stored in a blob (i32 `[256]`). Checked: `entries[0] = 2^22`,
+    /// every entry in `[0, 2^22]` and non-increasing (what [`ExpTable::build`] writes, and
+    /// what keeps [`softmax_q15`]'s row sum below 2^32); otherwise [`QuantError::TableParam`].
+    pub fn from_entries(stored: &[i32]) -> Result<Self> {
+        check_len(256, stored.len())?;
+        let mut entries = [0u32; 256];
+        let mut prev = 1i64 << EXP_FRAC;
+        if stored.first().map(|&e| i64::from(e)) != Some(prev) {
+            return Err(QuantError::TableParam);
+        }
+        for (e, &v) in entries.iter_mut().zip(stored) {
+            let v = i64::from(v);
+            if !(0..=prev).contains(&v) {
+                return Err(QuantError::TableParam);
+            }
+            prev = v;
+            *e = v as u32;
+        }
+        Ok(ExpTable { entries })
+    }
 }
 
 /// Target: softmax of one row of int8 logits into Q0.15 probabilities (`out[i]/2^15`).

@@ -12,19 +12,47 @@
 //!
 //! Every conv is the engine kernel (`kernels::conv2d`): bias first, then increasing
 //! (ic, ky, kx), no FMA; the softmax is `kernels::activation::softmax_channels_inplace`.
+//! In an int8 model: [`run_i8`] (`docs/int8-contract.md` §17).
 
-use crate::arena::Arena;
+use crate::arena::{cast, cast_mut, Arena};
 use crate::config::ModelConfig;
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::kernels::activation::{add_relu_inplace, softmax_channels_inplace};
 use crate::kernels::{check_len, Activation};
+use crate::pipeline::Observer;
 use crate::plan::BufferId;
+use crate::quant::residual::residual_relu_i8;
+use crate::quant::tables::{softmax_q15, ExpTable, SOFTMAX_MAX_LEN, SOFTMAX_OUT_FRAC};
+use crate::quant::QParams;
+use crate::stages::head::{add_name, layer_name, quantize_into};
 use crate::weights::manifest::LayerId;
 use crate::weights::ModelWeights;
 
+/// Hands a layer output (or, with `sum`, the residual sum after it) to the observer when it
+/// asks for layer outputs (calibration).
+fn observe(cfg: &ModelConfig, obs: &mut dyn Observer, id: LayerId, sum: bool, data: &[f32]) {
+    if obs.wants_layers() {
+        let name = if sum { add_name(cfg, id) } else { layer_name(cfg, id) };
+        obs.layer_output(&name, data);
+    }
+}
+
+/// Hands an int8 layer output and its parameters to the observer when it asks for layer outputs.
+fn observe_i8(cfg: &ModelConfig, obs: &mut dyn Observer, id: LayerId, sum: bool, data: &[i8], q: QParams) {
+    if obs.wants_layers() {
+        let name = if sum { add_name(cfg, id) } else { layer_name(cfg, id) };
+        obs.layer_output_i8(&name, data, q);
+    }
+}
+
 /// Runs DepthNet for one camera on `CameraNeck`: writes `CameraContext` (C × H × W) and
-/// `CameraDepth` (D × H × W softmax probabilities).
-pub fn run(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena) -> Result<()> {
+/// `CameraDepth` (D × H × W softmax probabilities). In an int8 model: [`run_i8`]. For
+/// calibration, every layer output, residual sum and the depth logits go to
+/// [`Observer::layer_output`] (names: `stages::head::layer_name`, `add_name`).
+pub fn run(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena, obs: &mut dyn Observer) -> Result<()> {
+    if w.layer(LayerId::DepthReduce)?.q.is_some() {
+        return run_i8(cfg, w, arena, obs);
+    }
     let (h, wd) = (cfg.feat_h(), cfg.feat_w());
     let hw = (h, wd);
 
@@ -33,11 +61,13 @@ pub fn run(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena) -> Result<()>
         let [neck, a] = arena.f32s([BufferId::CameraNeck, BufferId::CamA])?;
         check_len(cfg.neck_channels * h * wd, neck.len())?;
         w.layer(LayerId::DepthReduce)?.run_conv(neck, h, wd, Activation::Relu, a, hw)?;
+        observe(cfg, obs, LayerId::DepthReduce, false, a);
     }
     // CamContext.
     {
         let [a, b, ctx] = arena.f32s([BufferId::CamA, BufferId::CamB, BufferId::CameraContext])?;
         w.layer(LayerId::DepthContextConv)?.run_conv(a, h, wd, Activation::Relu, b, hw)?;
+        observe(cfg, obs, LayerId::DepthContextConv, false, b);
         w.layer(LayerId::DepthContextOut)?.run_conv(b, h, wd, Activation::None, ctx, hw)?;
     }
     // CamDepth. Block k reads x, writes conv1 into `t`, conv2 into `y`, then y = relu(y + x);
@@ -45,25 +75,16 @@ pub fn run(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena) -> Result<()>
     {
         let [a, b, c, depth] =
             arena.f32s([BufferId::CamA, BufferId::CamB, BufferId::CamC, BufferId::CameraDepth])?;
-        let block = |k: u8, x: &[f32], t: &mut [f32], y: &mut [f32]| -> Result<()> {
-            w.layer(LayerId::DepthBlock { block: k, conv: 0 })?.run_conv(
-                x,
-                h,
-                wd,
-                Activation::Relu,
-                t,
-                hw,
-            )?;
-            w.layer(LayerId::DepthBlock { block: k, conv: 1 })?.run_conv(
-                t,
-                h,
-                wd,
-                Activation::None,
-                y,
-                hw,
-            )?;
+        let mut block = |k: u8, x: &[f32], t: &mut [f32], y: &mut [f32]| -> Result<()> {
+            let c0 = LayerId::DepthBlock { block: k, conv: 0 };
+            let c1 = LayerId::DepthBlock { block: k, conv: 1 };
+            w.layer(c0)?.run_conv(x, h, wd, Activation::Relu, t, hw)?;
+            observe(cfg, obs, c0, false, t);
+            w.layer(c1)?.run_conv(t, h, wd, Activation::None, y, hw)?;
+            observe(cfg, obs, c1, false, y);
             add_relu_inplace(y, x)?;
             w.narrow(y);
+            observe(cfg, obs, c1, true, y);
             Ok(())
         };
         block(0, a, b, c)?;
@@ -71,10 +92,133 @@ pub fn run(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena) -> Result<()>
         block(2, a, b, c)?;
         // f16 model: the logits stay f32 into the softmax (fused); the probabilities are stored.
         w.layer(LayerId::DepthOut)?.run_conv_unrounded(c, h, wd, Activation::None, depth, hw)?;
+        observe(cfg, obs, LayerId::DepthOut, false, depth);
         softmax_channels_inplace(depth, cfg.depth_bins, h * wd)?;
         w.narrow(depth);
     }
     Ok(())
+}
+
+/// The int8 DepthNet (`docs/int8-contract.md` §17). `camera.neck` (f32 values) is quantized
+/// once with DepthReduce's input parameters (f64 division, `QParams::quantize`) into the
+/// first bytes of `CamC`; then, with fixed buffer roles (`CamA` the block input and output,
+/// `CamB` conv1's output, `CamC` conv2's i32 accumulators):
+/// - reduce_conv and context_conv requantized with ReLU (`CamA`, `CamB`);
+/// - context output conv to real values from its accumulators (§15) → `camera.context`;
+/// - each BasicBlock: conv1 requantized with ReLU, conv2's accumulators fused with the
+///   residual sum (§16), the sum written over the block input in `CamA`;
+/// - the depth logits requantized to int8 (into `CamB`), and the integer softmax over the
+///   D bins of each pixel ([`depth_softmax_q15`]): `camera.depth` = the Q0.15 probability
+///   `p / 2^15` (exact in f32).
+pub fn run_i8(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena, obs: &mut dyn Observer) -> Result<()> {
+    let (h, wd) = (cfg.feat_h(), cfg.feat_w());
+    let hw = (h, wd);
+    let px = h * wd;
+    let mid = cfg.depth_mid_channels;
+    let act_len = mid * px;
+    let reduce = w.layer(LayerId::DepthReduce)?;
+    let reduce_in = reduce.int8()?.input;
+    {
+        let [neck, a, c] = arena.views([BufferId::CameraNeck, BufferId::CamA, BufferId::CamC])?;
+        let n = cfg.neck_channels * px;
+        let neck = cast::<f32>(neck)?;
+        check_len(n, neck.len())?;
+        let xq = i8s(c, n)?;
+        quantize_into(neck, reduce_in, xq)?;
+        let a = i8s(a, act_len)?;
+        reduce.run_conv_i8(xq, reduce_in.zero_point, h, wd, Activation::Relu, a, hw)?;
+        observe_i8(cfg, obs, LayerId::DepthReduce, false, a, reduce.output_q()?);
+    }
+    let mut x_zp = reduce.output_q()?.zero_point;
+    {
+        let [a, b, ctx] = arena.views([BufferId::CamA, BufferId::CamB, BufferId::CameraContext])?;
+        let (a, b) = (i8s(a, act_len)?, i8s(b, act_len)?);
+        let conv = w.layer(LayerId::DepthContextConv)?;
+        conv.run_conv_i8(a, x_zp, h, wd, Activation::Relu, b, hw)?;
+        observe_i8(cfg, obs, LayerId::DepthContextConv, false, b, conv.output_q()?);
+        let n = cfg.context_channels * px;
+        let ctx = cast_mut::<f32>(ctx)?;
+        let got = ctx.len();
+        let ctx = ctx.get_mut(..n).ok_or(Error::ShapeMismatch { expected: n, got })?;
+        w.layer(LayerId::DepthContextOut)?.run_conv_i8_real(b, conv.output_q()?.zero_point, hw, ctx, hw)?;
+    }
+    for k in 0..3u8 {
+        let (id0, id1) =
+            (LayerId::DepthBlock { block: k, conv: 0 }, LayerId::DepthBlock { block: k, conv: 1 });
+        let (c0, c1) = (w.layer(id0)?, w.layer(id1)?);
+        let [a, b, c] = arena.views([BufferId::CamA, BufferId::CamB, BufferId::CamC])?;
+        let (x, t) = (i8s(a, act_len)?, i8s(b, act_len)?);
+        c0.run_conv_i8(x, x_zp, h, wd, Activation::Relu, t, hw)?;
+        observe_i8(cfg, obs, id0, false, t, c0.output_q()?);
+        let got = c.len();
+        let acc = cast_mut::<i32>(
+            c.get_mut(..4 * act_len).ok_or(Error::ShapeMismatch { expected: 4 * act_len, got })?,
+        )?;
+        c1.run_conv_i8_acc(t, c0.output_q()?.zero_point, hw, acc, hw)?;
+        let (res, res_q) = c1.int8()?.residual.ok_or(Error::WeightMissing)?;
+        if res.identity_zero_point != x_zp {
+            return Err(Error::QuantChain);
+        }
+        residual_relu_i8(&res, acc, x, px)?;
+        observe_i8(cfg, obs, id1, true, x, res_q);
+        x_zp = res.output_zero_point;
+    }
+    {
+        let out = w.layer(LayerId::DepthOut)?;
+        let [a, b, depth] = arena.views([BufferId::CamA, BufferId::CamB, BufferId::CameraDepth])?;
+        let d = cfg.depth_bins;
+        let logits = i8s(b, d * px)?;
+        out.run_conv_i8(i8s(a, act_len)?, x_zp, h, wd, Activation::None, logits, hw)?;
+        observe_i8(cfg, obs, LayerId::DepthOut, false, logits, out.output_q()?);
+        let table = ExpTable::from_entries(out.int8()?.exp)?;
+        let depth = cast_mut::<f32>(depth)?;
+        let got = depth.len();
+        let depth = depth.get_mut(..d * px).ok_or(Error::ShapeMismatch { expected: d * px, got })?;
+        depth_softmax_q15(logits, d, px, &table, depth)?;
+    }
+    Ok(())
+}
+
+/// The integer depth softmax (`docs/int8-contract.md` §17): for each of the `pixels` columns of
+/// the channel-major int8 logits (`bins × pixels`), [`softmax_q15`] over its `bins` values
+/// (max-subtract, table, u32 sum, one u64 reciprocal, Q0.15), written to `out` as the f32
+/// value `p / 2^15` (exact: `p ≤ 2^15`). `bins` in `1..=SOFTMAX_MAX_LEN`
+/// ([`crate::quant::QuantError::TableParam`] otherwise).
+pub fn depth_softmax_q15(
+    logits: &[i8],
+    bins: usize,
+    pixels: usize,
+    table: &ExpTable,
+    out: &mut [f32],
+) -> Result<()> {
+    let n = bins.checked_mul(pixels).ok_or(Error::ShapeMismatch { expected: usize::MAX, got: 0 })?;
+    check_len(n, logits.len())?;
+    check_len(n, out.len())?;
+    let mut row = [0i8; SOFTMAX_MAX_LEN];
+    let mut p = [0u16; SOFTMAX_MAX_LEN];
+    let (row, p) = match (row.get_mut(..bins), p.get_mut(..bins)) {
+        (Some(r), Some(p)) if bins > 0 => (r, p),
+        _ => return Err(crate::quant::QuantError::TableParam.into()),
+    };
+    let unit = 1.0 / (1u32 << SOFTMAX_OUT_FRAC) as f32;
+    for i in 0..pixels {
+        for (k, v) in row.iter_mut().enumerate() {
+            *v = logits.get(k * pixels + i).copied().unwrap_or(0);
+        }
+        softmax_q15(row, table, p)?;
+        for (k, &v) in p.iter().enumerate() {
+            if let Some(o) = out.get_mut(k * pixels + i) {
+                *o = f32::from(v) * unit;
+            }
+        }
+    }
+    Ok(())
+}
+
+/// The first `n` bytes of a planned buffer as i8.
+fn i8s(buf: &mut [u8], n: usize) -> Result<&mut [i8]> {
+    let len = buf.len();
+    cast_mut::<i8>(buf.get_mut(..n).ok_or(Error::ShapeMismatch { expected: n, got: len })?)
 }
 
 #[cfg(test)]
@@ -156,7 +300,7 @@ mod tests {
         let mut mem = AlignedBytes::for_config(cfg);
         let mut arena = mem.arena(cfg);
         arena.f32(BufferId::CameraNeck).unwrap().copy_from_slice(&neck);
-        run(cfg, &w, &mut arena).unwrap();
+        run(cfg, &w, &mut arena, &mut crate::pipeline::NoObserver).unwrap();
         let (ctx, depth) = outputs(&mut arena);
         let (ctx_ref, depth_ref) = depthnet_spec(cfg, &w, &neck);
         let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
@@ -177,7 +321,7 @@ mod tests {
             let mut mem = AlignedBytes::for_config(cfg);
             let mut arena = mem.arena(cfg);
             arena.f32(BufferId::CameraNeck).unwrap().copy_from_slice(neck);
-            run(cfg, &w, &mut arena).unwrap();
+            run(cfg, &w, &mut arena, &mut crate::pipeline::NoObserver).unwrap();
             let (ctx, depth) = outputs(&mut arena);
             assert!(ctx.iter().chain(&depth).all(|v| v.is_finite()));
             let mut worst = 0.0f32;

@@ -121,6 +121,10 @@ pub struct LayerQ<'a> {
     /// The residual sum fused with this layer's accumulators (head BasicBlock conv2:
     /// `<name>.add`, §16) and the parameters of its output (`<name>.add.output`).
     pub residual: Option<(ResidualI8<'a>, QParams)>,
+    /// The exponential table of the softmax that reads this layer's int8 output (DepthNet's
+    /// depth logits: `<name>.exp`, i32 `[256]`, Q0.22, §6 and §17; checked when used by
+    /// [`crate::quant::tables::ExpTable::from_entries`]); empty otherwise.
+    pub exp: &'a [i32],
 }
 
 /// Words of the stack scratch the Cortex-M DSP convolution gets (16 KiB; a layer that needs
@@ -466,9 +470,9 @@ pub const fn int8_image(cfg: &ModelConfig) -> bool {
 }
 
 /// True for the layers an int8 blob of `cfg` stores in int8: the image backbone and neck of a
-/// ResNet-18 configuration (`Img*`), temporal fusion's reduce_conv and the BEV trunk, neck and
-/// CenterHead (every `Head*` layer); the other stages of an int8 model run f16
-/// (`docs/int8-contract.md` §14).
+/// ResNet-18 configuration (`Img*`), DepthNet (every `Depth*` layer, §17), temporal fusion's
+/// reduce_conv and the BEV trunk, neck and CenterHead (every `Head*` layer); the other stages
+/// of an int8 model run f16 (`docs/int8-contract.md` §14).
 pub const fn int8_layer(cfg: &ModelConfig, id: LayerId) -> bool {
     let image = int8_image(cfg)
         && matches!(
@@ -489,7 +493,19 @@ pub const fn int8_layer(cfg: &ModelConfig, id: LayerId) -> bool {
                 | LayerId::HeadTaskConv { .. }
                 | LayerId::HeadTaskOut { .. }
                 | LayerId::TemporalReduce
+                | LayerId::DepthReduce
+                | LayerId::DepthContextConv
+                | LayerId::DepthContextOut
+                | LayerId::DepthBlock { .. }
+                | LayerId::DepthOut
         )
+}
+
+/// True for the int8 layers whose outputs are real numbers computed from the i32 accumulators
+/// (`<layer>.scale`, `docs/int8-contract.md` §15): the head's task output convs (read by the
+/// f32 decoder) and DepthNet's context output conv (`camera.context`, read by the f16 RVT).
+pub const fn real_output_layer(id: LayerId) -> bool {
+    matches!(id, LayerId::HeadTaskOut { .. } | LayerId::DepthContextOut)
 }
 
 /// The fused residual sum `<layer>.add`: i32 `[4 + out_ch]` = (identity zero point, B,
@@ -514,13 +530,16 @@ fn residual<'a>(blob: &Blob<'a>, spec: &super::manifest::LayerSpec) -> Result<(R
     Ok((r, out))
 }
 
-/// True for the int8 layers whose i32 accumulators are not requantized to int8: the head's
-/// task output convs (real outputs for the f32 decoder, `docs/int8-contract.md` §15) and the
-/// last conv of each BasicBlock of the head trunk and the image backbone (fused with the
-/// residual sum, §16).
+/// True for the int8 layers whose i32 accumulators are not requantized to int8: the
+/// real-output layers ([`real_output_layer`], `docs/int8-contract.md` §15) and the last conv of
+/// each BasicBlock of the head trunk, the image backbone and DepthNet (fused with the residual
+/// sum, §16).
 pub const fn acc_output_layer(cfg: &ModelConfig, id: LayerId) -> bool {
     match id {
-        LayerId::HeadTaskOut { .. } | LayerId::HeadBlock { conv: 1, .. } => true,
+        LayerId::HeadTaskOut { .. }
+        | LayerId::HeadBlock { conv: 1, .. }
+        | LayerId::DepthContextOut
+        | LayerId::DepthBlock { conv: 1, .. } => true,
         LayerId::ImgBlock { conv, .. } => {
             int8_layer(cfg, id) && conv as usize + 1 == cfg.image.backbone.convs_per_block()
         }
@@ -580,7 +599,7 @@ impl<'a> ModelWeights<'a> {
             let shape = shape.get(..rank).ok_or(Error::WeightShape)?;
             if int8 && int8_layer(cfg, id) {
                 let acc = acc_output_layer(cfg, id);
-                let real = matches!(id, LayerId::HeadTaskOut { .. });
+                let real = real_output_layer(id);
                 let q = LayerQ {
                     weight: blob.i8(&tensor_name(spec, ".weight")?, shape)?,
                     bias: blob.i32(&tensor_name(spec, ".bias")?, &[spec.out_ch])?,
@@ -598,6 +617,11 @@ impl<'a> ModelWeights<'a> {
                     },
                     rule,
                     residual: if acc && !real { Some(residual(blob, spec)?) } else { None },
+                    exp: if id == LayerId::DepthOut {
+                        blob.i32(&tensor_name(spec, ".exp")?, &[256])?
+                    } else {
+                        &[]
+                    },
                 };
                 let (weight, bias) = (Wt::F32(&[]), Wt::F32(&[]));
                 return Ok(LayerW {
