@@ -42,7 +42,7 @@ fn int8_fidelity_targets() {
     let r = fidelity_report(cfg, &a, &q, FP::Int8, &seq, Comparison::EndToEnd, |_| {}).expect("report");
     println!("{}", r.to_text());
     assert!(
-        r.scenes.contains("int8 stages: image backbone and neck, temporal reduce_conv, head"),
+        r.scenes.contains("int8 stages: image backbone and neck, DepthNet, temporal reduce_conv, head"),
         "{}",
         r.scenes
     );
@@ -50,8 +50,8 @@ fn int8_fidelity_targets() {
     for row in &r.rows {
         let c = row.result.as_ref().unwrap_or_else(|e| panic!("{}: {e:?}", row.name));
         assert!(c.ref_norm > 0.0 && c.rel_l2.is_finite(), "{}", row.name);
-        let int8_stage =
-            row.name.starts_with("head.") || ["camera.neck", "temporal.bev"].contains(&row.name.as_str());
+        let int8_stage = row.name.starts_with("head.")
+            || ["camera.neck", "camera.context", "camera.depth", "temporal.bev"].contains(&row.name.as_str());
         // The int8 stage outputs handed on as grid values (and only they) have an LSB histogram
         // (camera.neck in the smallest branch step, so the others' errors count more LSBs).
         let on_grid = ["camera.neck", "temporal.bev"].contains(&row.name.as_str());
@@ -73,7 +73,8 @@ fn int8_fidelity_targets() {
         }
     }
     // The heatmap cosine target (≥ 0.99) is met; the detection target (≥ 95 % of the f32
-    // detections with score > 0.3 matched within 0.5 m) is not: measured 90.6 % (1607 / 1773).
+    // detections with score > 0.3 matched within 0.5 m) is not: measured 89.8 % (1592 / 1773;
+    // 90.6 % before DepthNet became int8, docs/int8-contract.md §17).
     // The synthetic head's sub-cell offsets span ±45 cells, so the int8 path's 3.5 % relative
     // error on head.reg moves many centres by more than 0.5 m (docs/int8-contract.md §14). The
     // test pins the miss: it fails if another target is missed, or if this one starts being met
@@ -280,21 +281,21 @@ fn golden_crcs_int8() {
 const GOLDEN_INT8: &[(&str, u32)] = &[
     ("camera.image", 0xde0e7a93),
     ("camera.neck", 0x00598e15),
-    ("camera.context", 0xd9b3cb90),
-    ("camera.depth", 0x9e957555),
+    ("camera.context", 0x1849d943),
+    ("camera.depth", 0x98a86638),
     ("radar.context", 0xfef99944),
     ("radar.occupancy", 0x780be521),
-    ("rvt.frustum", 0x335949f2),
-    ("pool.bev", 0x70e54c35),
-    ("mfa.out", 0x879da64b),
-    ("temporal.bev", 0x451aeb88),
-    ("head.heatmap", 0x469ce54b),
-    ("head.reg", 0x30092570),
-    ("head.height", 0x0af7d40c),
-    ("head.dim", 0x890824b3),
-    ("head.rot", 0xc7b53250),
-    ("head.vel", 0x55474c5c),
-    ("detections", 0x48619d51),
+    ("rvt.frustum", 0x0504a69b),
+    ("pool.bev", 0xd882fb24),
+    ("mfa.out", 0xe731dc6d),
+    ("temporal.bev", 0xd10bf0f8),
+    ("head.heatmap", 0x8f741065),
+    ("head.reg", 0x49dc611e),
+    ("head.height", 0x521bea61),
+    ("head.dim", 0x8c16ab09),
+    ("head.rot", 0xb2d54dd7),
+    ("head.vel", 0x02e8772a),
+    ("detections", 0x912d1e86),
 ];
 
 /// The per-layer report: a row for every int8 output of the head (conv2 outputs are fused into

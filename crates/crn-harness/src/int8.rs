@@ -23,12 +23,15 @@ use crn_core::quant::{QParams, WeightScales};
 use crn_core::stages::head::{add_name, layer_name};
 use crn_core::weights::blob::{DType, Precision, Quant, Rounding};
 use crn_core::weights::manifest::{layer_ids, layer_spec, LayerId, LayerKind};
-use crn_core::weights::model::{acc_output_layer, int8_layer, real_output_layer};
+use crn_core::weights::model::{acc_output_layer, int8_image, int8_layer, real_output_layer};
 use crn_core::ModelConfig;
 use std::collections::BTreeMap;
 
 /// Calibration key of the neck's concatenated output (the union of the four branches).
 const NECK_UNION: &str = "(neck union)";
+/// Calibration key of the image neck's concatenated output (`camera.neck` as the union of the
+/// four branch ranges; DepthNet's reduce_conv input in a ResNet-18 configuration).
+const IMAGE_NECK_UNION: &str = "(image neck union)";
 
 /// Options of [`convert_int8`].
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -81,7 +84,10 @@ pub fn input_key(cfg: &ModelConfig, id: LayerId) -> String {
             layer_name(cfg, LayerId::ImgBlock { layer, block, conv: conv - 1 }).to_string()
         }
         LayerId::ImgNeck { branch } => image_layer_out(cfg, branch),
-        // DepthNet (§17): the reduce_conv quantizes camera.neck at the stage boundary.
+        // DepthNet (§17): the reduce_conv reads the int8 image neck's branches on their own
+        // grids (the union's scale, the others folded into its weights), or quantizes an f16
+        // camera.neck at the stage boundary.
+        LayerId::DepthReduce if int8_image(cfg) => IMAGE_NECK_UNION.to_string(),
         LayerId::DepthReduce => "camera.neck".to_string(),
         LayerId::DepthContextConv | LayerId::DepthBlock { block: 0, conv: 0 } => {
             layer_name(cfg, LayerId::DepthReduce).to_string()
@@ -148,24 +154,26 @@ pub fn output_key(cfg: &ModelConfig, id: LayerId) -> String {
 /// largest `s_b`): then `Σ w·s_b·(q − z) = s_in · Σ (w·s_b/s_in)·(q − z)` holds with one input
 /// scale, so every branch keeps its own resolution. Needs one zero point for all branches (the
 /// engine checks it; ReLU outputs calibrated from 0 all have −128).
+/// `branches` are the four branch layers, each `nc` of the `4·nc` input channels (OIHW, 3×3).
 fn fold_branch_scales(
     cfg: &ModelConfig,
     weight: &crate::Tensor,
     input: QParams,
+    branches: [LayerId; 4],
+    nc: usize,
     get: &dyn Fn(&str) -> Result<QParams, String>,
 ) -> Result<crate::Tensor, String> {
-    let nc = cfg.head.neck_channels;
     let in_ch = 4 * nc;
     let per_ic = 9;
     let mut out = weight.clone();
-    for b in 0..4u8 {
-        let q = get(&output_key(cfg, LayerId::HeadNeck { branch: b }))?;
+    for (b, &branch) in branches.iter().enumerate() {
+        let q = get(&output_key(cfg, branch))?;
         if q.zero_point != input.zero_point {
             return Err(format!("neck branch {b}: zero point {} ≠ {}", q.zero_point, input.zero_point));
         }
         let ratio = f64::from(q.scale) / f64::from(input.scale);
         for (i, v) in out.data.iter_mut().enumerate() {
-            if (i / per_ic) % in_ch / nc == b as usize {
+            if (i / per_ic) % in_ch / nc == b {
                 *v = (f64::from(*v) * ratio) as f32;
             }
         }
@@ -195,6 +203,17 @@ pub fn activation_params(
     }
     if let Some(u) = union {
         ranges.insert(NECK_UNION.to_string(), u);
+    }
+    if int8_image(cfg) {
+        let mut union: Option<(f32, f32)> = None;
+        for b in 0..4u8 {
+            let name = layer_name(cfg, LayerId::ImgNeck { branch: b }).to_string();
+            let (lo, hi) = *ranges.get(&name).ok_or_else(|| missing(&name))?;
+            union = Some(union.map_or((lo, hi), |(a, z)| (a.min(lo), z.max(hi))));
+        }
+        if let Some(u) = union {
+            ranges.insert(IMAGE_NECK_UNION.to_string(), u);
+        }
     }
     ranges
         .into_iter()
@@ -265,9 +284,17 @@ pub fn write_int8(
         let oc_of = |i: usize| if axis == 0 { i / (spec.in_ch * kk) } else { (i / kk) % spec.out_ch };
         // The shared conv reads the four neck branches, each quantized with its own scale and
         // the common zero point: the branch's scale ratio is folded into its weights.
+        // DepthNet's reduce_conv reads the image neck's four branches the same way when the
+        // image stream is int8 (§17).
         let folded_weight;
         let weight = if id == LayerId::HeadShared {
-            folded_weight = fold_branch_scales(cfg, weight, input, &get)?;
+            let branches = [0, 1, 2, 3].map(|branch| LayerId::HeadNeck { branch });
+            folded_weight = fold_branch_scales(cfg, weight, input, branches, cfg.head.neck_channels, &get)?;
+            &folded_weight
+        } else if id == LayerId::DepthReduce && int8_image(cfg) {
+            let branches = [0, 1, 2, 3].map(|branch| LayerId::ImgNeck { branch });
+            let nb = cfg.image.neck_branch_channels;
+            folded_weight = fold_branch_scales(cfg, weight, input, branches, nb, &get)?;
             &folded_weight
         } else {
             weight

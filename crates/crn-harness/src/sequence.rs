@@ -305,7 +305,7 @@ pub fn fidelity_report(
         Comparison::StageAlone => "each stage alone on the f32 inputs",
     };
     let mixed = if precision == crate::fidelity::Precision::Int8 {
-        "; int8 stages: image backbone and neck, temporal reduce_conv, head (the others run f16, docs/int8-contract.md §14)"
+        "; int8 stages: image backbone and neck, DepthNet, temporal reduce_conv, head (the others run f16, docs/int8-contract.md §14)"
     } else {
         ""
     };

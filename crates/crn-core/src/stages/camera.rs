@@ -100,8 +100,9 @@ pub fn run(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena, obs: &mut dyn
 }
 
 /// The int8 DepthNet (`docs/int8-contract.md` §17). `camera.neck` (f32 values) is quantized
-/// once with DepthReduce's input parameters (f64 division, `QParams::quantize`) into the
-/// first bytes of `CamC`; then, with fixed buffer roles (`CamA` the block input and output,
+/// once (f64 division, `QParams::quantize`: per branch with the branch's parameters when the
+/// image neck is int8, else with the reduce_conv's input parameters, [`quantize_neck`]) into
+/// the first bytes of `CamC`; then, with fixed buffer roles (`CamA` the block input and output,
 /// `CamB` conv1's output, `CamC` conv2's i32 accumulators):
 /// - reduce_conv and context_conv requantized with ReLU (`CamA`, `CamB`);
 /// - context output conv to real values from its accumulators (§15) → `camera.context`;
@@ -124,7 +125,7 @@ pub fn run_i8(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena, obs: &mut 
         let neck = cast::<f32>(neck)?;
         check_len(n, neck.len())?;
         let xq = i8s(c, n)?;
-        quantize_into(neck, reduce_in, xq)?;
+        quantize_neck(cfg, w, neck, reduce_in, xq)?;
         let a = i8s(a, act_len)?;
         reduce.run_conv_i8(xq, reduce_in.zero_point, h, wd, Activation::Relu, a, hw)?;
         observe_i8(cfg, obs, LayerId::DepthReduce, false, a, reduce.output_q()?);
@@ -175,6 +176,36 @@ pub fn run_i8(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena, obs: &mut 
         let got = depth.len();
         let depth = depth.get_mut(..d * px).ok_or(Error::ShapeMismatch { expected: d * px, got })?;
         depth_softmax_q15(logits, d, px, &table, depth)?;
+    }
+    Ok(())
+}
+
+/// DepthNet's int8 input (§17). When the image neck is int8 (its four branch layers are int8
+/// layers of the blob), each branch's slice of `camera.neck` is quantized with that branch's
+/// output parameters, which gives back its int8 values exactly (the slice holds their grid
+/// values); the branches must share the reduce_conv's input zero point ([`Error::QuantChain`]),
+/// and the converter folded their scale ratios into the reduce_conv's weights. Otherwise (an
+/// f16 neck, ResNet-50) the whole tensor is quantized with the reduce_conv's input parameters.
+fn quantize_neck(
+    cfg: &ModelConfig,
+    w: &ModelWeights,
+    neck: &[f32],
+    input: QParams,
+    out: &mut [i8],
+) -> Result<()> {
+    if w.layer(LayerId::ImgNeck { branch: 0 })?.q.is_none() {
+        return quantize_into(neck, input, out);
+    }
+    let slice = cfg.image.neck_branch_channels * cfg.feat_pixels();
+    check_len(4 * slice, neck.len())?;
+    for (branch, (x, q)) in
+        neck.chunks_exact(slice.max(1)).zip(out.chunks_exact_mut(slice.max(1))).enumerate()
+    {
+        let p = w.layer(LayerId::ImgNeck { branch: branch as u8 })?.output_q()?;
+        if p.zero_point != input.zero_point {
+            return Err(Error::QuantChain);
+        }
+        quantize_into(x, p, q)?;
     }
     Ok(())
 }
@@ -336,5 +367,125 @@ mod tests {
             }
             assert!(worst < 1e-5, "worst |Σp − 1| = {worst}");
         }
+    }
+
+    /// The Q0.15 value the contract's rule gives a row of `n` logits whose maximum has weight
+    /// `2^22` and whose sum is `sum`: `⌊(e·⌊2^53/sum⌋ + 2^37) / 2^38⌋`, written from §6.
+    fn q15(e: u64, sum: u64) -> u16 {
+        ((e * ((1u64 << 53) / sum) + (1u64 << 37)) >> 38) as u16
+    }
+
+    /// Hand-worked rows: all-equal logits (D = 70: 70·2^22 sums, r = ⌊2^31/70⌋ = 30678337,
+    /// p = ⌊30678337/2^16 + ½⌋ = 468), a tie of two maxima with the rest at weight 0 (16384
+    /// each), a saturated one-hot row (32768 and zeros), and the channel-major layout (bin k of
+    /// pixel i at `k·pixels + i`).
+    #[test]
+    fn depth_softmax_hand_worked() {
+        // Steep table: exp(−0.5·j)·2^22 rounds to 0 from j = 32 on.
+        let steep = ExpTable::build(0.5).unwrap();
+        assert_eq!(steep.entries[255], 0);
+        let (d, px) = (70, 3);
+        let mut logits = std::vec![-128i8; d * px];
+        for k in 0..d {
+            logits[k * px] = 7; // pixel 0: flat
+        }
+        logits[5 * px + 1] = 127; // pixel 1: tie of bins 5 and 69, others at weight 0
+        logits[69 * px + 1] = 127;
+        logits[3 * px + 2] = 127; // pixel 2: one hot
+        let mut out = std::vec![0.0f32; d * px];
+        depth_softmax_q15(&logits, d, px, &steep, &mut out).unwrap();
+        assert_eq!(q15(1 << 22, 70 << 22), 468);
+        for k in 0..d {
+            assert_eq!(out[k * px], 468.0 / 32768.0, "flat bin {k}");
+            let tie = if k == 5 || k == 69 { 0.5 } else { 0.0 };
+            assert_eq!(out[k * px + 1], tie, "tie bin {k}");
+            assert_eq!(out[k * px + 2], if k == 3 { 1.0 } else { 0.0 }, "one-hot bin {k}");
+        }
+        // Ties at any table: equal logits get equal probabilities, bit for bit.
+        let soft = ExpTable::build(0.01).unwrap();
+        let row: std::vec::Vec<i8> = (0..d).map(|k| [3i8, 3, -2, 9, 9][k % 5]).collect();
+        let mut p = std::vec![0.0f32; d];
+        depth_softmax_q15(&row, d, 1, &soft, &mut p).unwrap();
+        for k in 0..d {
+            assert_eq!(p[k], p[k % 5], "bin {k}");
+        }
+        let sum: u64 = row.iter().map(|&q| soft.entries[(9 - q as i32) as usize] as u64).sum();
+        assert_eq!(p[3], f32::from(q15(1 << 22, sum)) / 32768.0);
+    }
+
+    /// D = 70 (the real configurations) and D = 14 (tiny) on random logits, with 1, 8 and 77
+    /// pixels: every probability within ½ + (D + 1)/256 + 2^−16 Q0.15 LSB of the f64 softmax of
+    /// `s·q` (§6's bound), and each pixel's Q0.15 values summing to 32768 within D/2 + 1.
+    #[test]
+    fn depth_softmax_against_f64() {
+        let mut rng = Lcg(0x5eed);
+        let mut worst = 0.0f64;
+        for scale in [0.03f32, 0.0625, 0.2] {
+            let table = ExpTable::build(scale).unwrap();
+            for (d, px) in [(70usize, 1usize), (70, 8), (70, 77), (14, 77)] {
+                let logits: std::vec::Vec<i8> =
+                    rng.vec(d * px, 1.0).iter().map(|&v| (v * 127.0) as i8).collect();
+                let mut out = std::vec![0.0f32; d * px];
+                depth_softmax_q15(&logits, d, px, &table, &mut out).unwrap();
+                for i in 0..px {
+                    let max = (0..d).map(|k| logits[k * px + i]).max().unwrap() as f64;
+                    let e = |k: usize| ((logits[k * px + i] as f64 - max) * scale as f64).exp();
+                    let z: f64 = (0..d).map(e).sum();
+                    let mut sum = 0u64;
+                    for k in 0..d {
+                        let q = out[k * px + i] * 32768.0;
+                        assert_eq!(q, q.round(), "off the Q0.15 grid");
+                        sum += q as u64;
+                        let err = (q as f64 - e(k) / z * 32768.0).abs();
+                        worst = worst.max(err);
+                        assert!(err <= 0.5 + (d as f64 + 1.0) / 256.0 + 1.0 / 65536.0, "d {d} err {err}");
+                    }
+                    assert!(sum.abs_diff(32768) <= d as u64 / 2 + 1, "d {d}: Σ = {sum}");
+                }
+            }
+        }
+        std::println!("depth softmax worst error {worst:.3} LSB");
+    }
+
+    #[test]
+    fn depth_softmax_errors_are_typed() {
+        use crate::quant::QuantError;
+        let t = ExpTable::build(0.1).unwrap();
+        let mut out = [0.0f32; 4];
+        assert_eq!(depth_softmax_q15(&[], 0, 4, &t, &mut out[..0]), Err(QuantError::TableParam.into()));
+        assert!(depth_softmax_q15(&[0; 3], 2, 2, &t, &mut out).is_err());
+        assert!(depth_softmax_q15(&[0; 4], 2, 2, &t, &mut out[..3]).is_err());
+        let long = std::vec![0i8; SOFTMAX_MAX_LEN + 1];
+        let mut o = std::vec![0.0f32; SOFTMAX_MAX_LEN + 1];
+        assert_eq!(
+            depth_softmax_q15(&long, SOFTMAX_MAX_LEN + 1, 1, &t, &mut o),
+            Err(QuantError::TableParam.into())
+        );
+        assert!(depth_softmax_q15(&[0; 4], usize::MAX, 2, &t, &mut out).is_err());
+    }
+
+    /// A stored table is accepted exactly when it could be [`ExpTable::build`]'s: first entry
+    /// 2^22, entries in [0, 2^22], non-increasing, 256 of them.
+    #[test]
+    fn stored_exp_tables_are_checked() {
+        use crate::quant::QuantError;
+        let built = ExpTable::build(0.07).unwrap();
+        let stored: std::vec::Vec<i32> = built.entries.iter().map(|&e| e as i32).collect();
+        assert_eq!(ExpTable::from_entries(&stored).unwrap().entries, built.entries);
+        let bad = |f: &dyn Fn(&mut std::vec::Vec<i32>)| {
+            let mut t = stored.clone();
+            f(&mut t);
+            ExpTable::from_entries(&t).map(|_| ())
+        };
+        let param = Err(QuantError::TableParam);
+        assert_eq!(bad(&|t| t[0] = (1 << 22) - 1), param);
+        assert_eq!(bad(&|t| t[0] = 1 << 23), param);
+        assert_eq!(bad(&|t| t[200] = t[199] + 1), param);
+        assert_eq!(bad(&|t| t[255] = -1), param);
+        assert_eq!(bad(&|t| t.iter_mut().for_each(|v| *v = 1 << 22)), Ok(()));
+        assert!(bad(&|t| {
+            t.pop();
+        })
+        .is_err());
     }
 }
