@@ -116,6 +116,14 @@ fn int8_depthnet_alone_against_f32() {
         depth.iter().zip(&exact).map(|(&p, &e)| (f64::from(p) - e).abs() * 32768.0).fold(0.0, f64::max);
     println!("depth softmax vs f64 of the int8 logits: worst {worst:.3} LSB (Q0.15)");
     assert!(worst <= 0.5 + (cfg.depth_bins as f64 + 1.0) / 256.0 + 1.0 / 65536.0, "{worst}");
+    // What the int8 logit grid alone costs: the f32 logits rounded onto it, then softmaxed.
+    let p = q.int8[layer_name(cfg, LayerId::DepthOut).as_str()].2;
+    let f32_logits = &reference.f32[layer_name(cfg, LayerId::DepthOut).as_str()];
+    let rounded: Vec<f32> = f32_logits.iter().map(|&v| p.dequantize(p.quantize(v)) as f32).collect();
+    let own: Vec<f32> = softmax_f64(cfg, &rounded).iter().map(|&v| v as f32).collect();
+    let own = compare_tensor(&reference.stages["camera.depth"], &own, None).expect("compare");
+    println!("camera.depth from the f32 logits on the int8 logit grid: rel L2 {:.3e}", own.rel_l2);
+    assert!(own.rel_l2 > 1e-3, "{own:?}");
     for (name, bound_rel, bound_cos) in [("camera.depth", 4e-2, 0.9993), ("camera.context", 1e-2, 0.99995)] {
         let c = compare_tensor(&reference.stages[name], &q.stages[name], None).expect("compare");
         println!("{name:<15} rel L2 {:.3e} cosine {:.6} max abs {:.3e}", c.rel_l2, c.cosine, c.max_abs);
