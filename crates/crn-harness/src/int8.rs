@@ -204,16 +204,15 @@ pub fn activation_params(
     if let Some(u) = union {
         ranges.insert(NECK_UNION.to_string(), u);
     }
-    if int8_image(cfg) {
-        let mut union: Option<(f32, f32)> = None;
-        for b in 0..4u8 {
-            let name = layer_name(cfg, LayerId::ImgNeck { branch: b }).to_string();
-            let (lo, hi) = *ranges.get(&name).ok_or_else(|| missing(&name))?;
-            union = Some(union.map_or((lo, hi), |(a, z)| (a.min(lo), z.max(hi))));
-        }
-        if let Some(u) = union {
-            ranges.insert(IMAGE_NECK_UNION.to_string(), u);
-        }
+    // DepthNet's reduce_conv input when the image neck is int8. Without the image ranges (a
+    // calibration without --images) there is no union; the image stem's missing range is then
+    // the first error the converter reports.
+    let image_branches: Option<Vec<(f32, f32)>> = (0..4u8)
+        .map(|b| ranges.get(layer_name(cfg, LayerId::ImgNeck { branch: b }).as_str()).copied())
+        .collect();
+    if let (true, Some(b)) = (int8_image(cfg), image_branches) {
+        let u = b.iter().fold(b[0], |(a, z), &(lo, hi)| (a.min(lo), z.max(hi)));
+        ranges.insert(IMAGE_NECK_UNION.to_string(), u);
     }
     ranges
         .into_iter()

@@ -58,9 +58,16 @@ fn ranges_match_an_independent_pass_over_the_dumps() {
         .into_iter()
         .filter(|&id| crn_core::stages::head::layer_name(cfg, id).starts_with("model.head."))
         .count();
+    let depth_layers = crn_core::weights::manifest::layer_ids(cfg)
+        .into_iter()
+        .filter(|&id| {
+            crn_core::stages::head::layer_name(cfg, id).starts_with("model.backbone_img.depth_net.")
+        })
+        .count();
     // From the neck features (no --images): every head layer, the head trunk's 6 residual
-    // sums and the reduce_conv's input stack (its output is temporal.bev, a stage tensor).
-    assert_eq!(layers.len(), head_layers + 6 + 1, "{layers:?}");
+    // sums, the reduce_conv's input stack (its output is temporal.bev, a stage tensor), and
+    // every DepthNet layer but the context output (camera.context) with its 3 residual sums.
+    assert_eq!(layers.len(), head_layers + 6 + 1 + depth_layers - 1 + 3, "{layers:?}");
     assert!(layers.contains(&"temporal.stack"));
     for id in
         [crn_core::weights::manifest::LayerId::HeadStem, crn_core::weights::manifest::LayerId::HeadShared]
