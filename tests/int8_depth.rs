@@ -321,3 +321,45 @@ fn corrupted_int8_depthnet_tensors_never_panic() {
     println!("{ok} corrupted blobs ran, {err} were rejected with an error");
     assert!(err > 4, "corruption should often be caught ({err})");
 }
+
+/// `tiny` with a ResNet-50 image backbone: its neck is f16 in an int8 blob, so DepthNet
+/// quantizes `camera.neck` at the stage boundary with the reduce_conv's input parameters
+/// (calibrated on `camera.neck`, §17).
+const TINY_R50: ModelConfig = ModelConfig {
+    name: "tiny-r50",
+    image: crn_core::stages::image::ImageConfig {
+        backbone: crn_core::stages::image::Backbone::ResNet50,
+        ..TINY.image
+    },
+    ..TINY
+};
+
+/// The boundary-quantized DepthNet of an f16 neck: the image layers are float, DepthNet's are
+/// int8 with the `camera.neck` range as their input; the outputs are on their grids and close
+/// to the f32 DepthNet's (bounds as for `tiny`).
+#[test]
+fn int8_depthnet_quantizes_an_f16_neck_at_the_boundary() {
+    let cfg = &TINY_R50;
+    let necks = f32_necks(cfg, 2);
+    let q = int8_blob(cfg);
+    let aligned = checkpoint::AlignedBlob::new(&q);
+    let b = blob::Blob::parse(aligned.as_bytes(), cfg).expect("parse");
+    assert!(b.qparams(&format!("{}.output", layer_name(cfg, LayerId::ImgNeck { branch: 0 }))).is_err());
+    let input = b.qparams(&format!("{}.input", layer_name(cfg, LayerId::DepthReduce))).expect("input");
+    let x = run_depthnet(cfg, &q, &necks).expect("int8");
+    let reference = run_depthnet(cfg, &f32_blob(cfg), &necks).expect("f32");
+    // The input grid is the calibrated camera.neck range (ReLU outputs from 0; calibrated on
+    // other scenes, so it covers at least half of these scenes' maximum).
+    let lo = input.dequantize(-128) as f32;
+    let hi = input.dequantize(127) as f32;
+    let neck_max = necks.iter().flatten().fold(0.0f32, |m, &v| m.max(v));
+    assert!(lo <= 0.0 && hi > 0.5 * neck_max, "[{lo}, {hi}] vs max {neck_max}");
+    for v in &x.stages["camera.depth"] {
+        assert_eq!(v * 32768.0, (v * 32768.0).round());
+    }
+    for (name, bound_rel, bound_cos) in [("camera.depth", 4e-2, 0.9993), ("camera.context", 1e-2, 0.99995)] {
+        let c = compare_tensor(&reference.stages[name], &x.stages[name], None).expect("compare");
+        println!("tiny-r50 {name:<15} rel L2 {:.3e} cosine {:.6}", c.rel_l2, c.cosine);
+        assert!(c.rel_l2 < bound_rel && c.cosine > bound_cos && c.rel_l2 > 1e-4, "{name}: {c:?}");
+    }
+}

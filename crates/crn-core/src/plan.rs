@@ -904,8 +904,8 @@ pub const INT8_IMAGE_BUFFERS: [BufferId; 4] =
     [BufferId::ImgStem, BufferId::ImgA, BufferId::ImgB, BufferId::ImgD];
 
 /// DepthNet's buffers that hold one int8 value per element in an int8 model
-/// (`stages::camera::run_i8`: the block input and output, conv1's output and the int8 depth
-/// logits); `camera.act_c` holds the quantized `camera.neck` and then conv2's i32 accumulators
+/// (`stages::camera::run_i8`: the block input and output, conv1's output); `camera.act_c`
+/// holds the quantized `camera.neck`, then conv2's i32 accumulators, then the int8 depth logits
 /// there, so it lives from `CamReduce` on.
 pub const INT8_CAMERA_BUFFERS: [BufferId; 2] = [BufferId::CamA, BufferId::CamB];
 
@@ -1100,6 +1100,25 @@ mod tests {
                 assert_eq!(a.bytes(), 4 * b.bytes(), "{}", a.name);
             }
             assert_eq!(q.get(BufferId::HeadTmpB).spec.dtype, DType::I32);
+            // DepthNet (§17): i8 activations, i32 accumulators in camera.act_c, which also holds
+            // the quantized neck from the reduce_conv on.
+            for id in INT8_CAMERA_BUFFERS {
+                let (a, b) = (f.get(id).spec, q.get(id).spec);
+                assert_eq!(
+                    (a.dtype, b.dtype, a.bytes()),
+                    (DType::F32, DType::I8, 4 * b.bytes()),
+                    "{}",
+                    a.name
+                );
+            }
+            let c = q.get(BufferId::CamC).spec;
+            assert_eq!((c.dtype, c.first), (DType::I32, Step::CamReduce));
+            assert!(
+                cfg.neck_channels <= 4 * cfg.depth_mid_channels
+                    && cfg.depth_bins <= 4 * cfg.depth_mid_channels,
+                "{}",
+                cfg.name
+            );
             assert_eq!(f.get(BufferId::HeadInputQ).spec.bytes(), 0);
             assert_eq!(q.get(BufferId::HeadInputQ).spec.bytes(), cfg.mfa_embed * cfg.bev_cells());
             assert!(

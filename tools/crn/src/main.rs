@@ -392,7 +392,7 @@ fn cmd_plan(
             )
         })
         .collect();
-    println!("arena by precision: {} (f16 values sit in f32 slots; int8: the head only, docs/int8-contract.md §14)", side.join(", "));
+    println!("arena by precision: {} (f16 values sit in f32 slots; int8: i8 and i32 buffers of the int8 stages, docs/int8-contract.md §14)", side.join(", "));
     Ok(())
 }
 

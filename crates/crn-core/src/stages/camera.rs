@@ -108,7 +108,7 @@ pub fn run(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena, obs: &mut dyn
 /// - context output conv to real values from its accumulators (§15) → `camera.context`;
 /// - each BasicBlock: conv1 requantized with ReLU, conv2's accumulators fused with the
 ///   residual sum (§16), the sum written over the block input in `CamA`;
-/// - the depth logits requantized to int8 (into `CamB`), and the integer softmax over the
+/// - the depth logits requantized to int8 (into `CamC`), and the integer softmax over the
 ///   D bins of each pixel ([`depth_softmax_q15`]): `camera.depth` = the Q0.15 probability
 ///   `p / 2^15` (exact in f32).
 pub fn run_i8(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena, obs: &mut dyn Observer) -> Result<()> {
@@ -166,9 +166,11 @@ pub fn run_i8(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena, obs: &mut 
     }
     {
         let out = w.layer(LayerId::DepthOut)?;
-        let [a, b, depth] = arena.views([BufferId::CamA, BufferId::CamB, BufferId::CameraDepth])?;
+        // The logits go to act_c (4·mid·P bytes: room for D ≤ 4·mid bins, more than act_b's
+        // mid·P when D > mid, e.g. the 204.8 m range configuration's 280 bins).
+        let [a, c, depth] = arena.views([BufferId::CamA, BufferId::CamC, BufferId::CameraDepth])?;
         let d = cfg.depth_bins;
-        let logits = i8s(b, d * px)?;
+        let logits = i8s(c, d * px)?;
         out.run_conv_i8(i8s(a, act_len)?, x_zp, h, wd, Activation::None, logits, hw)?;
         observe_i8(cfg, obs, LayerId::DepthOut, false, logits, out.output_q()?);
         let table = ExpTable::from_entries(out.int8()?.exp)?;
