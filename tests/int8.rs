@@ -43,7 +43,9 @@ fn int8_fidelity_targets() {
     let r = fidelity_report(cfg, &a, &q, FP::Int8, &seq, Comparison::EndToEnd, |_| {}).expect("report");
     println!("{}", r.to_text());
     assert!(
-        r.scenes.contains("int8 stages: image backbone and neck, BEV pooling, temporal reduce_conv, head"),
+        r.scenes.contains(
+            "int8 stages: image backbone and neck, DepthNet, BEV pooling, temporal reduce_conv, head"
+        ),
         "{}",
         r.scenes
     );
@@ -52,7 +54,8 @@ fn int8_fidelity_targets() {
         let c = row.result.as_ref().unwrap_or_else(|e| panic!("{}: {e:?}", row.name));
         assert!(c.ref_norm > 0.0 && c.rel_l2.is_finite(), "{}", row.name);
         let int8_stage = row.name.starts_with("head.")
-            || ["camera.neck", "pool.bev", "temporal.bev"].contains(&row.name.as_str());
+            || ["camera.neck", "camera.context", "camera.depth", "pool.bev", "temporal.bev"]
+                .contains(&row.name.as_str());
         // The int8 stage outputs handed on as grid values (and only they) have an LSB histogram
         // (camera.neck in the smallest branch step, so the others' errors count more LSBs).
         let on_grid = ["camera.neck", "pool.bev", "temporal.bev"].contains(&row.name.as_str());
@@ -75,9 +78,10 @@ fn int8_fidelity_targets() {
         }
     }
     // The heatmap cosine target (≥ 0.99) is met; the detection target (≥ 95 % of the f32
-    // detections with score > 0.3 matched within 0.5 m) is not: measured 85.0 % (1507 / 1773;
-    // 90.6 % before the pooling became int8, §9). The synthetic head's sub-cell offsets span
-    // ±45 cells, so the int8 path's 5.6 % relative error on head.reg moves many centres by
+    // detections with score > 0.3 matched within 0.5 m) is not: measured 85.3 % (1513 / 1773; 90.6 % with
+    // the image backbone, temporal reduce_conv and head in int8; DepthNet (§17) and the pooling
+    // (§9) cost the rest). The synthetic head's sub-cell offsets span
+    // ±45 cells, so the int8 path's 5.7 % relative error on head.reg moves many centres by
     // more than 0.5 m (docs/int8-contract.md §14). The
     // test pins the miss: it fails if another target is missed, or if this one starts being met
     // (then the docs and the closing note must say so).
@@ -304,21 +308,21 @@ fn golden_crcs_int8() {
 const GOLDEN_INT8: &[(&str, u32)] = &[
     ("camera.image", 0xde0e7a93),
     ("camera.neck", 0x00598e15),
-    ("camera.context", 0xd9b3cb90),
-    ("camera.depth", 0x9e957555),
+    ("camera.context", 0x1849d943),
+    ("camera.depth", 0x98a86638),
     ("radar.context", 0xfef99944),
     ("radar.occupancy", 0x780be521),
-    ("rvt.frustum", 0x335949f2),
-    ("pool.bev", 0xf000d2be),
-    ("mfa.out", 0xe5573bbe),
-    ("temporal.bev", 0x71ba9374),
-    ("head.heatmap", 0x6c132392),
-    ("head.reg", 0xc20dc8e9),
-    ("head.height", 0x702f50f5),
-    ("head.dim", 0xabb90205),
-    ("head.rot", 0xeee1f0a9),
-    ("head.vel", 0xb83e2ef2),
-    ("detections", 0xf310bb0d),
+    ("rvt.frustum", 0x0504a69b),
+    ("pool.bev", 0x7cc4db8f),
+    ("mfa.out", 0x1e8d3974),
+    ("temporal.bev", 0x09b285da),
+    ("head.heatmap", 0xacd04d30),
+    ("head.reg", 0xe6dda94a),
+    ("head.height", 0xfffbf1d3),
+    ("head.dim", 0x8303ff52),
+    ("head.rot", 0x00fb63f1),
+    ("head.vel", 0x586c3fbe),
+    ("detections", 0x73ffe5b4),
 ];
 
 /// The per-layer report: a row for every int8 output of the head (conv2 outputs are fused into

@@ -893,12 +893,19 @@ pub const INT8_HEAD_BUFFERS: [BufferId; 7] = [
 pub const INT8_IMAGE_BUFFERS: [BufferId; 4] =
     [BufferId::ImgStem, BufferId::ImgA, BufferId::ImgB, BufferId::ImgD];
 
+/// DepthNet's buffers that hold one int8 value per element in an int8 model
+/// (`stages::camera::run_i8`: the block input and output, conv1's output); `camera.act_c`
+/// holds the quantized `camera.neck`, then conv2's i32 accumulators, then the int8 depth logits
+/// there, so it lives from `CamReduce` on.
+pub const INT8_CAMERA_BUFFERS: [BufferId; 2] = [BufferId::CamA, BufferId::CamB];
+
 /// The buffers of `cfg` with the element types a weight blob of `precision` runs with:
 /// - int8: the head's activations ([`INT8_HEAD_BUFFERS`]) are i8 and `head.tmp_b` i32
-///   (`docs/int8-contract.md` §14); the exact-mode feature ring and the temporal stack are i8
-///   (§9, §14); a ResNet-18 image backbone's activations ([`INT8_IMAGE_BUFFERS`]) are i8 and
-///   `image.act_c` i32; every other buffer as in f32 (those stages run f16 in an int8 model,
-///   their values in f32 slots);
+///   (`docs/int8-contract.md` §14); DepthNet's ([`INT8_CAMERA_BUFFERS`]) i8 and `camera.act_c`
+///   i32 (§17); the exact-mode feature ring and the temporal stack are i8 (§9, §14); a
+///   ResNet-18 image backbone's activations ([`INT8_IMAGE_BUFFERS`]) are i8 and `image.act_c`
+///   i32; every other buffer as in f32 (those stages run f16 in an int8 model, their values in
+///   f32 slots);
 /// - f32 and f16: `head.input_q` and `image.input_q` are empty (f16 values still occupy f32
 ///   slots, so the f16 buffers are the f32 ones).
 pub const fn buffers_for(cfg: &ModelConfig, precision: Precision) -> [BufferSpec; BUFFER_COUNT] {
@@ -913,6 +920,13 @@ pub const fn buffers_for(cfg: &ModelConfig, precision: Precision) -> [BufferSpec
             specs[BufferId::HeadTmpB as usize].dtype = DType::I32;
             specs[BufferId::TemporalRingFeatures as usize].dtype = DType::I8;
             specs[BufferId::TemporalStack as usize].dtype = DType::I8;
+            i = 0;
+            while i < INT8_CAMERA_BUFFERS.len() {
+                specs[INT8_CAMERA_BUFFERS[i] as usize].dtype = DType::I8;
+                i += 1;
+            }
+            specs[BufferId::CamC as usize].dtype = DType::I32;
+            specs[BufferId::CamC as usize].first = Step::CamReduce;
             if crate::weights::model::int8_image(cfg) {
                 let mut i = 0;
                 while i < INT8_IMAGE_BUFFERS.len() {
@@ -1080,6 +1094,25 @@ mod tests {
                 assert_eq!(a.bytes(), 4 * b.bytes(), "{}", a.name);
             }
             assert_eq!(q.get(BufferId::HeadTmpB).spec.dtype, DType::I32);
+            // DepthNet (§17): i8 activations, i32 accumulators in camera.act_c, which also holds
+            // the quantized neck from the reduce_conv on.
+            for id in INT8_CAMERA_BUFFERS {
+                let (a, b) = (f.get(id).spec, q.get(id).spec);
+                assert_eq!(
+                    (a.dtype, b.dtype, a.bytes()),
+                    (DType::F32, DType::I8, 4 * b.bytes()),
+                    "{}",
+                    a.name
+                );
+            }
+            let c = q.get(BufferId::CamC).spec;
+            assert_eq!((c.dtype, c.first), (DType::I32, Step::CamReduce));
+            assert!(
+                cfg.neck_channels <= 4 * cfg.depth_mid_channels
+                    && cfg.depth_bins <= 4 * cfg.depth_mid_channels,
+                "{}",
+                cfg.name
+            );
             assert_eq!(f.get(BufferId::HeadInputQ).spec.bytes(), 0);
             assert_eq!(q.get(BufferId::HeadInputQ).spec.bytes(), cfg.mfa_embed * cfg.bev_cells());
             assert!(

@@ -18,17 +18,23 @@ use crate::calibration::{qparams_from_range, CalibrationFile};
 use crate::checkpoint::{fold, BlobWriter};
 use crate::TensorMap;
 use crn_core::quant::residual::residual_multipliers;
+use crn_core::quant::tables::ExpTable;
 use crn_core::quant::{QParams, Requant, WeightScales};
 use crn_core::stages::head::{add_name, layer_name};
 use crn_core::stages::pool::BEV_HALF_NAMES;
 use crn_core::weights::blob::{DType, Precision, Quant, Rounding};
 use crn_core::weights::manifest::{layer_ids, layer_spec, LayerId, LayerKind};
-use crn_core::weights::model::{acc_output_layer, int8_layer, POOL_INPUT, POOL_OUTPUT, POOL_REQUANT};
+use crn_core::weights::model::{
+    acc_output_layer, int8_image, int8_layer, real_output_layer, POOL_INPUT, POOL_OUTPUT, POOL_REQUANT,
+};
 use crn_core::ModelConfig;
 use std::collections::BTreeMap;
 
 /// Calibration key of the neck's concatenated output (the union of the four branches).
 const NECK_UNION: &str = "(neck union)";
+/// Calibration key of the image neck's concatenated output (`camera.neck` as the union of the
+/// four branch ranges; DepthNet's reduce_conv input in a ResNet-18 configuration).
+const IMAGE_NECK_UNION: &str = "(image neck union)";
 
 /// Options of [`convert_int8`].
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -81,6 +87,20 @@ pub fn input_key(cfg: &ModelConfig, id: LayerId) -> String {
             layer_name(cfg, LayerId::ImgBlock { layer, block, conv: conv - 1 }).to_string()
         }
         LayerId::ImgNeck { branch } => image_layer_out(cfg, branch),
+        // DepthNet (§17): the reduce_conv reads the int8 image neck's branches on their own
+        // grids (the union's scale, the others folded into its weights), or quantizes an f16
+        // camera.neck at the stage boundary.
+        LayerId::DepthReduce if int8_image(cfg) => IMAGE_NECK_UNION.to_string(),
+        LayerId::DepthReduce => "camera.neck".to_string(),
+        LayerId::DepthContextConv | LayerId::DepthBlock { block: 0, conv: 0 } => {
+            layer_name(cfg, LayerId::DepthReduce).to_string()
+        }
+        LayerId::DepthContextOut => layer_name(cfg, LayerId::DepthContextConv).to_string(),
+        LayerId::DepthBlock { block, conv: 0 } => depth_block_out(cfg, block - 1),
+        LayerId::DepthBlock { block, .. } => {
+            layer_name(cfg, LayerId::DepthBlock { block, conv: 0 }).to_string()
+        }
+        LayerId::DepthOut => depth_block_out(cfg, 2),
         other => layer_spec(cfg, other).name.to_string(),
     }
 }
@@ -101,8 +121,14 @@ pub fn identity_key(cfg: &ModelConfig, id: LayerId) -> String {
             layer_name(cfg, LayerId::ImgDownsample { layer }).to_string()
         }
         LayerId::ImgBlock { layer, block, .. } => input_key(cfg, LayerId::ImgBlock { layer, block, conv: 0 }),
+        LayerId::DepthBlock { block, .. } => input_key(cfg, LayerId::DepthBlock { block, conv: 0 }),
         other => input_key(cfg, other),
     }
+}
+
+/// The output of DepthNet BasicBlock `block` (its residual sum), a calibration key.
+fn depth_block_out(cfg: &ModelConfig, block: u8) -> String {
+    add_name(cfg, LayerId::DepthBlock { block, conv: 1 }).to_string()
 }
 
 /// The output of image block `(layer, block)` (its residual sum), a calibration key.
@@ -131,24 +157,26 @@ pub fn output_key(cfg: &ModelConfig, id: LayerId) -> String {
 /// largest `s_b`): then `Σ w·s_b·(q − z) = s_in · Σ (w·s_b/s_in)·(q − z)` holds with one input
 /// scale, so every branch keeps its own resolution. Needs one zero point for all branches (the
 /// engine checks it; ReLU outputs calibrated from 0 all have −128).
+/// `branches` are the four branch layers, each `nc` of the `4·nc` input channels (OIHW, 3×3).
 fn fold_branch_scales(
     cfg: &ModelConfig,
     weight: &crate::Tensor,
     input: QParams,
+    branches: [LayerId; 4],
+    nc: usize,
     get: &dyn Fn(&str) -> Result<QParams, String>,
 ) -> Result<crate::Tensor, String> {
-    let nc = cfg.head.neck_channels;
     let in_ch = 4 * nc;
     let per_ic = 9;
     let mut out = weight.clone();
-    for b in 0..4u8 {
-        let q = get(&output_key(cfg, LayerId::HeadNeck { branch: b }))?;
+    for (b, &branch) in branches.iter().enumerate() {
+        let q = get(&output_key(cfg, branch))?;
         if q.zero_point != input.zero_point {
             return Err(format!("neck branch {b}: zero point {} ≠ {}", q.zero_point, input.zero_point));
         }
         let ratio = f64::from(q.scale) / f64::from(input.scale);
         for (i, v) in out.data.iter_mut().enumerate() {
-            if (i / per_ic) % in_ch / nc == b as usize {
+            if (i / per_ic) % in_ch / nc == b {
                 *v = (f64::from(*v) * ratio) as f32;
             }
         }
@@ -178,6 +206,16 @@ pub fn activation_params(
     }
     if let Some(u) = union {
         ranges.insert(NECK_UNION.to_string(), u);
+    }
+    // DepthNet's reduce_conv input when the image neck is int8. Without the image ranges (a
+    // calibration without --images) there is no union; the image stem's missing range is then
+    // the first error the converter reports.
+    let image_branches: Option<Vec<(f32, f32)>> = (0..4u8)
+        .map(|b| ranges.get(layer_name(cfg, LayerId::ImgNeck { branch: b }).as_str()).copied())
+        .collect();
+    if let (true, Some(b)) = (int8_image(cfg), image_branches) {
+        let u = b.iter().fold(b[0], |(a, z), &(lo, hi)| (a.min(lo), z.max(hi)));
+        ranges.insert(IMAGE_NECK_UNION.to_string(), u);
     }
     ranges
         .into_iter()
@@ -237,7 +275,7 @@ pub fn write_int8(
         let input = get(&input_key(cfg, id))?;
         // Accumulator-output layers (§15: real outputs; §16: fused with the residual sum) have
         // no output parameters of their own.
-        let real = matches!(id, LayerId::HeadTaskOut { .. });
+        let real = real_output_layer(id);
         let output = if acc_output_layer(cfg, id) { input } else { get(&output_key(cfg, id))? };
         // Output-channel axis and elements per (input, output) channel pair.
         let (axis, kk) = match spec.kind {
@@ -248,9 +286,17 @@ pub fn write_int8(
         let oc_of = |i: usize| if axis == 0 { i / (spec.in_ch * kk) } else { (i / kk) % spec.out_ch };
         // The shared conv reads the four neck branches, each quantized with its own scale and
         // the common zero point: the branch's scale ratio is folded into its weights.
+        // DepthNet's reduce_conv reads the image neck's four branches the same way when the
+        // image stream is int8 (§17).
         let folded_weight;
         let weight = if id == LayerId::HeadShared {
-            folded_weight = fold_branch_scales(cfg, weight, input, &get)?;
+            let branches = [0, 1, 2, 3].map(|branch| LayerId::HeadNeck { branch });
+            folded_weight = fold_branch_scales(cfg, weight, input, branches, cfg.head.neck_channels, &get)?;
+            &folded_weight
+        } else if id == LayerId::DepthReduce && int8_image(cfg) {
+            let branches = [0, 1, 2, 3].map(|branch| LayerId::ImgNeck { branch });
+            let nb = cfg.image.neck_branch_channels;
+            folded_weight = fold_branch_scales(cfg, weight, input, branches, nb, &get)?;
             &folded_weight
         } else {
             weight
@@ -310,6 +356,13 @@ pub fn write_int8(
                 .map_err(e)?;
         }
         w.push(&bname, DType::I32, &[spec.out_ch], Quant::None, bq).map_err(e)?;
+        if id == LayerId::DepthOut {
+            // §17: the depth softmax's exponential table for the logits' scale (§6).
+            let table =
+                ExpTable::build(output.scale).map_err(|err| format!("{}: exp table {err:?}", spec.name))?;
+            let data = table.entries.iter().flat_map(|&v| v.to_le_bytes()).collect();
+            w.push(&format!("{}.exp", spec.name), DType::I32, &[256], Quant::None, data).map_err(e)?;
+        }
         let act = if real || fused {
             vec![(".input", input)]
         } else {

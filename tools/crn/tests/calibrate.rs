@@ -58,10 +58,17 @@ fn ranges_match_an_independent_pass_over_the_dumps() {
         .into_iter()
         .filter(|&id| crn_core::stages::head::layer_name(cfg, id).starts_with("model.head."))
         .count();
+    let depth_layers = crn_core::weights::manifest::layer_ids(cfg)
+        .into_iter()
+        .filter(|&id| {
+            crn_core::stages::head::layer_name(cfg, id).starts_with("model.backbone_img.depth_net.")
+        })
+        .count();
     // From the neck features (no --images): every head layer, the head trunk's 6 residual
-    // sums, the two halves of pool.bev (the int8 pooling's output ranges) and the
-    // reduce_conv's input stack (its output is temporal.bev, a stage tensor).
-    assert_eq!(layers.len(), head_layers + 6 + 2 + 1, "{layers:?}");
+    // sums, the two halves of pool.bev (the int8 pooling's output ranges), the reduce_conv's
+    // input stack (its output is temporal.bev, a stage tensor), and every DepthNet layer but
+    // the context output (camera.context) with its 3 residual sums.
+    assert_eq!(layers.len(), head_layers + 6 + 2 + 1 + depth_layers - 1 + 3, "{layers:?}");
     assert!(layers.contains(&"temporal.stack"));
     // The halves' ranges are those of the dumped pool.bev's channel halves.
     let bev = &pooled["pool.bev"];
