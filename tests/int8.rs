@@ -3,10 +3,12 @@
 //! int8 fidelity targets, the integer grid of the int8 head's outputs, repeatability, the
 //! rounding-rule field, golden CRC32s and the blob consistency checks.
 //!
-//! In today's int8 model the head (trunk, neck, CenterHead) is int8 and the stages before it
-//! run f16 (`docs/int8-contract.md` §14). So `pool.bev` and `mfa.out`, two of the tensors the
-//! issue's cosine target names, carry only f16 error here; the head's own int8 error is
-//! measured by running the head alone on the f32 run's `temporal.bev`.
+//! In today's int8 model the image backbone and neck, MFA (dense, §18), the reduce_conv and the
+//! head (trunk, neck, CenterHead) are int8 and the other stages run f16
+//! (`docs/int8-contract.md` §14). So `pool.bev`, one of the tensors the cosine target
+//! names, carries the int8 backbone's error through f16 stages, `mfa.out` is int8; the head's
+//! own int8 error is measured by running the head alone on the f32 run's `temporal.bev` (MFA's
+//! alone: `tests/int8_mfa.rs`).
 
 use crn_core::config::{ModelConfig, TINY};
 use crn_core::pipeline::Stage;
@@ -42,7 +44,7 @@ fn int8_fidelity_targets() {
     let r = fidelity_report(cfg, &a, &q, FP::Int8, &seq, Comparison::EndToEnd, |_| {}).expect("report");
     println!("{}", r.to_text());
     assert!(
-        r.scenes.contains("int8 stages: image backbone and neck, temporal reduce_conv, head"),
+        r.scenes.contains("int8 stages: image backbone and neck, MFA, temporal reduce_conv, head"),
         "{}",
         r.scenes
     );
@@ -50,11 +52,11 @@ fn int8_fidelity_targets() {
     for row in &r.rows {
         let c = row.result.as_ref().unwrap_or_else(|e| panic!("{}: {e:?}", row.name));
         assert!(c.ref_norm > 0.0 && c.rel_l2.is_finite(), "{}", row.name);
-        let int8_stage =
-            row.name.starts_with("head.") || ["camera.neck", "temporal.bev"].contains(&row.name.as_str());
+        let int8_stage = row.name.starts_with("head.")
+            || ["camera.neck", "mfa.out", "temporal.bev"].contains(&row.name.as_str());
         // The int8 stage outputs handed on as grid values (and only they) have an LSB histogram
         // (camera.neck in the smallest branch step, so the others' errors count more LSBs).
-        let on_grid = ["camera.neck", "temporal.bev"].contains(&row.name.as_str());
+        let on_grid = ["camera.neck", "mfa.out", "temporal.bev"].contains(&row.name.as_str());
         assert_eq!(c.lsb.is_some(), on_grid, "{}", row.name);
         if let Some(h) = &c.lsb {
             let near: u64 = h.bins[..4].iter().sum();
@@ -62,8 +64,10 @@ fn int8_fidelity_targets() {
             assert!(h.max_lsb < 64, "{}: {h:?}", row.name);
         }
         if int8_stage {
-            // The int8 stages: far from f16's error (they ran), but close.
-            assert!(c.rel_l2 > 1e-2 && c.cosine > 0.998, "{}: {c:?}", row.name);
+            // The int8 stages: far from f16's error (they ran), but close. (With MFA int8 the
+            // head's outputs measure cosine 0.9969–0.9977, MFA's 5.7 % relative error carried
+            // through the reduce_conv and the head; before, 0.9990–0.9994.)
+            assert!(c.rel_l2 > 1e-2 && c.cosine > 0.996, "{}: {c:?}", row.name);
         } else if ["camera.image", "radar.context", "radar.occupancy"].contains(&row.name.as_str()) {
             // f16 stages with no int8 stage before them.
             assert!(c.rel_l2 < 1e-2 && c.cosine > 0.9999, "{}: {c:?}", row.name);
@@ -73,9 +77,10 @@ fn int8_fidelity_targets() {
         }
     }
     // The heatmap cosine target (≥ 0.99) is met; the detection target (≥ 95 % of the f32
-    // detections with score > 0.3 matched within 0.5 m) is not: measured 90.6 % (1607 / 1773).
-    // The synthetic head's sub-cell offsets span ±45 cells, so the int8 path's 3.5 % relative
-    // error on head.reg moves many centres by more than 0.5 m (docs/int8-contract.md §14). The
+    // detections with score > 0.3 matched within 0.5 m) is not: measured 78.1 % (1384 / 1773;
+    // 90.6 % with MFA f16). The synthetic head's sub-cell offsets span ±45 cells, so the int8
+    // path's 6.8 % relative error on head.reg (3.5 % with MFA f16) moves many centres by more
+    // than 0.5 m (docs/int8-contract.md §14, §18). The
     // test pins the miss: it fails if another target is missed, or if this one starts being met
     // (then the docs and the closing note must say so).
     let violations: Vec<String> = Thresholds::default()
@@ -86,7 +91,8 @@ fn int8_fidelity_targets() {
     assert_eq!(violations, ["detections:detection_match"]);
     let d = r.detections.as_ref().expect("detections compared");
     println!("int8 detections matched {} / {} = {:.4}", d.matched, d.total, d.ratio);
-    assert!(d.total > 1000 && d.ratio >= 0.88 && d.ratio < 0.95, "{d:?}");
+    // With MFA int8 (§18): 78.06 % (1384 / 1773); with MFA f16 it was 90.64 %.
+    assert!(d.total > 1000 && d.ratio >= 0.74 && d.ratio < 0.95, "{d:?}");
 
     // The head's own int8 error: the int8 head alone on the f32 run's temporal.bev.
     let reference = run_sequence(cfg, &a, &seq, |_| {}).expect("f32");
@@ -286,15 +292,15 @@ const GOLDEN_INT8: &[(&str, u32)] = &[
     ("radar.occupancy", 0x780be521),
     ("rvt.frustum", 0x335949f2),
     ("pool.bev", 0x70e54c35),
-    ("mfa.out", 0x879da64b),
-    ("temporal.bev", 0x451aeb88),
-    ("head.heatmap", 0x469ce54b),
-    ("head.reg", 0x30092570),
-    ("head.height", 0x0af7d40c),
-    ("head.dim", 0x890824b3),
-    ("head.rot", 0xc7b53250),
-    ("head.vel", 0x55474c5c),
-    ("detections", 0x48619d51),
+    ("mfa.out", 0x1308e1f7),
+    ("temporal.bev", 0x5df4bdfc),
+    ("head.heatmap", 0x044fe5fb),
+    ("head.reg", 0xb3d897a6),
+    ("head.height", 0xbb394045),
+    ("head.dim", 0x14c59103),
+    ("head.rot", 0x20f91e08),
+    ("head.vel", 0x22c4f542),
+    ("detections", 0xc39ec8fc),
 ];
 
 /// The per-layer report: a row for every int8 output of the head (conv2 outputs are fused into

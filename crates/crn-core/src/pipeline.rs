@@ -864,7 +864,7 @@ impl<'w, 'a> Engine<'w, 'a> {
         if range.runs(Stage::Mfa) {
             let supplied = if in_place_bev && !range.runs(Stage::Pool) { inputs.pool_bev } else { None };
             obs.stage_begin(Stage::Mfa, None);
-            mfa::run_with_bev(&cfg, &self.weights, &mut self.arena, supplied, &mut diag.mfa)?;
+            mfa::run_with_bev(&cfg, &self.weights, &mut self.arena, supplied, &mut diag.mfa, obs)?;
             obs.stage_end(Stage::Mfa, None);
             let out = self.arena.f32(BufferId::MfaOut)?;
             obs.stage_output(TensorName::MfaOut, None, out);

@@ -897,6 +897,27 @@ pub const INT8_HEAD_BUFFERS: [BufferId; 7] = [
     BufferId::HeadTaskMid,
 ];
 
+/// Dense MFA's buffers that hold one int8 value per element in an int8 model
+/// (`stages::mfa_i8`, `docs/int8-contract.md` §18): Z and the two value maps, cell-major.
+/// (`mfa.out` stays f32: the int8 query state lives in its first bytes and the stage writes
+/// its grid values.) Sparse MFA runs f16 in an int8 model and keeps its f32 buffers.
+pub const INT8_MFA_BUFFERS: [BufferId; 3] = [BufferId::MfaZ, BufferId::MfaValueImg, BufferId::MfaValueRad];
+
+/// The f32 MFA tile buffers, empty in the int8 plan of a dense configuration (the int8 MFA
+/// runs one query at a time on stack arrays).
+pub const F32_MFA_TILE_BUFFERS: [BufferId; 10] = [
+    BufferId::MfaTileIn,
+    BufferId::MfaTileX,
+    BufferId::MfaTileQp,
+    BufferId::MfaTileOffsets,
+    BufferId::MfaTileLogits,
+    BufferId::MfaTileAttn,
+    BufferId::MfaTileHidden,
+    BufferId::MfaTileStats,
+    BufferId::MfaQueryScratch,
+    BufferId::MfaProjT,
+];
+
 /// The image backbone's buffers that hold one int8 value per element in an int8 model of a
 /// ResNet-18 configuration (`stages::image::run_i8`); `image.act_c` holds the i32 accumulators
 /// of each block's last conv there.
@@ -919,6 +940,18 @@ pub const fn buffers_for(cfg: &ModelConfig, precision: Precision) -> [BufferSpec
                 i += 1;
             }
             specs[BufferId::HeadTmpB as usize].dtype = DType::I32;
+            if !cfg.mfa_sparse() {
+                let mut i = 0;
+                while i < INT8_MFA_BUFFERS.len() {
+                    specs[INT8_MFA_BUFFERS[i] as usize].dtype = DType::I8;
+                    i += 1;
+                }
+                let mut i = 0;
+                while i < F32_MFA_TILE_BUFFERS.len() {
+                    specs[F32_MFA_TILE_BUFFERS[i] as usize].shape = [0, 1, 1, 1];
+                    i += 1;
+                }
+            }
             if crate::weights::model::int8_image(cfg) {
                 let mut i = 0;
                 while i < INT8_IMAGE_BUFFERS.len() {

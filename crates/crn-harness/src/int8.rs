@@ -48,6 +48,9 @@ impl Default for Int8Options {
 /// sum) that produces it, `temporal.bev` for the stem and neck branch 0, the stack
 /// (`temporal.stack`) for the reduce_conv.
 pub fn input_key(cfg: &ModelConfig, id: LayerId) -> String {
+    if let Some(k) = crate::int8_mfa::input_key(cfg, id) {
+        return k;
+    }
     let block_out =
         |layer: u8, block: u8| add_name(cfg, LayerId::HeadBlock { layer, block, conv: 1 }).to_string();
     match id {
@@ -119,6 +122,9 @@ fn image_layer_out(cfg: &ModelConfig, layer: u8) -> String {
 
 /// The calibration key of an int8 layer's output (the reduce_conv's: `temporal.bev`).
 pub fn output_key(cfg: &ModelConfig, id: LayerId) -> String {
+    if crn_core::weights::model::int8_mfa_layer(cfg, id) {
+        return crate::int8_mfa::output_key(cfg, id);
+    }
     match id {
         LayerId::TemporalReduce => "temporal.bev".to_string(),
         _ => layer_name(cfg, id).to_string(),
@@ -178,6 +184,7 @@ pub fn activation_params(
     if let Some(u) = union {
         ranges.insert(NECK_UNION.to_string(), u);
     }
+    crate::int8_mfa::add_union(cfg, &mut ranges);
     ranges
         .into_iter()
         .map(|(name, (lo, hi))| {
@@ -231,6 +238,10 @@ pub fn write_int8(
         if !int8_layer(cfg, id) {
             w.push_f16(&wname, weight).map_err(e)?;
             w.push_f16(&bname, bias).map_err(e)?;
+            continue;
+        }
+        if crn_core::weights::model::int8_mfa_layer(cfg, id) {
+            crate::int8_mfa::write_layer(cfg, folded, id, &get, &mut w)?;
             continue;
         }
         let input = get(&input_key(cfg, id))?;
@@ -480,7 +491,8 @@ pub fn layer_report_text(rows: &[LayerRow]) -> String {
 }
 
 /// The output step (LSB) of every stage tensor an int8 blob computes in int8 and hands on as
-/// its grid values: `temporal.bev` (the reduce_conv's output scale) and, when the image stream
+/// its grid values: `temporal.bev` (the reduce_conv's output scale), `mfa.out` (dense MFA: the
+/// last LN2's output scale) and, when the image stream
 /// is int8, `camera.neck` (the smallest of the four branches' output scales, so an error is
 /// never understated in LSBs). Empty for a float blob.
 pub fn stage_output_lsb(cfg: &ModelConfig, blob_bytes: &[u8]) -> Result<BTreeMap<String, f64>, String> {
@@ -496,6 +508,11 @@ pub fn stage_output_lsb(cfg: &ModelConfig, blob_bytes: &[u8]) -> Result<BTreeMap
         Ok(f64::from(q.scale))
     };
     out.insert("temporal.bev".to_string(), scale(LayerId::TemporalReduce)?);
+    if crn_core::weights::model::int8_mfa_layer(cfg, LayerId::MfaInputProj) {
+        // The last LN2's output grid (the temporal stack's input parameters, §18).
+        let last = LayerId::MfaNorm2 { l: (cfg.mfa_layers - 1) as u8 };
+        out.insert("mfa.out".to_string(), scale(last)?);
+    }
     if int8_layer(cfg, LayerId::ImgStem) {
         let mut lsb = f64::INFINITY;
         for branch in 0..4u8 {

@@ -11,6 +11,7 @@ pub mod fixture;
 pub mod images;
 pub mod inputs;
 pub mod int8;
+pub mod int8_mfa;
 pub mod metrics;
 pub mod nuscenes;
 pub mod reference;

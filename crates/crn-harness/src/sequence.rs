@@ -304,10 +304,14 @@ pub fn fidelity_report(
         Comparison::EndToEnd => "end to end",
         Comparison::StageAlone => "each stage alone on the f32 inputs",
     };
-    let mixed = if precision == crate::fidelity::Precision::Int8 {
-        "; int8 stages: image backbone and neck, temporal reduce_conv, head (the others run f16, docs/int8-contract.md §14)"
-    } else {
-        ""
+    let mixed = match (precision, cfg.mfa_sparse()) {
+        (crate::fidelity::Precision::Int8, false) => {
+            "; int8 stages: image backbone and neck, MFA, temporal reduce_conv, head (the others run f16, docs/int8-contract.md §14, §18)"
+        }
+        (crate::fidelity::Precision::Int8, true) => {
+            "; int8 stages: image backbone and neck, temporal reduce_conv, head (sparse MFA and the others run f16, docs/int8-contract.md §14, §18)"
+        }
+        _ => "",
     };
     let scenes = format!(
         "{}, synthetic sequence seed {}, {} frames, {} → {}, {how}{mixed}",

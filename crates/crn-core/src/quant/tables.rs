@@ -396,6 +396,46 @@ pub fn layer_norm_i8(q: &[i8], eps_q: u64, affine: &LayerNormAffine<'_>, out: &m
     Ok(())
 }
 
+/// Largest magnitude of a [`layer_norm_i16`] input (symmetric 16-bit grid).
+pub const LN_I16_MAX: i32 = (1 << 15) - 1;
+
+/// Target: the int8 LayerNorm of one position whose `C ≤ 4096` inputs are on a symmetric
+/// 16-bit grid (`|q_i| ≤ 2^15 − 1`, zero point 0): the steps of [`layer_norm_i8`] with
+/// `sum = Σ q_i` (i64), `V = C·Σ q_i² − sum²` (i64, `< 2^54`), `D_i = C·q_i − sum`
+/// (`|D_i·Y| < 2^59`), then the same affine. `eps_q` is `E` for the 16-bit input scale.
+/// A value beyond `±(2^15 − 1)` is [`QuantError::TableParam`].
+pub fn layer_norm_i16(q: &[i16], eps_q: u64, affine: &LayerNormAffine<'_>, out: &mut [i8]) -> Result<()> {
+    check_len(q.len(), out.len())?;
+    check_len(q.len(), affine.gamma.len())?;
+    check_len(q.len(), affine.beta.len())?;
+    check_zero_point(affine.output_zero_point)?;
+    if q.is_empty()
+        || q.len() > LN_MAX_CHANNELS
+        || affine.frac > 30
+        || affine.gamma.iter().any(|g| g.unsigned_abs() > LN_GAMMA_MAX as u32)
+        || q.iter().any(|&v| v == i16::MIN)
+    {
+        return Err(QuantError::TableParam);
+    }
+    let c = q.len() as i64;
+    let (mut sum, mut sq) = (0i64, 0i64);
+    for &v in q {
+        sum += v as i64;
+        sq += v as i64 * v as i64;
+    }
+    let r = rsqrt(((c * sq - sum * sum) as u64).saturating_add(eps_q));
+    let nsh = r.shift - LN_NORM_FRAC;
+    let sh = LN_NORM_FRAC + affine.frac;
+    for (((o, &v), &g), &b) in out.iter_mut().zip(q).zip(affine.gamma).zip(affine.beta) {
+        let d = c * v as i64 - sum;
+        let n = (d * r.mantissa as i64 + (1i64 << (nsh - 1))) >> nsh;
+        let acc = n * g as i64 + b.clamp(-(1i64 << 50), 1i64 << 50);
+        let y = (acc + (1i64 << (sh - 1))) >> sh;
+        *o = super::saturate_i8(y.clamp(i32::MIN as i64, i32::MAX as i64) as i32, affine.output_zero_point);
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -614,6 +654,55 @@ mod tests {
         }
         std::println!("layer norm int8 output: worst error {worst_y:.4} LSB");
         assert!(layer_norm_stats(&[]).is_err());
+        // 16-bit inputs (MFA, §18), incl. ±extremes and a constant row.
+        let sx = 1e-4f32;
+        let mut worst16 = 0.0f64;
+        for c in [1usize, 3, 80, 128, 4096] {
+            let gamma: Vec<f32> =
+                (0..c).map(|i| 0.3 + (i % 7) as f32 * 0.25 - if i % 3 == 0 { 1.2 } else { 0.0 }).collect();
+            let beta: Vec<f32> = (0..c).map(|i| (i % 5) as f32 * 0.2 - 0.4).collect();
+            let (mut gq, mut bq) = (std::vec![0i32; c], std::vec![0i64; c]);
+            let affine =
+                layer_norm_affine(&gamma, &beta, QParams::new(sy, zy).unwrap(), &mut gq, &mut bq).unwrap();
+            for trial in 0..12u32 {
+                let q: Vec<i16> = (0..c)
+                    .map(|i| match trial {
+                        0 => 1234,
+                        1 => {
+                            if i % 2 == 0 {
+                                32767
+                            } else {
+                                -32767
+                            }
+                        }
+                        _ => {
+                            (((i as u32 * 7919 + trial * 104_729) % 65535) as i32 - 32767) as i16
+                                / (1 + (trial % 5) as i16)
+                        }
+                    })
+                    .collect();
+                let e = layer_norm_eps_q(c, eps, sx).unwrap();
+                let mut out = std::vec![0i8; c];
+                layer_norm_i16(&q, e, &affine, &mut out).unwrap();
+                let x: Vec<f64> = q.iter().map(|&v| sx as f64 * v as f64).collect();
+                let mean = x.iter().sum::<f64>() / c as f64;
+                let var = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / c as f64;
+                let eps_used = e as f64 * (sx as f64 * sx as f64) / (c * c) as f64;
+                for i in 0..c {
+                    let y = gamma[i] as f64 * (x[i] - mean) / (var + eps_used).sqrt() + beta[i] as f64;
+                    let exact = (y / sy as f64 + zy as f64).clamp(-128.0, 127.0);
+                    let err = (out[i] as f64 - exact).abs();
+                    worst16 = worst16.max(err);
+                    assert!(err <= 0.5 + 0.01, "C {c} trial {trial}: {} vs {exact}", out[i]);
+                }
+            }
+        }
+        std::println!("layer norm, 16-bit input: worst error {worst16:.4} LSB");
+        let affine = LayerNormAffine { gamma: &[1], beta: &[0], frac: 0, output_zero_point: 0 };
+        assert_eq!(layer_norm_i16(&[i16::MIN], 1, &affine, &mut [0]), Err(QuantError::TableParam));
+        assert!(
+            layer_norm_i16(&[], 1, &LayerNormAffine { gamma: &[], beta: &[], ..affine }, &mut []).is_err()
+        );
         assert!(layer_norm_normalise(&[0; 4097], 1, &mut [0; 4097]).is_err());
     }
 }

@@ -51,13 +51,38 @@ use crate::error::{Error, Result};
 use crate::kernels::activation::softmax_inplace;
 use crate::kernels::bilinear::{accumulate, corners, Corners};
 use crate::kernels::{check_len, Activation};
+use crate::pipeline::{NoObserver, Observer};
 use crate::plan::{mfa_z_blocks, mfa_z_slots, BufferId, MFA_TILE, MFA_Z_BLOCK};
-use crate::weights::manifest::{LayerId, MFA_LN_EPS};
+use crate::weights::manifest::{layer_spec, LayerId, Name, MFA_LN_EPS};
 use crate::weights::model::{LayerW, Wt};
 use crate::weights::ModelWeights;
 
 /// Largest M·K (logits per head) the stage handles (K ≤ 16).
 pub const MAX_HEAD_LOGITS: usize = 32;
+
+/// The calibration key of a LayerNorm's input, `<layer name>.in`: the two halves of `pool.bev`
+/// (`norm_img`, `norm_pts`) and the residual sums before `norm_layers1` / `norm_layers2`.
+/// Every other inner MFA tensor is keyed by the name of the layer that produces it.
+pub fn input_name(cfg: &ModelConfig, id: LayerId) -> Name {
+    let mut n = layer_spec(cfg, id).name;
+    // A manifest name is far shorter than the name buffer; a failed push only shortens the key.
+    let _ = n.push_str(".in");
+    n
+}
+
+/// Hands an f32 layer output to the observer when it asks for layer outputs.
+fn observe(cfg: &ModelConfig, obs: &mut dyn Observer, id: LayerId, data: &[f32]) {
+    if obs.wants_layers() {
+        obs.layer_output(&layer_spec(cfg, id).name, data);
+    }
+}
+
+/// Hands the input of LayerNorm `id` to the observer ([`input_name`]).
+fn observe_input(cfg: &ModelConfig, obs: &mut dyn Observer, id: LayerId, data: &[f32]) {
+    if obs.wants_layers() {
+        obs.layer_output(&input_name(cfg, id), data);
+    }
+}
 
 /// What MFA did in one frame.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -78,37 +103,44 @@ pub struct MfaDiag {
 /// Runs MFA for the frame: [`select`] (sparse), [`normalize`], then the layers. Reads `Bev`
 /// (and `PoolConfidence` when sparse); writes `MfaOut`.
 pub fn run(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena, diag: &mut MfaDiag) -> Result<()> {
-    run_with_bev(cfg, w, arena, None, diag)
+    run_with_bev(cfg, w, arena, None, diag, &mut NoObserver)
 }
 
 /// [`run`], with sparse MFA reading `pool.bev` from `bev` (2C × Y × X, the caller's tensor) in
 /// place instead of from the arena's `Bev` buffer, so a frame started from a supplied `pool.bev`
-/// needs no copy of the map. Dense MFA (and `bev = None`) reads the arena buffer.
+/// needs no copy of the map. Dense MFA (and `bev = None`) reads the arena buffer. An int8 MFA
+/// (an int8 blob of a dense configuration) runs [`crate::stages::mfa_i8::run`]. The f32 path
+/// hands its inner tensors to [`Observer::layer_output`] when the observer asks
+/// (named by the producing layer, or [`input_name`] for a LayerNorm input).
 pub fn run_with_bev(
     cfg: &ModelConfig,
     w: &ModelWeights,
     arena: &mut Arena,
     bev: Option<&[f32]>,
     diag: &mut MfaDiag,
+    obs: &mut dyn Observer,
 ) -> Result<()> {
     check_config(cfg)?;
     *diag = MfaDiag::default();
+    if crate::stages::mfa_i8::is_int8(w) {
+        return crate::stages::mfa_i8::run(cfg, w, arena, bev, diag);
+    }
     if cfg.mfa_sparse() {
         if let Some(b) = bev {
             check_len(cfg.bev_channels() * cfg.bev_cells(), b.len())?;
         }
-        return run_sparse(cfg, w, arena, diag, mfa_z_slots(cfg), false, bev);
+        return run_sparse(cfg, w, arena, diag, mfa_z_slots(cfg), false, bev, obs);
     }
-    normalize(cfg, w, arena)?;
+    normalize_observed(cfg, w, arena, obs)?;
     diag.queries = cfg.bev_cells() as u32;
     diag.ln_cells = cfg.bev_cells() as u64;
     for l in 0..cfg.mfa_layers {
-        values(cfg, w, l, arena)?;
+        values_observed(cfg, w, l, arena, obs)?;
         let cells = cfg.bev_cells();
         let mut start = 0;
         while start < cells {
             let len = (cells - start).min(MFA_TILE);
-            dense_tile(cfg, w, l, arena, start, len, diag)?;
+            dense_tile(cfg, w, l, arena, start, len, diag, obs)?;
             start += len;
         }
     }
@@ -117,6 +149,7 @@ pub fn run_with_bev(
 
 /// Sparse MFA with a `mfa.z` cache of `cap` blocks (≤ the plan's); `eager` normalises every
 /// block up front in index order (the eager evaluation, for tests) instead of on first touch.
+#[allow(clippy::too_many_arguments)] // cache size and mode for tests, the optional map, the observer
 fn run_sparse(
     cfg: &ModelConfig,
     w: &ModelWeights,
@@ -125,6 +158,7 @@ fn run_sparse(
     cap: usize,
     eager: bool,
     ext: Option<&[f32]>,
+    obs: &mut dyn Observer,
 ) -> Result<()> {
     select(cfg, arena)?;
     normalize(cfg, w, arena)?;
@@ -141,7 +175,7 @@ fn run_sparse(
     let mut start = 0;
     while start < n {
         let len = (n - start).min(MFA_TILE);
-        sparse_tile(cfg, w, arena, start, len, &mut zs, ext, diag)?;
+        sparse_tile(cfg, w, arena, start, len, &mut zs, ext, diag, obs)?;
         start += len;
     }
     diag.ln_cells = zs.ln_cells;
@@ -396,6 +430,16 @@ fn gather_rows(
 /// `Bev` (cell-major) and `q0 = input_proj(Z)` of every cell into `MfaOut`. Sparse: marks
 /// every block of `MfaZSlot` as not normalised (the LayerNorm runs lazily, module docs).
 pub fn normalize(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena) -> Result<()> {
+    normalize_observed(cfg, w, arena, &mut NoObserver)
+}
+
+/// [`normalize`], handing the two halves of `pool.bev`, Z and q0 to the observer.
+fn normalize_observed(
+    cfg: &ModelConfig,
+    w: &ModelWeights,
+    arena: &mut Arena,
+    obs: &mut dyn Observer,
+) -> Result<()> {
     if cfg.mfa_sparse() {
         let [slot] = arena.views([BufferId::MfaZSlot])?;
         let slot: &mut [u32] = cast_mut(slot)?;
@@ -419,6 +463,11 @@ pub fn normalize(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena) -> Resu
     check_len(c2 * cells, bev.len())?;
     check_len(c2 * cells, z.len())?;
     check_len(e * cells, out.len())?;
+    if obs.wants_layers() {
+        let (img, rad) = bev.split_at(c * cells);
+        obs.layer_output(&input_name(cfg, LayerId::MfaNormImg), img);
+        obs.layer_output(&input_name(cfg, LayerId::MfaNormPts), rad);
+    }
     let mut start = 0;
     while start < cells {
         let n = (cells - start).min(MFA_TILE);
@@ -427,6 +476,8 @@ pub fn normalize(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena) -> Resu
         let (img, rad) = tin.split_at_mut(c * n);
         ln_img.layer_norm_cols(img, n, MFA_LN_EPS, stats)?;
         ln_rad.layer_norm_cols(rad, n, MFA_LN_EPS, stats)?;
+        observe(cfg, obs, LayerId::MfaNormImg, img);
+        observe(cfg, obs, LayerId::MfaNormPts, rad);
         for t in 0..n {
             let row = &mut z[(start + t) * c2..(start + t + 1) * c2];
             for (ch, v) in row.iter_mut().enumerate() {
@@ -435,6 +486,7 @@ pub fn normalize(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena) -> Resu
         }
         let tx = tile_x.get_mut(..e * n).ok_or(Error::ShapeMismatch { expected: e * n, got: 0 })?;
         proj.linear_cols(tin, n, Activation::None, tx)?;
+        observe(cfg, obs, LayerId::MfaInputProj, tx);
         for (row, o) in tx.chunks_exact(n).zip(out.chunks_exact_mut(cells)) {
             o[start..start + n].copy_from_slice(row);
         }
@@ -446,6 +498,17 @@ pub fn normalize(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena) -> Resu
 /// [`Step::MfaValue`](crate::plan::Step::MfaValue)(crate::plan::Step::MfaValue), dense: `MfaValueImg`, `MfaValueRad` =
 /// `value_proj_{img,pts}` of layer `l` applied to every cell's Z, stored cell-major (cells × E).
 pub fn values(cfg: &ModelConfig, w: &ModelWeights, l: usize, arena: &mut Arena) -> Result<()> {
+    values_observed(cfg, w, l, arena, &mut NoObserver)
+}
+
+/// [`values`], handing the value maps to the observer.
+fn values_observed(
+    cfg: &ModelConfig,
+    w: &ModelWeights,
+    l: usize,
+    arena: &mut Arena,
+    obs: &mut dyn Observer,
+) -> Result<()> {
     let (c, cells, e) = (cfg.context_channels, cfg.bev_cells(), cfg.mfa_embed);
     let l8 = l as u8;
     let layers = [w.layer(LayerId::MfaValueImg { l: l8 })?, w.layer(LayerId::MfaValuePts { l: l8 })?];
@@ -466,6 +529,7 @@ pub fn values(cfg: &ModelConfig, w: &ModelWeights, l: usize, arena: &mut Arena) 
             gather_rows(z, 2 * c, m * c, c, n, |t| start + t, tin)?;
             let ta = tile_attn.get_mut(..e * n).ok_or(Error::ShapeMismatch { expected: e * n, got: 0 })?;
             layer.linear_cols(tin, n, Activation::None, ta)?;
+            observe(cfg, obs, layer.id, ta);
             for t in 0..n {
                 let row = &mut v[(start + t) * e..(start + t + 1) * e];
                 for (o, r) in row.iter_mut().enumerate() {
@@ -480,6 +544,7 @@ pub fn values(cfg: &ModelConfig, w: &ModelWeights, l: usize, arena: &mut Arena) 
 
 /// Dense layer `l` for the queries of cells `start..start + n`: loads their state from
 /// `MfaOut`, runs [`layer_tile`], stores it back.
+#[allow(clippy::too_many_arguments)] // one tile of one layer, its diagnostics and the observer
 fn dense_tile(
     cfg: &ModelConfig,
     w: &ModelWeights,
@@ -488,6 +553,7 @@ fn dense_tile(
     start: usize,
     n: usize,
     diag: &mut MfaDiag,
+    obs: &mut dyn Observer,
 ) -> Result<()> {
     let (cells, e) = (cfg.bev_cells(), cfg.mfa_embed);
     {
@@ -500,7 +566,7 @@ fn dense_tile(
     for (t, c) in cell_list.iter_mut().enumerate().take(n) {
         *c = cell_of(t) as u32;
     }
-    layer_tile(cfg, w, l, arena, &cell_list[..n], None, None, diag)?;
+    layer_tile(cfg, w, l, arena, &cell_list[..n], None, None, diag, obs)?;
     let [out, tile_x] = arena.f32s([BufferId::MfaOut, BufferId::MfaTileX])?;
     for (row, o) in tile_x.chunks_exact(n).take(e).zip(out.chunks_exact_mut(cells)) {
         o[start..start + n].copy_from_slice(row);
@@ -520,6 +586,7 @@ fn sparse_tile(
     zs: &mut ZState,
     ext: Option<&[f32]>,
     diag: &mut MfaDiag,
+    obs: &mut dyn Observer,
 ) -> Result<()> {
     let (c, cells, e) = (cfg.context_channels, cfg.bev_cells(), cfg.mfa_embed);
     let c2 = 2 * c;
@@ -561,7 +628,7 @@ fn sparse_tile(
         proj.linear_cols(tin, n, Activation::None, tx)?;
     }
     for l in 0..cfg.mfa_layers {
-        layer_tile(cfg, w, l, arena, list, Some(&mut *zs), ext, diag)?;
+        layer_tile(cfg, w, l, arena, list, Some(&mut *zs), ext, diag, &mut *obs)?;
     }
     let [out, tile_x] = arena.f32s([BufferId::MfaOut, BufferId::MfaTileX])?;
     for (row, o) in tile_x.chunks_exact(n).take(e).zip(out.chunks_exact_mut(cells)) {
@@ -633,6 +700,7 @@ fn layer_tile(
     zs: Option<&mut ZState>,
     ext: Option<&[f32]>,
     diag: &mut MfaDiag,
+    obs: &mut dyn Observer,
 ) -> Result<()> {
     let n = cells.len();
     let (c, e, heads) = (cfg.context_channels, cfg.mfa_embed, cfg.mfa_heads);
@@ -712,6 +780,7 @@ fn layer_tile(
     // stay f32.
     off_l.linear_cols_unrounded(qp, n, Activation::None, offsets)?;
     att_l.linear_cols_unrounded(qp, n, Activation::None, logits)?;
+    observe(cfg, obs, att_l.id, logits);
 
     let (xf, yf) = (bx as f32, by as f32);
     for (t, &cell) in cells.iter().enumerate() {
@@ -775,15 +844,21 @@ fn layer_tile(
         *xv += av;
     }
     w.narrow(x);
+    observe_input(cfg, obs, ln1.id, x);
     ln1.layer_norm_cols(x, n, MFA_LN_EPS, st_b)?;
+    observe(cfg, obs, ln1.id, x);
     // x = LN2(x + W2·ReLU(W1·x + b1) + b2).
     ffn1.linear_cols(x, n, Activation::Relu, hidden)?;
+    observe(cfg, obs, ffn1.id, hidden);
     ffn2.linear_cols(hidden, n, Activation::None, attn)?;
+    observe(cfg, obs, ffn2.id, attn);
     for (xv, &fv) in x.iter_mut().zip(attn.iter()) {
         *xv += fv;
     }
     w.narrow(x);
+    observe_input(cfg, obs, ln2.id, x);
     ln2.layer_norm_cols(x, n, MFA_LN_EPS, st_b)?;
+    observe(cfg, obs, ln2.id, x);
     Ok(())
 }
 
@@ -902,7 +977,9 @@ mod tests {
         let mut diag = MfaDiag::default();
         match lazy {
             None => run(cfg, w, &mut arena, &mut diag).unwrap(),
-            Some((cap, eager)) => run_sparse(cfg, w, &mut arena, &mut diag, cap, eager, None).unwrap(),
+            Some((cap, eager)) => {
+                run_sparse(cfg, w, &mut arena, &mut diag, cap, eager, None, &mut NoObserver).unwrap()
+            }
         }
         let out = arena.f32(BufferId::MfaOut).unwrap().to_vec();
         let [t] = arena.views([BufferId::MfaTopK]).unwrap();

@@ -8,6 +8,7 @@ pub mod decode;
 pub mod head;
 pub mod image;
 pub mod mfa;
+pub mod mfa_i8;
 pub mod pool;
 pub mod radar;
 pub mod rvt;

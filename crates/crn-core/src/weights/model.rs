@@ -121,6 +121,13 @@ pub struct LayerQ<'a> {
     /// The residual sum fused with this layer's accumulators (head BasicBlock conv2:
     /// `<name>.add`, §16) and the parameters of its output (`<name>.add.output`).
     pub residual: Option<(ResidualI8<'a>, QParams)>,
+    /// `<name>.table` (i32), the layer's integer tables (MFA, `docs/int8-contract.md` §18): a
+    /// LayerNorm's (frac, E, G, B); the sampling offsets' and attention logits' positional
+    /// accumulator tables (and the logits' exp table). Empty for other layers.
+    pub table: &'a [i32],
+    /// `<name>.add` (i32) of an MFA LayerNorm: the residual sum that forms its input (§18).
+    /// Empty for other layers.
+    pub add: &'a [i32],
 }
 
 /// Words of the stack scratch the Cortex-M DSP convolution gets (16 KiB; a layer that needs
@@ -465,10 +472,31 @@ pub const fn int8_image(cfg: &ModelConfig) -> bool {
     matches!(cfg.image.backbone, crate::stages::image::Backbone::ResNet18)
 }
 
+/// True for the MFA layers an int8 blob of `cfg` stores in int8: every MFA layer but the two
+/// positional embeddings (folded into the offsets' and logits' tables, stored f16) in a dense
+/// configuration; sparse MFA stays f16 in an int8 model (`docs/int8-contract.md` §18).
+pub const fn int8_mfa_layer(cfg: &ModelConfig, id: LayerId) -> bool {
+    !cfg.mfa_sparse()
+        && matches!(
+            id,
+            LayerId::MfaNormImg
+                | LayerId::MfaNormPts
+                | LayerId::MfaInputProj
+                | LayerId::MfaOffsets { .. }
+                | LayerId::MfaAttnWeights { .. }
+                | LayerId::MfaValueImg { .. }
+                | LayerId::MfaValuePts { .. }
+                | LayerId::MfaFfn1 { .. }
+                | LayerId::MfaFfn2 { .. }
+                | LayerId::MfaNorm1 { .. }
+                | LayerId::MfaNorm2 { .. }
+        )
+}
+
 /// True for the layers an int8 blob of `cfg` stores in int8: the image backbone and neck of a
-/// ResNet-18 configuration (`Img*`), temporal fusion's reduce_conv and the BEV trunk, neck and
-/// CenterHead (every `Head*` layer); the other stages of an int8 model run f16
-/// (`docs/int8-contract.md` §14).
+/// ResNet-18 configuration (`Img*`), MFA of a dense configuration ([`int8_mfa_layer`]),
+/// temporal fusion's reduce_conv and the BEV trunk, neck and CenterHead (every `Head*` layer);
+/// the other stages of an int8 model run f16 (`docs/int8-contract.md` §14).
 pub const fn int8_layer(cfg: &ModelConfig, id: LayerId) -> bool {
     let image = int8_image(cfg)
         && matches!(
@@ -479,6 +507,7 @@ pub const fn int8_layer(cfg: &ModelConfig, id: LayerId) -> bool {
                 | LayerId::ImgNeck { .. }
         );
     image
+        || int8_mfa_layer(cfg, id)
         || matches!(
             id,
             LayerId::HeadStem
@@ -526,6 +555,68 @@ pub const fn acc_output_layer(cfg: &ModelConfig, id: LayerId) -> bool {
         }
         _ => false,
     }
+}
+
+/// The int8 numbers of an MFA layer (`docs/int8-contract.md` §18): a LayerNorm has
+/// `.table` (frac, E, G, B), `.input`, `.output` and, for norm1 / norm2, `.add`; a linear layer
+/// `.weight`, `.bias`, `.requant`, `.input`, `.output` (not the sampling offsets: Q.8 cells)
+/// and, for the offsets and logits, `.table`.
+fn mfa_layer_q<'a>(
+    cfg: &ModelConfig,
+    blob: &Blob<'a>,
+    id: LayerId,
+    spec: &super::manifest::LayerSpec,
+    rule: RoundingRule,
+) -> Result<LayerW<'a>> {
+    use crate::stages::mfa_i8::{ATTN_ADD_LEN, FFN_ADD_LEN, LN_TABLE_HEAD};
+    let table = |blob: &Blob<'a>, len: usize| blob.i32(&tensor_name(spec, ".table")?, &[len]);
+    let pos = (cfg.bev_x + cfg.bev_y) * spec.out_ch;
+    let (weight, bias, requant, output, tbl, add): (&[i8], &[i32], &[i32], _, &[i32], &[i32]) =
+        match spec.kind {
+            LayerKind::LayerNorm => {
+                let add_len = match id {
+                    LayerId::MfaNorm1 { .. } => ATTN_ADD_LEN,
+                    LayerId::MfaNorm2 { .. } => FFN_ADD_LEN,
+                    _ => 0,
+                };
+                let add = if add_len > 0 { blob.i32(&tensor_name(spec, ".add")?, &[add_len])? } else { &[] };
+                let tbl = table(blob, LN_TABLE_HEAD + 3 * spec.out_ch)?;
+                (&[], &[], &[], Some(blob.qparams(&tensor_name(spec, ".output")?)?), tbl, add)
+            }
+            LayerKind::Linear => {
+                let (shape, rank) = spec.weight_shape();
+                let shape = shape.get(..rank).ok_or(Error::WeightShape)?;
+                let offsets = matches!(id, LayerId::MfaOffsets { .. });
+                let tbl = match id {
+                    LayerId::MfaOffsets { .. } => table(blob, pos)?,
+                    LayerId::MfaAttnWeights { .. } => table(blob, pos + 256)?,
+                    _ => &[],
+                };
+                (
+                    blob.i8(&tensor_name(spec, ".weight")?, shape)?,
+                    blob.i32(&tensor_name(spec, ".bias")?, &[spec.out_ch])?,
+                    blob.i32(&tensor_name(spec, ".requant")?, &[spec.out_ch, 2])?,
+                    if offsets { None } else { Some(blob.qparams(&tensor_name(spec, ".output")?)?) },
+                    tbl,
+                    &[],
+                )
+            }
+            _ => return Err(Error::WeightShape),
+        };
+    let q = LayerQ {
+        weight,
+        bias,
+        requant,
+        input: blob.qparams(&tensor_name(spec, ".input")?)?,
+        output,
+        acc_scale: &[],
+        rule,
+        residual: None,
+        table: tbl,
+        add,
+    };
+    let (w, b) = (Wt::F32(&[]), Wt::F32(&[]));
+    Ok(LayerW { id, kind: spec.kind, in_ch: spec.in_ch, out_ch: spec.out_ch, weight: w, bias: b, q: Some(q) })
 }
 
 /// `<layer name><suffix>` ([`Error::WeightMissing`] when it does not fit the name buffer).
@@ -578,6 +669,9 @@ impl<'a> ModelWeights<'a> {
         Self::build(cfg, |id, spec| {
             let (shape, rank) = spec.weight_shape();
             let shape = shape.get(..rank).ok_or(Error::WeightShape)?;
+            if int8 && int8_mfa_layer(cfg, id) {
+                return mfa_layer_q(cfg, blob, id, spec, rule);
+            }
             if int8 && int8_layer(cfg, id) {
                 let acc = acc_output_layer(cfg, id);
                 let real = matches!(id, LayerId::HeadTaskOut { .. });
@@ -598,6 +692,8 @@ impl<'a> ModelWeights<'a> {
                     },
                     rule,
                     residual: if acc && !real { Some(residual(blob, spec)?) } else { None },
+                    table: &[],
+                    add: &[],
                 };
                 let (weight, bias) = (Wt::F32(&[]), Wt::F32(&[]));
                 return Ok(LayerW {
