@@ -413,7 +413,7 @@ pub fn layer_norm_i16(q: &[i16], eps_q: u64, affine: &LayerNormAffine<'_>, out: 
         || q.len() > LN_MAX_CHANNELS
         || affine.frac > 30
         || affine.gamma.iter().any(|g| g.unsigned_abs() > LN_GAMMA_MAX as u32)
-        || q.iter().any(|&v| v == i16::MIN)
+        || q.contains(&i16::MIN)
     {
         return Err(QuantError::TableParam);
     }

@@ -550,9 +550,9 @@ fn attend(
                 diag.samples += k_pts as u64;
                 diag.off_map += missed as u64;
             }
-            for c in 0..hd {
-                let ch = h * hd + c;
-                y[ch] = attn_residual(s[0][c], s[1][c], x[ch] as i32 - x_zp, t1, a1);
+            let head = h * hd..(h + 1) * hd;
+            for (((yv, &xv), &si), &sr) in y[head.clone()].iter_mut().zip(&x[head]).zip(&s[0]).zip(&s[1]) {
+                *yv = attn_residual(si, sr, xv as i32 - x_zp, t1, a1);
             }
         }
         ln1.run(y, x1)?;
@@ -578,6 +578,7 @@ mod tests {
     /// Independent reference of one sample (f64, the f32 path's formulas): position in cells
     /// `w_im = j + off_x/256`, `h_im = i + off_y/256`, strict bounds, floor corners, products
     /// of the fractional weights, scaled by 2^16.
+    #[allow(clippy::too_many_arguments)] // the map, the head slice, the query and the offset
     fn reference_sample(
         v: &[i8],
         e: usize,
@@ -633,7 +634,7 @@ mod tests {
         let hand: Vec<i64> = (0..2)
             .map(|ch| {
                 20000 * (224 * 192 * d(1, ch) + 224 * 64 * d(2, ch))
-                    + 8000 * (256 * 212 * d(0, ch) + 0 * d(3, ch))
+                    + 8000 * (256 * 212 * d(0, ch))
                     + 768 * 65536 * d(0, ch)
             })
             .collect();

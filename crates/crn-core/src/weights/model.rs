@@ -571,6 +571,7 @@ fn mfa_layer_q<'a>(
     use crate::stages::mfa_i8::{ATTN_ADD_LEN, FFN_ADD_LEN, LN_TABLE_HEAD};
     let table = |blob: &Blob<'a>, len: usize| blob.i32(&tensor_name(spec, ".table")?, &[len]);
     let pos = (cfg.bev_x + cfg.bev_y) * spec.out_ch;
+    #[allow(clippy::type_complexity)] // the six fields of LayerQ that differ by kind
     let (weight, bias, requant, output, tbl, add): (&[i8], &[i32], &[i32], _, &[i32], &[i32]) =
         match spec.kind {
             LayerKind::LayerNorm => {
