@@ -333,3 +333,276 @@ fn sparse_mfa_stays_f16_in_an_int8_model() {
     let dense = AlignedBuf::new(&dense);
     assert!(Engine::new(cfg, dense.as_bytes(), arena.as_bytes_mut()).is_err());
 }
+
+/// An independent integer evaluation of the int8 MFA written from `docs/int8-contract.md` §18
+/// (own loops for the input quantization, LayerNorm, linear layers, softmax, corners and
+/// residuals; only §3's `requantize` and §7's `rsqrt`, tested on their own, are crn-core's),
+/// reading the blob's tensors. The engine's `mfa.out` equals it bit for bit.
+mod reference {
+    use crn_core::config::ModelConfig;
+    use crn_core::quant::tables::rsqrt;
+    use crn_core::quant::{requantize, QParams, Requant, RoundingRule};
+    use crn_core::weights::blob::Blob;
+    use crn_core::weights::manifest::{layer_spec, LayerId};
+
+    pub struct Model<'b> {
+        pub blob: &'b Blob<'b>,
+        pub cfg: ModelConfig,
+        pub rule: RoundingRule,
+    }
+
+    fn i32s(b: &[u8]) -> Vec<i32> {
+        b.chunks_exact(4).map(|c| i32::from_le_bytes(c.try_into().unwrap())).collect()
+    }
+
+    impl Model<'_> {
+        fn name(&self, id: LayerId, suffix: &str) -> String {
+            format!("{}{suffix}", layer_spec(&self.cfg, id).name)
+        }
+        fn i32(&self, id: LayerId, suffix: &str) -> Vec<i32> {
+            i32s(self.blob.find(&self.name(id, suffix)).unwrap().data)
+        }
+        fn q(&self, id: LayerId, suffix: &str) -> QParams {
+            self.blob.qparams(&self.name(id, suffix)).unwrap()
+        }
+
+        /// §7 on a 16-bit input, then the affine.
+        fn layer_norm(&self, id: LayerId, x: &[i64]) -> Vec<i8> {
+            let t = self.i32(id, ".table");
+            let c = x.len();
+            let frac = t[0] as u32;
+            let eps = (t[1] as u32 as u64) | ((t[2] as u32 as u64) << 32);
+            let zy = self.q(id, ".output").zero_point as i64;
+            let sum: i64 = x.iter().sum();
+            let sq: i64 = x.iter().map(|v| v * v).sum();
+            let v = (c as i64 * sq - sum * sum) as u64 + eps;
+            let r = rsqrt(v);
+            let (y, sh) = (r.mantissa as i64, r.shift);
+            (0..c)
+                .map(|i| {
+                    let d = c as i64 * x[i] - sum;
+                    let n = (d * y + (1i64 << (sh - 13))) >> (sh - 12);
+                    let g = t[3 + i] as i64;
+                    let b = ((t[3 + c + 2 * i + 1] as i64) << 32) | (t[3 + c + 2 * i] as u32 as i64);
+                    let s = 12 + frac;
+                    let out = (n * g + b + (1i64 << (s - 1))) >> s;
+                    (out + zy).clamp(-128, 127) as i8
+                })
+                .collect()
+        }
+
+        /// Accumulators `bias + extra + Σ w·(x − z_x)` of a linear layer.
+        fn acc(&self, id: LayerId, x: &[i8], extra: &[i32]) -> Vec<i32> {
+            let w = self.blob.find(&self.name(id, ".weight")).unwrap().data;
+            let bias = self.i32(id, ".bias");
+            let zx = self.q(id, ".input").zero_point;
+            let n = x.len();
+            (0..bias.len())
+                .map(|o| {
+                    let mut a = bias[o] as i64 + extra.get(o).copied().unwrap_or(0) as i64;
+                    for i in 0..n {
+                        a += (w[o * n + i] as i8 as i64) * (x[i] as i64 - zx as i64);
+                    }
+                    i32::try_from(a).unwrap()
+                })
+                .collect()
+        }
+
+        fn rq(&self, id: LayerId) -> Vec<Requant> {
+            self.i32(id, ".requant").chunks_exact(2).map(|p| Requant::new(p[0], p[1]).unwrap()).collect()
+        }
+
+        fn linear(&self, id: LayerId, x: &[i8], relu: bool, extra: &[i32]) -> Vec<i8> {
+            let zy = self.q(id, ".output").zero_point;
+            let rq = self.rq(id);
+            self.acc(id, x, extra)
+                .iter()
+                .zip(&rq)
+                .map(|(&a, &r)| {
+                    let v = (requantize(a, r, self.rule) as i64 + zy as i64).clamp(-128, 127);
+                    (if relu { v.max(zy as i64) } else { v }) as i8
+                })
+                .collect()
+        }
+
+        fn pos(&self, id: LayerId, i: usize, j: usize) -> Vec<i32> {
+            let t = self.i32(id, ".table");
+            let out = layer_spec(&self.cfg, id).out_ch;
+            let (col, row) = (&t[j * out..(j + 1) * out], &t[(self.cfg.bev_x + i) * out..][..out]);
+            col.iter().zip(row).map(|(a, b)| a + b).collect()
+        }
+
+        /// §6 on one row.
+        fn softmax(exp: &[i32], q: &[i8]) -> Vec<u64> {
+            let max = *q.iter().max().unwrap() as i32;
+            let e: Vec<u64> = q.iter().map(|&v| exp[(max - v as i32) as usize] as u64).collect();
+            let sum: u64 = e.iter().sum();
+            let r = (1u64 << 53) / sum;
+            e.iter().map(|&v| (v * r + (1 << 37)) >> 38).collect()
+        }
+
+        /// mfa.out (feature-major f32 grid values) for `bev`.
+        pub fn run(&self, bev: &[f32]) -> Vec<f32> {
+            let cfg = &self.cfg;
+            let (c, cells, e, heads, kp) =
+                (cfg.context_channels, cfg.bev_cells(), cfg.mfa_embed, cfg.mfa_heads, cfg.mfa_points);
+            let (bx, by, hd, mk) =
+                (cfg.bev_x as i64, cfg.bev_y as i64, cfg.mfa_head_dim(), 2 * cfg.mfa_points);
+            let mut z = vec![Vec::new(); cells];
+            let mut x = vec![Vec::new(); cells];
+            for q in 0..cells {
+                for (m, id) in [LayerId::MfaNormImg, LayerId::MfaNormPts].into_iter().enumerate() {
+                    let s = self.q(id, ".input").scale as f64;
+                    let v: Vec<i64> = (0..c)
+                        .map(|ch| {
+                            let f = bev[(m * c + ch) * cells + q] as f64;
+                            if f.is_nan() {
+                                0
+                            } else {
+                                (f / s + 0.5).floor().clamp(-32767.0, 32767.0) as i64
+                            }
+                        })
+                        .collect();
+                    let zz = self.layer_norm(id, &v);
+                    z[q].extend(zz);
+                }
+                x[q] = self.linear(LayerId::MfaInputProj, &z[q], false, &[]);
+            }
+            for l in 0..cfg.mfa_layers as u8 {
+                let ids = [LayerId::MfaValueImg { l }, LayerId::MfaValuePts { l }];
+                let v: Vec<Vec<Vec<i8>>> = ids
+                    .iter()
+                    .enumerate()
+                    .map(|(m, &id)| {
+                        (0..cells).map(|q| self.linear(id, &z[q][m * c..(m + 1) * c], false, &[])).collect()
+                    })
+                    .collect();
+                let zv = ids.map(|id| self.q(id, ".output").zero_point as i64);
+                let (off_id, att_id) = (LayerId::MfaOffsets { l }, LayerId::MfaAttnWeights { l });
+                let exp = self.i32(att_id, ".table")[(cfg.bev_x + cfg.bev_y) * cfg.mfa_logits()..].to_vec();
+                let add1 = self.i32(LayerId::MfaNorm1 { l }, ".add");
+                let add2 = self.i32(LayerId::MfaNorm2 { l }, ".add");
+                let zx = self.q(off_id, ".input").zero_point as i64;
+                let zl = self.q(att_id, ".output").zero_point;
+                let off_rq = self.rq(off_id);
+                let att_rq = self.rq(att_id);
+                let mut next = x.clone();
+                for q in 0..cells {
+                    let (i, j) = ((q / cfg.bev_x) as i64, (q % cfg.bev_x) as i64);
+                    let xq = &x[q];
+                    let off: Vec<i64> = self
+                        .acc(off_id, xq, &self.pos(off_id, i as usize, j as usize))
+                        .iter()
+                        .zip(&off_rq)
+                        .map(|(&a, &r)| requantize(a, r, self.rule) as i64)
+                        .collect();
+                    let logits: Vec<i8> = self
+                        .acc(att_id, xq, &self.pos(att_id, i as usize, j as usize))
+                        .iter()
+                        .zip(&att_rq)
+                        .map(|(&a, &r)| {
+                            (requantize(a, r, self.rule) as i64 + zl as i64).clamp(-128, 127) as i8
+                        })
+                        .collect();
+                    let mut y = vec![0i64; e];
+                    for h in 0..heads {
+                        let a = Self::softmax(&exp, &logits[h * mk..(h + 1) * mk]);
+                        let mut s = [vec![0i128; hd], vec![0i128; hd]];
+                        for m in 0..2 {
+                            for k in 0..kp {
+                                let p = m * kp + k;
+                                let o = 2 * (h * mk + p);
+                                let (wq, hq) = (256 * j + off[o], 256 * i + off[o + 1]);
+                                if !(hq > -256 && wq > -256 && hq < 256 * by && wq < 256 * bx) {
+                                    continue;
+                                }
+                                let (r0, c0, lh, lw) = (
+                                    hq.div_euclid(256),
+                                    wq.div_euclid(256),
+                                    hq.rem_euclid(256),
+                                    wq.rem_euclid(256),
+                                );
+                                for (r, cc, wt) in [
+                                    (r0, c0, (256 - lh) * (256 - lw)),
+                                    (r0, c0 + 1, (256 - lh) * lw),
+                                    (r0 + 1, c0, lh * (256 - lw)),
+                                    (r0 + 1, c0 + 1, lh * lw),
+                                ] {
+                                    if r >= 0 && cc >= 0 && r < by && cc < bx {
+                                        let cell = (r * bx + cc) as usize;
+                                        for ch in 0..hd {
+                                            let val = v[m][cell][h * hd + ch] as i64 - zv[m];
+                                            s[m][ch] += (a[p] as i64 * wt * val) as i128;
+                                        }
+                                    }
+                                }
+                            }
+                        }
+                        let t = add1[0] as u32 + 31;
+                        for ch in 0..hd {
+                            let dx = xq[h * hd + ch] as i128 - zx as i128;
+                            let r = s[0][ch] * add1[1] as i128
+                                + s[1][ch] * add1[2] as i128
+                                + dx * add1[3] as i128 * (1i128 << 31);
+                            y[h * hd + ch] = ((r + (1i128 << (t - 1))) >> t).clamp(-32767, 32767) as i64;
+                        }
+                    }
+                    let x1 = self.layer_norm(LayerId::MfaNorm1 { l }, &y);
+                    let hid = self.linear(LayerId::MfaFfn1 { l }, &x1, true, &[]);
+                    let f = self.linear(LayerId::MfaFfn2 { l }, &hid, false, &[]);
+                    let y2: Vec<i64> = x1
+                        .iter()
+                        .zip(&f)
+                        .map(|(&a, &b)| {
+                            let r = (a as i64 - add2[3] as i64) * add2[1] as i64
+                                + (b as i64 - add2[4] as i64) * add2[2] as i64;
+                            let r = if add2[0] == 0 { r } else { (r + (1i64 << (add2[0] - 1))) >> add2[0] };
+                            r.clamp(-32767, 32767)
+                        })
+                        .collect();
+                    next[q] = self.layer_norm(LayerId::MfaNorm2 { l }, &y2);
+                }
+                x = next;
+            }
+            let last = self.q(LayerId::MfaNorm2 { l: cfg.mfa_layers as u8 - 1 }, ".output");
+            let mut out = vec![0f32; e * cells];
+            for q in 0..cells {
+                for ch in 0..e {
+                    out[ch * cells + q] = (x[q][ch] as i32 - last.zero_point) as f32 * last.scale;
+                }
+            }
+            out
+        }
+    }
+}
+
+#[test]
+fn int8_mfa_equals_an_independent_integer_evaluation_bit_for_bit() {
+    let cfg = &TINY;
+    let (a, q) = (f32_blob(cfg), int8_blob(cfg));
+    let mut b = bevs(cfg, &a, 1);
+    // A few NaNs, huge values and an empty cell on top of the scene's pool.bev.
+    let cells = cfg.bev_cells();
+    b[0][5] = f32::NAN;
+    b[0][cells + 17] = 1e9;
+    b[0][3 * cells + 40] = -1e9;
+    for ch in 0..cfg.bev_channels() {
+        b[0][ch * cells + 99] = 0.0;
+    }
+    let got = mfa_alone(cfg, &q, &b).unwrap();
+    let aligned = checkpoint::AlignedBlob::new(&q);
+    let blob = blob::Blob::parse(aligned.as_bytes(), cfg).unwrap();
+    let model =
+        reference::Model { blob: &blob, cfg: *cfg, rule: crn_core::quant::RoundingRule::SingleRoundHalfUp };
+    // The engine stores a supplied pool.bev as the f16 pool would (f16 values).
+    let stored: Vec<f32> = b[0].iter().map(|&v| half::f16::from_f32(v).to_f32()).collect();
+    let want = model.run(&stored);
+    assert_eq!(got[0].len(), want.len());
+    let diff = got[0].iter().zip(&want).filter(|(g, w)| g.to_bits() != w.to_bits()).count();
+    for (k, (g, w)) in
+        got[0].iter().zip(&want).enumerate().filter(|(_, (g, w))| g.to_bits() != w.to_bits()).take(12)
+    {
+        println!("ch {} cell {}: engine {g} reference {w}", k / cells, k % cells);
+    }
+    assert_eq!(diff, 0, "{diff} of {} values differ", want.len());
+}
