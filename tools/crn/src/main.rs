@@ -392,7 +392,7 @@ fn cmd_plan(
             )
         })
         .collect();
-    println!("arena by precision: {} (f16 values sit in f32 slots; int8: the head only, docs/int8-contract.md §14)", side.join(", "));
+    println!("arena by precision: {} (f16 values sit in f32 slots; int8: the image backbone, dense MFA and the head buffers, docs/int8-contract.md §14, §18)", side.join(", "));
     Ok(())
 }
 
