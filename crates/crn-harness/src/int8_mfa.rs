@@ -183,11 +183,11 @@ pub fn write_layer(
             let bq: Vec<i32> = bias.data.iter().enumerate().map(|(o, &b)| ws.bias(o, b, input)).collect();
             let output = if offsets { None } else { Some(get(&output_key(cfg, id))?) };
             let mut rq = Vec::with_capacity(2 * n_out);
-            for o in 0..n_out {
+            for (o, &sw) in scales.iter().enumerate() {
                 let r = match output {
                     Some(out) => ws.requant(o, input, out),
                     // Q.8 cells: one output unit is 1/256 cell.
-                    None => Requant::from_scale(f64::from(input.scale) * f64::from(scales[o]) * 256.0),
+                    None => Requant::from_scale(f64::from(input.scale) * f64::from(sw) * 256.0),
                 }
                 .map_err(err)?;
                 rq.extend_from_slice(&[r.multiplier(), r.shift()]);
@@ -215,11 +215,11 @@ pub fn write_layer(
                 for (emb, count, first) in [(col, cfg.bev_x, 0), (row, cfg.bev_y, half)] {
                     for p in 0..count {
                         let e = &emb.data[p * half..(p + 1) * half];
-                        for o in 0..n_out {
-                            let wrow = &weight.data[o * n_in + first..o * n_in + first + half];
+                        for (w_row, &sw) in weight.data.chunks_exact(n_in).zip(&scales) {
+                            let wrow = &w_row[first..first + half];
                             let dot: f64 =
                                 wrow.iter().zip(e).map(|(&a, &b)| f64::from(a) * f64::from(b)).sum();
-                            table.push(round_i32(dot / (f64::from(input.scale) * f64::from(scales[o]))));
+                            table.push(round_i32(dot / (f64::from(input.scale) * f64::from(sw))));
                         }
                     }
                 }

@@ -44,6 +44,11 @@
 //! sparse runs query-major (each tile of selected queries through every layer; no value maps).
 //! Sparse output: zero everywhere except the selected cells, which match dense to f32
 //! rounding (tested).
+//!
+//! In an int8 blob of a dense configuration the stage runs integer-only in
+//! [`crate::stages::mfa_i8`] (`docs/int8-contract.md` §18); sparse MFA stays f16 there. For
+//! int8 calibration the f32 path hands its inner tensors to [`Observer::layer_output`] (keys:
+//! the producing layer's name, [`input_name`] for a LayerNorm input).
 
 use crate::arena::{cast_mut, Arena};
 use crate::config::{ModelConfig, MFA_MODALITIES};
