@@ -39,7 +39,7 @@ use crate::quant::{
 };
 use crate::stages::mfa::{MfaDiag, MAX_HEAD_LOGITS};
 use crate::weights::manifest::LayerId;
-use crate::weights::model::{LayerW, REQUANT_CHUNK};
+use crate::weights::model::LayerW;
 use crate::weights::ModelWeights;
 
 /// Largest LayerNorm width, embedding E and context C of the int8 path (stack arrays).
@@ -168,31 +168,39 @@ pub fn quantize_i16(x: f32, scale: f32) -> i16 {
     v.clamp(-(LN_I16_MAX as f64), LN_I16_MAX as f64) as i16
 }
 
-/// `y = requant(W·(x − z_x) + b)` of an int8 linear layer ([`linear_i8`]), in chunks of
-/// [`REQUANT_CHUNK`] outputs; `zx` must be the layer's input zero point.
-fn linear_q(l: &LayerW, x: &[i8], zx: i32, act: Activation, y: &mut [i8]) -> Result<()> {
-    let q = l.int8()?;
-    if q.input.zero_point != zx {
-        return Err(Error::QuantChain);
-    }
-    check_len(l.in_ch, x.len())?;
-    check_len(l.out_ch, y.len())?;
-    let p = LinearI8 { input_zero_point: zx, output_zero_point: l.output_q()?.zero_point, act, rule: q.rule };
-    let mut rq = [Requant::ZERO; REQUANT_CHUNK];
-    let mut first = 0;
-    while first < l.out_ch {
-        let n = (l.out_ch - first).min(REQUANT_CHUNK);
-        let pairs = q.requant.get(2 * first..2 * (first + n)).ok_or(Error::WeightShape)?;
-        for (r, p) in rq.iter_mut().zip(pairs.chunks_exact(2)) {
+/// An int8 linear layer ready to run on many vectors: its (M, shift) pairs checked once.
+struct LinQ<'a, const N: usize> {
+    l: LayerW<'a>,
+    p: LinearI8,
+    rq: [Requant; N],
+}
+
+impl<'a, const N: usize> LinQ<'a, N> {
+    /// `zx` must be the layer's input zero point; at most `N` outputs.
+    fn new(l: &LayerW<'a>, zx: i32, act: Activation) -> Result<Self> {
+        let q = l.q.ok_or(Error::BlobPrecision)?;
+        if q.input.zero_point != zx {
+            return Err(Error::QuantChain);
+        }
+        if l.out_ch > N {
+            return Err(Error::ShapeMismatch { expected: N, got: l.out_ch });
+        }
+        check_len(2 * l.out_ch, q.requant.len())?;
+        let mut rq = [Requant::ZERO; N];
+        for (r, p) in rq.iter_mut().zip(q.requant.chunks_exact(2)) {
             *r = Requant::new(p[0], p[1])?;
         }
-        let w = q.weight.get(first * l.in_ch..(first + n) * l.in_ch).ok_or(Error::WeightShape)?;
-        let b = q.bias.get(first..first + n).ok_or(Error::WeightShape)?;
-        let dst = y.get_mut(first..first + n).ok_or(Error::WeightShape)?;
-        linear_i8(&p, x, w, b, rq.get(..n).ok_or(Error::WeightShape)?, dst)?;
-        first += n;
+        let p =
+            LinearI8 { input_zero_point: zx, output_zero_point: l.output_q()?.zero_point, act, rule: q.rule };
+        Ok(LinQ { l: *l, p, rq })
     }
-    Ok(())
+
+    /// `y = requant(W·(x − z_x) + b)` ([`linear_i8`]).
+    fn run(&self, x: &[i8], y: &mut [i8]) -> Result<()> {
+        let q = self.l.q.as_ref().ok_or(Error::BlobPrecision)?;
+        let rq = self.rq.get(..self.l.out_ch).ok_or(Error::WeightShape)?;
+        Ok(linear_i8(&self.p, x, q.weight, q.bias, rq, y)?)
+    }
 }
 
 /// A linear layer of the query with the positional embedding folded into accumulator tables
@@ -346,8 +354,9 @@ fn normalize(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena, ext: Option
     let (c, cells, e) = (cfg.context_channels, cfg.bev_cells(), cfg.mfa_embed);
     let c2 = 2 * c;
     let ln = [Ln::new(w.layer(LayerId::MfaNormImg)?)?, Ln::new(w.layer(LayerId::MfaNormPts)?)?];
-    let proj = w.layer(LayerId::MfaInputProj)?;
+    let proj_l = w.layer(LayerId::MfaInputProj)?;
     let zz = ln[0].output.zero_point;
+    let proj = LinQ::<MAX_WIDTH>::new(proj_l, zz, Activation::None)?;
     if ln[1].output.zero_point != zz {
         return Err(Error::QuantChain);
     }
@@ -373,12 +382,12 @@ fn normalize(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena, ext: Option
             }
             n.run(&tin[..c], dst)?;
         }
-        linear_q(proj, row, zz, Activation::None, &mut x0[..e])?;
+        proj.run(row, &mut x0[..e])?;
         for (ch, &v) in x0[..e].iter().enumerate() {
             out[ch * cells + q] = v;
         }
     }
-    proj.output_q().map(|p| p.zero_point)
+    proj_l.output_q().map(|p| p.zero_point)
 }
 
 /// Step 2: the value maps of layer `l` (cell-major i8).
@@ -391,11 +400,12 @@ fn values(cfg: &ModelConfig, w: &ModelWeights, l: usize, arena: &mut Arena) -> R
     let z: &[i8] =
         cast(z_b.get(..2 * c * cells).ok_or(Error::ShapeMismatch { expected: 2 * c * cells, got: 0 })?)?;
     for (m, (layer, vb)) in layers.iter().zip([vi_b, vr_b]).enumerate() {
+        let layer = LinQ::<MAX_WIDTH>::new(layer, zz, Activation::None)?;
         let v: &mut [i8] =
             cast_mut(vb.get_mut(..e * cells).ok_or(Error::ShapeMismatch { expected: e * cells, got: 0 })?)?;
         for (q, dst) in v.chunks_exact_mut(e).enumerate() {
             let src = &z[q * 2 * c + m * c..q * 2 * c + (m + 1) * c];
-            linear_q(layer, src, zz, Activation::None, dst)?;
+            layer.run(src, dst)?;
         }
     }
     Ok(())
@@ -481,8 +491,10 @@ fn attend(
     ];
     let ln1 = Ln::new(w.layer(LayerId::MfaNorm1 { l: l8 })?)?;
     let ln2 = Ln::new(w.layer(LayerId::MfaNorm2 { l: l8 })?)?;
-    let ffn1 = w.layer(LayerId::MfaFfn1 { l: l8 })?;
-    let ffn2 = w.layer(LayerId::MfaFfn2 { l: l8 })?;
+    let ffn1_l = w.layer(LayerId::MfaFfn1 { l: l8 })?;
+    let ffn2_l = w.layer(LayerId::MfaFfn2 { l: l8 })?;
+    let ffn1 = LinQ::<MAX_FFN>::new(ffn1_l, ln1.output.zero_point, Activation::Relu)?;
+    let ffn2 = LinQ::<MAX_WIDTH>::new(ffn2_l, ffn1_l.output_q()?.zero_point, Activation::None)?;
     check_len(e, ln1.gamma.len())?;
     check_len(e, ln2.gamma.len())?;
     check_len(cfg.mfa_offsets(), off_l.l.out_ch)?;
@@ -506,7 +518,7 @@ fn attend(
     let t2 = u32::try_from(add2[0]).map_err(|_| Error::Quant(QuantError::RequantInvalid))?;
     let add2 = AddI8::new(add2[3], add2[4], add2[1], add2[2], t2, add2[5], false)?;
     if [add2.a_zero_point, add2.b_zero_point, add2.output_zero_point]
-        != [ln1.output.zero_point, ffn2.output_q()?.zero_point, ln2.input.zero_point]
+        != [ln1.output.zero_point, ffn2_l.output_q()?.zero_point, ln2.input.zero_point]
     {
         return Err(Error::QuantChain);
     }
@@ -556,8 +568,8 @@ fn attend(
             }
         }
         ln1.run(y, x1)?;
-        linear_q(ffn1, x1, ln1.output.zero_point, Activation::Relu, hidden)?;
-        linear_q(ffn2, hidden, ffn1.output_q()?.zero_point, Activation::None, f)?;
+        ffn1.run(x1, hidden)?;
+        ffn2.run(hidden, f)?;
         for ((yv, &a), &b) in y.iter_mut().zip(x1.iter()).zip(f.iter()) {
             *yv = ffn_residual(&add2, a, b);
         }
