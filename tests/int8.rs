@@ -3,11 +3,11 @@
 //! int8 fidelity targets, the integer grid of the int8 head's outputs, repeatability, the
 //! rounding-rule field, golden CRC32s and the blob consistency checks.
 //!
-//! In today's int8 model the image backbone, the BEV pooling (§9), temporal fusion's stack and
-//! reduce_conv and the head (trunk, neck, CenterHead) are int8; DepthNet, the radar stream, RVT
-//! and MFA run f16 (`docs/int8-contract.md` §14). So `mfa.out`, one of the tensors the issue's
-//! cosine target names, is computed in f16 here on int8 inputs; the head's own int8 error is
-//! measured by running the head alone on the f32 run's `temporal.bev`.
+//! In today's int8 model the image backbone and neck, DepthNet (§17), the BEV pooling (§9),
+//! MFA (dense, §18), temporal fusion's stack and reduce_conv and the head (trunk, neck,
+//! CenterHead) are int8; the radar stream and RVT run f16 (`docs/int8-contract.md` §14). The
+//! head's own int8 error is measured by running the head alone on the f32 run's
+//! `temporal.bev` (MFA's alone: `tests/int8_mfa.rs`).
 
 use crn_core::config::{ModelConfig, TINY};
 use crn_core::pipeline::Stage;
@@ -44,7 +44,7 @@ fn int8_fidelity_targets() {
     println!("{}", r.to_text());
     assert!(
         r.scenes.contains(
-            "int8 stages: image backbone and neck, DepthNet, BEV pooling, temporal reduce_conv, head"
+            "int8 stages: image backbone and neck, DepthNet, BEV pooling, MFA, temporal reduce_conv, head"
         ),
         "{}",
         r.scenes
@@ -54,11 +54,11 @@ fn int8_fidelity_targets() {
         let c = row.result.as_ref().unwrap_or_else(|e| panic!("{}: {e:?}", row.name));
         assert!(c.ref_norm > 0.0 && c.rel_l2.is_finite(), "{}", row.name);
         let int8_stage = row.name.starts_with("head.")
-            || ["camera.neck", "camera.context", "camera.depth", "pool.bev", "temporal.bev"]
+            || ["camera.neck", "camera.context", "camera.depth", "pool.bev", "mfa.out", "temporal.bev"]
                 .contains(&row.name.as_str());
         // The int8 stage outputs handed on as grid values (and only they) have an LSB histogram
         // (camera.neck in the smallest branch step, so the others' errors count more LSBs).
-        let on_grid = ["camera.neck", "pool.bev", "temporal.bev"].contains(&row.name.as_str());
+        let on_grid = ["camera.neck", "pool.bev", "mfa.out", "temporal.bev"].contains(&row.name.as_str());
         assert_eq!(c.lsb.is_some(), on_grid, "{}", row.name);
         if let Some(h) = &c.lsb {
             let near: u64 = h.bins[..4].iter().sum();
@@ -66,9 +66,11 @@ fn int8_fidelity_targets() {
             assert!(h.max_lsb < 64, "{}: {h:?}", row.name);
         }
         if int8_stage {
-            // The int8 stages: far from f16's error (they ran), but close (measured with the
-            // int8 pooling: cosine ≥ 0.99788 at the head outputs, 0.99925 at temporal.bev).
-            assert!(c.rel_l2 > 1e-2 && c.cosine > 0.997, "{}: {c:?}", row.name);
+            // The int8 stages: far from f16's error (they ran), but close. Measured: cosine
+            // ≥ 0.99573 (head.height) at the head outputs, 0.99751 at temporal.bev, 0.99782 at
+            // mfa.out; the bound moved down (0.998 → 0.995) as DepthNet, the pooling and MFA
+            // became int8, each adding its roundings upstream of the head.
+            assert!(c.rel_l2 > 1e-2 && c.cosine > 0.995, "{}: {c:?}", row.name);
         } else if ["camera.image", "radar.context", "radar.occupancy"].contains(&row.name.as_str()) {
             // f16 stages with no int8 stage before them.
             assert!(c.rel_l2 < 1e-2 && c.cosine > 0.9999, "{}: {c:?}", row.name);
@@ -78,11 +80,11 @@ fn int8_fidelity_targets() {
         }
     }
     // The heatmap cosine target (≥ 0.99) is met; the detection target (≥ 95 % of the f32
-    // detections with score > 0.3 matched within 0.5 m) is not: measured 85.3 % (1513 / 1773; 90.6 % with
-    // the image backbone, temporal reduce_conv and head in int8; DepthNet (§17) and the pooling
-    // (§9) cost the rest). The synthetic head's sub-cell offsets span
-    // ±45 cells, so the int8 path's 5.7 % relative error on head.reg moves many centres by
-    // more than 0.5 m (docs/int8-contract.md §14). The
+    // detections with score > 0.3 matched within 0.5 m) is not: measured 71.6 % (1269 / 1773).
+    // Stage by stage: 90.6 % with the image backbone, reduce_conv and head in int8; 89.8 % with
+    // DepthNet (§17); 85.3 % with the pooling (§9); 71.6 % with dense MFA (§18). The synthetic
+    // head's sub-cell offsets span ±45 cells, so the int8 path's 7.9 % relative error on
+    // head.reg moves many centres by more than 0.5 m (docs/int8-contract.md §14). The
     // test pins the miss: it fails if another target is missed, or if this one starts being met
     // (then the docs and the closing note must say so).
     let violations: Vec<String> = Thresholds::default()
@@ -93,7 +95,7 @@ fn int8_fidelity_targets() {
     assert_eq!(violations, ["detections:detection_match"]);
     let d = r.detections.as_ref().expect("detections compared");
     println!("int8 detections matched {} / {} = {:.4}", d.matched, d.total, d.ratio);
-    assert!(d.total > 1000 && d.ratio >= 0.82 && d.ratio < 0.95, "{d:?}");
+    assert!(d.total > 1000 && d.ratio >= 0.68 && d.ratio < 0.95, "{d:?}");
 
     // The head's own int8 error: the int8 head alone on the f32 run's temporal.bev.
     let reference = run_sequence(cfg, &a, &seq, |_| {}).expect("f32");
@@ -314,15 +316,15 @@ const GOLDEN_INT8: &[(&str, u32)] = &[
     ("radar.occupancy", 0x780be521),
     ("rvt.frustum", 0x0504a69b),
     ("pool.bev", 0x7cc4db8f),
-    ("mfa.out", 0x1e8d3974),
-    ("temporal.bev", 0x09b285da),
-    ("head.heatmap", 0xacd04d30),
-    ("head.reg", 0xe6dda94a),
-    ("head.height", 0xfffbf1d3),
-    ("head.dim", 0x8303ff52),
-    ("head.rot", 0x00fb63f1),
-    ("head.vel", 0x586c3fbe),
-    ("detections", 0x73ffe5b4),
+    ("mfa.out", 0x184bf3aa),
+    ("temporal.bev", 0xb7f7bdbe),
+    ("head.heatmap", 0x08dd0e2a),
+    ("head.reg", 0xb457c01f),
+    ("head.height", 0xf27b0d90),
+    ("head.dim", 0xeb34542a),
+    ("head.rot", 0x71cc695d),
+    ("head.vel", 0x531273bd),
+    ("detections", 0x97ff54d3),
 ];
 
 /// The per-layer report: a row for every int8 output of the head (conv2 outputs are fused into

@@ -885,7 +885,7 @@ impl<'w, 'a> Engine<'w, 'a> {
         if range.runs(Stage::Mfa) {
             let supplied = if in_place_bev && !range.runs(Stage::Pool) { inputs.pool_bev } else { None };
             obs.stage_begin(Stage::Mfa, None);
-            mfa::run_with_bev(&cfg, &self.weights, &mut self.arena, supplied, &mut diag.mfa)?;
+            mfa::run_with_bev(&cfg, &self.weights, &mut self.arena, supplied, &mut diag.mfa, obs)?;
             obs.stage_end(Stage::Mfa, None);
             let out = self.arena.f32(BufferId::MfaOut)?;
             obs.stage_output(TensorName::MfaOut, None, out);
@@ -1071,10 +1071,13 @@ impl<'w, 'a> Engine<'w, 'a> {
             }
             diag.recomputed += 1;
         }
-        temporal::reduce(&cfg, &self.weights, &mut self.arena, obs)?;
+        // Streaming: cache this frame's output while `mfa.out` is alive (its plan lifetime ends
+        // at the stacking step; after the reduce_conv its bytes may belong to other buffers).
+        // The slot it takes held the oldest past frame, already warped above.
         if t.mode == TemporalMode::Streaming && t.streaming_slots() > 0 {
             temporal::store_mfa(&cfg, frame % t.streaming_slots(), &mut self.arena)?;
         }
+        temporal::reduce(&cfg, &self.weights, &mut self.arena, obs)?;
         Ok(diag)
     }
 

@@ -55,6 +55,9 @@ impl Default for Int8Options {
 /// sum) that produces it, `temporal.bev` for the stem and neck branch 0, the stack
 /// (`temporal.stack`) for the reduce_conv.
 pub fn input_key(cfg: &ModelConfig, id: LayerId) -> String {
+    if let Some(k) = crate::int8_mfa::input_key(cfg, id) {
+        return k;
+    }
     let block_out =
         |layer: u8, block: u8| add_name(cfg, LayerId::HeadBlock { layer, block, conv: 1 }).to_string();
     match id {
@@ -146,6 +149,9 @@ fn image_layer_out(cfg: &ModelConfig, layer: u8) -> String {
 
 /// The calibration key of an int8 layer's output (the reduce_conv's: `temporal.bev`).
 pub fn output_key(cfg: &ModelConfig, id: LayerId) -> String {
+    if crn_core::weights::model::int8_mfa_layer(cfg, id) {
+        return crate::int8_mfa::output_key(cfg, id);
+    }
     match id {
         LayerId::TemporalReduce => "temporal.bev".to_string(),
         _ => layer_name(cfg, id).to_string(),
@@ -217,6 +223,7 @@ pub fn activation_params(
         let u = b.iter().fold(b[0], |(a, z), &(lo, hi)| (a.min(lo), z.max(hi)));
         ranges.insert(IMAGE_NECK_UNION.to_string(), u);
     }
+    crate::int8_mfa::add_union(cfg, &mut ranges);
     ranges
         .into_iter()
         .map(|(name, (lo, hi))| {
@@ -270,6 +277,10 @@ pub fn write_int8(
         if !int8_layer(cfg, id) {
             w.push_f16(&wname, weight).map_err(e)?;
             w.push_f16(&bname, bias).map_err(e)?;
+            continue;
+        }
+        if crn_core::weights::model::int8_mfa_layer(cfg, id) {
+            crate::int8_mfa::write_layer(cfg, folded, id, &get, &mut w)?;
             continue;
         }
         let input = get(&input_key(cfg, id))?;
@@ -557,7 +568,8 @@ pub fn layer_report_text(rows: &[LayerRow]) -> String {
 
 /// The output step (LSB) of every stage tensor an int8 blob computes in int8 and hands on as
 /// its grid values: `temporal.bev` (the reduce_conv's output scale), `pool.bev` (the smaller of
-/// its two halves' output scales) and, when the image stream
+/// its two halves' output scales), `mfa.out` (dense MFA: the last LN2's output scale) and, when
+/// the image stream
 /// is int8, `camera.neck` (the smallest of the four branches' output scales, so an error is
 /// never understated in LSBs). Empty for a float blob.
 pub fn stage_output_lsb(cfg: &ModelConfig, blob_bytes: &[u8]) -> Result<BTreeMap<String, f64>, String> {
@@ -577,6 +589,11 @@ pub fn stage_output_lsb(cfg: &ModelConfig, blob_bytes: &[u8]) -> Result<BTreeMap
     let half =
         |name: &str| blob.qparams(name).map(|q| f64::from(q.scale)).map_err(|e| format!("{name}: {e}"));
     out.insert("pool.bev".to_string(), half(POOL_OUTPUT[0])?.min(half(POOL_OUTPUT[1])?));
+    if crn_core::weights::model::int8_mfa_layer(cfg, LayerId::MfaInputProj) {
+        // The last LN2's output grid (the temporal stack's input parameters, §18).
+        let last = LayerId::MfaNorm2 { l: (cfg.mfa_layers - 1) as u8 };
+        out.insert("mfa.out".to_string(), scale(last)?);
+    }
     if int8_layer(cfg, LayerId::ImgStem) {
         let mut lsb = f64::INFINITY;
         for branch in 0..4u8 {

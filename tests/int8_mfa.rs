@@ -1,0 +1,608 @@
+//! The int8 MFA (`docs/int8-contract.md` §18) against the f32 MFA on the same `pool.bev`: the
+//! issue's cosine target at `mfa.out`, the integer grid of its output, repeatability, what
+//! calibration records, blob consistency (`Error::QuantChain`), corrupted blobs, the int8 plan's
+//! MFA buffers, and sparse MFA staying f16 in an int8 model.
+
+use crn_core::config::{ModelConfig, TINY, TINY_SPARSE};
+use crn_core::pipeline::{Engine, FrameInputs, Observer, Stage, StageRange, TensorName};
+use crn_core::plan::{plan, plan_for, BufferId, INT8_MFA_BUFFERS};
+use crn_core::weights::blob::{self, DType, Precision, Rounding};
+use crn_core::weights::manifest::{layer_ids, layer_spec, LayerId};
+use crn_core::weights::model::int8_mfa_layer;
+use crn_harness::aligned::AlignedBuf;
+use crn_harness::checkpoint;
+use crn_harness::fidelity::compare_tensor;
+use crn_harness::int8::{
+    convert_with_default_calibration, default_calibration_run, input_key, output_key, Int8Options,
+};
+use crn_harness::int8_mfa::Z_UNION;
+use crn_harness::sequence::{calibrate_sequence, run_sequence, SequenceRun};
+use crn_harness::synthetic_weights::synthetic_state_dict;
+
+fn f32_blob(cfg: &ModelConfig) -> Vec<u8> {
+    checkpoint::convert(cfg, &synthetic_state_dict(cfg, 0)).expect("convert")
+}
+
+fn int8_blob(cfg: &ModelConfig) -> Vec<u8> {
+    let opts = Int8Options { rounding: Rounding::SingleTiesUp, ..Int8Options::default() };
+    convert_with_default_calibration(cfg, &synthetic_state_dict(cfg, 0), None, 0, opts).expect("int8 convert")
+}
+
+/// `pool.bev` of each frame of the f32 run of seed 0 (the evaluation scenes).
+fn bevs(cfg: &ModelConfig, f32_blob: &[u8], frames: usize) -> Vec<Vec<f32>> {
+    let run = SequenceRun { seed: 0, frames, images: true, to: Stage::Mfa };
+    let out = run_sequence(cfg, f32_blob, &run, |_| {}).expect("run");
+    out.iter().map(|f| f.tensors["pool.bev"].clone()).collect()
+}
+
+struct MfaOut(Vec<Vec<f32>>);
+
+impl Observer for MfaOut {
+    fn stage_output(&mut self, name: TensorName, _: Option<usize>, data: &[f32]) {
+        if name == TensorName::MfaOut {
+            self.0.push(data.to_vec());
+        }
+    }
+}
+
+/// MFA alone on each `pool.bev`: one `mfa.out` per frame.
+fn mfa_alone(cfg: &ModelConfig, blob: &[u8], bevs: &[Vec<f32>]) -> crn_core::Result<Vec<Vec<f32>>> {
+    let mut arena = AlignedBuf::zeroed(plan(cfg).arena_bytes);
+    let blob = AlignedBuf::new(blob);
+    let mut e = Engine::new(cfg, blob.as_bytes(), arena.as_bytes_mut())?;
+    let range = StageRange::new(Stage::Mfa, Stage::Mfa)?;
+    let mut out = MfaOut(Vec::new());
+    for b in bevs {
+        let inputs = FrameInputs { pool_bev: Some(b), ..FrameInputs::default() };
+        e.run(&inputs, range, &mut out)?;
+    }
+    Ok(out.0)
+}
+
+fn name(cfg: &ModelConfig, id: LayerId) -> String {
+    layer_spec(cfg, id).name.to_string()
+}
+
+/// The target (cosine ≥ 0.99 at `mfa.out`) for the int8 MFA alone on the f32 run's
+/// `pool.bev`, frame by frame; the int8 MFA ran (not the f32 values) and its output is exactly
+/// its int8 grid, the temporal stack's input parameters.
+#[test]
+fn int8_mfa_alone_meets_the_cosine_target_on_its_grid() {
+    let cfg = &TINY;
+    let (a, q) = (f32_blob(cfg), int8_blob(cfg));
+    let b = bevs(cfg, &a, 3);
+    let (reference, got) = (mfa_alone(cfg, &a, &b).unwrap(), mfa_alone(cfg, &q, &b).unwrap());
+    let aligned = checkpoint::AlignedBlob::new(&q);
+    let blob = blob::Blob::parse(aligned.as_bytes(), cfg).unwrap();
+    let last = LayerId::MfaNorm2 { l: (cfg.mfa_layers - 1) as u8 };
+    let grid = blob.qparams(&format!("{}.output", name(cfg, last))).unwrap();
+    let stack = blob.qparams(&format!("{}.input", name(cfg, LayerId::TemporalReduce))).unwrap();
+    assert_eq!(grid, stack);
+    let mut worst = 1.0f64;
+    for (f, (r, g)) in reference.iter().zip(&got).enumerate() {
+        let c = compare_tensor(r, g, Some(f64::from(grid.scale))).unwrap();
+        println!(
+            "frame {f}: mfa.out rel L2 {:.3e} cosine {:.6} max abs {:.3e}",
+            c.rel_l2, c.cosine, c.max_abs
+        );
+        let h = c.lsb.as_ref().unwrap();
+        println!("  LSB histogram {:?} max {}", h.bins, h.max_lsb);
+        worst = worst.min(c.cosine);
+        assert!(c.cosine >= 0.99, "frame {f}: {c:?}");
+        assert!(c.rel_l2 > 1e-2 && c.rel_l2 < 8e-2, "frame {f}: {c:?}");
+        // Every value is (q − z)·s for an int8 q: the integer path's output, written as its grid.
+        for &v in g {
+            let k = (v / grid.scale).round() as i32 + grid.zero_point;
+            assert!((-128..=127).contains(&k), "{v}");
+            assert_eq!(((k - grid.zero_point) as f32 * grid.scale).to_bits(), v.to_bits(), "{v}");
+        }
+        // The f32 values are not on it.
+        let off =
+            r.iter().filter(|&&v| ((v / grid.scale).round() * grid.scale).to_bits() != v.to_bits()).count();
+        assert!(off * 2 > r.len(), "{off}");
+    }
+    println!("worst frame cosine {worst:.6}");
+    // Repeatable byte for byte.
+    assert_eq!(mfa_alone(cfg, &q, &b).unwrap(), got);
+}
+
+/// `crn calibrate` records every tensor the int8 MFA layers need (the f32 path's observer), and
+/// the blob holds every int8 MFA entry of §18 with the stated types.
+#[test]
+fn calibration_and_blob_hold_every_mfa_tensor() {
+    let cfg = &TINY;
+    let a = f32_blob(cfg);
+    let calib = calibrate_sequence(cfg, &a, &default_calibration_run(0), None).unwrap();
+    let q = int8_blob(cfg);
+    let aligned = checkpoint::AlignedBlob::new(&q);
+    let blob = blob::Blob::parse(aligned.as_bytes(), cfg).unwrap();
+    let mut layers = 0;
+    for id in layer_ids(cfg) {
+        if !int8_mfa_layer(cfg, id) {
+            continue;
+        }
+        layers += 1;
+        let offsets = matches!(id, LayerId::MfaOffsets { .. });
+        let keys =
+            if offsets { vec![input_key(cfg, id)] } else { vec![input_key(cfg, id), output_key(cfg, id)] };
+        for key in keys {
+            if key != Z_UNION {
+                assert!(calib.tensors.iter().any(|t| t.name == key && t.count > 0), "{id:?}: {key}");
+            }
+        }
+        let n = name(cfg, id);
+        let has = |suffix: &str| blob.find(&format!("{n}{suffix}")).map(|e| e.dtype);
+        assert_eq!(has(".input"), Some(DType::I8), "{n}");
+        match id {
+            LayerId::MfaNormImg
+            | LayerId::MfaNormPts
+            | LayerId::MfaNorm1 { .. }
+            | LayerId::MfaNorm2 { .. } => {
+                assert_eq!(
+                    (has(".table"), has(".output"), has(".weight")),
+                    (Some(DType::I32), Some(DType::I8), None)
+                );
+                let add = matches!(id, LayerId::MfaNorm1 { .. } | LayerId::MfaNorm2 { .. });
+                assert_eq!(has(".add").is_some(), add, "{n}");
+                // LayerNorm inputs are a symmetric 16-bit grid.
+                assert_eq!(blob.qparams(&format!("{n}.input")).unwrap().zero_point, 0);
+            }
+            _ => {
+                assert_eq!(
+                    (has(".weight"), has(".bias"), has(".requant")),
+                    (Some(DType::I8), Some(DType::I32), Some(DType::I32))
+                );
+                let offsets = matches!(id, LayerId::MfaOffsets { .. });
+                assert_eq!(has(".output").is_none(), offsets, "{n}");
+                let table = offsets || matches!(id, LayerId::MfaAttnWeights { .. });
+                assert_eq!(has(".table").is_some(), table, "{n}");
+            }
+        }
+    }
+    assert_eq!(layers, 3 + 8 * cfg.mfa_layers);
+    // The positional embeddings stay f16 (folded into the tables).
+    let emb = name(cfg, LayerId::MfaRowEmbed);
+    assert_eq!(blob.find(&format!("{emb}.weight")).map(|e| e.dtype), Some(DType::F16));
+}
+
+fn entry_base(bytes: &[u8], name: &str) -> usize {
+    let count = u32::from_le_bytes(bytes[28..32].try_into().unwrap()) as usize;
+    (0..count)
+        .map(|i| 64 + 160 * i)
+        .find(|&base| {
+            let n = &bytes[base..base + 96];
+            let len = n.iter().position(|&c| c == 0).unwrap_or(96);
+            &n[..len] == name.as_bytes()
+        })
+        .unwrap_or_else(|| panic!("no entry {name}"))
+}
+
+fn patch_zero_point(bytes: &[u8], name: &str, zp: i32) -> Vec<u8> {
+    let mut bad = bytes.to_vec();
+    let at = entry_base(&bad, name) + blob::entry::ZERO_POINT;
+    bad[at..at + 4].copy_from_slice(&zp.to_le_bytes());
+    checkpoint::reseal(&mut bad);
+    bad
+}
+
+/// Layers that disagree on a zero point are `QuantChain`; a missing table or residual is a
+/// missing weight; out-of-range numbers are quantization errors.
+#[test]
+fn int8_mfa_blob_consistency_is_checked() {
+    let cfg = &TINY;
+    let good = int8_blob(cfg);
+    let b = vec![vec![0.3f32; cfg.bev_channels() * cfg.bev_cells()]];
+    mfa_alone(cfg, &good, &b).expect("the converter's blob runs");
+    let aligned = checkpoint::AlignedBlob::new(&good);
+    let parsed = blob::Blob::parse(aligned.as_bytes(), cfg).unwrap();
+    let zp = |n: &str| parsed.qparams(n).unwrap().zero_point;
+    let other = |z: i32| if z == 0 { 1 } else { 0 };
+    for id in [
+        LayerId::MfaOffsets { l: 1 },
+        LayerId::MfaAttnWeights { l: 0 },
+        LayerId::MfaInputProj,
+        LayerId::MfaValuePts { l: 1 },
+        LayerId::MfaFfn1 { l: 0 },
+        LayerId::MfaFfn2 { l: 1 },
+        LayerId::MfaNormImg,
+        LayerId::MfaNorm1 { l: 1 },
+    ] {
+        let input = format!("{}.input", name(cfg, id));
+        let bad = patch_zero_point(&good, &input, other(zp(&input)));
+        assert_eq!(mfa_alone(cfg, &bad, &b).err(), Some(crn_core::Error::QuantChain), "{input}");
+    }
+    // The two halves of Z must share one grid.
+    let out = format!("{}.output", name(cfg, LayerId::MfaNormPts));
+    let bad = patch_zero_point(&good, &out, other(zp(&out)));
+    assert_eq!(mfa_alone(cfg, &bad, &b).err(), Some(crn_core::Error::QuantChain));
+    // mfa.out must be on the temporal stack's input grid.
+    let last = format!("{}.output", name(cfg, LayerId::MfaNorm2 { l: (cfg.mfa_layers - 1) as u8 }));
+    let bad = patch_zero_point(&good, &last, other(zp(&last)));
+    assert_eq!(mfa_alone(cfg, &bad, &b).err(), Some(crn_core::Error::QuantChain));
+    // An out-of-range zero point is rejected when the weights are read.
+    let bad = patch_zero_point(&good, &last, 300);
+    assert!(matches!(mfa_alone(cfg, &bad, &b), Err(crn_core::Error::Quant(_))));
+    // Renamed tables leave the layer without them.
+    for suffix in [".add", ".table"] {
+        let mut bad = good.clone();
+        let n = format!("{}{suffix}", name(cfg, LayerId::MfaNorm1 { l: 0 }));
+        let at = entry_base(&bad, &n) + n.len() - 1;
+        bad[at] = b'X';
+        checkpoint::reseal(&mut bad);
+        assert_eq!(mfa_alone(cfg, &bad, &b).err(), Some(crn_core::Error::WeightMissing), "{n}");
+    }
+}
+
+/// Random bytes in the int8 MFA tensors never panic: the run either completes or returns an
+/// error.
+#[test]
+fn corrupted_int8_mfa_tensors_never_panic() {
+    let cfg = &TINY;
+    let good = int8_blob(cfg);
+    let b = vec![synthetic_bev(cfg)];
+    let count = u32::from_le_bytes(good[28..32].try_into().unwrap()) as usize;
+    let mut regions = Vec::new();
+    for i in 0..count {
+        let base = 64 + 160 * i;
+        let n = String::from_utf8_lossy(&good[base..base + 96]).trim_end_matches('\0').to_string();
+        let dtype = good[base + 96];
+        if n.starts_with("model.fuser.") && dtype != DType::F16 as u8 {
+            let at = u32::from_le_bytes(good[base + 116..base + 120].try_into().unwrap()) as usize;
+            let len = u32::from_le_bytes(good[base + 120..base + 124].try_into().unwrap()) as usize;
+            regions.push((n, at, len));
+        }
+    }
+    assert!(regions.len() > 60, "{}", regions.len());
+    let mut rng = 0x2545_f491_4f6c_dd1du64;
+    let mut next = move || {
+        rng ^= rng << 13;
+        rng ^= rng >> 7;
+        rng ^= rng << 17;
+        rng
+    };
+    let (mut ok, mut err) = (0, 0);
+    for _ in 0..150 {
+        let (_, at, len) = &regions[next() as usize % regions.len()];
+        let mut bad = good.clone();
+        let i = at + next() as usize % len.max(&1);
+        bad[i] = match next() % 4 {
+            0 => 0x80,
+            1 => 0x7f,
+            2 => 0xff,
+            _ => next() as u8,
+        };
+        checkpoint::reseal(&mut bad);
+        match mfa_alone(cfg, &bad, &b) {
+            Ok(_) => ok += 1,
+            Err(_) => err += 1,
+        }
+    }
+    println!("{ok} corrupted blobs ran, {err} were rejected with an error");
+    assert!(err > 4, "corruption should often be caught ({err})");
+}
+
+fn synthetic_bev(cfg: &ModelConfig) -> Vec<f32> {
+    (0..cfg.bev_channels() * cfg.bev_cells())
+        .map(|i| ((i * 2_654_435_761) % 1000) as f32 / 250.0 - 2.0)
+        .collect()
+}
+
+/// The int8 plan of a dense configuration holds Z and the value maps as int8 and no f32 tile
+/// buffers; every arena stays within the f32 plan's.
+#[test]
+fn int8_plan_shrinks_the_mfa_buffers() {
+    for cfg in [&TINY, &crn_core::config::CRN_R18] {
+        let (f, q) = (plan(cfg), plan_for(cfg, Precision::Int8));
+        for id in INT8_MFA_BUFFERS {
+            assert_eq!(f.get(id).spec.bytes(), 4 * q.get(id).spec.bytes(), "{}", f.get(id).spec.name);
+        }
+        assert_eq!(q.get(BufferId::MfaTileHidden).spec.bytes(), 0);
+        assert_eq!(q.get(BufferId::MfaOut).spec.bytes(), f.get(BufferId::MfaOut).spec.bytes());
+        assert!(q.arena_bytes < f.arena_bytes, "{}: {} vs {}", cfg.name, q.arena_bytes, f.arena_bytes);
+        println!("{}: arena f32 {} int8 {}", cfg.name, f.arena_bytes, q.arena_bytes);
+    }
+    // Sparse keeps its f32 MFA buffers (sparse MFA runs f16 in an int8 model).
+    let s = plan_for(&TINY_SPARSE, Precision::Int8);
+    assert_eq!(s.get(BufferId::MfaZ).spec, plan(&TINY_SPARSE).get(BufferId::MfaZ).spec);
+}
+
+/// Sparse MFA stays f16 inside an int8 model (mixed precision, §18): its layers are f16 in the
+/// blob and it runs, close to the f32 sparse MFA.
+#[test]
+fn sparse_mfa_stays_f16_in_an_int8_model() {
+    let cfg = &TINY_SPARSE;
+    let (a, q) = (f32_blob(cfg), int8_blob(cfg));
+    let aligned = checkpoint::AlignedBlob::new(&q);
+    let blob = blob::Blob::parse(aligned.as_bytes(), cfg).unwrap();
+    assert_eq!(blob.precision(), Precision::Int8);
+    let proj = name(cfg, LayerId::MfaInputProj);
+    assert_eq!(blob.find(&format!("{proj}.weight")).map(|e| e.dtype), Some(DType::F16));
+    let run = SequenceRun { seed: 0, frames: 2, images: true, to: Stage::Mfa };
+    let (r, g) = (run_sequence(cfg, &a, &run, |_| {}).unwrap(), run_sequence(cfg, &q, &run, |_| {}).unwrap());
+    for (x, y) in r.iter().zip(&g) {
+        let c = compare_tensor(&x.tensors["mfa.out"], &y.tensors["mfa.out"], None).unwrap();
+        println!("sparse mfa.out in the int8 model: rel L2 {:.3e} cosine {:.6}", c.rel_l2, c.cosine);
+        // End to end from the images: the int8 backbone's error moves some of the top-k
+        // selection (measured cosine 0.9958).
+        assert!(c.cosine > 0.99, "{c:?}");
+    }
+    // A dense int8 blob is not a sparse one: loading it for the sparse configuration (same
+    // fingerprint) is a typed error, not a panic.
+    let dense = int8_blob(&TINY);
+    let mut arena = AlignedBuf::zeroed(plan(cfg).arena_bytes);
+    let dense = AlignedBuf::new(&dense);
+    assert!(Engine::new(cfg, dense.as_bytes(), arena.as_bytes_mut()).is_err());
+}
+
+/// An independent integer evaluation of the int8 MFA written from `docs/int8-contract.md` §18
+/// (own loops for the input quantization, LayerNorm, linear layers, softmax, corners and
+/// residuals; only §3's `requantize` and §7's `rsqrt`, tested on their own, are crn-core's),
+/// reading the blob's tensors. The engine's `mfa.out` equals it bit for bit.
+mod reference {
+    use crn_core::config::ModelConfig;
+    use crn_core::quant::tables::rsqrt;
+    use crn_core::quant::{requantize, QParams, Requant, RoundingRule};
+    use crn_core::weights::blob::Blob;
+    use crn_core::weights::manifest::{layer_spec, LayerId};
+
+    pub struct Model<'b> {
+        pub blob: &'b Blob<'b>,
+        pub cfg: ModelConfig,
+        pub rule: RoundingRule,
+    }
+
+    fn i32s(b: &[u8]) -> Vec<i32> {
+        b.chunks_exact(4).map(|c| i32::from_le_bytes(c.try_into().unwrap())).collect()
+    }
+
+    impl Model<'_> {
+        fn name(&self, id: LayerId, suffix: &str) -> String {
+            format!("{}{suffix}", layer_spec(&self.cfg, id).name)
+        }
+        fn i32(&self, id: LayerId, suffix: &str) -> Vec<i32> {
+            i32s(self.blob.find(&self.name(id, suffix)).unwrap().data)
+        }
+        fn q(&self, id: LayerId, suffix: &str) -> QParams {
+            self.blob.qparams(&self.name(id, suffix)).unwrap()
+        }
+
+        /// §7 on a 16-bit input, then the affine.
+        fn layer_norm(&self, id: LayerId, x: &[i64]) -> Vec<i8> {
+            let t = self.i32(id, ".table");
+            let c = x.len();
+            let frac = t[0] as u32;
+            let eps = (t[1] as u32 as u64) | ((t[2] as u32 as u64) << 32);
+            let zy = self.q(id, ".output").zero_point as i64;
+            let sum: i64 = x.iter().sum();
+            let sq: i64 = x.iter().map(|v| v * v).sum();
+            let v = (c as i64 * sq - sum * sum) as u64 + eps;
+            let r = rsqrt(v);
+            let (y, sh) = (r.mantissa as i64, r.shift);
+            (0..c)
+                .map(|i| {
+                    let d = c as i64 * x[i] - sum;
+                    let n = (d * y + (1i64 << (sh - 13))) >> (sh - 12);
+                    let g = t[3 + i] as i64;
+                    let b = ((t[3 + c + 2 * i + 1] as i64) << 32) | (t[3 + c + 2 * i] as u32 as i64);
+                    let s = 12 + frac;
+                    let out = (n * g + b + (1i64 << (s - 1))) >> s;
+                    (out + zy).clamp(-128, 127) as i8
+                })
+                .collect()
+        }
+
+        /// Accumulators `bias + extra + Σ w·(x − z_x)` of a linear layer.
+        fn acc(&self, id: LayerId, x: &[i8], extra: &[i32]) -> Vec<i32> {
+            let w = self.blob.find(&self.name(id, ".weight")).unwrap().data;
+            let bias = self.i32(id, ".bias");
+            let zx = self.q(id, ".input").zero_point;
+            let n = x.len();
+            (0..bias.len())
+                .map(|o| {
+                    let mut a = bias[o] as i64 + extra.get(o).copied().unwrap_or(0) as i64;
+                    for i in 0..n {
+                        a += (w[o * n + i] as i8 as i64) * (x[i] as i64 - zx as i64);
+                    }
+                    i32::try_from(a).unwrap()
+                })
+                .collect()
+        }
+
+        fn rq(&self, id: LayerId) -> Vec<Requant> {
+            self.i32(id, ".requant").chunks_exact(2).map(|p| Requant::new(p[0], p[1]).unwrap()).collect()
+        }
+
+        fn linear(&self, id: LayerId, x: &[i8], relu: bool, extra: &[i32]) -> Vec<i8> {
+            let zy = self.q(id, ".output").zero_point;
+            let rq = self.rq(id);
+            self.acc(id, x, extra)
+                .iter()
+                .zip(&rq)
+                .map(|(&a, &r)| {
+                    let v = (requantize(a, r, self.rule) as i64 + zy as i64).clamp(-128, 127);
+                    (if relu { v.max(zy as i64) } else { v }) as i8
+                })
+                .collect()
+        }
+
+        fn pos(&self, id: LayerId, i: usize, j: usize) -> Vec<i32> {
+            let t = self.i32(id, ".table");
+            let out = layer_spec(&self.cfg, id).out_ch;
+            let (col, row) = (&t[j * out..(j + 1) * out], &t[(self.cfg.bev_x + i) * out..][..out]);
+            col.iter().zip(row).map(|(a, b)| a + b).collect()
+        }
+
+        /// §6 on one row.
+        fn softmax(exp: &[i32], q: &[i8]) -> Vec<u64> {
+            let max = *q.iter().max().unwrap() as i32;
+            let e: Vec<u64> = q.iter().map(|&v| exp[(max - v as i32) as usize] as u64).collect();
+            let sum: u64 = e.iter().sum();
+            let r = (1u64 << 53) / sum;
+            e.iter().map(|&v| (v * r + (1 << 37)) >> 38).collect()
+        }
+
+        /// mfa.out (feature-major f32 grid values) for `bev`.
+        pub fn run(&self, bev: &[f32]) -> Vec<f32> {
+            let cfg = &self.cfg;
+            let (c, cells, e, heads, kp) =
+                (cfg.context_channels, cfg.bev_cells(), cfg.mfa_embed, cfg.mfa_heads, cfg.mfa_points);
+            let (bx, by, hd, mk) =
+                (cfg.bev_x as i64, cfg.bev_y as i64, cfg.mfa_head_dim(), 2 * cfg.mfa_points);
+            let mut z = vec![Vec::new(); cells];
+            let mut x = vec![Vec::new(); cells];
+            for q in 0..cells {
+                for (m, id) in [LayerId::MfaNormImg, LayerId::MfaNormPts].into_iter().enumerate() {
+                    let s = self.q(id, ".input").scale as f64;
+                    let v: Vec<i64> = (0..c)
+                        .map(|ch| {
+                            let f = bev[(m * c + ch) * cells + q] as f64;
+                            if f.is_nan() {
+                                0
+                            } else {
+                                (f / s + 0.5).floor().clamp(-32767.0, 32767.0) as i64
+                            }
+                        })
+                        .collect();
+                    let zz = self.layer_norm(id, &v);
+                    z[q].extend(zz);
+                }
+                x[q] = self.linear(LayerId::MfaInputProj, &z[q], false, &[]);
+            }
+            for l in 0..cfg.mfa_layers as u8 {
+                let ids = [LayerId::MfaValueImg { l }, LayerId::MfaValuePts { l }];
+                let v: Vec<Vec<Vec<i8>>> = ids
+                    .iter()
+                    .enumerate()
+                    .map(|(m, &id)| {
+                        (0..cells).map(|q| self.linear(id, &z[q][m * c..(m + 1) * c], false, &[])).collect()
+                    })
+                    .collect();
+                let zv = ids.map(|id| self.q(id, ".output").zero_point as i64);
+                let (off_id, att_id) = (LayerId::MfaOffsets { l }, LayerId::MfaAttnWeights { l });
+                let exp = self.i32(att_id, ".table")[(cfg.bev_x + cfg.bev_y) * cfg.mfa_logits()..].to_vec();
+                let add1 = self.i32(LayerId::MfaNorm1 { l }, ".add");
+                let add2 = self.i32(LayerId::MfaNorm2 { l }, ".add");
+                let zx = self.q(off_id, ".input").zero_point as i64;
+                let zl = self.q(att_id, ".output").zero_point;
+                let off_rq = self.rq(off_id);
+                let att_rq = self.rq(att_id);
+                let mut next = x.clone();
+                for q in 0..cells {
+                    let (i, j) = ((q / cfg.bev_x) as i64, (q % cfg.bev_x) as i64);
+                    let xq = &x[q];
+                    let off: Vec<i64> = self
+                        .acc(off_id, xq, &self.pos(off_id, i as usize, j as usize))
+                        .iter()
+                        .zip(&off_rq)
+                        .map(|(&a, &r)| requantize(a, r, self.rule) as i64)
+                        .collect();
+                    let logits: Vec<i8> = self
+                        .acc(att_id, xq, &self.pos(att_id, i as usize, j as usize))
+                        .iter()
+                        .zip(&att_rq)
+                        .map(|(&a, &r)| {
+                            (requantize(a, r, self.rule) as i64 + zl as i64).clamp(-128, 127) as i8
+                        })
+                        .collect();
+                    let mut y = vec![0i64; e];
+                    for h in 0..heads {
+                        let a = Self::softmax(&exp, &logits[h * mk..(h + 1) * mk]);
+                        let mut s = [vec![0i128; hd], vec![0i128; hd]];
+                        for m in 0..2 {
+                            for k in 0..kp {
+                                let p = m * kp + k;
+                                let o = 2 * (h * mk + p);
+                                let (wq, hq) = (256 * j + off[o], 256 * i + off[o + 1]);
+                                if !(hq > -256 && wq > -256 && hq < 256 * by && wq < 256 * bx) {
+                                    continue;
+                                }
+                                let (r0, c0, lh, lw) = (
+                                    hq.div_euclid(256),
+                                    wq.div_euclid(256),
+                                    hq.rem_euclid(256),
+                                    wq.rem_euclid(256),
+                                );
+                                for (r, cc, wt) in [
+                                    (r0, c0, (256 - lh) * (256 - lw)),
+                                    (r0, c0 + 1, (256 - lh) * lw),
+                                    (r0 + 1, c0, lh * (256 - lw)),
+                                    (r0 + 1, c0 + 1, lh * lw),
+                                ] {
+                                    if r >= 0 && cc >= 0 && r < by && cc < bx {
+                                        let cell = (r * bx + cc) as usize;
+                                        for ch in 0..hd {
+                                            let val = v[m][cell][h * hd + ch] as i64 - zv[m];
+                                            s[m][ch] += (a[p] as i64 * wt * val) as i128;
+                                        }
+                                    }
+                                }
+                            }
+                        }
+                        let t = add1[0] as u32 + 31;
+                        for ch in 0..hd {
+                            let dx = xq[h * hd + ch] as i128 - zx as i128;
+                            let r = s[0][ch] * add1[1] as i128
+                                + s[1][ch] * add1[2] as i128
+                                + dx * add1[3] as i128 * (1i128 << 31);
+                            y[h * hd + ch] = ((r + (1i128 << (t - 1))) >> t).clamp(-32767, 32767) as i64;
+                        }
+                    }
+                    let x1 = self.layer_norm(LayerId::MfaNorm1 { l }, &y);
+                    let hid = self.linear(LayerId::MfaFfn1 { l }, &x1, true, &[]);
+                    let f = self.linear(LayerId::MfaFfn2 { l }, &hid, false, &[]);
+                    let y2: Vec<i64> = x1
+                        .iter()
+                        .zip(&f)
+                        .map(|(&a, &b)| {
+                            let r = (a as i64 - add2[3] as i64) * add2[1] as i64
+                                + (b as i64 - add2[4] as i64) * add2[2] as i64;
+                            let r = if add2[0] == 0 { r } else { (r + (1i64 << (add2[0] - 1))) >> add2[0] };
+                            r.clamp(-32767, 32767)
+                        })
+                        .collect();
+                    next[q] = self.layer_norm(LayerId::MfaNorm2 { l }, &y2);
+                }
+                x = next;
+            }
+            let last = self.q(LayerId::MfaNorm2 { l: cfg.mfa_layers as u8 - 1 }, ".output");
+            let mut out = vec![0f32; e * cells];
+            for q in 0..cells {
+                for ch in 0..e {
+                    out[ch * cells + q] = (x[q][ch] as i32 - last.zero_point) as f32 * last.scale;
+                }
+            }
+            out
+        }
+    }
+}
+
+#[test]
+fn int8_mfa_equals_an_independent_integer_evaluation_bit_for_bit() {
+    let cfg = &TINY;
+    let (a, q) = (f32_blob(cfg), int8_blob(cfg));
+    let mut b = bevs(cfg, &a, 1);
+    // A few NaNs, huge values and an empty cell on top of the scene's pool.bev.
+    let cells = cfg.bev_cells();
+    b[0][5] = f32::NAN;
+    b[0][cells + 17] = 1e9;
+    b[0][3 * cells + 40] = -1e9;
+    for ch in 0..cfg.bev_channels() {
+        b[0][ch * cells + 99] = 0.0;
+    }
+    let got = mfa_alone(cfg, &q, &b).unwrap();
+    let aligned = checkpoint::AlignedBlob::new(&q);
+    let blob = blob::Blob::parse(aligned.as_bytes(), cfg).unwrap();
+    let model =
+        reference::Model { blob: &blob, cfg: *cfg, rule: crn_core::quant::RoundingRule::SingleRoundHalfUp };
+    // The engine stores a supplied pool.bev as the f16 pool would (f16 values).
+    let stored: Vec<f32> = b[0].iter().map(|&v| half::f16::from_f32(v).to_f32()).collect();
+    let want = model.run(&stored);
+    assert_eq!(got[0].len(), want.len());
+    let diff = got[0].iter().zip(&want).filter(|(g, w)| g.to_bits() != w.to_bits()).count();
+    for (k, (g, w)) in
+        got[0].iter().zip(&want).enumerate().filter(|(_, (g, w))| g.to_bits() != w.to_bits()).take(12)
+    {
+        println!("ch {} cell {}: engine {g} reference {w}", k / cells, k % cells);
+    }
+    assert_eq!(diff, 0, "{diff} of {} values differ", want.len());
+}
