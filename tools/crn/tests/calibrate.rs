@@ -64,11 +64,21 @@ fn ranges_match_an_independent_pass_over_the_dumps() {
             crn_core::stages::head::layer_name(cfg, id).starts_with("model.backbone_img.depth_net.")
         })
         .count();
+    let mfa_layers = crn_core::weights::manifest::layer_ids(cfg)
+        .into_iter()
+        .filter(|&id| crn_core::stages::head::layer_name(cfg, id).starts_with("model.fuser."))
+        .count();
     // From the neck features (no --images): every head layer, the head trunk's 6 residual
     // sums, the two halves of pool.bev (the int8 pooling's output ranges), the reduce_conv's
-    // input stack (its output is temporal.bev, a stage tensor), and every DepthNet layer but
-    // the context output (camera.context) with its 3 residual sums.
-    assert_eq!(layers.len(), head_layers + 6 + 2 + 1 + depth_layers - 1 + 3, "{layers:?}");
+    // input stack (its output is temporal.bev, a stage tensor), every DepthNet layer but
+    // the context output (camera.context) with its 3 residual sums, and every MFA layer
+    // (`model.fuser.*` but the reduce_conv) except the two positional embeddings and the L
+    // sampling-offset layers (§18: no int8 output), with the 2 + 2L LayerNorm inputs
+    // (`<norm>.in`).
+    let l = cfg.mfa_layers;
+    let mfa_keys = mfa_layers - 1 - 2 - l + 2 + 2 * l;
+    assert_eq!(layers.len(), head_layers + 6 + 2 + 1 + depth_layers - 1 + 3 + mfa_keys, "{layers:?}");
+    assert_eq!(layers.iter().filter(|n| n.starts_with("model.fuser.")).count(), mfa_keys);
     assert!(layers.contains(&"temporal.stack"));
     // The halves' ranges are those of the dumped pool.bev's channel halves.
     let bev = &pooled["pool.bev"];

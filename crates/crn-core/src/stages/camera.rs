@@ -101,7 +101,7 @@ pub fn run(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena, obs: &mut dyn
 
 /// The int8 DepthNet (`docs/int8-contract.md` §17). `camera.neck` (f32 values) is quantized
 /// once (f64 division, `QParams::quantize`: per branch with the branch's parameters when the
-/// image neck is int8, else with the reduce_conv's input parameters, [`quantize_neck`]) into
+/// image neck is int8, else with the reduce_conv's input parameters, `quantize_neck`) into
 /// the first bytes of `CamC`; then, with fixed buffer roles (`CamA` the block input and output,
 /// `CamB` conv1's output, `CamC` conv2's i32 accumulators):
 /// - reduce_conv and context_conv requantized with ReLU (`CamA`, `CamB`);
