@@ -383,48 +383,20 @@ fn corrupted_int8_tensors_never_panic() {
     let good = int8_blob(cfg, Rounding::SingleTiesUp);
     let bev = vec![0.5f32; cfg.mfa_embed * cfg.bev_cells()];
     // Data regions of the head's int8 tensors, from the table.
-    let count = u32::from_le_bytes(good[28..32].try_into().unwrap()) as usize;
-    let mut regions = Vec::new();
-    for i in 0..count {
-        let base = 64 + 160 * i;
-        let name = String::from_utf8_lossy(&good[base..base + 96]).trim_end_matches('\0').to_string();
-        if name.starts_with("model.head.") && !name.ends_with(".weight") {
-            let at = u32::from_le_bytes(good[base + 116..base + 120].try_into().unwrap()) as usize;
-            let len = u32::from_le_bytes(good[base + 120..base + 124].try_into().unwrap()) as usize;
-            regions.push((name, at, len));
-        }
-    }
+    let regions: Vec<_> = crn_tests::blob_regions(&good)
+        .into_iter()
+        .filter(|r| r.name.starts_with("model.head.") && !r.name.ends_with(".weight"))
+        .collect();
     assert!(regions.len() > 100, "{}", regions.len());
-    let mut rng = 0x9e37_79b9_7f4a_7c15u64;
-    let mut next = move || {
-        rng ^= rng << 13;
-        rng ^= rng >> 7;
-        rng ^= rng << 17;
-        rng
-    };
-    let (mut ok, mut err) = (0, 0);
-    for _ in 0..120 {
-        let (_, at, len) = &regions[next() as usize % regions.len()];
-        let mut bad = good.clone();
-        let i = at + next() as usize % len.max(&1);
-        bad[i] = match next() % 4 {
-            0 => 0x80,
-            1 => 0x7f,
-            2 => 0xff,
-            _ => next() as u8,
-        };
-        checkpoint::reseal(&mut bad);
-        let aligned = checkpoint::AlignedBlob::new(&bad);
+    let (_, err) = crn_tests::corrupt_and_run(&good, &regions, 120, 0x9e37_79b9_7f4a_7c15, |bad| {
+        let aligned = checkpoint::AlignedBlob::new(bad);
         let mut arena = crn_harness::aligned::AlignedBuf::zeroed(crn_core::plan::plan(cfg).arena_bytes);
-        let r = Engine::new(cfg, aligned.as_bytes(), arena.as_bytes_mut()).and_then(|mut e| {
-            let inputs = FrameInputs { temporal_bev: Some(&bev), ..FrameInputs::default() };
-            e.run(&inputs, StageRange::new(Stage::Head, Stage::Decode)?, &mut NoObserver).map(|_| ())
-        });
-        match r {
-            Ok(()) => ok += 1,
-            Err(_) => err += 1,
-        }
-    }
-    println!("{ok} corrupted blobs ran, {err} were rejected with an error");
+        Engine::new(cfg, aligned.as_bytes(), arena.as_bytes_mut())
+            .and_then(|mut e| {
+                let inputs = FrameInputs { temporal_bev: Some(&bev), ..FrameInputs::default() };
+                e.run(&inputs, StageRange::new(Stage::Head, Stage::Decode)?, &mut NoObserver).map(|_| ())
+            })
+            .is_ok()
+    });
     assert!(err > 4, "corruption should often be caught ({err})");
 }

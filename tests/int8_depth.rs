@@ -282,43 +282,15 @@ fn corrupted_int8_depthnet_tensors_never_panic() {
     let cfg = &TINY;
     let necks = f32_necks(cfg, 1);
     let good = int8_blob(cfg);
-    let count = u32::from_le_bytes(good[28..32].try_into().unwrap()) as usize;
-    let mut regions = Vec::new();
-    for i in 0..count {
-        let base = 64 + 160 * i;
-        let name = String::from_utf8_lossy(&good[base..base + 96]).trim_end_matches('\0').to_string();
-        if name.starts_with("model.backbone_img.depth_net.") && !name.ends_with(".weight") {
-            let (_, at, len) = entry(&good, &name);
-            regions.push((name, at, len));
-        }
-    }
+    let regions: Vec<_> = crn_tests::blob_regions(&good)
+        .into_iter()
+        .filter(|r| r.name.starts_with("model.backbone_img.depth_net.") && !r.name.ends_with(".weight"))
+        .collect();
     assert!(regions.len() >= 38, "{}", regions.len());
-    assert!(regions.iter().any(|r| r.0.ends_with(".exp")));
-    let mut rng = 0x2545_f491_4f6c_dd1du64;
-    let mut next = move || {
-        rng ^= rng << 13;
-        rng ^= rng >> 7;
-        rng ^= rng << 17;
-        rng
-    };
-    let (mut ok, mut err) = (0, 0);
-    for _ in 0..150 {
-        let (_, at, len) = &regions[next() as usize % regions.len()];
-        let mut bad = good.clone();
-        let i = at + next() as usize % len.max(&1);
-        bad[i] = match next() % 4 {
-            0 => 0x80,
-            1 => 0x7f,
-            2 => 0xff,
-            _ => next() as u8,
-        };
-        checkpoint::reseal(&mut bad);
-        match run_depthnet(cfg, &bad, &necks) {
-            Ok(_) => ok += 1,
-            Err(_) => err += 1,
-        }
-    }
-    println!("{ok} corrupted blobs ran, {err} were rejected with an error");
+    assert!(regions.iter().any(|r| r.name.ends_with(".exp")));
+    let (_, err) = crn_tests::corrupt_and_run(&good, &regions, 150, 0x2545_f491_4f6c_dd1d, |bad| {
+        run_depthnet(cfg, bad, &necks).is_ok()
+    });
     assert!(err > 4, "corruption should often be caught ({err})");
 }
 

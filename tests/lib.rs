@@ -114,3 +114,68 @@ pub fn assert_close(what: &str, candidate: &[f32], reference: &[f64], rel_l2_max
     assert!(c.ref_norm > 0.0, "{what}: reference is all zero, the comparison would prove nothing");
     c
 }
+
+/// One weight-blob table entry: name, dtype byte, data offset and length (bytes).
+pub struct BlobRegion {
+    /// Entry name.
+    pub name: String,
+    /// `blob::DType` byte.
+    pub dtype: u8,
+    /// Data offset from the blob start.
+    pub at: usize,
+    /// Data length in bytes.
+    pub len: usize,
+}
+
+/// Every table entry of blob `bytes` (`docs/blob-format.md`), read from the raw bytes.
+pub fn blob_regions(bytes: &[u8]) -> Vec<BlobRegion> {
+    let u32_at = |at: usize| u32::from_le_bytes(bytes[at..at + 4].try_into().unwrap()) as usize;
+    (0..u32_at(28))
+        .map(|i| {
+            let base = 64 + 160 * i;
+            let name = String::from_utf8_lossy(&bytes[base..base + 96]).trim_end_matches('\0').to_string();
+            BlobRegion { name, dtype: bytes[base + 96], at: u32_at(base + 116), len: u32_at(base + 120) }
+        })
+        .collect()
+}
+
+/// `n` corrupted copies of `good`: each overwrites one byte of a random region (0x80, 0x7f,
+/// 0xff or a random byte; xorshift64 from `seed`), reseals the CRC and hands the bytes to
+/// `run`, which reports whether the engine ran (true) or returned a typed error (false; a panic
+/// fails the test). Returns (ran, rejected).
+pub fn corrupt_and_run(
+    good: &[u8],
+    regions: &[BlobRegion],
+    n: usize,
+    seed: u64,
+    mut run: impl FnMut(&[u8]) -> bool,
+) -> (usize, usize) {
+    assert!(!regions.is_empty());
+    let mut rng = seed;
+    let mut next = move || {
+        rng ^= rng << 13;
+        rng ^= rng >> 7;
+        rng ^= rng << 17;
+        rng
+    };
+    let (mut ok, mut err) = (0, 0);
+    for _ in 0..n {
+        let r = &regions[next() as usize % regions.len()];
+        let mut bad = good.to_vec();
+        let i = r.at + next() as usize % r.len.max(1);
+        bad[i] = match next() % 4 {
+            0 => 0x80,
+            1 => 0x7f,
+            2 => 0xff,
+            _ => next() as u8,
+        };
+        checkpoint::reseal(&mut bad);
+        if run(&bad) {
+            ok += 1;
+        } else {
+            err += 1;
+        }
+    }
+    println!("{ok} corrupted blobs ran, {err} were rejected with an error");
+    (ok, err)
+}

@@ -51,6 +51,16 @@ fn weights(cfg: &ModelConfig, seed: u64) -> (TensorMap, AlignedBuf) {
     (sd, AlignedBuf::new(&bytes))
 }
 
+/// A sequence frame's inputs from the neck features on (camera through temporal).
+fn neck_inputs(f: &SequenceFrame) -> FrameInputs<'_> {
+    FrameInputs {
+        radar_points: Some(&f.scene.radar_points),
+        camera_neck: Some(&f.scene.neck.data),
+        ego_pose: Some(f.ego_pose),
+        ..FrameInputs::default()
+    }
+}
+
 /// Runs the engine over the sequence (one engine, camera through temporal).
 fn run_sequence(cfg: &ModelConfig, blob: &AlignedBuf, seq: &[SequenceFrame]) -> Run {
     let mut arena = AlignedBuf::zeroed(plan(cfg).arena_bytes);
@@ -58,12 +68,7 @@ fn run_sequence(cfg: &ModelConfig, blob: &AlignedBuf, seq: &[SequenceFrame]) -> 
     engine.set_calibration(&seq[0].scene.calib).expect("calibration");
     let mut run = Run { frames: Vec::new(), diags: Vec::new(), mfa_after: Vec::new() };
     for f in seq {
-        let inputs = FrameInputs {
-            radar_points: Some(&f.scene.radar_points),
-            camera_neck: Some(&f.scene.neck.data),
-            ego_pose: Some(f.ego_pose),
-            ..FrameInputs::default()
-        };
+        let inputs = neck_inputs(f);
         let mut c = Collect { cfg: *cfg, tensors: BTreeMap::new() };
         let d = engine.run(&inputs, StageRange::WITH_TEMPORAL, &mut c).expect("run");
         assert_eq!(engine.temporal_bev().unwrap(), c.get(T::TemporalBev));
@@ -303,12 +308,7 @@ fn run_int8(cfg: &ModelConfig, blob: &AlignedBuf, seq: &[SequenceFrame]) -> Vec<
     engine.set_calibration(&seq[0].scene.calib).expect("calibration");
     seq.iter()
         .map(|f| {
-            let inputs = FrameInputs {
-                radar_points: Some(&f.scene.radar_points),
-                camera_neck: Some(&f.scene.neck.data),
-                ego_pose: Some(f.ego_pose),
-                ..FrameInputs::default()
-            };
+            let inputs = neck_inputs(f);
             let mut c = Collect { cfg: *cfg, tensors: BTreeMap::new() };
             engine.run(&inputs, StageRange::WITH_TEMPORAL, &mut c).expect("int8 run");
             c.get(T::TemporalBev).to_vec()

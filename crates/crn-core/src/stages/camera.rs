@@ -24,26 +24,10 @@ use crate::plan::BufferId;
 use crate::quant::residual::residual_relu_i8;
 use crate::quant::tables::{softmax_q15, ExpTable, SOFTMAX_MAX_LEN, SOFTMAX_OUT_FRAC};
 use crate::quant::QParams;
-use crate::stages::head::{add_name, layer_name, quantize_into};
+use crate::stages::head::quantize_into;
+use crate::stages::image::{observe, observe_i8};
 use crate::weights::manifest::LayerId;
 use crate::weights::ModelWeights;
-
-/// Hands a layer output (or, with `sum`, the residual sum after it) to the observer when it
-/// asks for layer outputs (calibration).
-fn observe(cfg: &ModelConfig, obs: &mut dyn Observer, id: LayerId, sum: bool, data: &[f32]) {
-    if obs.wants_layers() {
-        let name = if sum { add_name(cfg, id) } else { layer_name(cfg, id) };
-        obs.layer_output(&name, data);
-    }
-}
-
-/// Hands an int8 layer output and its parameters to the observer when it asks for layer outputs.
-fn observe_i8(cfg: &ModelConfig, obs: &mut dyn Observer, id: LayerId, sum: bool, data: &[i8], q: QParams) {
-    if obs.wants_layers() {
-        let name = if sum { add_name(cfg, id) } else { layer_name(cfg, id) };
-        obs.layer_output_i8(&name, data, q);
-    }
-}
 
 /// Runs DepthNet for one camera on `CameraNeck`: writes `CameraContext` (C × H × W) and
 /// `CameraDepth` (D × H × W softmax probabilities). In an int8 model: [`run_i8`]. For

@@ -329,6 +329,21 @@ mod tests {
     use crate::geometry::test_support::*;
     use std::vec::Vec;
 
+    /// A frustum column (cam, d, w).
+    type Column = (usize, usize, usize);
+
+    /// The MICRO tables' hit cells (`geometry::tests::micro_tables_by_hand`, cell = iy·4 + ix):
+    /// camera 0: d0 → 11, 11, 7; d1 → dropped ×3. camera 1: d0 → 8, 8, 4; d1 → 13, 9, 1.
+    const MICRO_HITS: [(usize, &[Column]); 7] = [
+        (11, &[(0, 0, 0), (0, 0, 1)]),
+        (7, &[(0, 0, 2)]),
+        (8, &[(1, 0, 0), (1, 0, 1)]),
+        (4, &[(1, 0, 2)]),
+        (13, &[(1, 1, 0)]),
+        (9, &[(1, 1, 1)]),
+        (1, &[(1, 1, 2)]),
+    ];
+
     /// Feature value of (camera, half, channel, d, w): distinct, exactly representable.
     fn feature(cam: usize, radar: bool, c: usize, d: usize, w: usize) -> f32 {
         (1000 * cam + 500 * radar as usize + 100 * c + 10 * d + w) as f32 + 1.0
@@ -366,19 +381,8 @@ mod tests {
         let bev = arena.f32(BufferId::Bev).unwrap().to_vec();
         let cells = cfg.bev_cells();
         let cn = cfg.context_channels;
-        // (cell, [(cam, d, w)...]) of every hit cell.
-        type Column = (usize, usize, usize);
-        let hits: [(usize, &[Column]); 7] = [
-            (11, &[(0, 0, 0), (0, 0, 1)]),
-            (7, &[(0, 0, 2)]),
-            (8, &[(1, 0, 0), (1, 0, 1)]),
-            (4, &[(1, 0, 2)]),
-            (13, &[(1, 1, 0)]),
-            (9, &[(1, 1, 1)]),
-            (1, &[(1, 1, 2)]),
-        ];
         let mut want = std::vec![0.0f32; 2 * cn * cells];
-        for (cell, cols) in hits {
+        for (cell, cols) in MICRO_HITS {
             for half in 0..2 {
                 for c in 0..cn {
                     let sum: f32 = cols.iter().map(|&(n, d, w)| feature(n, half == 1, c, d, w)).sum();
@@ -428,22 +432,11 @@ mod tests {
         }
         finish_i8(cfg, &q, &mut arena).unwrap();
         let bev = arena.f32(BufferId::Bev).unwrap().to_vec();
-        // The same cells as `averages_by_hand`.
-        type Column = (usize, usize, usize);
-        let hits: [(usize, &[Column]); 7] = [
-            (11, &[(0, 0, 0), (0, 0, 1)]),
-            (7, &[(0, 0, 2)]),
-            (8, &[(1, 0, 0), (1, 0, 1)]),
-            (4, &[(1, 0, 2)]),
-            (13, &[(1, 1, 0)]),
-            (9, &[(1, 1, 1)]),
-            (1, &[(1, 1, 2)]),
-        ];
         let quantize = |x: f64, p: QParams| {
             ((x / p.scale as f64 + 0.5).floor() + p.zero_point as f64).clamp(-128.0, 127.0)
         };
         let mut want = std::vec![0.0f32; 2 * cn * cells];
-        for (cell, cols) in hits {
+        for (cell, cols) in MICRO_HITS {
             for half in 0..2 {
                 let (pi, po) = (input[half], output[half]);
                 for c in 0..cn {

@@ -158,30 +158,30 @@ pub fn store_features(
     let cols = cfg.frustum_columns();
     let cn = cfg.context_channels;
     let per_cam = 2 * cn * cols;
-    if let Some(q) = pool_q {
+    {
         let [ring_b, frustum_b, radar_b] =
             arena.views([BufferId::TemporalRingFeatures, BufferId::RvtFrustum, BufferId::RadarContext])?;
-        let ring: &mut [i8] = cast_mut(ring_b)?;
         let (frustum, radar): (&[f32], &[f32]) = (cast_mut(frustum_b)?, cast_mut(radar_b)?);
-        check_len(cfg.temporal.exact_slots() * feature_frame_len(cfg), ring.len())?;
         check_len(cn * cols, frustum.len())?;
         check_len(cn * cols, radar.len())?;
+        let total = cfg.temporal.exact_slots() * feature_frame_len(cfg);
         let start = slot * feature_frame_len(cfg) + cam * per_cam;
-        let dst =
-            ring.get_mut(start..start + per_cam).ok_or(Error::ShapeMismatch { expected: 0, got: slot })?;
-        pool::quantize_columns(q, frustum, radar, dst)?;
-    } else {
-        let [ring, frustum, radar] =
-            arena.f32s([BufferId::TemporalRingFeatures, BufferId::RvtFrustum, BufferId::RadarContext])?;
-        check_len(cfg.temporal.exact_slots() * feature_frame_len(cfg), ring.len())?;
-        check_len(cn * cols, frustum.len())?;
-        check_len(cn * cols, radar.len())?;
-        let start = slot * feature_frame_len(cfg) + cam * per_cam;
-        let dst =
-            ring.get_mut(start..start + per_cam).ok_or(Error::ShapeMismatch { expected: 0, got: slot })?;
-        let (a, b) = dst.split_at_mut(cn * cols);
-        a.copy_from_slice(frustum);
-        b.copy_from_slice(radar);
+        let range = start..start + per_cam;
+        let missing = Error::ShapeMismatch { expected: 0, got: slot };
+        match pool_q {
+            Some(q) => {
+                let ring: &mut [i8] = cast_mut(ring_b)?;
+                check_len(total, ring.len())?;
+                pool::quantize_columns(q, frustum, radar, ring.get_mut(range).ok_or(missing)?)?;
+            }
+            None => {
+                let ring: &mut [f32] = cast_mut(ring_b)?;
+                check_len(total, ring.len())?;
+                let (a, b) = ring.get_mut(range).ok_or(missing)?.split_at_mut(cn * cols);
+                a.copy_from_slice(frustum);
+                b.copy_from_slice(radar);
+            }
+        }
     }
     if !cfg.mfa_sparse() {
         return Ok(());

@@ -360,16 +360,25 @@ pub fn preprocess(cfg: &ModelConfig, raw: &[u8], arena: &mut Arena) -> Result<()
     normalize(resized, cfg.image_h, cfg.image_w, cast_mut(image)?)
 }
 
-/// Hands a layer output to the observer when it asks for layer outputs (calibration).
-fn observe(cfg: &ModelConfig, obs: &mut dyn Observer, id: LayerId, sum: bool, data: &[f32]) {
+/// Hands a layer output (or, with `sum`, the residual sum after it) to the observer when it
+/// asks for layer outputs (calibration). Shared with `stages::camera`.
+pub(crate) fn observe(cfg: &ModelConfig, obs: &mut dyn Observer, id: LayerId, sum: bool, data: &[f32]) {
     if obs.wants_layers() {
         let name = if sum { add_name(cfg, id) } else { layer_name(cfg, id) };
         obs.layer_output(&name, data);
     }
 }
 
-/// Hands an int8 layer output to the observer when it asks for layer outputs.
-fn observe_i8(cfg: &ModelConfig, obs: &mut dyn Observer, id: LayerId, sum: bool, data: &[i8], q: QParams) {
+/// Hands an int8 layer output and its parameters to the observer when it asks for layer
+/// outputs.
+pub(crate) fn observe_i8(
+    cfg: &ModelConfig,
+    obs: &mut dyn Observer,
+    id: LayerId,
+    sum: bool,
+    data: &[i8],
+    q: QParams,
+) {
     if obs.wants_layers() {
         let name = if sum { add_name(cfg, id) } else { layer_name(cfg, id) };
         obs.layer_output_i8(&name, data, q);
