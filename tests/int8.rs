@@ -21,6 +21,7 @@ use crn_harness::sequence::{
     fidelity_report, run_sequence, run_stage_alone, Comparison, FrameOutputs, SequenceRun,
 };
 use crn_harness::synthetic_weights::synthetic_state_dict;
+use crn_tests::{accumulator_grid, blob_entry, patched_i32, patched_zero_point, renamed_entry};
 
 fn f32_blob(cfg: &ModelConfig) -> Vec<u8> {
     checkpoint::convert(cfg, &synthetic_state_dict(cfg, 0)).expect("convert")
@@ -138,14 +139,8 @@ fn int8_head_outputs_come_from_integer_accumulators_and_repeat() {
                 let unit = b.f32(&format!("{}.scale", layer_name(cfg, id)), &[ch]).expect("scale");
                 let first = cfg.head.output_offset(o, t);
                 for (c, &s) in unit.iter().enumerate() {
-                    for &v in &data[(first + c) * plane..(first + c + 1) * plane] {
-                        let acc = (v / s).round();
-                        if acc.abs() < 16_777_216.0 && (acc * s).to_bits() == v.to_bits() {
-                            on += 1;
-                        } else {
-                            off += 1;
-                        }
-                    }
+                    let (a, b) = accumulator_grid(&data[(first + c) * plane..(first + c + 1) * plane], s);
+                    (on, off) = (on + a, off + b);
                 }
             }
         }
@@ -210,26 +205,6 @@ fn int8_rounding_rule_is_honoured() {
     assert_eq!(single[0].tensors["radar.context"], double[0].tensors["radar.context"]);
 }
 
-/// The table offset of entry `name`.
-fn entry_base(bytes: &[u8], name: &str) -> usize {
-    let count = u32::from_le_bytes(bytes[28..32].try_into().unwrap()) as usize;
-    (0..count)
-        .map(|i| 64 + 160 * i)
-        .find(|&base| {
-            let n = &bytes[base..base + 96];
-            let len = n.iter().position(|&c| c == 0).unwrap_or(96);
-            &n[..len] == name.as_bytes()
-        })
-        .unwrap_or_else(|| panic!("no entry {name}"))
-}
-
-/// Rewrites the zero point of table entry `name` (a per-tensor parameter) and reseals the CRC.
-fn patch_zero_point(bytes: &mut [u8], name: &str, zp: i32) {
-    let at = entry_base(bytes, name) + blob::entry::ZERO_POINT;
-    bytes[at..at + 4].copy_from_slice(&zp.to_le_bytes());
-    checkpoint::reseal(bytes);
-}
-
 /// A blob whose layers disagree on a tensor's zero point is an error, not wrong numbers; a
 /// missing residual-add tensor is a missing weight.
 #[test]
@@ -248,43 +223,24 @@ fn int8_blob_consistency_is_checked() {
         e.run(&inputs, range, &mut NoObserver).map(|_| ())
     };
     run_head(&good).expect("the converter's blob runs");
-    let mut bad = good.clone();
     let input = format!("{shared}.input");
     let aligned = checkpoint::AlignedBlob::new(&good);
     let zp = blob::Blob::parse(aligned.as_bytes(), cfg).unwrap().qparams(&input).unwrap().zero_point;
-    patch_zero_point(&mut bad, &input, if zp == 0 { 1 } else { 0 });
+    let bad = patched_zero_point(&good, &input, if zp == 0 { 1 } else { 0 });
     assert_eq!(run_head(&bad), Err(crn_core::Error::QuantChain));
     // An out-of-range zero point is rejected when the weights are read.
-    let mut bad = good.clone();
-    patch_zero_point(&mut bad, &input, 300);
-    assert!(matches!(run_head(&bad), Err(crn_core::Error::Quant(_))));
+    assert!(matches!(run_head(&patched_zero_point(&good, &input, 300)), Err(crn_core::Error::Quant(_))));
     // Renaming a block's residual-add tensor leaves the layer without it.
-    let mut bad = good.clone();
     let add = format!("{}.add", layer_name(cfg, LayerId::HeadBlock { layer: 2, block: 1, conv: 1 }));
-    let at = entry_base(&bad, &add) + add.len() - 1;
-    bad[at] = b'X';
-    checkpoint::reseal(&mut bad);
-    assert_eq!(run_head(&bad), Err(crn_core::Error::WeightMissing));
+    assert_eq!(run_head(&renamed_entry(&good, &add)), Err(crn_core::Error::WeightMissing));
     // The pooling's parameters (§9): missing, or an invalid (M, shift) pair, or an invalid zero
     // point, is an error when the weights are read.
     use crn_core::weights::model::{POOL_OUTPUT, POOL_REQUANT};
-    let mut bad = good.clone();
-    let at = entry_base(&bad, POOL_REQUANT) + 1;
-    bad[at] = b'X';
-    checkpoint::reseal(&mut bad);
-    assert_eq!(run_head(&bad), Err(crn_core::Error::WeightMissing));
-    let mut bad = good.clone();
-    patch_zero_point(&mut bad, POOL_OUTPUT[1], -129);
+    assert_eq!(run_head(&renamed_entry(&good, POOL_REQUANT)), Err(crn_core::Error::WeightMissing));
+    let bad = patched_zero_point(&good, POOL_OUTPUT[1], -129);
     assert!(matches!(run_head(&bad), Err(crn_core::Error::Quant(_))));
-    let mut bad = good.clone();
-    let aligned = checkpoint::AlignedBlob::new(&good);
-    let parsed = blob::Blob::parse(aligned.as_bytes(), cfg).unwrap();
-    let rq = (0..parsed.tensor_count()).map(|i| parsed.entry(i).unwrap()).find(|t| t.name == POOL_REQUANT);
-    let data_at =
-        rq.expect("pool.requant entry").data.as_ptr() as usize - aligned.as_bytes().as_ptr() as usize;
     // M = 1 (below 2^30) for the image half.
-    bad[data_at..data_at + 4].copy_from_slice(&1i32.to_le_bytes());
-    checkpoint::reseal(&mut bad);
+    let bad = patched_i32(&good, blob_entry(&good, POOL_REQUANT).at, 1);
     assert!(matches!(run_head(&bad), Err(crn_core::Error::Quant(_))));
 }
 

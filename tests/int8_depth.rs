@@ -170,14 +170,8 @@ fn int8_depthnet_outputs_are_on_their_integer_grids() {
         }
         for cam in c.stages["camera.context"].chunks_exact(cfg.context_channels * px) {
             for (ch, &s) in cam.chunks_exact(px).zip(unit) {
-                for &v in ch {
-                    let acc = (v / s).round();
-                    if acc.abs() < 16_777_216.0 && (acc * s).to_bits() == v.to_bits() {
-                        on += 1;
-                    } else {
-                        off += 1;
-                    }
-                }
+                let (a, b) = crn_tests::accumulator_grid(ch, s);
+                (on, off) = (on + a, off + b);
             }
         }
         (on, off)
@@ -194,23 +188,6 @@ fn int8_depthnet_outputs_are_on_their_integer_grids() {
     // The logits use the range: neither one value nor saturated everywhere.
     let sat = logits.1.iter().filter(|&&v| v == 127 || v == -128).count();
     assert!(sat * 100 < logits.1.len(), "{sat} saturated logits");
-}
-
-/// The table offset of entry `name`.
-fn entry(bytes: &[u8], name: &str) -> (usize, usize, usize) {
-    let count = u32::from_le_bytes(bytes[28..32].try_into().unwrap()) as usize;
-    (0..count)
-        .map(|i| 64 + 160 * i)
-        .find_map(|base| {
-            let n = &bytes[base..base + 96];
-            let len = n.iter().position(|&c| c == 0).unwrap_or(96);
-            (&n[..len] == name.as_bytes()).then(|| {
-                let at = u32::from_le_bytes(bytes[base + 116..base + 120].try_into().unwrap()) as usize;
-                let len = u32::from_le_bytes(bytes[base + 120..base + 124].try_into().unwrap()) as usize;
-                (base, at, len)
-            })
-        })
-        .unwrap_or_else(|| panic!("no entry {name}"))
 }
 
 /// A DepthNet whose layers disagree on a zero point is `Error::QuantChain`; an exp table the
@@ -232,45 +209,30 @@ fn int8_depthnet_blob_consistency_is_checked() {
     ] {
         let input = format!("{}.input", layer_name(cfg, id));
         let zp = parsed.qparams(&input).unwrap().zero_point;
-        let mut bad = good.clone();
-        let (base, _, _) = entry(&bad, &input);
-        let at = base + blob::entry::ZERO_POINT;
-        bad[at..at + 4].copy_from_slice(&(if zp == 0 { 1i32 } else { 0 }).to_le_bytes());
-        checkpoint::reseal(&mut bad);
+        let bad = crn_tests::patched_zero_point(&good, &input, if zp == 0 { 1 } else { 0 });
         assert_eq!(run_depthnet(cfg, &bad, &necks).err(), Some(crn_core::Error::QuantChain), "{input}");
     }
     // A neck branch on another zero point than the reduce_conv's input (the branches are
     // quantized on their own grids, §17).
     let out = format!("{}.output", layer_name(cfg, LayerId::ImgNeck { branch: 2 }));
-    let mut bad = good.clone();
-    let (base, _, _) = entry(&bad, &out);
-    let at = base + blob::entry::ZERO_POINT;
     let zp = parsed.qparams(&out).unwrap().zero_point;
-    bad[at..at + 4].copy_from_slice(&(zp + 1).to_le_bytes());
-    checkpoint::reseal(&mut bad);
+    let bad = crn_tests::patched_zero_point(&good, &out, zp + 1);
     assert_eq!(run_depthnet(cfg, &bad, &necks).err(), Some(crn_core::Error::QuantChain), "{out}");
     // The fused residual sum's identity zero point (field 0 of `<conv2>.add`).
     let add = add_name(cfg, LayerId::DepthBlock { block: 0, conv: 1 }).to_string();
-    let mut bad = good.clone();
-    let (_, at, _) = entry(&bad, &add);
-    let zx = i32::from_le_bytes(bad[at..at + 4].try_into().unwrap());
-    bad[at..at + 4].copy_from_slice(&(zx + 1).to_le_bytes());
-    checkpoint::reseal(&mut bad);
+    let at = crn_tests::blob_entry(&good, &add).at;
+    let zx = i32::from_le_bytes(good[at..at + 4].try_into().unwrap());
+    let bad = crn_tests::patched_i32(&good, at, zx + 1);
     assert_eq!(run_depthnet(cfg, &bad, &necks).err(), Some(crn_core::Error::QuantChain));
     // The exp table: an increasing entry.
     let exp = format!("{}.exp", layer_name(cfg, LayerId::DepthOut));
-    let mut bad = good.clone();
-    let (base, at, _) = entry(&bad, &exp);
-    bad[at + 4 * 200..at + 4 * 201].copy_from_slice(&(1i32 << 22).to_le_bytes());
-    checkpoint::reseal(&mut bad);
+    let bad = crn_tests::patched_i32(&good, crn_tests::blob_entry(&good, &exp).at + 4 * 200, 1 << 22);
     assert_eq!(
         run_depthnet(cfg, &bad, &necks).err(),
         Some(crn_core::Error::Quant(crn_core::quant::QuantError::TableParam))
     );
     // Renamed: missing.
-    let mut bad = good.clone();
-    bad[base + exp.len() - 1] = b'X';
-    checkpoint::reseal(&mut bad);
+    let bad = crn_tests::renamed_entry(&good, &exp);
     assert_eq!(run_depthnet(cfg, &bad, &necks).err(), Some(crn_core::Error::WeightMissing));
 }
 

@@ -165,26 +165,6 @@ fn calibration_and_blob_hold_every_mfa_tensor() {
     assert_eq!(blob.find(&format!("{emb}.weight")).map(|e| e.dtype), Some(DType::F16));
 }
 
-fn entry_base(bytes: &[u8], name: &str) -> usize {
-    let count = u32::from_le_bytes(bytes[28..32].try_into().unwrap()) as usize;
-    (0..count)
-        .map(|i| 64 + 160 * i)
-        .find(|&base| {
-            let n = &bytes[base..base + 96];
-            let len = n.iter().position(|&c| c == 0).unwrap_or(96);
-            &n[..len] == name.as_bytes()
-        })
-        .unwrap_or_else(|| panic!("no entry {name}"))
-}
-
-fn patch_zero_point(bytes: &[u8], name: &str, zp: i32) -> Vec<u8> {
-    let mut bad = bytes.to_vec();
-    let at = entry_base(&bad, name) + blob::entry::ZERO_POINT;
-    bad[at..at + 4].copy_from_slice(&zp.to_le_bytes());
-    checkpoint::reseal(&mut bad);
-    bad
-}
-
 /// Layers that disagree on a zero point are `QuantChain`; a missing table or residual is a
 /// missing weight; out-of-range numbers are quantization errors.
 #[test]
@@ -208,27 +188,24 @@ fn int8_mfa_blob_consistency_is_checked() {
         LayerId::MfaNorm1 { l: 1 },
     ] {
         let input = format!("{}.input", name(cfg, id));
-        let bad = patch_zero_point(&good, &input, other(zp(&input)));
+        let bad = crn_tests::patched_zero_point(&good, &input, other(zp(&input)));
         assert_eq!(mfa_alone(cfg, &bad, &b).err(), Some(crn_core::Error::QuantChain), "{input}");
     }
     // The two halves of Z must share one grid.
     let out = format!("{}.output", name(cfg, LayerId::MfaNormPts));
-    let bad = patch_zero_point(&good, &out, other(zp(&out)));
+    let bad = crn_tests::patched_zero_point(&good, &out, other(zp(&out)));
     assert_eq!(mfa_alone(cfg, &bad, &b).err(), Some(crn_core::Error::QuantChain));
     // mfa.out must be on the temporal stack's input grid.
     let last = format!("{}.output", name(cfg, LayerId::MfaNorm2 { l: (cfg.mfa_layers - 1) as u8 }));
-    let bad = patch_zero_point(&good, &last, other(zp(&last)));
+    let bad = crn_tests::patched_zero_point(&good, &last, other(zp(&last)));
     assert_eq!(mfa_alone(cfg, &bad, &b).err(), Some(crn_core::Error::QuantChain));
     // An out-of-range zero point is rejected when the weights are read.
-    let bad = patch_zero_point(&good, &last, 300);
+    let bad = crn_tests::patched_zero_point(&good, &last, 300);
     assert!(matches!(mfa_alone(cfg, &bad, &b), Err(crn_core::Error::Quant(_))));
     // Renamed tables leave the layer without them.
     for suffix in [".add", ".table"] {
-        let mut bad = good.clone();
         let n = format!("{}{suffix}", name(cfg, LayerId::MfaNorm1 { l: 0 }));
-        let at = entry_base(&bad, &n) + n.len() - 1;
-        bad[at] = b'X';
-        checkpoint::reseal(&mut bad);
+        let bad = crn_tests::renamed_entry(&good, &n);
         assert_eq!(mfa_alone(cfg, &bad, &b).err(), Some(crn_core::Error::WeightMissing), "{n}");
     }
 }

@@ -115,10 +115,12 @@ pub fn assert_close(what: &str, candidate: &[f32], reference: &[f64], rel_l2_max
     c
 }
 
-/// One weight-blob table entry: name, dtype byte, data offset and length (bytes).
+/// One weight-blob table entry: name, dtype byte, table and data offsets, data length (bytes).
 pub struct BlobRegion {
     /// Entry name.
     pub name: String,
+    /// Offset of the entry in the table (its name field first).
+    pub base: usize,
     /// `blob::DType` byte.
     pub dtype: u8,
     /// Data offset from the blob start.
@@ -134,9 +136,56 @@ pub fn blob_regions(bytes: &[u8]) -> Vec<BlobRegion> {
         .map(|i| {
             let base = 64 + 160 * i;
             let name = String::from_utf8_lossy(&bytes[base..base + 96]).trim_end_matches('\0').to_string();
-            BlobRegion { name, dtype: bytes[base + 96], at: u32_at(base + 116), len: u32_at(base + 120) }
+            BlobRegion {
+                name,
+                base,
+                dtype: bytes[base + 96],
+                at: u32_at(base + 116),
+                len: u32_at(base + 120),
+            }
         })
         .collect()
+}
+
+/// The table entry `name` of blob `bytes` (panics if there is none).
+pub fn blob_entry(bytes: &[u8], name: &str) -> BlobRegion {
+    blob_regions(bytes).into_iter().find(|r| r.name == name).unwrap_or_else(|| panic!("no entry {name}"))
+}
+
+/// A copy of `bytes` with the i32 at `at` rewritten to `v` and the CRC resealed.
+pub fn patched_i32(bytes: &[u8], at: usize, v: i32) -> Vec<u8> {
+    let mut bad = bytes.to_vec();
+    bad[at..at + 4].copy_from_slice(&v.to_le_bytes());
+    checkpoint::reseal(&mut bad);
+    bad
+}
+
+/// A copy of `bytes` whose entry `name` (a per-tensor parameter) has zero point `zp`, resealed.
+pub fn patched_zero_point(bytes: &[u8], name: &str, zp: i32) -> Vec<u8> {
+    patched_i32(bytes, blob_entry(bytes, name).base + crn_core::weights::blob::entry::ZERO_POINT, zp)
+}
+
+/// A copy of `bytes` with the last letter of entry `name`'s name replaced (the entry is then
+/// missing under its name), resealed.
+pub fn renamed_entry(bytes: &[u8], name: &str) -> Vec<u8> {
+    let mut bad = bytes.to_vec();
+    bad[blob_entry(bytes, name).base + name.len() - 1] = b'X';
+    checkpoint::reseal(&mut bad);
+    bad
+}
+
+/// Values of `plane` that are `acc · unit` for an integer accumulator `acc` (|acc| < 2^24, the
+/// f32 product bit for bit: the real-output boundary of int8-contract §15), and the others:
+/// (on the grid, off it).
+pub fn accumulator_grid(plane: &[f32], unit: f32) -> (usize, usize) {
+    let on = plane
+        .iter()
+        .filter(|&&v| {
+            let acc = (v / unit).round();
+            acc.abs() < 16_777_216.0 && (acc * unit).to_bits() == v.to_bits()
+        })
+        .count();
+    (on, plane.len() - on)
 }
 
 /// `n` corrupted copies of `good`: each overwrites one byte of a random region (0x80, 0x7f,

@@ -593,6 +593,29 @@ mod tests {
         std::println!("rsqrt: worst relative error {worst:.3e} (2^{:.2})", worst.log2());
     }
 
+    /// LayerNorm in f64 on the real inputs `x` (step `sx`) with the integer eps `e` as the
+    /// kernel uses it (`e·sx²/C²`), on the output grid `(sy, zy)` (unrounded, unclamped).
+    fn ln_reference(
+        x: &[f64],
+        gamma: &[f32],
+        beta: &[f32],
+        e: u64,
+        sx: f32,
+        (sy, zy): (f32, i32),
+    ) -> Vec<f64> {
+        let c = x.len() as f64;
+        let mean = x.iter().sum::<f64>() / c;
+        let var = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / c;
+        let eps_used = e as f64 * (sx as f64 * sx as f64) / (c * c);
+        x.iter()
+            .zip(gamma.iter().zip(beta))
+            .map(|(&xi, (&g, &b))| {
+                let y = g as f64 * (xi - mean) / (var + eps_used).sqrt() + b as f64;
+                y / sy as f64 + zy as f64
+            })
+            .collect()
+    }
+
     #[test]
     fn layer_norm_against_f64() {
         assert_eq!(
@@ -659,12 +682,8 @@ mod tests {
                 let mut out = std::vec![0i8; c];
                 layer_norm_i8(&q, e, &affine, &mut out).unwrap();
                 let x: Vec<f64> = q.iter().map(|&v| sx as f64 * v as f64).collect();
-                let mean = x.iter().sum::<f64>() / c as f64;
-                let var = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / c as f64;
-                let eps_used = e as f64 * (sx as f64 * sx as f64) / (c * c) as f64;
-                for i in 0..c {
-                    let y = gamma[i] as f64 * (x[i] - mean) / (var + eps_used).sqrt() + beta[i] as f64;
-                    let exact = y / sy as f64 + zy as f64;
+                let want = ln_reference(&x, &gamma, &beta, e, sx, (sy, zy));
+                for (i, &exact) in want.iter().enumerate() {
                     if exact.abs() < 127.0 {
                         let err = (out[i] as f64 - exact).abs();
                         worst_y = worst_y.max(err);
@@ -706,12 +725,9 @@ mod tests {
                 let mut out = std::vec![0i8; c];
                 layer_norm_i16(&q, e, &affine, &mut out).unwrap();
                 let x: Vec<f64> = q.iter().map(|&v| sx as f64 * v as f64).collect();
-                let mean = x.iter().sum::<f64>() / c as f64;
-                let var = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / c as f64;
-                let eps_used = e as f64 * (sx as f64 * sx as f64) / (c * c) as f64;
-                for i in 0..c {
-                    let y = gamma[i] as f64 * (x[i] - mean) / (var + eps_used).sqrt() + beta[i] as f64;
-                    let exact = (y / sy as f64 + zy as f64).clamp(-128.0, 127.0);
+                let want = ln_reference(&x, &gamma, &beta, e, sx, (sy, zy));
+                for (i, &w) in want.iter().enumerate() {
+                    let exact = w.clamp(-128.0, 127.0);
                     let err = (out[i] as f64 - exact).abs();
                     worst16 = worst16.max(err);
                     assert!(err <= 0.5 + 0.01, "C {c} trial {trial}: {} vs {exact}", out[i]);
