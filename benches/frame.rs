@@ -18,7 +18,7 @@ use criterion::{criterion_group, criterion_main, Criterion};
 use crn_benches::{Keep, Setup};
 use crn_core::config::{ModelConfig, ALL_CONFIGS, CRN_R18};
 use crn_core::macs;
-use crn_core::pipeline::{Engine, ImageInput, Observer, Stage, StageRange, TensorName, STAGES};
+use crn_core::pipeline::{Engine, ImageInput, Observer, Stage, StageRange, TensorData, TensorName, STAGES};
 use crn_core::plan::plan;
 use crn_core::weights::blob::Precision;
 use crn_harness::aligned::AlignedBuf;
@@ -32,7 +32,7 @@ struct StageClock {
 }
 
 impl Observer for StageClock {
-    fn stage_output(&mut self, _: TensorName, _: Option<usize>, _: &[f32]) {}
+    fn stage_output(&mut self, _: TensorName, _: Option<usize>, _: TensorData<'_>) {}
     fn stage_begin(&mut self, stage: Stage, _: Option<usize>) {
         if stage == self.stage {
             self.began = Some(Instant::now());

@@ -5,7 +5,7 @@
 use std::collections::BTreeMap;
 
 use crn_core::config::ModelConfig;
-use crn_core::pipeline::{FrameInputs, Observer, TensorName};
+use crn_core::pipeline::{FrameInputs, Observer, TensorData, TensorName};
 use crn_harness::aligned::AlignedBuf;
 use crn_harness::scene::Scene;
 use crn_harness::{checkpoint, scene, synthetic_weights};
@@ -75,9 +75,9 @@ impl Keep {
 }
 
 impl Observer for Keep {
-    fn stage_output(&mut self, name: TensorName, camera: Option<usize>, data: &[f32]) {
+    fn stage_output(&mut self, name: TensorName, camera: Option<usize>, data: TensorData<'_>) {
         let full = self.tensors.entry(name.name()).or_insert_with(|| vec![0.0; name.len(&self.cfg)]);
         let off = camera.unwrap_or(0) * name.per_camera_len(&self.cfg);
-        full[off..off + data.len()].copy_from_slice(data);
+        data.copy_to(&mut full[off..off + data.len()]).expect("same length");
     }
 }

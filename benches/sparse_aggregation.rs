@@ -24,7 +24,9 @@ use crn_core::config::{
     with_top_k, ModelConfig, CRN_R18_RANGE_102, CRN_R18_RANGE_154, CRN_R18_RANGE_205, CRN_R18_RANGE_51,
     CRN_R18_RANGE_77,
 };
-use crn_core::pipeline::{Engine, FrameInputs, NoObserver, Observer, Stage, StageRange, TensorName};
+use crn_core::pipeline::{
+    Engine, FrameInputs, NoObserver, Observer, Stage, StageRange, TensorData, TensorName,
+};
 use crn_core::plan::plan;
 use crn_core::stages::mfa::select_top_k;
 use crn_harness::aligned::AlignedBuf;
@@ -63,10 +65,10 @@ fn synthetic_bev(cfg: &ModelConfig, seed: u64) -> (Vec<f32>, Vec<f32>) {
 fn real_bev(base: &ModelConfig, blob: &AlignedBuf) -> (Vec<f32>, Vec<f32>) {
     struct Keep(Vec<f32>, Vec<f32>);
     impl Observer for Keep {
-        fn stage_output(&mut self, name: TensorName, _: Option<usize>, data: &[f32]) {
+        fn stage_output(&mut self, name: TensorName, _: Option<usize>, data: TensorData<'_>) {
             match name {
-                TensorName::PoolBev => self.0 = data.to_vec(),
-                TensorName::PoolConfidence => self.1 = data.to_vec(),
+                TensorName::PoolBev => self.0 = data.iter().collect(),
+                TensorName::PoolConfidence => self.1 = data.iter().collect(),
                 _ => {}
             }
         }

@@ -6,7 +6,9 @@
 use std::collections::BTreeMap;
 
 use crn_core::config::{ModelConfig, CRN_R18_ONE_CAMERA, TINY};
-use crn_core::pipeline::{CrcObserver, Engine, FrameInputs, Observer, StageRange, TensorName as T};
+use crn_core::pipeline::{
+    CrcObserver, Engine, FrameInputs, Observer, StageRange, TensorData, TensorName as T,
+};
 use crn_core::plan::plan;
 use crn_core::stages::decode::{self, circle_nms, DecodeDiag, Detection, RECORD_LEN};
 use crn_core::stages::head::{self, CLASS_NAMES, HEAD_R18};
@@ -28,8 +30,8 @@ struct Collect {
 }
 
 impl Observer for Collect {
-    fn stage_output(&mut self, name: T, _camera: Option<usize>, data: &[f32]) {
-        self.tensors.insert(name.name(), data.to_vec());
+    fn stage_output(&mut self, name: T, _camera: Option<usize>, data: TensorData<'_>) {
+        self.tensors.insert(name.name(), data.iter().collect());
     }
     fn detections(&mut self, dets: &[Detection]) {
         self.dets.extend_from_slice(dets);

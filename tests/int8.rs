@@ -356,3 +356,20 @@ fn corrupted_int8_tensors_never_panic() {
     });
     assert!(err > 4, "corruption should often be caught ({err})");
 }
+
+/// The memory target: the int8 activation arena of CRN_R18 is at most 30 % of the f32
+/// arena (`crn plan --config crn-r18 --precision int8`; 46.47 MiB of 155.41 MiB = 29.9 % when
+/// `mfa.out` became an int8 buffer).
+#[test]
+fn crn_r18_int8_arena_within_thirty_percent_of_f32() {
+    use crn_core::plan::{plan, plan_for};
+    let cfg = &crn_core::config::CRN_R18;
+    let (f, q) = (plan(cfg), plan_for(cfg, Precision::Int8));
+    assert!(
+        10 * q.arena_bytes <= 3 * f.arena_bytes,
+        "int8 arena {} B is {:.2} % of f32 {} B",
+        q.arena_bytes,
+        100.0 * q.arena_bytes as f64 / f.arena_bytes as f64,
+        f.arena_bytes
+    );
+}

@@ -5,7 +5,7 @@
 //! softmax against an f64 softmax of the int8 logits, the zero-point chain and corrupted blobs.
 
 use crn_core::config::{ModelConfig, TINY};
-use crn_core::pipeline::{Engine, FrameInputs, Observer, Stage, StageRange, TensorName};
+use crn_core::pipeline::{Engine, FrameInputs, Observer, Stage, StageRange, TensorData, TensorName};
 use crn_core::quant::QParams;
 use crn_core::stages::head::{add_name, layer_name};
 use crn_core::weights::blob;
@@ -35,8 +35,8 @@ struct Collected {
 }
 
 impl Observer for Collected {
-    fn stage_output(&mut self, name: TensorName, _: Option<usize>, data: &[f32]) {
-        self.stages.entry(name.name()).or_default().extend_from_slice(data);
+    fn stage_output(&mut self, name: TensorName, _: Option<usize>, data: TensorData<'_>) {
+        self.stages.entry(name.name()).or_default().extend(data.iter());
     }
     fn wants_layers(&self) -> bool {
         true

@@ -4,7 +4,7 @@
 //! MFA buffers, and sparse MFA staying f16 in an int8 model.
 
 use crn_core::config::{ModelConfig, TINY, TINY_SPARSE};
-use crn_core::pipeline::{Engine, FrameInputs, Observer, Stage, StageRange, TensorName};
+use crn_core::pipeline::{Engine, FrameInputs, Observer, Stage, StageRange, TensorData, TensorName};
 use crn_core::plan::{plan, plan_for, BufferId, INT8_MFA_BUFFERS};
 use crn_core::weights::blob::{self, DType, Precision, Rounding};
 use crn_core::weights::manifest::{layer_ids, layer_spec, LayerId};
@@ -38,9 +38,9 @@ fn bevs(cfg: &ModelConfig, f32_blob: &[u8], frames: usize) -> Vec<Vec<f32>> {
 struct MfaOut(Vec<Vec<f32>>);
 
 impl Observer for MfaOut {
-    fn stage_output(&mut self, name: TensorName, _: Option<usize>, data: &[f32]) {
+    fn stage_output(&mut self, name: TensorName, _: Option<usize>, data: TensorData<'_>) {
         if name == TensorName::MfaOut {
-            self.0.push(data.to_vec());
+            self.0.push(data.iter().collect());
         }
     }
 }
@@ -234,8 +234,8 @@ fn synthetic_bev(cfg: &ModelConfig) -> Vec<f32> {
         .collect()
 }
 
-/// The int8 plan of a dense configuration holds Z and the value maps as int8 and no f32 tile
-/// buffers; every arena stays within the f32 plan's.
+/// The int8 plan of a dense configuration holds Z, the value maps and `mfa.out` as int8 and
+/// no f32 tile buffers; every arena stays within the f32 plan's.
 #[test]
 fn int8_plan_shrinks_the_mfa_buffers() {
     for cfg in [&TINY, &crn_core::config::CRN_R18] {
@@ -244,13 +244,15 @@ fn int8_plan_shrinks_the_mfa_buffers() {
             assert_eq!(f.get(id).spec.bytes(), 4 * q.get(id).spec.bytes(), "{}", f.get(id).spec.name);
         }
         assert_eq!(q.get(BufferId::MfaTileHidden).spec.bytes(), 0);
-        assert_eq!(q.get(BufferId::MfaOut).spec.bytes(), f.get(BufferId::MfaOut).spec.bytes());
+        assert_eq!(q.get(BufferId::MfaOut).spec.bytes(), cfg.mfa_embed * cfg.bev_cells());
         assert!(q.arena_bytes < f.arena_bytes, "{}: {} vs {}", cfg.name, q.arena_bytes, f.arena_bytes);
         println!("{}: arena f32 {} int8 {}", cfg.name, f.arena_bytes, q.arena_bytes);
     }
     // Sparse keeps its f32 MFA buffers (sparse MFA runs f16 in an int8 model).
     let s = plan_for(&TINY_SPARSE, Precision::Int8);
-    assert_eq!(s.get(BufferId::MfaZ).spec, plan(&TINY_SPARSE).get(BufferId::MfaZ).spec);
+    for id in [BufferId::MfaZ, BufferId::MfaOut] {
+        assert_eq!(s.get(id).spec, plan(&TINY_SPARSE).get(id).spec);
+    }
 }
 
 /// Sparse MFA stays f16 inside an int8 model (mixed precision, §18): its layers are f16 in the

@@ -4,7 +4,7 @@ use std::collections::BTreeMap;
 
 use crn_core::config::ModelConfig;
 use crn_core::pipeline::{
-    Engine, FrameDiagnostics, FrameInputs, ImageInput, Observer, StageRange, TensorName,
+    Engine, FrameDiagnostics, FrameInputs, ImageInput, Observer, StageRange, TensorData, TensorName,
 };
 use crn_core::plan::plan;
 use crn_harness::aligned::AlignedBuf;
@@ -93,10 +93,10 @@ impl Outputs {
 }
 
 impl Observer for Outputs {
-    fn stage_output(&mut self, name: TensorName, camera: Option<usize>, data: &[f32]) {
+    fn stage_output(&mut self, name: TensorName, camera: Option<usize>, data: TensorData<'_>) {
         let full = self.tensors.entry(name.name()).or_insert_with(|| vec![f32::NAN; name.len(&self.cfg)]);
         let off = camera.unwrap_or(0) * name.per_camera_len(&self.cfg);
-        full[off..off + data.len()].copy_from_slice(data);
+        data.copy_to(&mut full[off..off + data.len()]).unwrap();
     }
 }
 

@@ -174,7 +174,7 @@ fn stage_hooks_bracket_every_stage_of_every_camera() {
     #[derive(Default)]
     struct Hooks(Vec<(Stage, Option<usize>, bool)>);
     impl crn_core::pipeline::Observer for Hooks {
-        fn stage_output(&mut self, _: T, _: Option<usize>, _: &[f32]) {}
+        fn stage_output(&mut self, _: T, _: Option<usize>, _: crn_core::pipeline::TensorData<'_>) {}
         fn stage_begin(&mut self, s: Stage, c: Option<usize>) {
             self.0.push((s, c, true));
         }

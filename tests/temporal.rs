@@ -7,7 +7,9 @@ use std::collections::BTreeMap;
 
 use crn_core::config::{with_temporal_mode, with_top_k, ModelConfig, TemporalMode, TINY};
 use crn_core::error::Error;
-use crn_core::pipeline::{Engine, FrameDiagnostics, FrameInputs, Observer, StageRange, TensorName as T};
+use crn_core::pipeline::{
+    Engine, FrameDiagnostics, FrameInputs, Observer, StageRange, TensorData, TensorName as T,
+};
 use crn_core::plan::plan;
 use crn_harness::aligned::AlignedBuf;
 use crn_harness::metrics::compare;
@@ -26,10 +28,10 @@ struct Collect {
 }
 
 impl Observer for Collect {
-    fn stage_output(&mut self, name: T, camera: Option<usize>, data: &[f32]) {
+    fn stage_output(&mut self, name: T, camera: Option<usize>, data: TensorData<'_>) {
         let full = self.tensors.entry(name.name()).or_insert_with(|| vec![f32::NAN; name.len(&self.cfg)]);
         let off = camera.unwrap_or(0) * name.per_camera_len(&self.cfg);
-        full[off..off + data.len()].copy_from_slice(data);
+        data.copy_to(&mut full[off..off + data.len()]).unwrap();
     }
 }
 
@@ -72,7 +74,7 @@ fn run_sequence(cfg: &ModelConfig, blob: &AlignedBuf, seq: &[SequenceFrame]) -> 
         let mut c = Collect { cfg: *cfg, tensors: BTreeMap::new() };
         let d = engine.run(&inputs, StageRange::WITH_TEMPORAL, &mut c).expect("run");
         assert_eq!(engine.temporal_bev().unwrap(), c.get(T::TemporalBev));
-        run.mfa_after.push(engine.mfa_out().unwrap().to_vec());
+        run.mfa_after.push(engine.mfa_out().unwrap().iter().collect());
         run.frames.push(c);
         run.diags.push(d);
     }
@@ -299,7 +301,9 @@ fn with_a_static_ego_both_modes_agree() {
 }
 
 /// Runs an int8 model of `cfg` over `seq` from the neck (camera → temporal), returning each
-/// frame's `temporal.bev`.
+/// frame's `temporal.bev`. Dense: the accessor `Engine::mfa_out` (read from the i8 stack after
+/// the temporal stage) gives the current frame's observed `mfa.out` (the int8 MFA's codes are
+/// the stack's); sparse: the f16 `mfa.out` on the stack's grid.
 fn run_int8(cfg: &ModelConfig, blob: &AlignedBuf, seq: &[SequenceFrame]) -> Vec<Vec<f32>> {
     let mut arena = AlignedBuf::zeroed(
         crn_core::plan::plan_for(cfg, crn_core::weights::blob::Precision::Int8).arena_bytes,
@@ -311,6 +315,18 @@ fn run_int8(cfg: &ModelConfig, blob: &AlignedBuf, seq: &[SequenceFrame]) -> Vec<
             let inputs = neck_inputs(f);
             let mut c = Collect { cfg: *cfg, tensors: BTreeMap::new() };
             engine.run(&inputs, StageRange::WITH_TEMPORAL, &mut c).expect("int8 run");
+            let after: Vec<f32> = engine.mfa_out().unwrap().iter().collect();
+            let stack_q = crn_core::stages::temporal::stack_q(engine.weights()).unwrap().unwrap();
+            let want: Vec<f32> = if cfg.mfa_sparse() {
+                let q: Vec<i8> = c.get(T::MfaOut).iter().map(|&x| stack_q.quantize(x)).collect();
+                TensorData::I8(&q, stack_q).iter().collect()
+            } else {
+                c.get(T::MfaOut).to_vec()
+            };
+            // (not assert_eq!: a failure would print two whole BEV maps)
+            let same =
+                after.len() == want.len() && after.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits());
+            assert!(same, "{} (sparse {}): mfa.out after the temporal stage", cfg.name, cfg.mfa_sparse());
             c.get(T::TemporalBev).to_vec()
         })
         .collect()

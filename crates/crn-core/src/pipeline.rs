@@ -473,11 +473,73 @@ pub enum ImageInput<'i> {
     Normalised(&'i [f32]),
 }
 
+/// A stage tensor as the engine stores it, handed to [`Observer::stage_output`]: real values,
+/// or the int8 codes of an int8 buffer with their parameters (`mfa.out` of the int8 dense MFA,
+/// `docs/int8-contract.md` §14), so an int8 plan needs no f32 copy of the tensor.
+#[derive(Clone, Copy, Debug)]
+pub enum TensorData<'a> {
+    /// Real values.
+    F32(&'a [f32]),
+    /// int8 codes; value `i` is `(codes[i] − q.zero_point) as f32 · q.scale`, in f32 (the rule
+    /// of [`crate::quant::dequantize_in_place`]).
+    I8(&'a [i8], crate::quant::QParams),
+}
+
+impl<'a> From<&'a [f32]> for TensorData<'a> {
+    fn from(data: &'a [f32]) -> Self {
+        TensorData::F32(data)
+    }
+}
+
+impl<'a> From<&'a mut [f32]> for TensorData<'a> {
+    fn from(data: &'a mut [f32]) -> Self {
+        TensorData::F32(data)
+    }
+}
+
+impl<'a> TensorData<'a> {
+    /// Number of values.
+    pub fn len(&self) -> usize {
+        match self {
+            TensorData::F32(d) => d.len(),
+            TensorData::I8(d, _) => d.len(),
+        }
+    }
+
+    /// True when the tensor holds no value.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The real values, in order.
+    pub fn iter(&self) -> impl Iterator<Item = f32> + 'a {
+        // One of the two parts is empty.
+        let (real, codes, q): (&'a [f32], &'a [i8], _) = match *self {
+            TensorData::F32(d) => (d, &[], crate::quant::QParams { scale: 1.0, zero_point: 0 }),
+            TensorData::I8(c, q) => (&[], c, q),
+        };
+        let dequantized = codes.iter().map(move |&c| (i32::from(c) - q.zero_point) as f32 * q.scale);
+        real.iter().copied().chain(dequantized)
+    }
+
+    /// Writes the real values into `dst` (same length; [`Error::ShapeMismatch`] otherwise).
+    pub fn copy_to(&self, dst: &mut [f32]) -> Result<()> {
+        if dst.len() != self.len() {
+            return Err(Error::ShapeMismatch { expected: self.len(), got: dst.len() });
+        }
+        for (d, v) in dst.iter_mut().zip(self.iter()) {
+            *d = v;
+        }
+        Ok(())
+    }
+}
+
 /// Receives every stage output as it is produced.
 pub trait Observer {
     /// `camera` is `Some(n)` for per-camera tensors (`data` is camera n's slice) and `None`
-    /// for the BEV tensors (`pool.bev`, `pool.confidence`, `mfa.out`).
-    fn stage_output(&mut self, name: TensorName, camera: Option<usize>, data: &[f32]);
+    /// for the BEV tensors (`pool.bev`, `pool.confidence`, `mfa.out`). `data` is the tensor as
+    /// stored: f32, or int8 codes with their parameters ([`TensorData`]).
+    fn stage_output(&mut self, name: TensorName, camera: Option<usize>, data: TensorData<'_>);
     /// Called right before the engine computes `stage` for `camera` (`None`: the pool's final
     /// average, and MFA). With [`Observer::stage_end`] it brackets exactly the stage's own work, so
     /// firmware can read a cycle or instruction counter per stage.
@@ -513,7 +575,7 @@ pub const DETECTION_CHUNK: usize = 32;
 pub struct NoObserver;
 
 impl Observer for NoObserver {
-    fn stage_output(&mut self, _: TensorName, _: Option<usize>, _: &[f32]) {}
+    fn stage_output(&mut self, _: TensorName, _: Option<usize>, _: TensorData<'_>) {}
 }
 
 /// CRC32 (IEEE, as [`crate::weights::blob::crc32`]) of every stage tensor, over its
@@ -556,11 +618,11 @@ impl CrcObserver {
 }
 
 impl Observer for CrcObserver {
-    fn stage_output(&mut self, name: TensorName, _camera: Option<usize>, data: &[f32]) {
+    fn stage_output(&mut self, name: TensorName, _camera: Option<usize>, data: TensorData<'_>) {
         let Some(i) = TENSORS.iter().position(|&x| x == name) else { return };
         if let Some(slot) = self.digests.get_mut(i) {
             let d = slot.get_or_insert_with(|| CRC32.digest());
-            for v in data {
+            for v in data.iter() {
                 d.update(&v.to_le_bytes());
             }
         }
@@ -783,10 +845,10 @@ impl<'w, 'a> Engine<'w, 'a> {
                 obs.stage_end(Stage::Image, Some(n));
                 if preprocessed {
                     let buf = self.arena.f32(BufferId::CameraImage)?;
-                    obs.stage_output(TensorName::CameraImage, Some(n), buf);
+                    obs.stage_output(TensorName::CameraImage, Some(n), buf.into());
                 }
                 let buf = self.arena.f32(BufferId::CameraNeck)?;
-                obs.stage_output(TensorName::CameraNeck, Some(n), buf);
+                obs.stage_output(TensorName::CameraNeck, Some(n), buf.into());
             } else {
                 self.load(inputs, Stage::Image, n, range)?;
             }
@@ -858,7 +920,7 @@ impl<'w, 'a> Engine<'w, 'a> {
             }
             obs.stage_end(Stage::Pool, None);
             let bev = self.arena.f32(BufferId::Bev)?;
-            obs.stage_output(TensorName::PoolBev, None, bev);
+            obs.stage_output(TensorName::PoolBev, None, bev.into());
             if obs.wants_layers() {
                 // The two halves' ranges, for the int8 pooling's output parameters (§9).
                 let (img, rad) = bev.split_at(bev.len() / 2);
@@ -867,7 +929,7 @@ impl<'w, 'a> Engine<'w, 'a> {
             }
             if sparse {
                 let conf = self.arena.f32(BufferId::PoolConfidence)?;
-                obs.stage_output(TensorName::PoolConfidence, None, conf);
+                obs.stage_output(TensorName::PoolConfidence, None, conf.into());
             }
         } else if range.runs(Stage::Mfa) {
             for t in [TensorName::PoolBev, TensorName::PoolConfidence] {
@@ -887,11 +949,9 @@ impl<'w, 'a> Engine<'w, 'a> {
             obs.stage_begin(Stage::Mfa, None);
             mfa::run_with_bev(&cfg, &self.weights, &mut self.arena, supplied, &mut diag.mfa, obs)?;
             obs.stage_end(Stage::Mfa, None);
-            let out = self.arena.f32(BufferId::MfaOut)?;
-            obs.stage_output(TensorName::MfaOut, None, out);
-        }
-        if range.runs(Stage::Mfa) {
             self.seq.stacked = false;
+            let out = self.mfa_out()?;
+            obs.stage_output(TensorName::MfaOut, None, out);
         }
         if temporal_on {
             obs.stage_begin(Stage::Temporal, None);
@@ -902,7 +962,7 @@ impl<'w, 'a> Engine<'w, 'a> {
             self.seq.reset = false;
             self.seq.stacked = true;
             let out = self.arena.f32(BufferId::TemporalBev)?;
-            obs.stage_output(TensorName::TemporalBev, None, out);
+            obs.stage_output(TensorName::TemporalBev, None, out.into());
         }
         if range.runs(Stage::Head) {
             if !range.runs(Stage::Temporal) {
@@ -913,7 +973,7 @@ impl<'w, 'a> Engine<'w, 'a> {
             obs.stage_end(Stage::Head, None);
             for &t in Stage::Head.outputs() {
                 let buf = self.arena.f32(t.buffer())?;
-                obs.stage_output(t, None, buf);
+                obs.stage_output(t, None, buf.into());
             }
         } else if range.runs(Stage::Decode) {
             for &t in Stage::Head.outputs() {
@@ -958,16 +1018,38 @@ impl<'w, 'a> Engine<'w, 'a> {
         Ok(b)
     }
 
+    /// The model's weights (the blob's layers, their precision and quantization parameters).
+    pub fn weights(&self) -> &ModelWeights<'w> {
+        &self.weights
+    }
+
     /// `mfa.out` of the last run that included MFA (the current frame's, also after an
-    /// exact-mode temporal stage, which reruns MFA for past frames: then read from the stack).
-    pub fn mfa_out(&mut self) -> Result<&[f32]> {
-        if self.seq.stacked {
-            let len = TensorName::MfaOut.len(&self.cfg);
-            let b = self.arena.f32(BufferId::TemporalStack)?;
-            return b.get(..len).ok_or(Error::ShapeMismatch { expected: len, got: b.len() });
-        }
-        let b = self.arena.f32(BufferId::MfaOut)?;
-        Ok(b)
+    /// exact-mode temporal stage, which reruns MFA for past frames: then read from the stack's
+    /// first entry). int8 codes with their parameters when the int8 MFA produced it, or when
+    /// read from an int8 model's stack (a sparse MFA's f16 output is there on the stack's grid,
+    /// `docs/int8-contract.md` §14).
+    pub fn mfa_out(&mut self) -> Result<TensorData<'_>> {
+        let len = TensorName::MfaOut.len(&self.cfg);
+        let (id, q) = if self.seq.stacked {
+            (BufferId::TemporalStack, temporal::stack_q(&self.weights)?)
+        } else if crate::stages::mfa_i8::is_int8(&self.weights) {
+            (BufferId::MfaOut, Some(crate::stages::mfa_i8::output_q(&self.cfg, &self.weights)?))
+        } else {
+            (BufferId::MfaOut, None)
+        };
+        let short = |got| Error::ShapeMismatch { expected: len, got };
+        Ok(match q {
+            Some(q) => {
+                let [b] = self.arena.views([id])?;
+                let codes: &[i8] = crate::arena::cast(b)?;
+                TensorData::I8(codes.get(..len).ok_or(short(codes.len()))?, q)
+            }
+            None => {
+                let b = self.arena.f32(id)?;
+                let n = b.len();
+                TensorData::F32(b.get(..len).ok_or(short(n))?)
+            }
+        })
     }
 
     /// Puts camera `cam`'s `camera.image` into its buffer: pre-processes the raw image (true)
@@ -1075,7 +1157,7 @@ impl<'w, 'a> Engine<'w, 'a> {
         // at the stacking step; after the reduce_conv its bytes may belong to other buffers).
         // The slot it takes held the oldest past frame, already warped above.
         if t.mode == TemporalMode::Streaming && t.streaming_slots() > 0 {
-            temporal::store_mfa(&cfg, frame % t.streaming_slots(), &mut self.arena)?;
+            temporal::store_mfa(&cfg, &self.weights, frame % t.streaming_slots(), &mut self.arena)?;
         }
         temporal::reduce(&cfg, &self.weights, &mut self.arena, obs)?;
         Ok(diag)
@@ -1084,7 +1166,7 @@ impl<'w, 'a> Engine<'w, 'a> {
     fn observe(&mut self, obs: &mut dyn Observer, stage: Stage, cam: usize) -> Result<()> {
         for &t in stage.outputs() {
             let buf = self.arena.f32(t.buffer())?;
-            obs.stage_output(t, Some(cam), buf);
+            obs.stage_output(t, Some(cam), buf.into());
         }
         Ok(())
     }
@@ -1159,5 +1241,44 @@ fn check(got: usize, expected: usize) -> Result<()> {
         Ok(())
     } else {
         Err(Error::ShapeMismatch { expected, got })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::quant::{dequantize_in_place, QParams};
+
+    #[test]
+    fn int8_tensor_data_reads_as_dequantize_in_place_writes() {
+        let q = QParams { scale: 0.037, zero_point: -5 };
+        let codes: [i8; 6] = [-128, -5, 0, 1, 127, -6];
+        // dequantize_in_place: the codes in the first bytes, f32 little-endian after.
+        let mut buf = [0u8; 24];
+        for (b, &c) in buf.iter_mut().zip(&codes) {
+            *b = c as u8;
+        }
+        dequantize_in_place(&mut buf, codes.len(), q).unwrap();
+        let want: [f32; 6] =
+            core::array::from_fn(|i| f32::from_le_bytes(buf[4 * i..4 * i + 4].try_into().unwrap()));
+        let data = TensorData::I8(&codes, q);
+        assert_eq!(data.len(), 6);
+        let mut got = [f32::NAN; 6];
+        data.copy_to(&mut got).unwrap();
+        assert_eq!(got.map(f32::to_bits), want.map(f32::to_bits));
+        // Hand-worked: (−128 + 5)·0.037, and the zero point is exactly 0.
+        assert_eq!(got[0], -123.0 * 0.037f32);
+        assert_eq!(got[1].to_bits(), 0.0f32.to_bits());
+        assert!(data.copy_to(&mut got[..5]).is_err());
+    }
+
+    #[test]
+    fn f32_tensor_data_passes_values_through() {
+        let x = [1.5f32, -0.0, f32::INFINITY];
+        let data = TensorData::from(&x[..]);
+        let mut y = [0.0f32; 3];
+        data.copy_to(&mut y).unwrap();
+        assert_eq!(x.map(f32::to_bits), y.map(f32::to_bits));
+        assert!(TensorData::F32(&[]).is_empty());
     }
 }

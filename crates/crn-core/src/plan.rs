@@ -888,10 +888,12 @@ pub const INT8_HEAD_BUFFERS: [BufferId; 7] = [
 ];
 
 /// Dense MFA's buffers that hold one int8 value per element in an int8 model
-/// (`stages::mfa_i8`, `docs/int8-contract.md` §18): Z and the two value maps, cell-major.
-/// (`mfa.out` stays f32: the int8 query state lives in its first bytes and the stage writes
-/// its grid values.) Sparse MFA runs f16 in an int8 model and keeps its f32 buffers.
-pub const INT8_MFA_BUFFERS: [BufferId; 3] = [BufferId::MfaZ, BufferId::MfaValueImg, BufferId::MfaValueRad];
+/// (`stages::mfa_i8`, `docs/int8-contract.md` §18): Z and the two value maps, cell-major, and
+/// `mfa.out`, the query state, which ends on the temporal stack's grid (observers receive its
+/// codes with their parameters, [`crate::pipeline::TensorData`]). Sparse MFA runs f16 in an
+/// int8 model and keeps its f32 buffers.
+pub const INT8_MFA_BUFFERS: [BufferId; 4] =
+    [BufferId::MfaZ, BufferId::MfaValueImg, BufferId::MfaValueRad, BufferId::MfaOut];
 
 /// The f32 MFA tile buffers, empty in the int8 plan of a dense configuration (the int8 MFA
 /// runs one query at a time on stack arrays).

@@ -19,7 +19,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use crn_core::config::ModelConfig;
-use crn_core::pipeline::{Observer, TensorName, TENSORS};
+use crn_core::pipeline::{Observer, TensorData, TensorName, TENSORS};
 use crn_core::quant::{QParams, QuantError};
 use serde::{Deserialize, Serialize};
 
@@ -352,11 +352,14 @@ impl RangeCollector {
 }
 
 impl Observer for RangeCollector {
-    fn stage_output(&mut self, name: TensorName, _camera: Option<usize>, data: &[f32]) {
+    fn stage_output(&mut self, name: TensorName, _camera: Option<usize>, data: TensorData<'_>) {
         if !self.frame_seen.contains(&name.name()) {
             self.frame_seen.push(name.name());
         }
-        self.add(name.name(), data);
+        match data {
+            TensorData::F32(d) => self.add(name.name(), d),
+            TensorData::I8(..) => self.add(name.name(), &data.iter().collect::<Vec<f32>>()),
+        }
     }
     fn wants_layers(&self) -> bool {
         true
@@ -758,11 +761,11 @@ mod tests {
     #[test]
     fn collector_pools_cameras_and_calls() {
         let mut c = RangeCollector::new(Some(100.0)).unwrap();
-        c.stage_output(TensorName::CameraDepth, Some(0), &[0.25, 0.5]);
-        c.stage_output(TensorName::CameraDepth, Some(1), &[-1.0, 0.75]);
-        c.stage_output(TensorName::PoolBev, None, &[3.0]);
+        c.stage_output(TensorName::CameraDepth, Some(0), [0.25, 0.5][..].into());
+        c.stage_output(TensorName::CameraDepth, Some(1), [-1.0, 0.75][..].into());
+        c.stage_output(TensorName::PoolBev, None, [3.0][..].into());
         assert_eq!(c.take_frame_outputs(), vec!["camera.depth", "pool.bev"]);
-        c.stage_output(TensorName::CameraDepth, Some(0), &[2.0, f32::NAN]);
+        c.stage_output(TensorName::CameraDepth, Some(0), [2.0, f32::NAN][..].into());
         c.add("camera.neck", &[7.0]);
         let r = c.ranges();
         let names: Vec<_> = r.iter().map(|t| t.name.as_str()).collect();
@@ -790,8 +793,8 @@ mod tests {
 
     fn sample_file() -> CalibrationFile {
         let mut c = RangeCollector::new(Some(99.0)).unwrap();
-        c.stage_output(TensorName::PoolBev, None, &[0.0, 1.0, 2.0, -4.0]);
-        c.stage_output(TensorName::MfaOut, None, &[f32::NAN]);
+        c.stage_output(TensorName::PoolBev, None, [0.0, 1.0, 2.0, -4.0][..].into());
+        c.stage_output(TensorName::MfaOut, None, [f32::NAN][..].into());
         c.to_file(&crn_core::config::TINY, 1, "test")
     }
 

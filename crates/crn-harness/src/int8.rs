@@ -470,7 +470,13 @@ struct Layers {
 }
 
 impl crn_core::pipeline::Observer for Layers {
-    fn stage_output(&mut self, _: crn_core::pipeline::TensorName, _: Option<usize>, _: &[f32]) {}
+    fn stage_output(
+        &mut self,
+        _: crn_core::pipeline::TensorName,
+        _: Option<usize>,
+        _: crn_core::pipeline::TensorData<'_>,
+    ) {
+    }
     fn wants_layers(&self) -> bool {
         true
     }

@@ -5,7 +5,9 @@
 use std::collections::BTreeMap;
 
 use crn_core::config::ModelConfig;
-use crn_core::pipeline::{Engine, FrameInputs, ImageInput, Observer, Stage, StageRange, TensorName, TENSORS};
+use crn_core::pipeline::{
+    Engine, FrameInputs, ImageInput, Observer, Stage, StageRange, TensorData, TensorName, TENSORS,
+};
 use crn_core::plan::plan;
 use crn_core::stages::decode::Detection;
 
@@ -56,11 +58,11 @@ impl Collector {
 }
 
 impl Observer for Collector {
-    fn stage_output(&mut self, name: TensorName, camera: Option<usize>, data: &[f32]) {
+    fn stage_output(&mut self, name: TensorName, camera: Option<usize>, data: TensorData<'_>) {
         let full = self.out.tensors.entry(name.name()).or_insert_with(|| vec![0.0; name.len(&self.cfg)]);
         let off = camera.unwrap_or(0) * name.per_camera_len(&self.cfg);
         if let Some(dst) = full.get_mut(off..off + data.len()) {
-            dst.copy_from_slice(data);
+            let _ = data.copy_to(dst); // same length by construction
         }
     }
     fn detections(&mut self, dets: &[Detection]) {

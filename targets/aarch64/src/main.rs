@@ -32,7 +32,7 @@ use core::fmt::Write;
 use crn_core::config::MAX_CAMERAS;
 use crn_core::input::{CameraCalib, RadarPoint};
 use crn_core::pipeline::{
-    CrcObserver, Engine, FrameInputs, ImageInput, Observer, Stage, StageRange, TensorName, STAGES,
+    CrcObserver, Engine, FrameInputs, ImageInput, Observer, Stage, StageRange, TensorData, TensorName, STAGES,
 };
 use crn_core::plan::plan_for;
 use crn_core::stages::decode::Detection;
@@ -120,7 +120,7 @@ impl FirmwareObserver {
 }
 
 impl Observer for FirmwareObserver {
-    fn stage_output(&mut self, name: TensorName, camera: Option<usize>, data: &[f32]) {
+    fn stage_output(&mut self, name: TensorName, camera: Option<usize>, data: TensorData<'_>) {
         self.crcs.stage_output(name, camera, data);
     }
     fn detections(&mut self, dets: &[Detection]) {

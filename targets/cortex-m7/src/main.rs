@@ -30,7 +30,7 @@ use core::fmt;
 use cortex_m_rt::entry;
 use crn_core::config::MAX_CAMERAS;
 use crn_core::input::{CameraCalib, RadarPoint};
-use crn_core::pipeline::{CrcObserver, Engine, FrameInputs, Observer, Stage, StageRange, TensorName};
+use crn_core::pipeline::{CrcObserver, Engine, FrameInputs, Observer, Stage, StageRange, TensorData, TensorName};
 use crn_core::plan::{plan_for, Plan};
 use crn_core::stages::decode::Detection;
 use static_cell::ConstStaticCell;
@@ -102,7 +102,7 @@ struct FwObserver {
 }
 
 impl Observer for FwObserver {
-    fn stage_output(&mut self, name: TensorName, camera: Option<usize>, data: &[f32]) {
+    fn stage_output(&mut self, name: TensorName, camera: Option<usize>, data: TensorData<'_>) {
         self.crcs.stage_output(name, camera, data);
     }
     fn detections(&mut self, dets: &[Detection]) {

@@ -8,7 +8,9 @@ use std::time::Instant;
 use clap::{Parser, Subcommand};
 use crn_core::config::TemporalMode;
 use crn_core::config::{self, ModelConfig};
-use crn_core::pipeline::{Engine, FrameInputs, ImageInput, Observer, Stage, StageRange, TensorName};
+use crn_core::pipeline::{
+    Engine, FrameInputs, ImageInput, Observer, Stage, StageRange, TensorData, TensorName,
+};
 use crn_core::plan::{plan, plan_for, Plan};
 use crn_core::stages::decode::Detection;
 use crn_core::weights::blob;
@@ -392,7 +394,7 @@ fn cmd_plan(
             )
         })
         .collect();
-    println!("arena by precision: {} (f16 values sit in f32 slots; int8: i8 and i32 buffers of the int8 stages, dense MFA's, the feature ring and the temporal stack, docs/int8-contract.md §14)", side.join(", "));
+    println!("arena by precision: {} (f16 values sit in f32 slots; int8: i8 and i32 buffers of the int8 stages, dense MFA's incl. mfa.out, the feature ring and the temporal stack, docs/int8-contract.md §14)", side.join(", "));
     Ok(())
 }
 
@@ -555,11 +557,11 @@ impl Observer for Collector {
     fn detections(&mut self, dets: &[Detection]) {
         self.detections.extend_from_slice(dets);
     }
-    fn stage_output(&mut self, name: TensorName, camera: Option<usize>, data: &[f32]) {
+    fn stage_output(&mut self, name: TensorName, camera: Option<usize>, data: TensorData<'_>) {
         let full = self.tensors.entry(name.name()).or_insert_with(|| vec![0.0; name.len(&self.cfg)]);
         let off = camera.unwrap_or(0) * name.per_camera_len(&self.cfg);
         if let Some(dst) = full.get_mut(off..off + data.len()) {
-            dst.copy_from_slice(data);
+            let _ = data.copy_to(dst); // same length by construction
         }
     }
 }

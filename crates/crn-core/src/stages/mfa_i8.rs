@@ -34,9 +34,7 @@ use crate::plan::BufferId;
 use crate::quant::add::AddI8;
 use crate::quant::sampling::{accumulate_i8, corners_q8, SAMPLE_FRAC};
 use crate::quant::tables::{layer_norm_i16, softmax_q15, ExpTable, LayerNormAffine, EXP_FRAC, LN_I16_MAX};
-use crate::quant::{
-    check_accumulator, dequantize_in_place, requantize, saturate_i8, QParams, QuantError, Requant,
-};
+use crate::quant::{check_accumulator, requantize, saturate_i8, QParams, QuantError, Requant};
 use crate::stages::mfa::{MfaDiag, MAX_HEAD_LOGITS};
 use crate::weights::manifest::LayerId;
 use crate::weights::model::LayerW;
@@ -331,21 +329,26 @@ pub fn run(
         values(cfg, w, l, arena)?;
         x_zp = attend(cfg, w, l, arena, x_zp, diag)?;
     }
-    let last = w.layer(LayerId::MfaNorm2 { l: (cfg.mfa_layers - 1) as u8 })?.output_q()?;
-    if last.zero_point != x_zp {
+    if output_q(cfg, w)?.zero_point != x_zp {
         return Err(Error::QuantChain);
     }
-    // The temporal stack reads mfa.out with its own input parameters: the same grid.
-    if let Ok(r) = w.layer(LayerId::TemporalReduce) {
-        if let Some(q) = r.q.as_ref() {
-            if q.input.zero_point != last.zero_point {
-                return Err(Error::QuantChain);
-            }
+    Ok(())
+}
+
+/// The parameters of the int8 `mfa.out` (the last FFN LayerNorm's output), which are the
+/// temporal stack's: [`Error::QuantChain`] when the reduce_conv's input parameters differ (the
+/// stack copies the codes).
+pub fn output_q(cfg: &ModelConfig, w: &ModelWeights) -> Result<QParams> {
+    let l = u8::try_from(cfg.mfa_layers.checked_sub(1).ok_or(Error::WeightMissing)?)
+        .map_err(|_| Error::WeightMissing)?;
+    let last = w.layer(LayerId::MfaNorm2 { l })?.output_q()?;
+    // A configuration without temporal fusion has no reduce_conv (and no stack).
+    if let Ok(Some(q)) = crate::stages::temporal::stack_q(w) {
+        if q.zero_point != last.zero_point || q.scale.to_bits() != last.scale.to_bits() {
+            return Err(Error::QuantChain);
         }
     }
-    let [out] = arena.views([BufferId::MfaOut])?;
-    dequantize_in_place(out, cfg.mfa_embed * cfg.bev_cells(), last)?;
-    Ok(())
+    Ok(last)
 }
 
 /// Step 1: quantize and normalise every cell into `MfaZ`, `q0` into the first bytes of

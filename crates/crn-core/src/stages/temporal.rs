@@ -32,7 +32,7 @@ use crate::error::{Error, Result};
 use crate::geometry::{self, invert4, mul4, mul4v, v_bit};
 use crate::input::{CameraCalib, EgoPose};
 use crate::kernels::{check_len, Activation};
-use crate::pipeline::Observer;
+use crate::pipeline::{Observer, TensorData};
 use crate::plan::{mask_words, BufferId};
 use crate::quant::pool::PoolQ;
 use crate::quant::QParams;
@@ -350,13 +350,24 @@ pub fn stack_q(w: &ModelWeights) -> Result<Option<QParams>> {
 }
 
 /// [`Step::TemporalStack`](crate::plan::Step::TemporalStack): `mfa.out` → stack entry `k`
-/// (int8 model: quantized with [`stack_q`], §14).
+/// (int8 model: the int8 MFA's codes are copied, they are on the stack's grid
+/// ([`crate::stages::mfa_i8::output_q`]); an f16 MFA's values are quantized with [`stack_q`],
+/// §14).
 pub fn stack_mfa(cfg: &ModelConfig, w: &ModelWeights, k: usize, arena: &mut Arena) -> Result<()> {
     let len = cfg.mfa_embed * cfg.bev_cells();
     let [stack_b, mfa_b] = arena.views([BufferId::TemporalStack, BufferId::MfaOut])?;
+    let range = k * len..(k + 1) * len;
+    if crate::stages::mfa_i8::is_int8(w) {
+        crate::stages::mfa_i8::output_q(cfg, w)?;
+        let stack: &mut [i8] = cast_mut(stack_b)?;
+        let mfa: &[i8] = cast_mut(mfa_b)?;
+        check_len(len, mfa.len())?;
+        let dst = stack.get_mut(range).ok_or(Error::ShapeMismatch { expected: 0, got: k })?;
+        dst.copy_from_slice(mfa);
+        return Ok(());
+    }
     let mfa: &[f32] = cast_mut(mfa_b)?;
     check_len(len, mfa.len())?;
-    let range = k * len..(k + 1) * len;
     match stack_q(w)? {
         Some(q) => {
             let stack: &mut [i8] = cast_mut(stack_b)?;
@@ -389,13 +400,22 @@ pub fn copy_stack(cfg: &ModelConfig, from: usize, to: usize, arena: &mut Arena) 
     Ok(())
 }
 
-/// Streaming mode: `mfa.out` → output ring frame `slot`.
-pub fn store_mfa(cfg: &ModelConfig, slot: usize, arena: &mut Arena) -> Result<()> {
+/// Streaming mode: `mfa.out` → output ring frame `slot` (f32; the int8 MFA's codes as their
+/// real values, the warp's input, §14).
+pub fn store_mfa(cfg: &ModelConfig, w: &ModelWeights, slot: usize, arena: &mut Arena) -> Result<()> {
     let len = cfg.mfa_embed * cfg.bev_cells();
-    let [ring, mfa] = arena.f32s([BufferId::TemporalRingMfa, BufferId::MfaOut])?;
-    check_len(len, mfa.len())?;
+    let [ring_b, mfa_b] = arena.views([BufferId::TemporalRingMfa, BufferId::MfaOut])?;
+    let ring: &mut [f32] = cast_mut(ring_b)?;
     let dst =
         ring.get_mut(slot * len..(slot + 1) * len).ok_or(Error::ShapeMismatch { expected: 0, got: slot })?;
+    if crate::stages::mfa_i8::is_int8(w) {
+        let q = crate::stages::mfa_i8::output_q(cfg, w)?;
+        let mfa: &[i8] = cast_mut(mfa_b)?;
+        check_len(len, mfa.len())?;
+        return TensorData::I8(mfa, q).copy_to(dst);
+    }
+    let mfa: &[f32] = cast_mut(mfa_b)?;
+    check_len(len, mfa.len())?;
     dst.copy_from_slice(mfa);
     Ok(())
 }
