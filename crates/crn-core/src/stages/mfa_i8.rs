@@ -4,8 +4,7 @@
 //! Per frame, layer-major like the f32 path ([`crate::stages::mfa`]):
 //! 1. [`Step::MfaNorm`](crate::plan::Step::MfaNorm): per cell, the image half of `pool.bev`
 //!    (f32) is quantized with `norm_img`'s input parameters and the radar half with
-//!    `norm_pts`'s (`QParams::quantize`, f64 division; the only float operation besides the
-//!    final write); both integer LayerNorms (§7) write one int8 tensor Z (`mfa.z`, i8,
+//!    `norm_pts`'s (`QParams::quantize`, f64 division; the only float operation); both integer LayerNorms (§7) write one int8 tensor Z (`mfa.z`, i8,
 //!    cell-major `[Z_img | Z_rad]`, both halves on one grid); `q0 = input_proj(Z)`
 //!    (`kernels::linear_i8`) is the int8 query state, kept feature-major in the first bytes of
 //!    `mfa.out`.
@@ -22,8 +21,10 @@
 //!    - attention output and residual in one rounding (i128): the LayerNorm-1 input
 //!      `y = ⌊(S_img·A_img + S_rad·A_rad + (x − z_x)·A_x·2^31 + 2^(t+30)) / 2^(t+31)⌋ + z_y`;
 //!    - LN1, FFN1 (ReLU), FFN2, the §12 add, LN2 into the query state.
-//! 4. The last layer's LN2 output (whose parameters are the temporal stack's input parameters)
-//!    is written into `mfa.out` as the f32 grid values `(q − z)·s`.
+//! 4. The last layer's LN2 output (whose parameters are the temporal stack's input parameters,
+//!    [`output_q`]) stays in `mfa.out` (an i8 buffer in the int8 plan) as int8 codes: the stack
+//!    copies them and observers receive them with their parameters
+//!    ([`crate::pipeline::TensorData::I8`]).
 
 use crate::arena::{cast, cast_mut, Arena};
 use crate::config::{ModelConfig, MFA_MODALITIES};
