@@ -216,6 +216,31 @@ pub struct DetectionMatch {
     pub pairs: Vec<(usize, usize, f64)>,
     /// Reference indices above the threshold left unmatched.
     pub unmatched: Vec<usize>,
+    /// How far the unmatched references are from the nearest candidate of their label (used
+    /// or not): a diagnostic of why they were missed.
+    pub misses: MissDistances,
+}
+
+/// The unmatched references counted by the distance to the nearest candidate of the same
+/// label (any candidate, also one matched to another reference): a near miss (just beyond the
+/// rule's distance) points at centre errors, `farther` at missing or relabelled boxes.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+pub struct MissDistances {
+    /// Nearest same-label candidate within 2× the rule's distance (1 m for the rule).
+    pub near: usize,
+    /// Within 4× (2 m), beyond 2×.
+    pub within_4x: usize,
+    /// Beyond 4×, or no candidate of the label.
+    pub farther: usize,
+}
+
+impl MissDistances {
+    /// Adds `other`'s counts.
+    pub fn add(&mut self, other: &MissDistances) {
+        self.near += other.near;
+        self.within_4x += other.within_4x;
+        self.farther += other.farther;
+    }
 }
 
 /// Matches reference (f32) detections to candidate (f16 / int8) detections.
@@ -244,9 +269,7 @@ pub fn match_detections(
             if used[ci] || c.label != r.label {
                 continue;
             }
-            let dx = f64::from(c.center_m[0]) - f64::from(r.center_m[0]);
-            let dy = f64::from(c.center_m[1]) - f64::from(r.center_m[1]);
-            let d = (dx * dx + dy * dy).sqrt();
+            let d = centre_distance(r, c);
             if d <= rule.max_distance_m && best.is_none_or(|(_, bd)| d < bd) {
                 best = Some((ci, d));
             }
@@ -259,10 +282,34 @@ pub fn match_detections(
             None => unmatched.push(ri),
         }
     }
+    let mut misses = MissDistances::default();
+    for &ri in &unmatched {
+        let r = &reference[ri];
+        let nearest = candidate
+            .iter()
+            .filter(|c| c.label == r.label)
+            .map(|c| centre_distance(r, c))
+            .filter(|d| !d.is_nan())
+            .fold(f64::INFINITY, f64::min);
+        if nearest <= 2.0 * rule.max_distance_m {
+            misses.near += 1;
+        } else if nearest <= 4.0 * rule.max_distance_m {
+            misses.within_4x += 1;
+        } else {
+            misses.farther += 1;
+        }
+    }
     let total = order.len();
     let matched = pairs.len();
     let ratio = if total == 0 { 1.0 } else { matched as f64 / total as f64 };
-    DetectionMatch { total, matched, ratio, pairs, unmatched }
+    DetectionMatch { total, matched, ratio, pairs, unmatched, misses }
+}
+
+/// Distance of two detections' centres in the BEV plane (x, y), f64.
+fn centre_distance(a: &Detection, b: &Detection) -> f64 {
+    let dx = f64::from(b.center_m[0]) - f64::from(a.center_m[0]);
+    let dy = f64::from(b.center_m[1]) - f64::from(a.center_m[1]);
+    (dx * dx + dy * dy).sqrt()
 }
 
 /// The reduced-precision path a report is about.
@@ -351,6 +398,13 @@ impl FidelityReport {
                 d.total,
                 100.0 * d.ratio
             );
+            let m = &d.misses;
+            if d.total > d.matched {
+                out += &format!(
+                    "unmatched, by the nearest candidate of the same class: {} within 2× the match distance, {} within 4×, {} farther or none\n",
+                    m.near, m.within_4x, m.farther
+                );
+            }
         }
         out
     }
@@ -635,6 +689,26 @@ mod tests {
     }
 
     #[test]
+    fn unmatched_references_are_counted_by_their_nearest_same_label_candidate() {
+        let rule = MatchRule::default();
+        let r =
+            [det(0, 0.9, 0.0, 0.0), det(1, 0.8, 10.0, 0.0), det(2, 0.7, 20.0, 0.0), det(3, 0.6, 30.0, 0.0)];
+        let c = [
+            det(0, 0.9, 0.0, 1.0),  // 1 m: near (2× inclusive)
+            det(1, 0.9, 11.5, 0.0), // 1.5 m: within 4×
+            det(2, 0.9, 22.5, 0.0), // 2.5 m: farther
+            det(0, 0.9, 30.0, 0.1), // label 0 beside the label-3 reference: it has none
+        ];
+        let m = match_detections(&r, &c, &rule);
+        assert_eq!(m.matched, 0);
+        assert_eq!(m.misses, MissDistances { near: 1, within_4x: 1, farther: 2 });
+        // A candidate already matched to another reference still counts as the nearest.
+        let r = [det(0, 0.9, 0.0, 0.0), det(0, 0.8, 0.6, 0.0)];
+        let m = match_detections(&r, &[det(0, 0.9, 0.1, 0.0)], &rule);
+        assert_eq!((m.matched, m.misses), (1, MissDistances { near: 1, within_4x: 0, farther: 0 }));
+    }
+
+    #[test]
     fn matcher_is_greedy_one_to_one_by_score_then_distance() {
         let rule = MatchRule::default();
         // Two references near one candidate: the higher score takes it, the other is unmatched.
@@ -685,6 +759,7 @@ mod tests {
             ratio: matched as f64 / 20.0,
             pairs: vec![],
             unmatched: vec![],
+            misses: MissDistances::default(),
         };
         let mut int8 = FidelityReport {
             precision: Precision::Int8,

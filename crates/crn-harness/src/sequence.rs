@@ -292,12 +292,19 @@ pub fn fidelity_report(
     let rows = compare_tensor_maps(&pooled(&reference), &pooled(&candidate), Some(&lsb));
     let detections = (comparison == Comparison::EndToEnd && run.to == Stage::Decode).then(|| {
         let rule = MatchRule::default();
-        let mut total =
-            DetectionMatch { total: 0, matched: 0, ratio: 1.0, pairs: Vec::new(), unmatched: Vec::new() };
+        let mut total = DetectionMatch {
+            total: 0,
+            matched: 0,
+            ratio: 1.0,
+            pairs: Vec::new(),
+            unmatched: Vec::new(),
+            misses: Default::default(),
+        };
         for (r, c) in reference.iter().zip(&candidate) {
             let m = match_detections(&r.detections, &c.detections, &rule);
             total.total += m.total;
             total.matched += m.matched;
+            total.misses.add(&m.misses);
         }
         total.ratio = if total.total == 0 { 1.0 } else { total.matched as f64 / total.total as f64 };
         total
