@@ -925,7 +925,8 @@ pub const INT8_CAMERA_BUFFERS: [BufferId; 2] = [BufferId::CamA, BufferId::CamB];
 /// The buffers of `cfg` with the element types a weight blob of `precision` runs with:
 /// - int8: the head's activations ([`INT8_HEAD_BUFFERS`]) are i8 and `head.tmp_b` i32
 ///   (`docs/int8-contract.md` §14); DepthNet's ([`INT8_CAMERA_BUFFERS`]) i8 and `camera.act_c`
-///   i32 (§17); the exact-mode feature ring and the temporal stack are i8 (§9, §14); a
+///   i32 (§17); the exact-mode feature ring, the streaming output ring and the temporal
+///   stack are i8 (§9, §14); a
 ///   ResNet-18 image backbone's activations ([`INT8_IMAGE_BUFFERS`]) are i8 and `image.act_c`
 ///   i32; every other buffer as in f32 (those stages run f16 in an int8 model, their values in
 ///   f32 slots);
@@ -942,6 +943,7 @@ pub const fn buffers_for(cfg: &ModelConfig, precision: Precision) -> [BufferSpec
             }
             specs[BufferId::HeadTmpB as usize].dtype = DType::I32;
             specs[BufferId::TemporalRingFeatures as usize].dtype = DType::I8;
+            specs[BufferId::TemporalRingMfa as usize].dtype = DType::I8;
             specs[BufferId::TemporalStack as usize].dtype = DType::I8;
             i = 0;
             while i < INT8_CAMERA_BUFFERS.len() {

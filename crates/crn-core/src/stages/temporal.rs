@@ -25,6 +25,9 @@
 //!   `(1−l)`, `l`; neighbours outside the grid contribute 0 (grid_sample zeros padding with
 //!   align_corners = False). The weights are computed in f64 and rounded to f32; the sum runs
 //!   corners (y0,x0), (y0,x1), (y1,x0), (y1,x1) in that order, skipping outside corners.
+//!   In an int8 model the ring holds the stack's int8 codes and the warp is integer
+//!   (`docs/int8-contract.md` §14, [`warp_i8`]): `f` in Q.8 cells, the corners and Q0.16
+//!   weights of `quant::sampling::corners_q8` (§8), one rounding onto the same grid.
 
 use crate::arena::{cast_mut, Arena};
 use crate::config::ModelConfig;
@@ -32,9 +35,10 @@ use crate::error::{Error, Result};
 use crate::geometry::{self, invert4, mul4, mul4v, v_bit};
 use crate::input::{CameraCalib, EgoPose};
 use crate::kernels::{check_len, Activation};
-use crate::pipeline::{Observer, TensorData};
+use crate::pipeline::Observer;
 use crate::plan::{mask_words, BufferId};
 use crate::quant::pool::PoolQ;
+use crate::quant::sampling::corners_q8;
 use crate::quant::QParams;
 use crate::stages::pool;
 use crate::weights::manifest::LayerId;
@@ -400,38 +404,68 @@ pub fn copy_stack(cfg: &ModelConfig, from: usize, to: usize, arena: &mut Arena) 
     Ok(())
 }
 
-/// Streaming mode: `mfa.out` → output ring frame `slot` (f32; the int8 MFA's codes as their
-/// real values, the warp's input, §14).
+/// Streaming mode: `mfa.out` → output ring frame `slot`. An int8 model's ring is i8 on the
+/// stack's grid ([`stack_q`], §14): the int8 MFA's codes are copied, an f16 (sparse) MFA's
+/// values quantized as [`stack_mfa`] quantizes them.
 pub fn store_mfa(cfg: &ModelConfig, w: &ModelWeights, slot: usize, arena: &mut Arena) -> Result<()> {
     let len = cfg.mfa_embed * cfg.bev_cells();
     let [ring_b, mfa_b] = arena.views([BufferId::TemporalRingMfa, BufferId::MfaOut])?;
-    let ring: &mut [f32] = cast_mut(ring_b)?;
-    let dst =
-        ring.get_mut(slot * len..(slot + 1) * len).ok_or(Error::ShapeMismatch { expected: 0, got: slot })?;
+    let range = slot * len..(slot + 1) * len;
+    let bad_slot = Error::ShapeMismatch { expected: 0, got: slot };
+    let Some(q) = stack_q(w)? else {
+        let ring: &mut [f32] = cast_mut(ring_b)?;
+        let mfa: &[f32] = cast_mut(mfa_b)?;
+        check_len(len, mfa.len())?;
+        ring.get_mut(range).ok_or(bad_slot)?.copy_from_slice(mfa);
+        return Ok(());
+    };
+    let ring: &mut [i8] = cast_mut(ring_b)?;
+    let dst = ring.get_mut(range).ok_or(bad_slot)?;
     if crate::stages::mfa_i8::is_int8(w) {
-        let q = crate::stages::mfa_i8::output_q(cfg, w)?;
+        crate::stages::mfa_i8::output_q(cfg, w)?;
         let mfa: &[i8] = cast_mut(mfa_b)?;
         check_len(len, mfa.len())?;
-        return TensorData::I8(mfa, q).copy_to(dst);
+        dst.copy_from_slice(mfa);
+    } else {
+        let mfa: &[f32] = cast_mut(mfa_b)?;
+        check_len(len, mfa.len())?;
+        crate::stages::head::quantize_into(mfa, q, dst)?;
     }
-    let mfa: &[f32] = cast_mut(mfa_b)?;
-    check_len(len, mfa.len())?;
-    dst.copy_from_slice(mfa);
     Ok(())
 }
 
 /// One bilinear corner: flat cell index and f32 weight.
 type Corner = (usize, f32);
 
-/// The streaming warp's corners of current cell (iy, ix) (module docs); `now_to_past` maps
-/// current-ego points into the past ego frame. `None` entries are outside the grid.
-pub fn warp_corners(cfg: &ModelConfig, now_to_past: &EgoPose, iy: usize, ix: usize) -> [Option<Corner>; 4] {
+/// The continuous past-grid position `(fx, fy)` (cell centres at integers, f64) of current cell
+/// (iy, ix) under `now_to_past` (module docs).
+fn warp_position(cfg: &ModelConfig, now_to_past: &EgoPose, iy: usize, ix: usize) -> (f64, f64) {
     let (min, cell) = (cfg.bev_min_m as f64, cfg.bev_cell_m as f64);
     let x = min + (ix as f64 + 0.5) * cell;
     let y = min + (iy as f64 + 0.5) * cell;
     let q = mul4v(now_to_past, [x, y, 0.0, 1.0]);
-    let fx = (q[0] - min) / cell - 0.5;
-    let fy = (q[1] - min) / cell - 0.5;
+    ((q[0] - min) / cell - 0.5, (q[1] - min) / cell - 0.5)
+}
+
+/// The int8 streaming warp's sampling position of current cell (iy, ix) in Q.8 cells (§14):
+/// `(⌊fx·256 + ½⌋, ⌊fy·256 + ½⌋)` of [`warp_position`] in f64, saturated to i32; NaN gives
+/// `i32::MIN` (outside the map).
+pub fn warp_position_q8(cfg: &ModelConfig, now_to_past: &EgoPose, iy: usize, ix: usize) -> (i32, i32) {
+    let (fx, fy) = warp_position(cfg, now_to_past, iy, ix);
+    let q8 = |f: f64| {
+        if f.is_nan() {
+            i32::MIN
+        } else {
+            libm::floor(f * 256.0 + 0.5).clamp(i32::MIN as f64, i32::MAX as f64) as i32
+        }
+    };
+    (q8(fx), q8(fy))
+}
+
+/// The streaming warp's corners of current cell (iy, ix) (module docs); `now_to_past` maps
+/// current-ego points into the past ego frame. `None` entries are outside the grid.
+pub fn warp_corners(cfg: &ModelConfig, now_to_past: &EgoPose, iy: usize, ix: usize) -> [Option<Corner>; 4] {
+    let (fx, fy) = warp_position(cfg, now_to_past, iy, ix);
     let (nx, ny) = (cfg.bev_x as f64, cfg.bev_y as f64);
     // Written as negated comparisons so NaN lands outside.
     #[allow(clippy::neg_cmp_op_on_partial_ord)]
@@ -457,7 +491,7 @@ pub fn warp_corners(cfg: &ModelConfig, now_to_past: &EgoPose, iy: usize, ix: usi
 
 /// [`Step::TemporalStack`](crate::plan::Step::TemporalStack), streaming: warps output ring
 /// frame `slot` into the current ego frame (module docs) → stack entry `k`, rounded to f16 in
-/// an f16 model, quantized with [`stack_q`] in an int8 model.
+/// an f16 model; in an int8 model the integer warp [`warp_i8`] on the i8 ring.
 pub fn warp(
     cfg: &ModelConfig,
     w: &ModelWeights,
@@ -469,36 +503,31 @@ pub fn warp(
     let cells = cfg.bev_cells();
     let len = cfg.mfa_embed * cells;
     let [stack_b, ring_b] = arena.views([BufferId::TemporalStack, BufferId::TemporalRingMfa])?;
-    let ring: &[f32] = cast_mut(ring_b)?;
-    let src =
-        ring.get(slot * len..(slot + 1) * len).ok_or(Error::ShapeMismatch { expected: 0, got: slot })?;
+    let src_range = slot * len..(slot + 1) * len;
+    let bad_slot = Error::ShapeMismatch { expected: 0, got: slot };
     let range = k * len..(k + 1) * len;
+    let bad_k = Error::ShapeMismatch { expected: 0, got: k };
     match stack_q(w)? {
-        // int8 model: each warped value rounded to f16 (the f16 model's stored value), then
-        // quantized with the stack's parameters.
         Some(q) => {
+            let ring: &[i8] = cast_mut(ring_b)?;
             let stack: &mut [i8] = cast_mut(stack_b)?;
-            let dst = stack.get_mut(range).ok_or(Error::ShapeMismatch { expected: 0, got: k })?;
-            warp_into(cfg, now_to_past, src, dst, |v| q.quantize(half::f16::from_f32(v).to_f32()));
+            let src = ring.get(src_range).ok_or(bad_slot)?;
+            warp_i8(cfg, now_to_past, src, stack.get_mut(range).ok_or(bad_k)?, q.zero_point)?;
         }
         None => {
+            let ring: &[f32] = cast_mut(ring_b)?;
             let stack: &mut [f32] = cast_mut(stack_b)?;
-            let dst = stack.get_mut(range).ok_or(Error::ShapeMismatch { expected: 0, got: k })?;
-            warp_into(cfg, now_to_past, src, dst, |v| v);
+            let src = ring.get(src_range).ok_or(bad_slot)?;
+            let dst = stack.get_mut(range).ok_or(bad_k)?;
+            warp_f32(cfg, now_to_past, src, dst);
             w.narrow(dst);
         }
     }
     Ok(())
 }
 
-/// The warp of one ring frame `src` into one stack entry `dst`, each value stored by `put`.
-fn warp_into<T>(
-    cfg: &ModelConfig,
-    now_to_past: &EgoPose,
-    src: &[f32],
-    dst: &mut [T],
-    put: impl Fn(f32) -> T,
-) {
+/// The f32 warp of one ring frame `src` into one stack entry `dst` (module docs).
+fn warp_f32(cfg: &ModelConfig, now_to_past: &EgoPose, src: &[f32], dst: &mut [f32]) {
     let cells = cfg.bev_cells();
     for iy in 0..cfg.bev_y {
         for ix in 0..cfg.bev_x {
@@ -510,11 +539,43 @@ fn warp_into<T>(
                     v += w * in_plane.get(c).copied().unwrap_or(0.0);
                 }
                 if let Some(o) = out_plane.get_mut(me) {
-                    *o = put(v);
+                    *o = v;
                 }
             }
         }
     }
+}
+
+/// The int8 warp (`docs/int8-contract.md` §14) of one ring frame `src` into one stack entry
+/// `dst`, both int8 on one grid of zero point `z`: per current cell, the corners of
+/// [`warp_position_q8`] by `corners_q8` (§8: strict bounds, Q0.16 weights summing to at most
+/// 2^16), `acc = Σ w·(q − z)` (i32, `|acc| ≤ 2^16·255 < 2^24`) and
+/// `y = clamp(z + ⌊(acc + 2^15) / 2^16⌋, −128, 127)` (ties toward +∞); a cell with no corner
+/// gets `z` (real 0, zeros padding).
+pub fn warp_i8(cfg: &ModelConfig, now_to_past: &EgoPose, src: &[i8], dst: &mut [i8], z: i32) -> Result<()> {
+    crate::quant::check_zero_point(z)?;
+    let cells = cfg.bev_cells();
+    check_len(dst.len(), src.len())?;
+    if cells == 0 || src.len() % cells != 0 {
+        return Err(Error::ShapeMismatch { expected: cells, got: src.len() });
+    }
+    for iy in 0..cfg.bev_y {
+        for ix in 0..cfg.bev_x {
+            let (wq, hq) = warp_position_q8(cfg, now_to_past, iy, ix);
+            let k = corners_q8(wq, hq, cfg.bev_x, cfg.bev_y);
+            let me = iy * cfg.bev_x + ix;
+            for (out_plane, in_plane) in dst.chunks_exact_mut(cells).zip(src.chunks_exact(cells)) {
+                let mut acc = 0i32;
+                for &(c, w) in k.present() {
+                    acc += w as i32 * in_plane.get(c).map_or(0, |&v| i32::from(v) - z);
+                }
+                if let Some(o) = out_plane.get_mut(me) {
+                    *o = (z + ((acc + (1 << 15)) >> 16)).clamp(-128, 127) as i8;
+                }
+            }
+        }
+    }
+    Ok(())
 }
 
 /// Calibration key of the reduce_conv's input (the stack), handed to
@@ -627,5 +688,112 @@ mod tests {
         let mut far = IDENTITY_POSE;
         far[1][3] = 100.0;
         assert_eq!(warp_corners(cfg, &far, 0, 0), [None; 4]);
+    }
+
+    /// A 2-plane map of TINY's 32 × 32 grid with codes from a hash, some at ±extremes.
+    fn codes(cells: usize) -> [i8; 2 * 1024] {
+        let mut a = [0i8; 2 * 1024];
+        for (i, v) in a.iter_mut().enumerate().take(2 * cells) {
+            *v = match i % 97 {
+                0 => -128,
+                1 => 127,
+                _ => ((i * 2_654_435_761) % 251) as i8,
+            };
+        }
+        a
+    }
+
+    #[test]
+    fn int8_warp_by_hand() {
+        let cfg = &TINY;
+        let cells = cfg.bev_cells();
+        let src = codes(cells);
+        let (src, mut dst) = (&src[..2 * cells], [0i8; 2 * 1024]);
+        let dst = &mut dst[..2 * cells];
+        // Identity: Q.8 positions exactly 256·(ix, iy), one corner of weight 2^16: a copy.
+        assert_eq!(warp_position_q8(cfg, &IDENTITY_POSE, 5, 7), (7 * 256, 5 * 256));
+        warp_i8(cfg, &IDENTITY_POSE, src, dst, -3).unwrap();
+        assert_eq!(dst, src);
+        // Half a cell along x: (a + b)/2 with ties toward +∞, in (q − z); the last column's
+        // right neighbour is outside (real 0): (a − z)/2.
+        let mut t = IDENTITY_POSE;
+        t[0][3] = 0.4;
+        assert_eq!(warp_position_q8(cfg, &t, 5, 7), (7 * 256 + 128, 5 * 256));
+        let z = -3i32;
+        warp_i8(cfg, &t, src, dst, z).unwrap();
+        for p in 0..2 {
+            for (iy, ix) in [(5, 7), (0, 0), (31, 30), (5, 31)] {
+                let at = |x: usize| i32::from(src[p * cells + iy * 32 + x]) - z;
+                let sum = if ix == 31 { at(31) } else { at(ix) + at(ix + 1) };
+                let half = (sum as f64 / 2.0 + 0.5).floor() as i32; // ties up
+                assert_eq!(
+                    i32::from(dst[p * cells + iy * 32 + ix]),
+                    (z + half).clamp(-128, 127),
+                    "{p} {iy} {ix}"
+                );
+            }
+        }
+        // Far outside, or a NaN pose: every value is the zero point.
+        let mut far = IDENTITY_POSE;
+        far[1][3] = 100.0;
+        warp_i8(cfg, &far, src, dst, 7).unwrap();
+        assert!(dst.iter().all(|&v| v == 7));
+        let mut nan = IDENTITY_POSE;
+        nan[0][3] = f64::NAN;
+        assert_eq!(warp_position_q8(cfg, &nan, 0, 0).0, i32::MIN);
+        warp_i8(cfg, &nan, src, dst, 7).unwrap();
+        assert!(dst.iter().all(|&v| v == 7));
+        // Typed errors: a bad zero point, mismatched or partial planes.
+        assert!(warp_i8(cfg, &t, src, dst, 128).is_err());
+        assert!(warp_i8(cfg, &t, &src[..cells], dst, 0).is_err());
+        assert!(warp_i8(cfg, &t, &src[1..], &mut dst[1..], 0).is_err());
+    }
+
+    /// The int8 warp against the real-valued warp of the same codes (f32 corner weights, f64
+    /// sums), over rotations and translations. Bound: the final rounding (½ LSB) plus the Q.8
+    /// position (≤ 1/512 cell per axis) times the largest neighbour difference (255 LSB) per
+    /// axis, ½ + 2·255/512 < 1.5 LSB; on average far less.
+    #[test]
+    fn int8_warp_within_bound_of_the_real_warp() {
+        let cfg = &TINY;
+        let cells = cfg.bev_cells();
+        let src = codes(cells);
+        let src = &src[..2 * cells];
+        let z = 11i32;
+        let mut dst = [0i8; 2 * 1024];
+        let (mut worst, mut off, mut sum, mut n) = (0f64, 0usize, 0f64, 0usize);
+        for step in 0..24 {
+            let a = 0.05 * step as f64 - 0.6;
+            let (c, s) = (libm::cos(a), libm::sin(a));
+            let mut pose = IDENTITY_POSE;
+            pose[0] = [c, -s, 0.0, 0.37 * step as f64 - 4.0];
+            pose[1] = [s, c, 0.0, 1.3 - 0.21 * step as f64];
+            warp_i8(cfg, &pose, src, &mut dst[..2 * cells], z).unwrap();
+            for iy in 0..cfg.bev_y {
+                for ix in 0..cfg.bev_x {
+                    let corners = warp_corners(cfg, &pose, iy, ix);
+                    for p in 0..2 {
+                        let v: f64 = corners
+                            .iter()
+                            .flatten()
+                            .map(|&(cell, w)| f64::from(w) * f64::from(i32::from(src[p * cells + cell]) - z))
+                            .sum();
+                        let got = f64::from(i32::from(dst[p * cells + iy * 32 + ix]) - z);
+                        let e = (got - v).abs();
+                        worst = worst.max(e);
+                        off += usize::from(e > 0.5);
+                        sum += e;
+                        n += 1;
+                    }
+                }
+            }
+        }
+        std::println!(
+            "int8 warp vs real: worst {worst:.3} LSB, mean {:.4} LSB, {off} of {n} above ½",
+            sum / n as f64
+        );
+        assert!(worst < 1.5, "worst {worst} LSB");
+        assert!(sum / (n as f64) < 0.3, "mean {} LSB", sum / n as f64);
+        assert!(off > 0, "the Q.8 position should show somewhere");
     }
 }
