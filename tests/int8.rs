@@ -45,7 +45,7 @@ fn int8_fidelity_targets() {
     println!("{}", r.to_text());
     assert!(
         r.scenes.contains(
-            "int8 stages: image backbone and neck, DepthNet, BEV pooling, MFA, temporal reduce_conv, head"
+            "int8 stages: image backbone and neck, DepthNet, radar stream, BEV pooling, MFA, temporal reduce_conv, head"
         ),
         "{}",
         r.scenes

@@ -805,7 +805,7 @@ impl<'w, 'a> Engine<'w, 'a> {
                 let proj = self.projections.get(n).ok_or(Error::LutMissing)?;
                 let d = &mut diag.radar_per_camera[n];
                 obs.stage_begin(Stage::Radar, Some(n));
-                radar::run(&cfg, &self.weights, proj, points, n == 0, &mut self.arena, d)?;
+                radar::run(&cfg, &self.weights, proj, points, n == 0, &mut self.arena, d, obs)?;
                 obs.stage_end(Stage::Radar, Some(n));
                 self.observe(obs, Stage::Radar, n)?;
             } else {

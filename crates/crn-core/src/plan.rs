@@ -920,6 +920,24 @@ pub const INT8_IMAGE_BUFFERS: [BufferId; 4] =
 /// there, so it lives from `CamReduce` on.
 pub const INT8_CAMERA_BUFFERS: [BufferId; 2] = [BufferId::CamA, BufferId::CamB];
 
+/// The radar stream's buffers that hold one int8 value per element in an int8 model
+/// (`stages::radar::int8`, `docs/int8-contract.md` §19): the PFN scratch and features, the
+/// canvas, SECOND's outputs, the FPN (which also holds the occupancy logits) and the head
+/// trunk output. `radar.context` and `radar.occupancy` stay f32.
+pub const INT8_RADAR_BUFFERS: [BufferId; 11] = [
+    BufferId::PfnScratch,
+    BufferId::PillarFeatures,
+    BufferId::RadarCanvas,
+    BufferId::Second0Out,
+    BufferId::Second0Tmp,
+    BufferId::Second1Out,
+    BufferId::Second1Tmp,
+    BufferId::Second2Out,
+    BufferId::Second2Tmp,
+    BufferId::RadarFpn,
+    BufferId::RadarHeadMid,
+];
+
 /// The buffers of `cfg` with the element types a weight blob of `precision` runs with:
 /// - int8: the head's activations ([`INT8_HEAD_BUFFERS`]) are i8 and `head.tmp_b` i32
 ///   (`docs/int8-contract.md` §14); DepthNet's ([`INT8_CAMERA_BUFFERS`]) i8 and `camera.act_c`
@@ -948,6 +966,11 @@ pub const fn buffers_for(cfg: &ModelConfig, precision: Precision) -> [BufferSpec
             }
             specs[BufferId::CamC as usize].dtype = DType::I32;
             specs[BufferId::CamC as usize].first = Step::CamReduce;
+            i = 0;
+            while i < INT8_RADAR_BUFFERS.len() {
+                specs[INT8_RADAR_BUFFERS[i] as usize].dtype = DType::I8;
+                i += 1;
+            }
             if !cfg.mfa_sparse() {
                 let mut i = 0;
                 while i < INT8_MFA_BUFFERS.len() {

@@ -58,6 +58,9 @@ pub fn input_key(cfg: &ModelConfig, id: LayerId) -> String {
     if let Some(k) = crate::int8_mfa::input_key(cfg, id) {
         return k;
     }
+    if let Some(k) = crate::int8_radar::input_key(cfg, id) {
+        return k;
+    }
     let block_out =
         |layer: u8, block: u8| add_name(cfg, LayerId::HeadBlock { layer, block, conv: 1 }).to_string();
     match id {
@@ -224,6 +227,7 @@ pub fn activation_params(
         ranges.insert(IMAGE_NECK_UNION.to_string(), u);
     }
     crate::int8_mfa::add_union(cfg, &mut ranges);
+    crate::int8_radar::add_union(cfg, &mut ranges);
     ranges
         .into_iter()
         .map(|(name, (lo, hi))| {
@@ -292,7 +296,8 @@ pub fn write_int8(
         let (axis, kk) = match spec.kind {
             LayerKind::Conv2d { k, .. } => (0, k * k),
             LayerKind::ConvTranspose2d { k } => (1, k * k),
-            _ => return Err(format!("{}: int8 layers are convolutions", spec.name)),
+            LayerKind::Linear => (0, 1),
+            _ => return Err(format!("{}: int8 layers are convolutions or linear", spec.name)),
         };
         let oc_of = |i: usize| if axis == 0 { i / (spec.in_ch * kk) } else { (i / kk) % spec.out_ch };
         // The shared conv reads the four neck branches, each quantized with its own scale and
@@ -308,6 +313,10 @@ pub fn write_int8(
             let branches = [0, 1, 2, 3].map(|branch| LayerId::ImgNeck { branch });
             let nb = cfg.image.neck_branch_channels;
             folded_weight = fold_branch_scales(cfg, weight, input, branches, nb, &get)?;
+            &folded_weight
+        } else if matches!(id, LayerId::RadarContextConv | LayerId::RadarOccupancyConv) {
+            // §19: the radar FPN's three branches, each on its own grid.
+            folded_weight = crate::int8_radar::fold_fpn_scales(cfg, weight, input, &get)?;
             &folded_weight
         } else {
             weight
@@ -373,6 +382,9 @@ pub fn write_int8(
                 ExpTable::build(output.scale).map_err(|err| format!("{}: exp table {err:?}", spec.name))?;
             let data = table.entries.iter().flat_map(|&v| v.to_le_bytes()).collect();
             w.push(&format!("{}.exp", spec.name), DType::I32, &[256], Quant::None, data).map_err(e)?;
+        }
+        if id == LayerId::RadarOccupancyOut {
+            crate::int8_radar::push_sigmoid(&mut w, &spec.name, output)?;
         }
         let act = if real || fused {
             vec![(".input", input)]

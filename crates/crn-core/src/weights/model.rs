@@ -128,7 +128,8 @@ pub struct LayerQ<'a> {
     pub exp: &'a [i32],
     /// `<name>.table` (i32), the layer's integer tables (MFA, `docs/int8-contract.md` §18): a
     /// LayerNorm's (frac, E, G, B); the sampling offsets' and attention logits' positional
-    /// accumulator tables (and the logits' exp table). Empty for other layers.
+    /// accumulator tables (and the logits' exp table); the radar occupancy output conv's
+    /// Q0.15 sigmoid (`<name>.sigmoid`, §19). Empty for other layers.
     pub table: &'a [i32],
     /// `<name>.add` (i32) of an MFA LayerNorm: the residual sum that forms its input (§18).
     /// Empty for other layers.
@@ -530,13 +531,30 @@ pub const fn int8_layer(cfg: &ModelConfig, id: LayerId) -> bool {
                 | LayerId::DepthBlock { .. }
                 | LayerId::DepthOut
         )
+        || int8_radar_layer(id)
+}
+
+/// True for the radar stream's layers (every configuration: the radar stream does not depend
+/// on the image backbone), int8 in an int8 blob (`docs/int8-contract.md` §19).
+pub const fn int8_radar_layer(id: LayerId) -> bool {
+    matches!(
+        id,
+        LayerId::Pfn { .. }
+            | LayerId::Second { .. }
+            | LayerId::RadarFpn { .. }
+            | LayerId::RadarContextConv
+            | LayerId::RadarContextOut
+            | LayerId::RadarOccupancyConv
+            | LayerId::RadarOccupancyOut
+    )
 }
 
 /// True for the int8 layers whose outputs are real numbers computed from the i32 accumulators
 /// (`<layer>.scale`, `docs/int8-contract.md` §15): the head's task output convs (read by the
-/// f32 decoder) and DepthNet's context output conv (`camera.context`, read by the f16 RVT).
+/// f32 decoder), DepthNet's context output conv (`camera.context`, read by the f16 RVT) and the
+/// radar context output conv (`radar.context`, read by RVT and the pooling, §19).
 pub const fn real_output_layer(id: LayerId) -> bool {
-    matches!(id, LayerId::HeadTaskOut { .. } | LayerId::DepthContextOut)
+    matches!(id, LayerId::HeadTaskOut { .. } | LayerId::DepthContextOut | LayerId::RadarContextOut)
 }
 
 /// The fused residual sum `<layer>.add`: i32 `[4 + out_ch]` = (identity zero point, B,
@@ -570,6 +588,7 @@ pub const fn acc_output_layer(cfg: &ModelConfig, id: LayerId) -> bool {
         LayerId::HeadTaskOut { .. }
         | LayerId::HeadBlock { conv: 1, .. }
         | LayerId::DepthContextOut
+        | LayerId::RadarContextOut
         | LayerId::DepthBlock { conv: 1, .. } => true,
         LayerId::ImgBlock { conv, .. } => {
             int8_layer(cfg, id) && conv as usize + 1 == cfg.image.backbone.convs_per_block()
@@ -746,7 +765,12 @@ impl<'a> ModelWeights<'a> {
                     } else {
                         &[]
                     },
-                    table: &[],
+                    // §19: the occupancy sigmoid, checked when used.
+                    table: if id == LayerId::RadarOccupancyOut {
+                        blob.i32(&tensor_name(spec, ".sigmoid")?, &[256])?
+                    } else {
+                        &[]
+                    },
                     add: &[],
                 };
                 let (weight, bias) = (Wt::F32(&[]), Wt::F32(&[]));

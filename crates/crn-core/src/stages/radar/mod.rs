@@ -17,11 +17,12 @@
 //! accumulate a frame total.
 
 mod backbone;
+pub mod int8;
 mod pillars;
 mod project;
 
-pub use backbone::backbone_and_heads;
-pub use pillars::{pfn, scatter, voxelize};
+pub use backbone::{backbone_and_heads, backbone_and_heads_observed};
+pub use pillars::{pfn, pfn_observed, scatter, scatter_into, voxelize, PFN_INPUT_NAME};
 pub use project::{project, PV_FEATURES};
 
 use crate::arena::{cast, cast_mut, Arena};
@@ -29,7 +30,9 @@ use crate::config::ModelConfig;
 use crate::error::Result;
 use crate::geometry::CameraProjection;
 use crate::input::RadarPoint;
+use crate::pipeline::Observer;
 use crate::plan::BufferId;
+use crate::weights::manifest::LayerId;
 use crate::weights::model::ModelWeights;
 
 #[cfg(test)]
@@ -72,7 +75,11 @@ fn bump(counter: &mut u32) {
 }
 
 /// Steps RadarProject..=RadarOccupancyHead for one camera; writes RadarContext and
-/// RadarOccupancy.
+/// RadarOccupancy. In an int8 model (the PillarFeatureNet stored in int8) the steps after the
+/// voxelization are [`int8::run_i8`] (`docs/int8-contract.md` §19). For calibration the f32
+/// path hands the PFN input and every layer output to [`Observer::layer_output`]
+/// ([`pfn_observed`], [`backbone_and_heads_observed`]).
+#[allow(clippy::too_many_arguments)]
 pub fn run(
     cfg: &ModelConfig,
     w: &ModelWeights,
@@ -81,6 +88,7 @@ pub fn run(
     first_camera: bool,
     arena: &mut Arena,
     diag: &mut RadarDiag,
+    obs: &mut dyn Observer,
 ) -> Result<()> {
     use BufferId as B;
     cfg.check()?;
@@ -104,11 +112,14 @@ pub fn run(
             diag,
         )
     };
+    if w.layer(LayerId::Pfn { i: 0 })?.q.is_some() {
+        return int8::run_i8(cfg, w, arena, pillars, obs);
+    }
     // RadarPfn.
     {
         let [points, counts, scratch, features] =
             arena.views([B::PillarPoints, B::PillarCounts, B::PfnScratch, B::PillarFeatures])?;
-        pfn(
+        pfn_observed(
             cfg,
             w,
             cast::<f32>(points)?,
@@ -116,6 +127,7 @@ pub fn run(
             pillars,
             cast_mut::<f32>(scratch)?,
             cast_mut::<f32>(features)?,
+            obs,
         )?;
     }
     // RadarScatter.
@@ -124,5 +136,5 @@ pub fn run(
         scatter(cfg, cast::<f32>(features)?, cast::<u32>(coords)?, pillars, cast_mut::<f32>(canvas)?)?;
     }
     // Second0..=RadarOccupancyHead.
-    backbone_and_heads(cfg, w, arena)
+    backbone_and_heads_observed(cfg, w, arena, obs)
 }

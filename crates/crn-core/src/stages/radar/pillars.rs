@@ -6,15 +6,21 @@ use super::{bump, RadarDiag};
 use crate::config::ModelConfig;
 use crate::error::{Error, Result};
 use crate::kernels::{check_len, Activation};
+use crate::pipeline::{NoObserver, Observer};
+use crate::stages::head::layer_name;
 use crate::weights::manifest::LayerId;
 use crate::weights::model::ModelWeights;
 
+/// Calibration key (and observer name) of the PillarFeatureNet's 8-d input, every slot of every
+/// pillar (`docs/int8-contract.md` §19: its boundary quantization).
+pub const PFN_INPUT_NAME: &str = "radar.pfn_input";
+
 /// Input features of the legacy PillarFeatureNet: `[du, dd, dz, rcs_n, spd_n, du, dd, dz]`.
-const PFN_IN: usize = 8;
+pub(super) const PFN_IN: usize = 8;
 
 /// Pillar grid indices `(ix, iy, iz)` of a perspective-view point, in f32:
 /// `floor(u' / w)`, `floor((depth − depth_min) / pillar_depth)`, `floor(f2 / 2)`.
-fn cell_of(cfg: &ModelConfig, point: &[f32]) -> (f32, f32, f32) {
+pub(super) fn cell_of(cfg: &ModelConfig, point: &[f32]) -> (f32, f32, f32) {
     let (u, depth, f2) = match point {
         [u, d, f2, ..] => (*u, *d, *f2),
         _ => (f32::NAN, f32::NAN, f32::NAN),
@@ -115,7 +121,7 @@ pub fn voxelize(
 
 /// The legacy 8-d feature of one stored point, given its pillar's grid indices (f32):
 /// `du = u' − (ix·w + w/2)`, `dd = depth − (iy·pd + (depth_min + pd/2))`, `dz = f2 − (iz·2 + 1)`.
-fn decorate(cfg: &ModelConfig, point: &[f32], cell: (f32, f32, f32)) -> [f32; PFN_IN] {
+pub(super) fn decorate(cfg: &ModelConfig, point: &[f32], cell: (f32, f32, f32)) -> [f32; PFN_IN] {
     let [u, depth, f2, rcs_n, spd_n] = match point {
         [a, b, c, d, e] => [*a, *b, *c, *d, *e],
         _ => [0.0; PV_FEATURES],
@@ -159,6 +165,26 @@ pub fn pfn(
     scratch: &mut [f32],
     features: &mut [f32],
 ) -> Result<()> {
+    pfn_observed(cfg, w, pillar_points, counts, pillars, scratch, features, &mut NoObserver)
+}
+
+/// [`pfn`], handing to [`Observer::layer_output`] (when it wants layers) what int8
+/// calibration needs (`docs/int8-contract.md` §19): the 8-d input of every slot, padded slots
+/// included ([`PFN_INPUT_NAME`], `slots × 8` per pillar), and per pillar the max over slots of
+/// each layer's ReLU output (under each layer's name; every slot's output lies in `[0, max]`,
+/// so the range widened to 0 is the slots' range).
+#[allow(clippy::too_many_arguments)]
+pub fn pfn_observed(
+    cfg: &ModelConfig,
+    w: &ModelWeights,
+    pillar_points: &[f32],
+    counts: &[u8],
+    pillars: usize,
+    scratch: &mut [f32],
+    features: &mut [f32],
+    obs: &mut dyn Observer,
+) -> Result<()> {
+    let watch = obs.wants_layers();
     let slots = cfg.max_points_per_pillar;
     let (c0, c1) = (cfg.pfn_channels[0], cfg.pfn_channels[1]);
     let l0 = w.layer(LayerId::Pfn { i: 0 })?;
@@ -192,6 +218,9 @@ pub fn pfn(
             } else {
                 [0.0; PFN_IN]
             };
+            if watch {
+                obs.layer_output(PFN_INPUT_NAME, &f);
+            }
             l0.linear(&f, Activation::Relu, &mut slot[..c0])?;
         }
         for c in 0..c0 {
@@ -200,12 +229,20 @@ pub fn pfn(
                 slot[c0 + c] = m;
             }
         }
+        if watch {
+            if let Some(first) = scratch.get(c0..2 * c0) {
+                obs.layer_output(&layer_name(cfg, LayerId::Pfn { i: 0 }), first);
+            }
+        }
         for slot in scratch.chunks_exact_mut(row) {
             let (xm, y) = slot.split_at_mut(2 * c0);
             l1.linear(xm, Activation::Relu, y)?;
         }
         for (c, v) in feature.iter_mut().enumerate() {
             *v = slot_max(scratch, row, slots, 2 * c0 + c);
+        }
+        if watch {
+            obs.layer_output(&layer_name(cfg, LayerId::Pfn { i: 1 }), feature);
         }
     }
     Ok(())
@@ -220,6 +257,19 @@ pub fn scatter(
     pillars: usize,
     canvas: &mut [f32],
 ) -> Result<()> {
+    scatter_into(cfg, features, coords, pillars, 0.0, canvas)
+}
+
+/// [`scatter`] for any element type: cells without a pillar hold `empty` (the f32 canvas: 0;
+/// the int8 canvas: the real-0 code of the PFN output grid, `docs/int8-contract.md` §19).
+pub fn scatter_into<T: Copy>(
+    cfg: &ModelConfig,
+    features: &[T],
+    coords: &[u32],
+    pillars: usize,
+    empty: T,
+    canvas: &mut [T],
+) -> Result<()> {
     let c1 = cfg.pfn_channels[1];
     let (rows, cols) = (cfg.radar_rows(), cfg.radar_cols());
     let cells = rows * cols;
@@ -233,7 +283,7 @@ pub fn scatter(
             got: features.len().min(coords.len() / 2 * c1),
         });
     }
-    canvas.fill(0.0);
+    canvas.fill(empty);
     for (feature, rc) in features.chunks_exact(c1).zip(coords.chunks_exact(2)).take(pillars) {
         let (row, col) = (rc[0] as usize, rc[1] as usize);
         if row >= rows || col >= cols {

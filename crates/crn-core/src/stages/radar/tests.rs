@@ -501,7 +501,7 @@ fn run_arena(
     let mut mem = arena_bytes(&p);
     let mut a = arena(&mut mem, p);
     let mut diag = RadarDiag::default();
-    run(cfg, w, proj, points, true, &mut a, &mut diag).unwrap();
+    run(cfg, w, proj, points, true, &mut a, &mut diag, &mut crate::pipeline::NoObserver).unwrap();
     let context = a.f32(BufferId::RadarContext).unwrap().to_vec();
     let occupancy = a.f32(BufferId::RadarOccupancy).unwrap().to_vec();
     (context, occupancy, diag)
