@@ -55,8 +55,17 @@ fn int8_fidelity_targets() {
         let c = row.result.as_ref().unwrap_or_else(|e| panic!("{}: {e:?}", row.name));
         assert!(c.ref_norm > 0.0 && c.rel_l2.is_finite(), "{}", row.name);
         let int8_stage = row.name.starts_with("head.")
-            || ["camera.neck", "camera.context", "camera.depth", "pool.bev", "mfa.out", "temporal.bev"]
-                .contains(&row.name.as_str());
+            || [
+                "camera.neck",
+                "camera.context",
+                "camera.depth",
+                "radar.context",
+                "radar.occupancy",
+                "pool.bev",
+                "mfa.out",
+                "temporal.bev",
+            ]
+            .contains(&row.name.as_str());
         // The int8 stage outputs handed on as grid values (and only they) have an LSB histogram
         // (camera.neck in the smallest branch step, so the others' errors count more LSBs).
         let on_grid = ["camera.neck", "pool.bev", "mfa.out", "temporal.bev"].contains(&row.name.as_str());
@@ -68,12 +77,14 @@ fn int8_fidelity_targets() {
         }
         if int8_stage {
             // The int8 stages: far from f16's error (they ran), but close. Measured: cosine
-            // ≥ 0.99573 (head.height) at the head outputs, 0.99751 at temporal.bev, 0.99782 at
-            // mfa.out; the bound moved down (0.998 → 0.995) as DepthNet, the pooling and MFA
-            // became int8, each adding its roundings upstream of the head.
-            assert!(c.rel_l2 > 1e-2 && c.cosine > 0.995, "{}: {c:?}", row.name);
-        } else if ["camera.image", "radar.context", "radar.occupancy"].contains(&row.name.as_str()) {
-            // f16 stages with no int8 stage before them.
+            // ≥ 0.99437 (head.height) at the head outputs, 0.99621 at temporal.bev, 0.99682 at
+            // mfa.out, 0.99876 at radar.context (rel L2 4.99e-2), 0.99993 at radar.occupancy
+            // (1.17e-2); the bound moved down (0.998 → 0.995 → 0.993) as DepthNet, the pooling,
+            // MFA and the radar stream became int8, each adding its roundings upstream of the
+            // head.
+            assert!(c.rel_l2 > 1e-2 && c.cosine > 0.993, "{}: {c:?}", row.name);
+        } else if row.name == "camera.image" {
+            // The f16 stage with no int8 stage before it.
             assert!(c.rel_l2 < 1e-2 && c.cosine > 0.9999, "{}: {c:?}", row.name);
         } else {
             // f16 stages downstream of the int8 backbone carry its error.
@@ -81,10 +92,11 @@ fn int8_fidelity_targets() {
         }
     }
     // The heatmap cosine target (≥ 0.99) is met; the detection target (≥ 95 % of the f32
-    // detections with score > 0.3 matched within 0.5 m) is not: measured 71.6 % (1269 / 1773).
+    // detections with score > 0.3 matched within 0.5 m) is not: measured 66.2 % (1174 / 1773).
     // Stage by stage: 90.6 % with the image backbone, reduce_conv and head in int8; 89.8 % with
-    // DepthNet (§17); 85.3 % with the pooling (§9); 71.6 % with dense MFA (§18). The synthetic
-    // head's sub-cell offsets span ±45 cells, so the int8 path's 7.9 % relative error on
+    // DepthNet (§17); 85.3 % with the pooling (§9); 71.6 % with dense MFA (§18); 66.2 % with the
+    // radar stream (§19). The synthetic
+    // head's sub-cell offsets span ±45 cells, so the int8 path's 9.1 % relative error on
     // head.reg moves many centres by more than 0.5 m (docs/int8-contract.md §14). The
     // test pins the miss: it fails if another target is missed, or if this one starts being met
     // (then the docs and the closing note must say so).
@@ -96,7 +108,7 @@ fn int8_fidelity_targets() {
     assert_eq!(violations, ["detections:detection_match"]);
     let d = r.detections.as_ref().expect("detections compared");
     println!("int8 detections matched {} / {} = {:.4}", d.matched, d.total, d.ratio);
-    assert!(d.total > 1000 && d.ratio >= 0.68 && d.ratio < 0.95, "{d:?}");
+    assert!(d.total > 1000 && d.ratio >= 0.63 && d.ratio < 0.95, "{d:?}");
 
     // The head's own int8 error: the int8 head alone on the f32 run's temporal.bev.
     let reference = run_sequence(cfg, &a, &seq, |_| {}).expect("f32");
@@ -201,8 +213,11 @@ fn int8_rounding_rule_is_honoured() {
         assert!(c.cosine >= 0.99, "{name} double rounding: {c:?}");
     }
     assert!(differ > 0, "single and double rounding gave the same bytes");
-    // The radar stream is f16 in both, so identical.
-    assert_eq!(single[0].tensors["radar.context"], double[0].tensors["radar.context"]);
+    // The radar stream is int8 in both (§19): the rule reaches it too.
+    let (s, d) = (&single[0].tensors["radar.context"], &double[0].tensors["radar.context"]);
+    assert!(s.iter().zip(d).any(|(a, b)| a.to_bits() != b.to_bits()), "radar.context: same bytes");
+    let c = compare_tensor(&reference[0].tensors["radar.context"], d, None).expect("compare");
+    assert!(c.cosine >= 0.99, "radar.context double rounding: {c:?}");
 }
 
 /// A blob whose layers disagree on a tensor's zero point is an error, not wrong numbers; a
@@ -246,9 +261,9 @@ fn int8_blob_consistency_is_checked() {
 
 /// CRC32 of every stage output of frame 1 of the 2-frame sequence (tiny, seed 0, raw images →
 /// decode) of the int8 model (calibrated by default: 4 keyframes of seed 1), and of the
-/// detections. `camera.image` and the radar stream (no int8 stage before them) equal
-/// `tests/precision.rs`'s GOLDEN_F16 (the int8 blob's f16 part is the f16 blob's). A change of
-/// any output byte shows here.
+/// detections. `camera.image` (no int8 stage before it) equals `tests/precision.rs`'s
+/// GOLDEN_F16 (the int8 blob's f16 part is the f16 blob's). A change of any output byte shows
+/// here.
 #[test]
 fn golden_crcs_int8() {
     let cfg = &TINY;
@@ -268,19 +283,19 @@ const GOLDEN_INT8: &[(&str, u32)] = &[
     ("camera.neck", 0x00598e15),
     ("camera.context", 0x1849d943),
     ("camera.depth", 0x98a86638),
-    ("radar.context", 0xfef99944),
-    ("radar.occupancy", 0x780be521),
-    ("rvt.frustum", 0x0504a69b),
-    ("pool.bev", 0x7cc4db8f),
-    ("mfa.out", 0x184bf3aa),
-    ("temporal.bev", 0xb7f7bdbe),
-    ("head.heatmap", 0x08dd0e2a),
-    ("head.reg", 0xb457c01f),
-    ("head.height", 0xf27b0d90),
-    ("head.dim", 0xeb34542a),
-    ("head.rot", 0x71cc695d),
-    ("head.vel", 0x531273bd),
-    ("detections", 0x97ff54d3),
+    ("radar.context", 0x168ae209),
+    ("radar.occupancy", 0xc01098a9),
+    ("rvt.frustum", 0x94aaa98c),
+    ("pool.bev", 0x7e6f6a1d),
+    ("mfa.out", 0x026dfc06),
+    ("temporal.bev", 0x301d1202),
+    ("head.heatmap", 0xa5c63f6a),
+    ("head.reg", 0x09301d7e),
+    ("head.height", 0xa631e5a8),
+    ("head.dim", 0xbd57b145),
+    ("head.rot", 0x9900ae9f),
+    ("head.vel", 0x824d199e),
+    ("detections", 0x5d98b7cd),
 ];
 
 /// The per-layer report: a row for every int8 output of the head (conv2 outputs are fused into
