@@ -75,9 +75,22 @@ fn ranges_match_an_independent_pass_over_the_dumps() {
     // (`model.fuser.*` but the reduce_conv) except the two positional embeddings and the L
     // sampling-offset layers (§18: no int8 output), with the 2 + 2L LayerNorm inputs
     // (`<norm>.in`).
+    // The radar stream (§19): the PFN input (`radar.pfn_input`) and every radar layer but the
+    // context output conv (radar.context, a stage tensor), as many keys as radar layers; the
+    // occupancy output conv's key is its logits before the sigmoid.
     let l = cfg.mfa_layers;
     let mfa_keys = mfa_layers - 1 - 2 - l + 2 + 2 * l;
-    assert_eq!(layers.len(), head_layers + 6 + 2 + 1 + depth_layers - 1 + 3 + mfa_keys, "{layers:?}");
+    let radar_keys = crn_core::weights::manifest::layer_ids(cfg)
+        .into_iter()
+        .filter(|&id| crn_core::weights::model::int8_radar_layer(id))
+        .count();
+    assert_eq!(
+        layers.len(),
+        head_layers + 6 + 2 + 1 + depth_layers - 1 + 3 + mfa_keys + radar_keys,
+        "{layers:?}"
+    );
+    assert_eq!(layers.iter().filter(|n| n.starts_with("model.backbone_pts.")).count(), radar_keys - 1);
+    assert!(layers.contains(&crn_core::stages::radar::PFN_INPUT_NAME));
     assert_eq!(layers.iter().filter(|n| n.starts_with("model.fuser.")).count(), mfa_keys);
     assert!(layers.contains(&"temporal.stack"));
     // The halves' ranges are those of the dumped pool.bev's channel halves.
