@@ -214,15 +214,17 @@ fn int8_radar_matches_an_independent_evaluation() {
         // PFN: quantize (f64 division, ties up), PFN1, max, [x | max], PFN2, max.
         let quant = |x: f32| {
             let p = pfn1.input;
-            ((f64::from(x) / f64::from(p.scale) + 0.5).floor() as i64 + i64::from(p.zero_point)).clamp(-128, 127)
-                as i8
+            ((f64::from(x) / f64::from(p.scale) + 0.5).floor() as i64 + i64::from(p.zero_point))
+                .clamp(-128, 127) as i8
         };
         let mut mine = Vec::new();
         for p in 0..pillars {
             let xs: Vec<Vec<i8>> = (0..slots)
                 .map(|s| {
-                    let f: Vec<i8> =
-                        input[(p * slots + s) * 8..(p * slots + s + 1) * 8].iter().map(|&v| quant(v)).collect();
+                    let f: Vec<i8> = input[(p * slots + s) * 8..(p * slots + s + 1) * 8]
+                        .iter()
+                        .map(|&v| quant(v))
+                        .collect();
                     pfn1.linear(&f)
                 })
                 .collect();
@@ -274,7 +276,11 @@ fn int8_radar_matches_an_independent_evaluation() {
                 }
             }
         }
-        assert_eq!(&out, &run.int8[&(layer_name(cfg, s00).to_string(), cam)].0, "camera {cam}: SECOND conv 0");
+        assert_eq!(
+            &out,
+            &run.int8[&(layer_name(cfg, s00).to_string(), cam)].0,
+            "camera {cam}: SECOND conv 0"
+        );
     }
     assert!(pillars_total > 10 && nonzero > 100, "{pillars_total} pillars, {nonzero} non-zero features");
     // The occupancy table: the f64 sigmoid of §19, and radar.occupancy = table[logit] / 2^15.

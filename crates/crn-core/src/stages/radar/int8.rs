@@ -429,3 +429,96 @@ pub fn run_i8(
 pub const PILLAR_COORDS_NAME: &str = "radar.pillar_coords";
 /// Observer name of the int8 canvas (host diagnostics).
 pub const CANVAS_NAME: &str = "radar.canvas";
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::vec::Vec;
+
+    /// The f64 sigmoid in Q0.15 units.
+    fn sigmoid_q15(x: f64) -> f64 {
+        32768.0 / (1.0 + libm::exp(-x))
+    }
+
+    /// Every entry within ½ Q0.15 LSB of the f64 sigmoid of its logit (no entry saturates
+    /// beyond the rounding: σ < 1), σ(0) = 2^14 at the zero point, non-decreasing; for logit
+    /// grids from fine (most entries near ½) to coarse (both ends saturated).
+    #[test]
+    fn sigmoid_table_against_f64() {
+        let mut worst = 0.0f64;
+        for (scale, zp) in [(0.0103f32, 57), (0.05, -128), (0.2, 0), (0.5, 127), (1.0 / 16.0, -3)] {
+            let q = QParams::new(scale, zp).unwrap();
+            let t = SigmoidTable::build(q).unwrap();
+            for (j, &e) in t.entries.iter().enumerate() {
+                let x = f64::from(scale) * (j as f64 - 128.0 - f64::from(zp));
+                let err = (f64::from(e) - sigmoid_q15(x)).abs();
+                worst = worst.max(err);
+                assert!(err <= 0.5, "scale {scale} zp {zp} entry {j}: {e} vs {}", sigmoid_q15(x));
+            }
+            assert_eq!(t.get(zp as i8), 16384);
+            assert!(t.entries.windows(2).all(|w| w[0] <= w[1]));
+            let stored: Vec<i32> = t.entries.iter().map(|&e| i32::from(e)).collect();
+            assert_eq!(SigmoidTable::from_entries(&stored, zp).unwrap(), t);
+        }
+        // The coarse grid saturates at both ends.
+        let coarse = SigmoidTable::build(QParams::new(0.5, 0).unwrap()).unwrap();
+        assert_eq!((coarse.get(-128), coarse.get(127)), (0, 32768));
+        std::println!("sigmoid table worst error {worst:.4} LSB");
+        assert!(SigmoidTable::build(QParams { scale: 0.0, zero_point: 0 }).is_err());
+        assert!(SigmoidTable::build(QParams { scale: 0.1, zero_point: 200 }).is_err());
+    }
+
+    /// A stored table is accepted exactly when it could be [`SigmoidTable::build`]'s shape: 256
+    /// entries in `[0, 2^15]`, non-decreasing, `2^14` at the logits' zero point.
+    #[test]
+    fn stored_sigmoid_tables_are_checked() {
+        let zp = 20;
+        let built = SigmoidTable::build(QParams::new(0.04, zp).unwrap()).unwrap();
+        let stored: Vec<i32> = built.entries.iter().map(|&e| i32::from(e)).collect();
+        let bad = |f: &dyn Fn(&mut Vec<i32>), zp: i32| {
+            let mut t = stored.clone();
+            f(&mut t);
+            SigmoidTable::from_entries(&t, zp).map(|_| ())
+        };
+        let param = Err(QuantError::TableParam);
+        let z = (zp + 128) as usize;
+        assert_eq!(bad(&|_| {}, zp), Ok(()));
+        assert_eq!(bad(&|t| t[255] = 32769, zp), param);
+        assert_eq!(bad(&|t| t[0] = -1, zp), param);
+        assert_eq!(bad(&|t| t[200] = t[199] - 1, zp), param);
+        assert_eq!(bad(&|t| t[z] += 1, zp), param);
+        // The right table for another zero point.
+        assert_eq!(bad(&|_| {}, zp + 1), param);
+        assert_eq!(bad(&|_| {}, 128), Err(QuantError::ZeroPointInvalid));
+        assert!(bad(
+            &|t| {
+                t.pop();
+            },
+            zp
+        )
+        .is_err());
+        // A step table (all 0 below the zero point, 2^15 above) is a valid table.
+        let step: Vec<i32> = (0..256)
+            .map(|j| {
+                if j < z {
+                    0
+                } else if j == z {
+                    16384
+                } else {
+                    32768
+                }
+            })
+            .collect();
+        assert!(SigmoidTable::from_entries(&step, zp).is_ok());
+    }
+
+    #[test]
+    fn slot_max_takes_the_column_maximum() {
+        // 3 slots × row 4: column 1 holds −5, 7, 7; column 3 holds −128 everywhere.
+        let s = [0i8, -5, 1, -128, 2, 7, 1, -128, 9, 7, -1, -128];
+        assert_eq!(
+            [slot_max(&s, 4, 0), slot_max(&s, 4, 1), slot_max(&s, 4, 2), slot_max(&s, 4, 3)],
+            [9, 7, 1, -128]
+        );
+    }
+}

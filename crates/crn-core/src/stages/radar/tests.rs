@@ -623,9 +623,11 @@ fn bad_inputs_never_panic() {
     let mut a = arena(&mut mem, p);
     let store15 = random_store(&other, 1);
     let w15 = weights(&other, &store15);
-    assert!(run(&other, &w15, &camera(), &[], true, &mut a, &mut d).is_err());
+    assert!(
+        run(&other, &w15, &camera(), &[], true, &mut a, &mut d, &mut crate::pipeline::NoObserver).is_err()
+    );
     let bad = ModelConfig { max_pillars: 0, ..TINY };
-    assert!(run(&bad, &w, &camera(), &[], true, &mut a, &mut d).is_err());
+    assert!(run(&bad, &w, &camera(), &[], true, &mut a, &mut d, &mut crate::pipeline::NoObserver).is_err());
 }
 
 #[test]
