@@ -120,6 +120,27 @@ fn int8_radar_alone_against_f32() {
         let c = compare_tensor(&r, &data, Some(f64::from(p.scale))).expect("compare");
         println!("{name:<52} rel L2 {:.3e} cosine {:.6}", c.rel_l2, c.cosine);
     }
+    // The boundary quantization alone: the PFN input on its one per-tensor grid, all eight
+    // features and each (du, dd, dz, rcs_n, spd_n, du, dd, dz).
+    let input = q.f32_all(PFN_INPUT_NAME);
+    assert_eq!(input, reference.f32_all(PFN_INPUT_NAME), "both runs read the same PFN input");
+    let q8 = int8_blob(cfg);
+    let aligned = checkpoint::AlignedBlob::new(&q8);
+    let p = blob::Blob::parse(aligned.as_bytes(), cfg)
+        .unwrap()
+        .qparams(&format!("{}.input", layer_name(cfg, LayerId::Pfn { i: 0 })))
+        .unwrap();
+    let own: Vec<f32> = input.iter().map(|&v| p.dequantize(p.quantize(v)) as f32).collect();
+    let c = compare_tensor(&input, &own, None).expect("compare");
+    print!("PFN input on its grid (step {:.4}): rel L2 {:.3e}; per feature", p.scale, c.rel_l2);
+    for k in 0..8 {
+        let col = |v: &[f32]| v.iter().skip(k).step_by(8).copied().collect::<Vec<f32>>();
+        match compare_tensor(&col(&input), &col(&own), None) {
+            Some(c) if c.ref_norm > 0.0 => print!(" {:.2e}", c.rel_l2),
+            _ => print!(" —"),
+        }
+    }
+    println!();
     // Measured (tiny, seed 0, 3 frames): radar.context rel L2 4.993e-2, cosine 0.998757;
     // radar.occupancy rel L2 1.169e-2, cosine 0.999932. Bounds about 1.5× the errors (1 − cosine).
     let bounds = [("radar.context", 7.5e-2, 0.998), ("radar.occupancy", 1.8e-2, 0.99989)];
