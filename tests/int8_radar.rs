@@ -118,7 +118,10 @@ fn int8_radar_alone_against_f32() {
             continue; // PFN1: the f32 path observes the per-pillar maxima
         }
         let c = compare_tensor(&r, &data, Some(f64::from(p.scale))).expect("compare");
-        println!("{name:<52} rel L2 {:.3e} cosine {:.6}", c.rel_l2, c.cosine);
+        // The layer's own rounding: the f32 output rounded onto its int8 grid.
+        let own: Vec<f32> = r.iter().map(|&v| p.dequantize(p.quantize(v)) as f32).collect();
+        let own = compare_tensor(&r, &own, None).expect("compare").rel_l2;
+        println!("{name:<52} rel L2 {:.3e} cosine {:.6} own rounding {own:.2e}", c.rel_l2, c.cosine);
     }
     // The boundary quantization alone: the PFN input on its one per-tensor grid, all eight
     // features and each (du, dd, dz, rcs_n, spd_n, du, dd, dz).
