@@ -501,8 +501,9 @@ pub const fn int8_mfa_layer(cfg: &ModelConfig, id: LayerId) -> bool {
 
 /// True for the layers an int8 blob of `cfg` stores in int8: the image backbone and neck of a
 /// ResNet-18 configuration (`Img*`), DepthNet (every `Depth*` layer, §17), MFA of a dense
-/// configuration ([`int8_mfa_layer`], §18), temporal fusion's reduce_conv and the BEV trunk,
-/// neck and CenterHead (every `Head*` layer); the other stages of an int8 model run f16
+/// configuration ([`int8_mfa_layer`], §18), the radar stream ([`int8_radar_layer`], §19),
+/// temporal fusion's reduce_conv and the BEV trunk, neck and CenterHead (every `Head*` layer);
+/// the other stages of an int8 model run f16
 /// (`docs/int8-contract.md` §14).
 pub const fn int8_layer(cfg: &ModelConfig, id: LayerId) -> bool {
     let image = int8_image(cfg)
