@@ -501,7 +501,7 @@ fn run_arena(
     let mut mem = arena_bytes(&p);
     let mut a = arena(&mut mem, p);
     let mut diag = RadarDiag::default();
-    run(cfg, w, proj, points, true, &mut a, &mut diag).unwrap();
+    run(cfg, w, proj, points, true, &mut a, &mut diag, &mut crate::pipeline::NoObserver).unwrap();
     let context = a.f32(BufferId::RadarContext).unwrap().to_vec();
     let occupancy = a.f32(BufferId::RadarOccupancy).unwrap().to_vec();
     (context, occupancy, diag)
@@ -623,9 +623,11 @@ fn bad_inputs_never_panic() {
     let mut a = arena(&mut mem, p);
     let store15 = random_store(&other, 1);
     let w15 = weights(&other, &store15);
-    assert!(run(&other, &w15, &camera(), &[], true, &mut a, &mut d).is_err());
+    assert!(
+        run(&other, &w15, &camera(), &[], true, &mut a, &mut d, &mut crate::pipeline::NoObserver).is_err()
+    );
     let bad = ModelConfig { max_pillars: 0, ..TINY };
-    assert!(run(&bad, &w, &camera(), &[], true, &mut a, &mut d).is_err());
+    assert!(run(&bad, &w, &camera(), &[], true, &mut a, &mut d, &mut crate::pipeline::NoObserver).is_err());
 }
 
 #[test]
