@@ -814,7 +814,7 @@ impl<'w, 'a> Engine<'w, 'a> {
             // Radar-assisted view transformation.
             if range.runs(Stage::Rvt) {
                 obs.stage_begin(Stage::Rvt, Some(n));
-                rvt::run(&cfg, &self.weights, n, &mut self.arena)?;
+                rvt::run(&cfg, &self.weights, n, &mut self.arena, obs)?;
                 obs.stage_end(Stage::Rvt, Some(n));
                 self.observe(obs, Stage::Rvt, n)?;
             } else {

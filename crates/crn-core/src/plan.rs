@@ -920,13 +920,19 @@ pub const INT8_IMAGE_BUFFERS: [BufferId; 4] =
 /// there, so it lives from `CamReduce` on.
 pub const INT8_CAMERA_BUFFERS: [BufferId; 2] = [BufferId::CamA, BufferId::CamB];
 
+/// RVT's ViewAggregation activations, one int8 value per element in an int8 model
+/// (`stages::rvt_i8`, `docs/int8-contract.md` §20); `rvt.agg_tmp` holds the quantized context
+/// during `RvtBuild`, so it lives from there. `rvt.frustum` stays f32.
+pub const INT8_RVT_BUFFERS: [BufferId; 2] = [BufferId::RvtIn, BufferId::RvtTmp];
+
 /// The buffers of `cfg` with the element types a weight blob of `precision` runs with:
 /// - int8: the head's activations ([`INT8_HEAD_BUFFERS`]) are i8 and `head.tmp_b` i32
 ///   (`docs/int8-contract.md` §14); DepthNet's ([`INT8_CAMERA_BUFFERS`]) i8 and `camera.act_c`
 ///   i32 (§17); the exact-mode feature ring and the temporal stack are i8 (§9, §14); a
 ///   ResNet-18 image backbone's activations ([`INT8_IMAGE_BUFFERS`]) are i8 and `image.act_c`
-///   i32; every other buffer as in f32 (those stages run f16 in an int8 model, their values in
-///   f32 slots);
+///   i32; RVT's ViewAggregation activations ([`INT8_RVT_BUFFERS`]) are i8, `rvt.agg_tmp` from
+///   `RvtBuild` (§20); every other buffer as in f32 (those stages run f16 in an int8 model,
+///   their values in f32 slots);
 /// - f32 and f16: `head.input_q` and `image.input_q` are empty (f16 values still occupy f32
 ///   slots, so the f16 buffers are the f32 ones).
 pub const fn buffers_for(cfg: &ModelConfig, precision: Precision) -> [BufferSpec; BUFFER_COUNT] {
@@ -948,6 +954,12 @@ pub const fn buffers_for(cfg: &ModelConfig, precision: Precision) -> [BufferSpec
             }
             specs[BufferId::CamC as usize].dtype = DType::I32;
             specs[BufferId::CamC as usize].first = Step::CamReduce;
+            i = 0;
+            while i < INT8_RVT_BUFFERS.len() {
+                specs[INT8_RVT_BUFFERS[i] as usize].dtype = DType::I8;
+                i += 1;
+            }
+            specs[BufferId::RvtTmp as usize].first = Step::RvtBuild;
             if !cfg.mfa_sparse() {
                 let mut i = 0;
                 while i < INT8_MFA_BUFFERS.len() {

@@ -58,6 +58,9 @@ pub fn input_key(cfg: &ModelConfig, id: LayerId) -> String {
     if let Some(k) = crate::int8_mfa::input_key(cfg, id) {
         return k;
     }
+    if let Some(k) = crate::int8_rvt::input_key(cfg, id) {
+        return k;
+    }
     let block_out =
         |layer: u8, block: u8| add_name(cfg, LayerId::HeadBlock { layer, block, conv: 1 }).to_string();
     match id {
@@ -224,6 +227,7 @@ pub fn activation_params(
         ranges.insert(IMAGE_NECK_UNION.to_string(), u);
     }
     crate::int8_mfa::add_union(cfg, &mut ranges);
+    crate::int8_rvt::add_union(&mut ranges);
     ranges
         .into_iter()
         .map(|(name, (lo, hi))| {
@@ -386,6 +390,9 @@ pub fn write_int8(
         }
     }
     push_pool(&mut w, &get)?;
+    if int8_layer(cfg, LayerId::ViewAggReduce) {
+        crate::int8_rvt::push_rvt(&mut w, &get)?;
+    }
     w.to_bytes().map_err(e)
 }
 

@@ -12,6 +12,7 @@ pub mod images;
 pub mod inputs;
 pub mod int8;
 pub mod int8_mfa;
+pub mod int8_rvt;
 pub mod metrics;
 pub mod nuscenes;
 pub mod reference;

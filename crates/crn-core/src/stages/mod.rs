@@ -12,4 +12,5 @@ pub mod mfa_i8;
 pub mod pool;
 pub mod radar;
 pub mod rvt;
+pub mod rvt_i8;
 pub mod temporal;

@@ -15,23 +15,49 @@
 //! [`Step::ViewAgg`](crate::plan::Step::ViewAgg) ([`view_aggregation`]): three 3×3 convs with
 //! BN + ReLU (2C → 2C) and a 3×3 out_conv (2C → C, bias), zero padding, ping-ponging between
 //! `RvtIn` and `RvtTmp`; the (C, W, D) output is transposed to `rvt.frustum` (C, D, W).
+//!
+//! In an int8 model: [`crate::stages::rvt_i8`] (`docs/int8-contract.md` §20). For calibration
+//! the f32 path hands the two halves of the ViewAggregation input ([`INPUT_HALF_NAMES`]) and
+//! the outputs of the three requantized convs to [`Observer::layer_output`].
 
 use crate::arena::{cast_mut, Arena};
 use crate::config::ModelConfig;
 use crate::error::{Error, Result};
 use crate::geometry::v_bit;
 use crate::kernels::{check_len, Activation};
+use crate::pipeline::Observer;
 use crate::plan::{mask_words, BufferId};
+use crate::stages::image::observe;
 use crate::weights::manifest::LayerId;
 use crate::weights::ModelWeights;
 
+/// Calibration keys of the two halves of the ViewAggregation input (`RvtIn`): the depth path
+/// `I_dep` (channels `0..C`) and the radar path `I_rad` (`C..2C`).
+pub const INPUT_HALF_NAMES: [&str; 2] = ["rvt.input.dep", "rvt.input.rad"];
+
 /// Runs [`build_input`] then [`view_aggregation`] for camera `cam`: reads `CameraContext`,
 /// `CameraDepth`, `RadarOccupancy`, `LutVMask`, `LutAMask`; writes `RvtFrustum` (C × D × W).
-pub fn run(cfg: &ModelConfig, w: &ModelWeights, cam: usize, arena: &mut Arena) -> Result<()> {
+/// In an int8 model (the ViewAggregation layers are int8): [`crate::stages::rvt_i8::run`].
+pub fn run(
+    cfg: &ModelConfig,
+    w: &ModelWeights,
+    cam: usize,
+    arena: &mut Arena,
+    obs: &mut dyn Observer,
+) -> Result<()> {
+    if w.layer(LayerId::ViewAggReduce)?.q.is_some() {
+        return crate::stages::rvt_i8::run(cfg, w, cam, arena, obs);
+    }
     build_input(cfg, cam, arena)?;
     // The ViewAggregation input is a stored tensor (f16 model: rounded once, after its sums).
-    w.narrow(arena.f32(BufferId::RvtIn)?);
-    view_aggregation(cfg, w, arena)
+    let input = arena.f32(BufferId::RvtIn)?;
+    w.narrow(input);
+    if obs.wants_layers() {
+        let (dep, rad) = input.split_at(input.len() / 2);
+        obs.layer_output(INPUT_HALF_NAMES[0], dep);
+        obs.layer_output(INPUT_HALF_NAMES[1], rad);
+    }
+    view_aggregation(cfg, w, arena, obs)
 }
 
 /// [`Step::RvtBuild`](crate::plan::Step::RvtBuild): writes the ViewAggregation input `RvtIn`
@@ -102,15 +128,24 @@ pub fn build_input(cfg: &ModelConfig, cam: usize, arena: &mut Arena) -> Result<(
 
 /// [`Step::ViewAgg`](crate::plan::Step::ViewAgg): ViewAggregation on `RvtIn` (2C × W × D,
 /// overwritten), then the transpose of its (C, W, D) output into `RvtFrustum` (C × D × W).
-pub fn view_aggregation(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena) -> Result<()> {
+/// The three requantized convs' outputs go to [`Observer::layer_output`] (calibration).
+pub fn view_aggregation(
+    cfg: &ModelConfig,
+    w: &ModelWeights,
+    arena: &mut Arena,
+    obs: &mut dyn Observer,
+) -> Result<()> {
     let (cn, dn, wn) = (cfg.context_channels, cfg.depth_bins, cfg.feat_w());
     let hw = (wn, dn);
     let [input, tmp, frustum] = arena.f32s([BufferId::RvtIn, BufferId::RvtTmp, BufferId::RvtFrustum])?;
     check_len(2 * cn * wn * dn, input.len())?;
     check_len(cn * dn * wn, frustum.len())?;
     w.layer(LayerId::ViewAggReduce)?.run_conv(input, wn, dn, Activation::Relu, tmp, hw)?;
+    observe(cfg, obs, LayerId::ViewAggReduce, false, tmp);
     w.layer(LayerId::ViewAggConv { i: 0 })?.run_conv(tmp, wn, dn, Activation::Relu, input, hw)?;
+    observe(cfg, obs, LayerId::ViewAggConv { i: 0 }, false, input);
     w.layer(LayerId::ViewAggConv { i: 1 })?.run_conv(input, wn, dn, Activation::Relu, tmp, hw)?;
+    observe(cfg, obs, LayerId::ViewAggConv { i: 1 }, false, tmp);
     // out_conv writes its C channels into the front of RvtIn (free again after conv 0).
     let out = &mut input[..cn * wn * dn];
     w.layer(LayerId::ViewAggOut)?.run_conv(tmp, wn, dn, Activation::None, out, hw)?;
@@ -267,7 +302,7 @@ mod tests {
         fill_inputs(cfg, &mut arena, 4);
         build_input(cfg, 0, &mut arena).unwrap();
         let agg_in = arena.f32(BufferId::RvtIn).unwrap().to_vec();
-        view_aggregation(cfg, &w, &mut arena).unwrap();
+        view_aggregation(cfg, &w, &mut arena, &mut crate::pipeline::NoObserver).unwrap();
         let frustum = arena.f32(BufferId::RvtFrustum).unwrap().to_vec();
 
         let (cn, dn, wn) = (cfg.context_channels, cfg.depth_bins, cfg.feat_w());
@@ -304,7 +339,7 @@ mod tests {
         // run = build_input + view_aggregation. RvtTmp may share bytes with the RvtBuild
         // inputs (not alive at ViewAgg), so they are written again first.
         fill_inputs(cfg, &mut arena, 4);
-        run(cfg, &w, 0, &mut arena).unwrap();
+        run(cfg, &w, 0, &mut arena, &mut crate::pipeline::NoObserver).unwrap();
         let again = arena.f32(BufferId::RvtFrustum).unwrap().to_vec();
         assert!(again == frustum, "run differs from build_input + view_aggregation");
     }

@@ -501,8 +501,9 @@ pub const fn int8_mfa_layer(cfg: &ModelConfig, id: LayerId) -> bool {
 /// True for the layers an int8 blob of `cfg` stores in int8: the image backbone and neck of a
 /// ResNet-18 configuration (`Img*`), DepthNet (every `Depth*` layer, §17), MFA of a dense
 /// configuration ([`int8_mfa_layer`], §18), temporal fusion's reduce_conv and the BEV trunk,
-/// neck and CenterHead (every `Head*` layer); the other stages of an int8 model run f16
-/// (`docs/int8-contract.md` §14).
+/// neck and CenterHead (every `Head*` layer) and RVT's ViewAggregation (§20, every
+/// configuration: its inputs come from the int8 DepthNet); the other stages of an int8 model
+/// run f16 (`docs/int8-contract.md` §14).
 pub const fn int8_layer(cfg: &ModelConfig, id: LayerId) -> bool {
     let image = int8_image(cfg)
         && matches!(
@@ -529,14 +530,18 @@ pub const fn int8_layer(cfg: &ModelConfig, id: LayerId) -> bool {
                 | LayerId::DepthContextOut
                 | LayerId::DepthBlock { .. }
                 | LayerId::DepthOut
+                | LayerId::ViewAggReduce
+                | LayerId::ViewAggConv { .. }
+                | LayerId::ViewAggOut
         )
 }
 
 /// True for the int8 layers whose outputs are real numbers computed from the i32 accumulators
 /// (`<layer>.scale`, `docs/int8-contract.md` §15): the head's task output convs (read by the
-/// f32 decoder) and DepthNet's context output conv (`camera.context`, read by the f16 RVT).
+/// f32 decoder), DepthNet's context output conv (`camera.context`, quantized at RVT's input)
+/// and RVT's out conv (`rvt.frustum`, quantized at the pooling's input, §20).
 pub const fn real_output_layer(id: LayerId) -> bool {
-    matches!(id, LayerId::HeadTaskOut { .. } | LayerId::DepthContextOut)
+    matches!(id, LayerId::HeadTaskOut { .. } | LayerId::DepthContextOut | LayerId::ViewAggOut)
 }
 
 /// The fused residual sum `<layer>.add`: i32 `[4 + out_ch]` = (identity zero point, B,
@@ -570,6 +575,7 @@ pub const fn acc_output_layer(cfg: &ModelConfig, id: LayerId) -> bool {
         LayerId::HeadTaskOut { .. }
         | LayerId::HeadBlock { conv: 1, .. }
         | LayerId::DepthContextOut
+        | LayerId::ViewAggOut
         | LayerId::DepthBlock { conv: 1, .. } => true,
         LayerId::ImgBlock { conv, .. } => {
             int8_layer(cfg, id) && conv as usize + 1 == cfg.image.backbone.convs_per_block()
@@ -657,6 +663,8 @@ pub struct ModelWeights<'a> {
     layers: heapless::Vec<LayerW<'a>, MAX_LAYERS>,
     /// The int8 pooling parameters (an int8 blob; `docs/int8-contract.md` §9).
     pool: Option<PoolQ>,
+    /// The int8 RVT's F parameters and (M, shift) pairs (§20).
+    rvt: Option<crate::stages::rvt_i8::RvtQ>,
 }
 
 /// Blob entries of the int8 pooling (§9): per half (image, radar) the column and `pool.bev`
@@ -715,6 +723,11 @@ impl<'a> ModelWeights<'a> {
         };
         let int8 = blob.precision() == Precision::Int8;
         let pool = if int8 { Some(pool_q(blob, rule)?) } else { None };
+        let rvt = if int8 && int8_layer(cfg, LayerId::ViewAggReduce) {
+            Some(crate::stages::rvt_i8::rvt_q(blob, rule)?)
+        } else {
+            None
+        };
         let mut w = Self::build(cfg, |id, spec| {
             let (shape, rank) = spec.weight_shape();
             let shape = shape.get(..rank).ok_or(Error::WeightShape)?;
@@ -768,12 +781,18 @@ impl<'a> ModelWeights<'a> {
             Ok(LayerW { id, kind: spec.kind, in_ch: spec.in_ch, out_ch: spec.out_ch, weight, bias, q: None })
         })?;
         w.pool = pool;
+        w.rvt = rvt;
         Ok(w)
     }
 
     /// The int8 pooling parameters (`None` in an f32 or f16 model).
     pub fn pool_q(&self) -> Option<&PoolQ> {
         self.pool.as_ref()
+    }
+
+    /// The int8 RVT parameters (`None` in an f32 or f16 model).
+    pub fn rvt_q(&self) -> Option<&crate::stages::rvt_i8::RvtQ> {
+        self.rvt.as_ref()
     }
 
     fn build(
@@ -786,7 +805,7 @@ impl<'a> ModelWeights<'a> {
             let spec = layer_spec(cfg, id);
             layers.push(layer(id, &spec)?).map_err(|_| Error::WeightShape)?;
         }
-        Ok(ModelWeights { ids, layers, pool: None })
+        Ok(ModelWeights { ids, layers, pool: None, rvt: None })
     }
 
     /// The layer `id`.
