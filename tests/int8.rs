@@ -45,7 +45,7 @@ fn int8_fidelity_targets() {
     println!("{}", r.to_text());
     assert!(
         r.scenes.contains(
-            "int8 stages: image backbone and neck, DepthNet, BEV pooling, MFA, temporal reduce_conv, head"
+            "int8 stages: image backbone and neck, DepthNet, RVT, BEV pooling, MFA, temporal reduce_conv, head"
         ),
         "{}",
         r.scenes
@@ -55,8 +55,16 @@ fn int8_fidelity_targets() {
         let c = row.result.as_ref().unwrap_or_else(|e| panic!("{}: {e:?}", row.name));
         assert!(c.ref_norm > 0.0 && c.rel_l2.is_finite(), "{}", row.name);
         let int8_stage = row.name.starts_with("head.")
-            || ["camera.neck", "camera.context", "camera.depth", "pool.bev", "mfa.out", "temporal.bev"]
-                .contains(&row.name.as_str());
+            || [
+                "camera.neck",
+                "camera.context",
+                "camera.depth",
+                "rvt.frustum",
+                "pool.bev",
+                "mfa.out",
+                "temporal.bev",
+            ]
+            .contains(&row.name.as_str());
         // The int8 stage outputs handed on as grid values (and only they) have an LSB histogram
         // (camera.neck in the smallest branch step, so the others' errors count more LSBs).
         let on_grid = ["camera.neck", "pool.bev", "mfa.out", "temporal.bev"].contains(&row.name.as_str());
@@ -81,9 +89,10 @@ fn int8_fidelity_targets() {
         }
     }
     // The heatmap cosine target (≥ 0.99) is met; the detection target (≥ 95 % of the f32
-    // detections with score > 0.3 matched within 0.5 m) is not: measured 71.6 % (1269 / 1773).
+    // detections with score > 0.3 matched within 0.5 m) is not: measured 71.9 % (1274 / 1773).
     // Stage by stage: 90.6 % with the image backbone, reduce_conv and head in int8; 89.8 % with
-    // DepthNet (§17); 85.3 % with the pooling (§9); 71.6 % with dense MFA (§18). The synthetic
+    // DepthNet (§17); 85.3 % with the pooling (§9); 71.6 % with dense MFA (§18); 71.9 % with
+    // RVT (§20; rvt.frustum rel L2 1.57e-2 → 2.46e-2, cosine 0.999887 → 0.999732). The synthetic
     // head's sub-cell offsets span ±45 cells, so the int8 path's 7.9 % relative error on
     // head.reg moves many centres by more than 0.5 m (docs/int8-contract.md §14). The
     // test pins the miss: it fails if another target is missed, or if this one starts being met
@@ -270,17 +279,17 @@ const GOLDEN_INT8: &[(&str, u32)] = &[
     ("camera.depth", 0x98a86638),
     ("radar.context", 0xfef99944),
     ("radar.occupancy", 0x780be521),
-    ("rvt.frustum", 0x0504a69b),
-    ("pool.bev", 0x7cc4db8f),
-    ("mfa.out", 0x184bf3aa),
-    ("temporal.bev", 0xb7f7bdbe),
-    ("head.heatmap", 0x08dd0e2a),
-    ("head.reg", 0xb457c01f),
-    ("head.height", 0xf27b0d90),
-    ("head.dim", 0xeb34542a),
-    ("head.rot", 0x71cc695d),
-    ("head.vel", 0x531273bd),
-    ("detections", 0x97ff54d3),
+    ("rvt.frustum", 0x849e59ed),
+    ("pool.bev", 0x06c87528),
+    ("mfa.out", 0xbe72ede8),
+    ("temporal.bev", 0xcd6aba15),
+    ("head.heatmap", 0xb3bbea56),
+    ("head.reg", 0x55b8aa3d),
+    ("head.height", 0x2538ee6d),
+    ("head.dim", 0xadc09ecf),
+    ("head.rot", 0x26b191f4),
+    ("head.vel", 0xe9a2e6b6),
+    ("detections", 0xec5a6030),
 ];
 
 /// The per-layer report: a row for every int8 output of the head (conv2 outputs are fused into

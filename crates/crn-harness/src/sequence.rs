@@ -306,10 +306,10 @@ pub fn fidelity_report(
     };
     let mixed = match (precision, cfg.mfa_sparse()) {
         (crate::fidelity::Precision::Int8, false) => {
-            "; int8 stages: image backbone and neck, DepthNet, BEV pooling, MFA, temporal reduce_conv, head (the others run f16, docs/int8-contract.md §14)"
+            "; int8 stages: image backbone and neck, DepthNet, RVT, BEV pooling, MFA, temporal reduce_conv, head (the others run f16, docs/int8-contract.md §14)"
         }
         (crate::fidelity::Precision::Int8, true) => {
-            "; int8 stages: image backbone and neck, DepthNet, BEV pooling, temporal reduce_conv, head (sparse MFA and the others run f16, docs/int8-contract.md §14, §18)"
+            "; int8 stages: image backbone and neck, DepthNet, RVT, BEV pooling, temporal reduce_conv, head (sparse MFA and the others run f16, docs/int8-contract.md §14, §18)"
         }
         _ => "",
     };

@@ -74,10 +74,20 @@ fn ranges_match_an_independent_pass_over_the_dumps() {
     // the context output (camera.context) with its 3 residual sums, and every MFA layer
     // (`model.fuser.*` but the reduce_conv) except the two positional embeddings and the L
     // sampling-offset layers (§18: no int8 output), with the 2 + 2L LayerNorm inputs
-    // (`<norm>.in`).
+    // (`<norm>.in`), and RVT's 5 (§20: the two halves of the ViewAggregation input and the
+    // three requantized convs; the out conv writes rvt.frustum).
     let l = cfg.mfa_layers;
     let mfa_keys = mfa_layers - 1 - 2 - l + 2 + 2 * l;
-    assert_eq!(layers.len(), head_layers + 6 + 2 + 1 + depth_layers - 1 + 3 + mfa_keys, "{layers:?}");
+    let rvt_keys = 5;
+    assert_eq!(
+        layers.len(),
+        head_layers + 6 + 2 + 1 + depth_layers - 1 + 3 + mfa_keys + rvt_keys,
+        "{layers:?}"
+    );
+    for name in crn_core::stages::rvt::INPUT_HALF_NAMES {
+        assert!(layers.contains(&name), "{name} missing");
+    }
+    assert_eq!(layers.iter().filter(|n| n.contains(".view_aggregation_net.")).count(), 3);
     assert_eq!(layers.iter().filter(|n| n.starts_with("model.fuser.")).count(), mfa_keys);
     assert!(layers.contains(&"temporal.stack"));
     // The halves' ranges are those of the dumped pool.bev's channel halves.

@@ -26,6 +26,7 @@ use crate::quant::tables::SOFTMAX_MAX_LEN;
 use crate::quant::{requantize, saturate_i8, QParams, QuantError, Requant, RoundingRule};
 use crate::stages::head::quantize_into;
 use crate::stages::image::observe_i8;
+use crate::stages::rvt::INPUT_HALF_NAMES;
 use crate::weights::blob::Blob;
 use crate::weights::manifest::LayerId;
 use crate::weights::ModelWeights;
@@ -75,7 +76,8 @@ pub fn q15(x: f32) -> i32 {
 }
 
 /// [`build_input_i8`] then [`view_aggregation_i8`] for camera `cam` (the int8 form of
-/// [`crate::stages::rvt::run`]).
+/// [`crate::stages::rvt::run`]). The two int8 halves of `RvtIn` go to
+/// [`Observer::layer_output_i8`] as [`INPUT_HALF_NAMES`] (host diagnostics and tests).
 pub fn run(
     cfg: &ModelConfig,
     w: &ModelWeights,
@@ -84,6 +86,14 @@ pub fn run(
     obs: &mut dyn Observer,
 ) -> Result<()> {
     build_input_i8(cfg, w, cam, arena)?;
+    if obs.wants_layers() {
+        let q = w.layer(LayerId::ViewAggReduce)?.int8()?.input;
+        let [v] = arena.views([BufferId::RvtIn])?;
+        let input: &[i8] = cast(v)?;
+        let (dep, rad) = input.split_at(input.len() / 2);
+        obs.layer_output_i8(INPUT_HALF_NAMES[0], dep, q);
+        obs.layer_output_i8(INPUT_HALF_NAMES[1], rad, q);
+    }
     view_aggregation_i8(cfg, w, arena, obs)
 }
 
