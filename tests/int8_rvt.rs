@@ -98,6 +98,24 @@ fn int8_rvt_against_f32() {
     // Measured 2.460e-2 / 0.999732.
     assert!(c.rel_l2 < 3.5e-2 && c.cosine > 0.9995, "{c:?}");
     assert!(c.rel_l2 > 1e-3, "not the int8 RVT? {c:?}");
+    // What F's int8 grid alone costs: the f32 RVT on the f32 context rounded onto it.
+    let aligned = checkpoint::AlignedBlob::new(&q);
+    let fq = blob::Blob::parse(aligned.as_bytes(), cfg).unwrap().qparams("rvt.context.input").unwrap();
+    let mut own = Vec::new();
+    for fr in &reference {
+        let x = Inputs {
+            context: fr.tensors["camera.context"]
+                .iter()
+                .map(|&v| fq.dequantize(fq.quantize(v)) as f32)
+                .collect(),
+            depth: fr.tensors["camera.depth"].clone(),
+            occupancy: fr.tensors["radar.occupancy"].clone(),
+        };
+        own.extend(run_rvt(cfg, &f, &x).expect("f32 RVT").stages["rvt.frustum"].iter().copied());
+    }
+    let own = compare_tensor(&r, &own, None).expect("compare");
+    println!("rvt.frustum of the f32 RVT on F's int8 grid: rel L2 {:.3e}", own.rel_l2);
+    assert!(own.rel_l2 > 1e-3, "{own:?}");
     let mut alone = Vec::new();
     for fr in &reference {
         let x = Inputs {
