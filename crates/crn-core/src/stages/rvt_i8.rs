@@ -101,6 +101,14 @@ pub fn run(
 /// D, the grid of ViewAggReduce's input) from `CameraContext`, `CameraDepth`, `RadarOccupancy`
 /// and the camera's V and A masks; F's quantized values in the first `C·H·W` bytes of `RvtTmp`.
 pub fn build_input_i8(cfg: &ModelConfig, w: &ModelWeights, cam: usize, arena: &mut Arena) -> Result<()> {
+    let q = *w.rvt_q().ok_or(Error::WeightMissing)?;
+    let z_in = w.layer(LayerId::ViewAggReduce)?.int8()?.input.zero_point;
+    build_input_q(cfg, &q, z_in, cam, arena)
+}
+
+/// [`build_input_i8`] with the parameters given: `q` (F's grid, the two pairs, the rule) and
+/// the ViewAggregation input zero point `z_in`.
+pub fn build_input_q(cfg: &ModelConfig, q: &RvtQ, z_in: i32, cam: usize, arena: &mut Arena) -> Result<()> {
     if cam >= cfg.cameras {
         return Err(Error::ShapeMismatch { expected: cfg.cameras, got: cam });
     }
@@ -114,8 +122,7 @@ pub fn build_input_i8(cfg: &ModelConfig, w: &ModelWeights, cam: usize, arena: &m
     if dn > SOFTMAX_MAX_LEN {
         return Err(Error::ShapeMismatch { expected: SOFTMAX_MAX_LEN, got: dn });
     }
-    let q = *w.rvt_q().ok_or(Error::WeightMissing)?;
-    let z_in = w.layer(LayerId::ViewAggReduce)?.int8()?.input.zero_point;
+    crate::quant::check_zero_point(z_in)?;
     let [ctx_b, depth_b, occ_b, v_b, a_b, out_b, fq_b] = arena.views([
         BufferId::CameraContext,
         BufferId::CameraDepth,
@@ -254,6 +261,60 @@ pub fn view_aggregation_i8(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::geometry::build_luts;
+    use crate::geometry::test_support::*;
+    use crate::plan::plan_for;
+    use crate::weights::blob::Precision;
+
+    /// MICRO camera 1 (geometry::tests::micro_tables_by_hand: V = 1 only for h = 1; A(h = 0) =
+    /// 0, A(h = 1) = 1), worked by hand with `(s_F, z_F) = (0.5, 3)`, `z_in = −2` and both pairs
+    /// `S = 2^−15` (M = 2^30, shift 14), so each output is `round(acc / 2^15) − 2`.
+    #[test]
+    fn input_hand_worked_on_micro() {
+        let cfg = &MICRO;
+        let p = plan_for(cfg, Precision::Int8);
+        let mut mem = AlignedBytes::new(p.arena_bytes);
+        let mut arena = Arena::new(mem.bytes_mut(), p).unwrap();
+        build_luts(cfg, &micro_calib(), &mut arena).unwrap();
+        let (cn, dn, hn, wn) = (cfg.context_channels, cfg.depth_bins, cfg.feat_h(), cfg.feat_w());
+        {
+            let [f, d, o] = arena
+                .f32s([BufferId::CameraContext, BufferId::CameraDepth, BufferId::RadarOccupancy])
+                .unwrap();
+            f.fill(0.0);
+            d.fill(0.0);
+            o.fill(0.0);
+            // F[c][h][w], P[d][h][w], O[d][w] at w = 2.
+            f[2] = 7.0; // c 0, h 0: masked out of both paths
+            d[2] = 1.0; // d 0, h 0 (V = 0)
+            f[wn + 2] = 2.25; // c 0, h 1: F_q = ⌊4.5 + ½⌋ + 3 = 8
+            f[(hn + 1) * wn + 2] = -2.25; // c 1, h 1: F_q = ⌊−4.5 + ½⌋ + 3 = −1
+            d[wn + 2] = 0.75; // d 0, h 1: P_q = 24576
+            o[2] = 0.625; // d 0: O_q = 20480
+        }
+        let pair = Requant::new(1 << 30, 14).unwrap();
+        for (rule, rad_c1) in [(RoundingRule::SingleRoundHalfUp, -4), (RoundingRule::DoubleRounding, -5)] {
+            let q = RvtQ { context: QParams::new(0.5, 3).unwrap(), requant: [pair, pair], rule };
+            build_input_q(cfg, &q, -2, 1, &mut arena).unwrap();
+            let [v] = arena.views([BufferId::RvtIn]).unwrap();
+            let out: &[i8] = cast(v).unwrap();
+            let at = |c: usize, x: usize, d: usize| out[(c * wn + x) * dn + d];
+            // I_dep: 24576·5 / 2^15 = 3.75 → 4; 24576·(−4) / 2^15 = −3 exactly.
+            assert_eq!((at(0, 2, 0), at(1, 2, 0)), (2, -5));
+            // I_rad: Fc = 5 and −4; 20480·5 / 2^15 = 3.125 → 3; 20480·(−4) / 2^15 = −2.5, a
+            // negative tie: −2 (single, ties toward +∞) or −3 (double, ties away from zero).
+            assert_eq!((at(cn, 2, 0), at(cn + 1, 2, 0)), (1, rad_c1));
+            // Zero context elsewhere (F_q = z_F), zero depth or occupancy: real 0 = z_in.
+            assert_eq!((at(0, 0, 0), at(2, 2, 0), at(0, 2, 1), at(cn, 2, 1)), (-2, -2, -2, -2));
+        }
+        let q = RvtQ {
+            context: QParams::new(0.5, 3).unwrap(),
+            requant: [pair, pair],
+            rule: RoundingRule::SingleRoundHalfUp,
+        };
+        assert!(build_input_q(cfg, &q, 128, 1, &mut arena).is_err());
+        assert!(build_input_q(cfg, &q, -2, 2, &mut arena).is_err());
+    }
 
     #[test]
     fn q15_rounds_half_up_and_clamps() {
