@@ -117,13 +117,28 @@ fn int8_rvt_against_f32() {
     println!("rvt.frustum of the f32 RVT on F's int8 grid: rel L2 {:.3e}", own.rel_l2);
     assert!(own.rel_l2 > 1e-3, "{own:?}");
     let mut alone = Vec::new();
+    let (mut layers_f32, mut layers_i8) =
+        (BTreeMap::<String, Vec<f32>>::new(), BTreeMap::<String, Vec<f32>>::new());
     for fr in &reference {
         let x = Inputs {
             context: fr.tensors["camera.context"].clone(),
             depth: fr.tensors["camera.depth"].clone(),
             occupancy: fr.tensors["radar.occupancy"].clone(),
         };
-        alone.extend(run_rvt(cfg, &q, &x).expect("int8 RVT").stages["rvt.frustum"].iter().copied());
+        let got = run_rvt(cfg, &q, &x).expect("int8 RVT");
+        alone.extend(got.stages["rvt.frustum"].iter().copied());
+        for (name, (data, p)) in got.int8 {
+            layers_i8.entry(name).or_default().extend(data.iter().map(|&v| p.dequantize(v) as f32));
+        }
+        for (name, data) in run_rvt(cfg, &f, &x).expect("f32 RVT").f32 {
+            layers_f32.entry(name).or_default().extend(data);
+        }
+    }
+    // Layer by layer (error accumulated up to each tensor; printed for the contract's §20).
+    assert_eq!(layers_i8.len(), 5);
+    for (name, data) in &layers_i8 {
+        let c = compare_tensor(&layers_f32[name], data, None).expect("compare");
+        println!("  {name:<52} rel L2 {:.3e} cosine {:.6}", c.rel_l2, c.cosine);
     }
     let c = compare_tensor(&r, &alone, None).expect("compare");
     println!("rvt.frustum alone: rel L2 {:.3e} cosine {:.6}", c.rel_l2, c.cosine);

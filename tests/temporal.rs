@@ -350,8 +350,9 @@ fn int8_exact_mode_repools_the_ring_like_the_current_frame() {
             // Sparse: cells near the k-th confidence are selected by one model only, so the
             // sparse bound is the int8 cosine target (measured ≥ 0.9969 sparse with the
             // int8 DepthNet, whose Q0.15 depth feeds the confidence; dense, with MFA int8 too:
-            // ≥ 0.99821).
-            let bound = if cfg.mfa_sparse() { 0.99 } else { 0.997 };
+            // ≥ 0.99821; with RVT int8 as well (§20): dense ≥ 0.99678 (frame 5), sparse
+            // ≥ 0.99355, before 0.99497).
+            let bound = if cfg.mfa_sparse() { 0.99 } else { 0.996 };
             assert!(c.cosine > bound, "{} frame {i}: {c:?}", cfg.name);
         }
     }
@@ -370,7 +371,8 @@ fn int8_streaming_mode_runs_on_the_i8_stack() {
     for (i, g) in got.iter().enumerate() {
         let c = compare(g, &f64s(want.frames[i].get(T::TemporalBev)));
         println!("int8 streaming frame {i}: cosine {:.6} rel_l2 {:.3e}", c.cosine, c.rel_l2);
-        // Measured ≥ 0.99842 (the int8 DepthNet, pooling and MFA upstream). Frame 1 once measured
+        // Measured ≥ 0.99743 (frame 0; the int8 DepthNet, RVT, pooling and MFA upstream; before
+        // RVT was int8: ≥ 0.99842). Frame 1 once measured
         // 0.39: `mfa.out` was cached after the reduce_conv, past its plan lifetime (fixed).
         assert!(c.cosine > 0.997 && c.rel_l2 > 1e-3, "frame {i}: {c:?}");
     }
