@@ -412,3 +412,37 @@ fn int8_plan_puts_the_rvt_activations_in_i8() {
         println!("{}: arena f32 {} int8 {}", cfg.name, f.arena_bytes, q.arena_bytes);
     }
 }
+
+/// A ResNet-50 configuration's int8 blob (its image stream f16) runs the int8 RVT too: its
+/// context comes from the int8 DepthNet as in every configuration, quantized at RVT's input.
+#[test]
+fn int8_rvt_runs_in_a_resnet50_configuration() {
+    let cfg = &ModelConfig {
+        name: "tiny-r50",
+        image: crn_core::stages::image::ImageConfig {
+            backbone: crn_core::stages::image::Backbone::ResNet50,
+            ..TINY.image
+        },
+        ..TINY
+    };
+    let q = int8_blob(cfg);
+    let aligned = checkpoint::AlignedBlob::new(&q);
+    let b = blob::Blob::parse(aligned.as_bytes(), cfg).expect("parse");
+    let reduce = layer_name(cfg, LayerId::ViewAggReduce);
+    assert!(b
+        .i8(&format!("{reduce}.weight"), &[2 * cfg.context_channels, 2 * cfg.context_channels, 3, 3])
+        .is_ok());
+    assert!(b.i32("rvt.requant", &[2, 2]).is_ok());
+    let fr = &sequence(cfg, &f32_blob(cfg))[0];
+    let x = Inputs {
+        context: fr.tensors["camera.context"].clone(),
+        depth: fr.tensors["camera.depth"].clone(),
+        occupancy: fr.tensors["radar.occupancy"].clone(),
+    };
+    let got = run_rvt(cfg, &q, &x).expect("int8 RVT");
+    assert_eq!(got.int8.len(), 5, "the int8 path ran");
+    let c = compare_tensor(&fr.tensors["rvt.frustum"], &got.stages["rvt.frustum"], None).expect("compare");
+    println!("tiny-r50 rvt.frustum alone: rel L2 {:.3e} cosine {:.6}", c.rel_l2, c.cosine);
+    // Measured 1.579e-2 / 0.999879.
+    assert!(c.rel_l2 < 2.4e-2 && c.cosine > 0.99975 && c.rel_l2 > 1e-3, "{c:?}");
+}
