@@ -230,12 +230,15 @@ fn int8_rvt_input_equals_an_independent_integer_evaluation() {
     let mut context: Vec<f32> =
         (0..cams * cn * hn * wn).map(|_| ((rng.unit() - 0.5) * f_lim) as f32).collect();
     let prob = |rng: &mut Rng| -> f32 {
-        match rng.next() % 8 {
+        match rng.next() % 10 {
             0 => 0.0,
             1 => 1.0,
-            2 => rng.unit() as f32, // off the Q0.15 grid
-            3 => -0.25,             // clamped to 0
-            4 => 3.0,               // clamped to 2^15
+            2 => rng.unit() as f32, // off the Q0.15 grid above 2^−5 only before the f16 rounding
+            // Below 2^−5 f16 keeps bits under the Q0.15 step: ties (k + ½)·2^−15 and others.
+            5 => ((rng.next() % 1024) as f32 + 0.5) / 32768.0,
+            6 => (rng.unit() / 32.0) as f32,
+            3 => -0.25, // clamped to 0
+            4 => 3.0,   // clamped to 2^15
             _ => (rng.next() % 32769) as f32 / 32768.0,
         }
     };
