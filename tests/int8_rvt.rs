@@ -250,9 +250,12 @@ fn int8_rvt_input_equals_an_independent_integer_evaluation() {
     context[11] = 1e30;
     depth[2] = f32::NAN;
     occupancy[1] = f32::NAN;
-    // Camera 5 at the extremes: F at the top of its grid, P = O_R = 1 everywhere.
+    // Camera 5 at the extremes: F at the ends of its grid, P = O_R = 1 everywhere.
     let last = cams - 1;
-    context[last * cn * hn * wn..].fill(1e30);
+    for (i, v) in context[last * cn * hn * wn..].iter_mut().enumerate() {
+        // Even channels at the top of F's grid, odd ones at the bottom (±∞ after the f16 load).
+        *v = if (i / (hn * wn)) % 2 == 0 { 1e30 } else { -1e30 };
+    }
     depth[last * dn * hn * wn..].fill(1.0);
     occupancy[last * dn * wn..].fill(1.0);
     // Stage inputs supplied by the caller are stored values of the blob's float precision (f16
@@ -266,7 +269,7 @@ fn int8_rvt_input_equals_an_independent_integer_evaluation() {
     let (grad, qr) = &got.int8[INPUT_HALF_NAMES[1]];
     assert_eq!((i64::from(qd.zero_point), i64::from(qr.zero_point)), (z_in, z_in));
 
-    let (mut saturated, mut zero_terms) = (0, 0);
+    let (mut saturated, mut negative, mut zero_terms) = (0, 0, 0);
     for cam in 0..cams {
         let f = |c: usize, h: usize, w: usize| {
             quantize_f(x.context[cam * cn * hn * wn + (c * hn + h) * wn + w], fq) - i64::from(fq.zero_point)
@@ -291,11 +294,15 @@ fn int8_rvt_input_equals_an_independent_integer_evaluation() {
                     let want = sat(requantize_single(o * fc, rq[2].into(), rq[3].into()), z_in);
                     assert_eq!(grad[i], want, "I_rad cam {cam} c {c} w {w} d {d}");
                     saturated += usize::from(gdep[i] == 127) + usize::from(grad[i] == 127);
+                    negative += usize::from(gdep[i] == -128) + usize::from(grad[i] == -128);
                 }
             }
         }
     }
-    assert!(saturated > 0 && zero_terms > 0, "{saturated} saturated, {zero_terms} zero terms");
+    assert!(
+        saturated > 0 && negative > 0 && zero_terms > 0,
+        "{saturated} / {negative} saturated, {zero_terms} zero terms"
+    );
 
     // One ViewAggregation conv (§4: 3×3, zero padding reads z_x, ReLU at the output zero point)
     // on the engine's int8 input, rows = w, columns = d.
