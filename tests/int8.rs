@@ -45,7 +45,7 @@ fn int8_fidelity_targets() {
     println!("{}", r.to_text());
     assert!(
         r.scenes.contains(
-            "int8 stages: image backbone and neck, DepthNet, radar stream, BEV pooling, MFA, temporal reduce_conv, head"
+            "int8 stages: image backbone and neck, DepthNet, radar stream, RVT, BEV pooling, MFA, temporal fusion, head"
         ),
         "{}",
         r.scenes
@@ -61,6 +61,7 @@ fn int8_fidelity_targets() {
                 "camera.depth",
                 "radar.context",
                 "radar.occupancy",
+                "rvt.frustum",
                 "pool.bev",
                 "mfa.out",
                 "temporal.bev",
@@ -77,11 +78,11 @@ fn int8_fidelity_targets() {
         }
         if int8_stage {
             // The int8 stages: far from f16's error (they ran), but close. Measured: cosine
-            // ≥ 0.99437 (head.height) at the head outputs, 0.99621 at temporal.bev, 0.99682 at
-            // mfa.out, 0.99876 at radar.context (rel L2 4.99e-2), 0.99993 at radar.occupancy
-            // (1.17e-2); the bound moved down (0.998 → 0.995 → 0.993) as DepthNet, the pooling,
-            // MFA and the radar stream became int8, each adding its roundings upstream of the
-            // head.
+            // ≥ 0.99392 (head.height) at the head outputs, 0.99612 at temporal.bev, 0.99670 at
+            // mfa.out, 0.99965 at rvt.frustum (rel L2 2.75e-2), 0.99876 at radar.context (rel
+            // L2 4.99e-2), 0.99993 at radar.occupancy (1.17e-2); the bound moved down (0.998 →
+            // 0.995 → 0.993) as DepthNet, the pooling, MFA, the radar stream and RVT became
+            // int8, each adding its roundings upstream of the head.
             assert!(c.rel_l2 > 1e-2 && c.cosine > 0.993, "{}: {c:?}", row.name);
         } else if row.name == "camera.image" {
             // The f16 stage with no int8 stage before it.
@@ -92,11 +93,11 @@ fn int8_fidelity_targets() {
         }
     }
     // The heatmap cosine target (≥ 0.99) is met; the detection target (≥ 95 % of the f32
-    // detections with score > 0.3 matched within 0.5 m) is not: measured 66.2 % (1174 / 1773).
+    // detections with score > 0.3 matched within 0.5 m) is not: measured 64.6 % (1146 / 1773).
     // Stage by stage: 90.6 % with the image backbone, reduce_conv and head in int8; 89.8 % with
     // DepthNet (§17); 85.3 % with the pooling (§9); 71.6 % with dense MFA (§18); 66.2 % with the
-    // radar stream (§19). The synthetic
-    // head's sub-cell offsets span ±45 cells, so the int8 path's 9.1 % relative error on
+    // radar stream (§19); 64.6 % with RVT (§20) as well. The synthetic
+    // head's sub-cell offsets span ±45 cells, so the int8 path's 9.4 % relative error on
     // head.reg moves many centres by more than 0.5 m (docs/int8-contract.md §14). The
     // test pins the miss: it fails if another target is missed, or if this one starts being met
     // (then the docs and the closing note must say so).
@@ -285,17 +286,17 @@ const GOLDEN_INT8: &[(&str, u32)] = &[
     ("camera.depth", 0x98a86638),
     ("radar.context", 0x168ae209),
     ("radar.occupancy", 0xc01098a9),
-    ("rvt.frustum", 0x94aaa98c),
-    ("pool.bev", 0x7e6f6a1d),
-    ("mfa.out", 0x026dfc06),
-    ("temporal.bev", 0x301d1202),
-    ("head.heatmap", 0xa5c63f6a),
-    ("head.reg", 0x09301d7e),
-    ("head.height", 0xa631e5a8),
-    ("head.dim", 0xbd57b145),
-    ("head.rot", 0x9900ae9f),
-    ("head.vel", 0x824d199e),
-    ("detections", 0x5d98b7cd),
+    ("rvt.frustum", 0x1d50491b),
+    ("pool.bev", 0xb189a836),
+    ("mfa.out", 0x2244050f),
+    ("temporal.bev", 0x63216b47),
+    ("head.heatmap", 0x786135d4),
+    ("head.reg", 0x54578d52),
+    ("head.height", 0x0743aaca),
+    ("head.dim", 0x5880bab6),
+    ("head.rot", 0x7cf0dfeb),
+    ("head.vel", 0x83236271),
+    ("detections", 0x340cc856),
 ];
 
 /// The per-layer report: a row for every int8 output of the head (conv2 outputs are fused into

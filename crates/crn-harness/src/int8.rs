@@ -61,6 +61,9 @@ pub fn input_key(cfg: &ModelConfig, id: LayerId) -> String {
     if let Some(k) = crate::int8_radar::input_key(cfg, id) {
         return k;
     }
+    if let Some(k) = crate::int8_rvt::input_key(cfg, id) {
+        return k;
+    }
     let block_out =
         |layer: u8, block: u8| add_name(cfg, LayerId::HeadBlock { layer, block, conv: 1 }).to_string();
     match id {
@@ -228,6 +231,7 @@ pub fn activation_params(
     }
     crate::int8_mfa::add_union(cfg, &mut ranges);
     crate::int8_radar::add_union(cfg, &mut ranges);
+    crate::int8_rvt::add_union(&mut ranges);
     ranges
         .into_iter()
         .map(|(name, (lo, hi))| {
@@ -398,6 +402,9 @@ pub fn write_int8(
         }
     }
     push_pool(&mut w, &get)?;
+    if int8_layer(cfg, LayerId::ViewAggReduce) {
+        crate::int8_rvt::push_rvt(&mut w, &get)?;
+    }
     w.to_bytes().map_err(e)
 }
 
