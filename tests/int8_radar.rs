@@ -5,7 +5,7 @@
 //! occupancy table), the int8 plan's radar buffers, the zero-point chain and corrupted blobs.
 
 use crn_core::config::{ModelConfig, TINY};
-use crn_core::pipeline::{Engine, FrameInputs, Observer, Stage, StageRange, TensorData, TensorName};
+use crn_core::pipeline::{Engine, FrameInputs, Stage, StageRange};
 use crn_core::plan::{plan, plan_for, BufferId, DType, INT8_RADAR_BUFFERS};
 use crn_core::quant::QParams;
 use crn_core::stages::head::layer_name;
@@ -16,77 +16,20 @@ use crn_core::weights::manifest::LayerId;
 use crn_core::Error;
 use crn_harness::checkpoint;
 use crn_harness::fidelity::compare_tensor;
-use crn_harness::int8::{convert_with_default_calibration, Int8Options};
 use crn_harness::scene::{synthetic_sequence, SequenceFrame};
-use crn_harness::synthetic_weights::synthetic_state_dict;
-use crn_tests::{blob_entry, blob_regions, corrupt_and_run, patched_i32, patched_zero_point, renamed_entry};
-use std::collections::BTreeMap;
-
-fn f32_blob(cfg: &ModelConfig) -> Vec<u8> {
-    checkpoint::convert(cfg, &synthetic_state_dict(cfg, 0)).expect("convert")
-}
-
-fn int8_blob(cfg: &ModelConfig) -> Vec<u8> {
-    convert_with_default_calibration(cfg, &synthetic_state_dict(cfg, 0), None, 0, Int8Options::default())
-        .expect("int8 convert")
-}
-
-/// Stage outputs and layer outputs of radar runs, per camera (f32 layers; int8 layers as
-/// codes with their parameters).
-#[derive(Default)]
-struct Collected {
-    camera: usize,
-    stages: BTreeMap<&'static str, Vec<f32>>,
-    f32: BTreeMap<(String, usize), Vec<f32>>,
-    int8: BTreeMap<(String, usize), (Vec<i8>, QParams)>,
-}
-
-impl Collected {
-    /// A layer's f32 outputs pooled over cameras (and frames).
-    fn f32_all(&self, name: &str) -> Vec<f32> {
-        self.f32.iter().filter(|((n, _), _)| n == name).flat_map(|(_, v)| v.iter().copied()).collect()
-    }
-    /// A layer's int8 outputs dequantized, pooled over cameras (and frames).
-    fn int8_all(&self, name: &str) -> Option<(Vec<f32>, QParams)> {
-        let mut out = Vec::new();
-        let mut q = None;
-        for ((n, _), (v, p)) in &self.int8 {
-            if n == name {
-                out.extend(v.iter().map(|&c| p.dequantize(c) as f32));
-                q = Some(*p);
-            }
-        }
-        q.map(|q| (out, q))
-    }
-}
-
-impl Observer for Collected {
-    fn stage_output(&mut self, name: TensorName, _: Option<usize>, data: TensorData<'_>) {
-        self.stages.entry(name.name()).or_default().extend(data.iter());
-    }
-    fn stage_begin(&mut self, _: Stage, camera: Option<usize>) {
-        self.camera = camera.unwrap_or(0);
-    }
-    fn wants_layers(&self) -> bool {
-        true
-    }
-    fn layer_output(&mut self, name: &str, data: &[f32]) {
-        self.f32.entry((name.to_string(), self.camera)).or_default().extend_from_slice(data);
-    }
-    fn layer_output_i8(&mut self, name: &str, data: &[i8], q: QParams) {
-        let e = self.int8.entry((name.to_string(), self.camera)).or_insert_with(|| (Vec::new(), q));
-        e.0.extend_from_slice(data);
-    }
-}
+use crn_tests::{
+    blob_entry, blob_regions, corrupt_and_run, f32_blob, int8_blob, patched_i32, patched_zero_point,
+    renamed_entry, LayerCollector,
+};
 
 /// The radar stream of `blob` alone (Radar → Radar) on each frame's points.
-fn run_radar(cfg: &ModelConfig, blob: &[u8], frames: &[SequenceFrame]) -> crn_core::Result<Collected> {
+fn run_radar(cfg: &ModelConfig, blob: &[u8], frames: &[SequenceFrame]) -> crn_core::Result<LayerCollector> {
     let aligned = checkpoint::AlignedBlob::new(blob);
     let mut arena = crn_harness::aligned::AlignedBuf::zeroed(plan(cfg).arena_bytes);
     let mut e = Engine::new(cfg, aligned.as_bytes(), arena.as_bytes_mut())?;
     e.set_calibration(&frames[0].scene.calib)?;
     let range = StageRange::new(Stage::Radar, Stage::Radar)?;
-    let mut c = Collected::default();
+    let mut c = LayerCollector::default();
     for f in frames {
         let inputs = FrameInputs { radar_points: Some(&f.scene.radar_points), ..FrameInputs::default() };
         e.run(&inputs, range, &mut c)?;

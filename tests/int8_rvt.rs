@@ -5,7 +5,7 @@
 //! the blob's RVT entries checked; the int8 plan's RVT buffers.
 
 use crn_core::config::{ModelConfig, TINY};
-use crn_core::pipeline::{Engine, FrameInputs, Observer, Stage, StageRange, TensorData, TensorName};
+use crn_core::pipeline::{Engine, FrameInputs, Stage, StageRange};
 use crn_core::plan::{plan, plan_for, BufferId, DType, Step};
 use crn_core::quant::{QParams, QuantError};
 use crn_core::stages::head::layer_name;
@@ -14,42 +14,9 @@ use crn_core::weights::blob::{self, Precision, Rounding};
 use crn_core::weights::manifest::LayerId;
 use crn_harness::checkpoint;
 use crn_harness::fidelity::compare_tensor;
-use crn_harness::int8::{convert_with_default_calibration, Int8Options};
 use crn_harness::sequence::{run_sequence, FrameOutputs, SequenceRun};
-use crn_harness::synthetic_weights::synthetic_state_dict;
+use crn_tests::{f32_blob, int8_blob, LayerCollector};
 use std::collections::BTreeMap;
-
-fn f32_blob(cfg: &ModelConfig) -> Vec<u8> {
-    checkpoint::convert(cfg, &synthetic_state_dict(cfg, 0)).expect("convert")
-}
-
-fn int8_blob(cfg: &ModelConfig) -> Vec<u8> {
-    convert_with_default_calibration(cfg, &synthetic_state_dict(cfg, 0), None, 0, Int8Options::default())
-        .expect("int8 convert")
-}
-
-/// Stage outputs and layer outputs (int8 layers as raw values with their parameters).
-#[derive(Default)]
-struct Collected {
-    stages: BTreeMap<&'static str, Vec<f32>>,
-    f32: BTreeMap<String, Vec<f32>>,
-    int8: BTreeMap<String, (Vec<i8>, QParams)>,
-}
-
-impl Observer for Collected {
-    fn stage_output(&mut self, name: TensorName, _: Option<usize>, data: TensorData<'_>) {
-        self.stages.entry(name.name()).or_default().extend(data.iter());
-    }
-    fn wants_layers(&self) -> bool {
-        true
-    }
-    fn layer_output(&mut self, name: &str, data: &[f32]) {
-        self.f32.entry(name.to_string()).or_default().extend_from_slice(data);
-    }
-    fn layer_output_i8(&mut self, name: &str, data: &[i8], q: QParams) {
-        self.int8.entry(name.to_string()).or_insert_with(|| (Vec::new(), q)).0.extend_from_slice(data);
-    }
-}
 
 /// The RVT inputs of every camera.
 struct Inputs {
@@ -59,7 +26,7 @@ struct Inputs {
 }
 
 /// RVT of `blob` alone (Rvt → Rvt, every camera) on `x`, with the synthetic scene's rig.
-fn run_rvt(cfg: &ModelConfig, blob: &[u8], x: &Inputs) -> crn_core::Result<Collected> {
+fn run_rvt(cfg: &ModelConfig, blob: &[u8], x: &Inputs) -> crn_core::Result<LayerCollector> {
     let aligned = checkpoint::AlignedBlob::new(blob);
     let mut arena = crn_harness::aligned::AlignedBuf::zeroed(plan(cfg).arena_bytes);
     let mut e = Engine::new(cfg, aligned.as_bytes(), arena.as_bytes_mut())?;
@@ -71,7 +38,7 @@ fn run_rvt(cfg: &ModelConfig, blob: &[u8], x: &Inputs) -> crn_core::Result<Colle
         radar_occupancy: Some(&x.occupancy),
         ..FrameInputs::default()
     };
-    let mut c = Collected::default();
+    let mut c = LayerCollector::default();
     e.run(&inputs, range, &mut c)?;
     Ok(c)
 }
@@ -127,10 +94,10 @@ fn int8_rvt_against_f32() {
         };
         let got = run_rvt(cfg, &q, &x).expect("int8 RVT");
         alone.extend(got.stages["rvt.frustum"].iter().copied());
-        for (name, (data, p)) in got.int8 {
+        for ((name, _), (data, p)) in got.int8 {
             layers_i8.entry(name).or_default().extend(data.iter().map(|&v| p.dequantize(v) as f32));
         }
-        for (name, data) in run_rvt(cfg, &f, &x).expect("f32 RVT").f32 {
+        for ((name, _), data) in run_rvt(cfg, &f, &x).expect("f32 RVT").f32 {
             layers_f32.entry(name).or_default().extend(data);
         }
     }
@@ -206,7 +173,7 @@ fn int8_rvt_input_equals_an_independent_integer_evaluation() {
         occupancy: vec![1.0; cams * dn * wn],
     };
     let p = run_rvt(cfg, &f32_blob(cfg), &probe).expect("f32 probe");
-    let (pdep, prad) = (&p.f32[INPUT_HALF_NAMES[0]], &p.f32[INPUT_HALF_NAMES[1]]);
+    let (pdep, prad) = (&p.f32_all(INPUT_HALF_NAMES[0]), &p.f32_all(INPUT_HALF_NAMES[1]));
     let half = cn * wn * dn;
     assert_eq!(pdep.len(), cams * half);
     let v = |cam: usize, d: usize, h: usize, x: usize| (pdep[cam * half + x * dn + d] as u32 >> h) & 1 == 1;
@@ -265,8 +232,8 @@ fn int8_rvt_input_equals_an_independent_integer_evaluation() {
     let f16 = |v: Vec<f32>| -> Vec<f32> { v.into_iter().map(|x| half::f16::from_f32(x).to_f32()).collect() };
     let x = Inputs { context: f16(context), depth: f16(depth), occupancy: f16(occupancy) };
     let got = run_rvt(cfg, &q, &x).expect("int8 RVT");
-    let (gdep, qd) = &got.int8[INPUT_HALF_NAMES[0]];
-    let (grad, qr) = &got.int8[INPUT_HALF_NAMES[1]];
+    let (gdep, qd) = &got.codes_all(INPUT_HALF_NAMES[0]).expect("int8 RVT input");
+    let (grad, qr) = &got.codes_all(INPUT_HALF_NAMES[1]).expect("int8 RVT input");
     assert_eq!((i64::from(qd.zero_point), i64::from(qr.zero_point)), (z_in, z_in));
 
     let (mut saturated, mut negative, mut zero_terms) = (0, 0, 0);
@@ -310,7 +277,7 @@ fn int8_rvt_input_equals_an_independent_integer_evaluation() {
     let weight = b.i8(&format!("{reduce}.weight"), &[2 * cn, 2 * cn, 3, 3]).expect("weight");
     let bias = b.i32(&format!("{reduce}.bias"), &[2 * cn]).expect("bias");
     let pairs = b.i32(&format!("{reduce}.requant"), &[2 * cn, 2]).expect("requant");
-    let (conv_out, _) = &got.int8[reduce.as_str()];
+    let (conv_out, _) = &got.codes_all(reduce.as_str()).expect("int8 reduce_conv");
     assert_eq!(conv_out.len(), cams * 2 * half);
     for cam in 0..cams {
         let input = |ic: usize, y: isize, xx: isize| -> i64 {
@@ -450,7 +417,7 @@ fn int8_rvt_runs_in_a_resnet50_configuration() {
         occupancy: fr.tensors["radar.occupancy"].clone(),
     };
     let got = run_rvt(cfg, &q, &x).expect("int8 RVT");
-    assert_eq!(got.int8.len(), 5, "the int8 path ran");
+    assert_eq!(got.int8_names().len(), 5, "the int8 path ran");
     let c = compare_tensor(&fr.tensors["rvt.frustum"], &got.stages["rvt.frustum"], None).expect("compare");
     println!("tiny-r50 rvt.frustum alone: rel L2 {:.3e} cosine {:.6}", c.rel_l2, c.cosine);
     // Measured 1.579e-2 / 0.999879.

@@ -228,3 +228,76 @@ pub fn corrupt_and_run(
     println!("{ok} corrupted blobs ran, {err} were rejected with an error");
     (ok, err)
 }
+
+/// The synthetic weights of `cfg` (seed 0) as an f32 blob.
+pub fn f32_blob(cfg: &ModelConfig) -> Vec<u8> {
+    checkpoint::convert(cfg, &synthetic_weights::synthetic_state_dict(cfg, 0)).expect("convert")
+}
+
+/// The synthetic weights of `cfg` (seed 0) as an int8 blob, calibrated on the default
+/// calibration run of seed 0 (`crn_harness::int8::default_calibration_run`).
+pub fn int8_blob(cfg: &ModelConfig) -> Vec<u8> {
+    let sd = synthetic_weights::synthetic_state_dict(cfg, 0);
+    let opts = crn_harness::int8::Int8Options::default();
+    crn_harness::int8::convert_with_default_calibration(cfg, &sd, None, 0, opts).expect("int8 convert")
+}
+
+/// Stage outputs and layer outputs of runs, per camera (`Observer::stage_begin` sets it): the
+/// f32 layers' values, the int8 layers' codes with their parameters.
+#[derive(Default)]
+pub struct LayerCollector {
+    /// Camera of the stage running now (0 for the BEV stages).
+    pub camera: usize,
+    /// Stage tensors as real values, in call order.
+    pub stages: BTreeMap<&'static str, Vec<f32>>,
+    /// f32 layer outputs by (name, camera), in call order.
+    pub f32: BTreeMap<(String, usize), Vec<f32>>,
+    /// int8 layer outputs by (name, camera): codes and parameters.
+    pub int8: BTreeMap<(String, usize), (Vec<i8>, crn_core::quant::QParams)>,
+}
+
+impl LayerCollector {
+    /// A layer's f32 outputs pooled over cameras (camera order, then call order).
+    pub fn f32_all(&self, name: &str) -> Vec<f32> {
+        self.f32.iter().filter(|((n, _), _)| n == name).flat_map(|(_, v)| v.iter().copied()).collect()
+    }
+    /// A layer's int8 codes pooled over cameras, with the parameters (of the last camera).
+    pub fn codes_all(&self, name: &str) -> Option<(Vec<i8>, crn_core::quant::QParams)> {
+        let mut out = Vec::new();
+        let mut q = None;
+        for ((n, _), (v, p)) in &self.int8 {
+            if n == name {
+                out.extend_from_slice(v);
+                q = Some(*p);
+            }
+        }
+        q.map(|q| (out, q))
+    }
+    /// A layer's int8 outputs dequantized (`QParams::dequantize`), pooled over cameras.
+    pub fn int8_all(&self, name: &str) -> Option<(Vec<f32>, crn_core::quant::QParams)> {
+        self.codes_all(name).map(|(v, q)| (v.iter().map(|&c| q.dequantize(c) as f32).collect(), q))
+    }
+    /// Names of the int8 layers seen.
+    pub fn int8_names(&self) -> std::collections::BTreeSet<&str> {
+        self.int8.keys().map(|(n, _)| n.as_str()).collect()
+    }
+}
+
+impl Observer for LayerCollector {
+    fn stage_output(&mut self, name: TensorName, _: Option<usize>, data: TensorData<'_>) {
+        self.stages.entry(name.name()).or_default().extend(data.iter());
+    }
+    fn stage_begin(&mut self, _: crn_core::pipeline::Stage, camera: Option<usize>) {
+        self.camera = camera.unwrap_or(0);
+    }
+    fn wants_layers(&self) -> bool {
+        true
+    }
+    fn layer_output(&mut self, name: &str, data: &[f32]) {
+        self.f32.entry((name.to_string(), self.camera)).or_default().extend_from_slice(data);
+    }
+    fn layer_output_i8(&mut self, name: &str, data: &[i8], q: crn_core::quant::QParams) {
+        let e = self.int8.entry((name.to_string(), self.camera)).or_insert_with(|| (Vec::new(), q));
+        e.0.extend_from_slice(data);
+    }
+}
