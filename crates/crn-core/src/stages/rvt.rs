@@ -60,13 +60,43 @@ pub fn run(
     view_aggregation(cfg, w, arena, obs)
 }
 
+/// The inputs of camera `cam`'s RVT, cast from the arena views of `CameraContext`,
+/// `CameraDepth`, `RadarOccupancy`, `LutVMask`, `LutAMask` (in that order) and checked: F, P,
+/// O_R and the camera's V and A mask words.
+pub(crate) struct RvtInputs<'a> {
+    pub(crate) context: &'a [f32],
+    pub(crate) depth: &'a [f32],
+    pub(crate) occupancy: &'a [f32],
+    pub(crate) v_mask: &'a [u32],
+    pub(crate) a_mask: &'a [u32],
+}
+
+impl<'a> RvtInputs<'a> {
+    pub(crate) fn new(cfg: &ModelConfig, cam: usize, views: [&'a mut [u8]; 5]) -> Result<Self> {
+        if cam >= cfg.cameras {
+            return Err(Error::ShapeMismatch { expected: cfg.cameras, got: cam });
+        }
+        let (cn, dn, hn, wn) = (cfg.context_channels, cfg.depth_bins, cfg.feat_h(), cfg.feat_w());
+        let [ctx_b, depth_b, occ_b, v_b, a_b] = views;
+        let context: &[f32] = cast_mut(ctx_b)?;
+        let depth: &[f32] = cast_mut(depth_b)?;
+        let occupancy: &[f32] = cast_mut(occ_b)?;
+        let v_all: &[u32] = cast_mut(v_b)?;
+        let a_all: &[u32] = cast_mut(a_b)?;
+        check_len(cn * hn * wn, context.len())?;
+        check_len(dn * hn * wn, depth.len())?;
+        check_len(dn * wn, occupancy.len())?;
+        let (vw, aw) = (mask_words(dn * hn * wn), mask_words(hn * wn));
+        let v_mask = v_all.get(cam * vw..(cam + 1) * vw).ok_or(Error::LutMissing)?;
+        let a_mask = a_all.get(cam * aw..(cam + 1) * aw).ok_or(Error::LutMissing)?;
+        Ok(RvtInputs { context, depth, occupancy, v_mask, a_mask })
+    }
+}
+
 /// [`Step::RvtBuild`](crate::plan::Step::RvtBuild): writes the ViewAggregation input `RvtIn`
 /// (2C × W × D) of camera `cam` from F = `CameraContext`, P = `CameraDepth`,
 /// O_R = `RadarOccupancy` and the camera's V and A masks.
 pub fn build_input(cfg: &ModelConfig, cam: usize, arena: &mut Arena) -> Result<()> {
-    if cam >= cfg.cameras {
-        return Err(Error::ShapeMismatch { expected: cfg.cameras, got: cam });
-    }
     let (cn, dn, hn, wn) = (cfg.context_channels, cfg.depth_bins, cfg.feat_h(), cfg.feat_w());
     let [ctx_b, depth_b, occ_b, v_b, a_b, out_b] = arena.views([
         BufferId::CameraContext,
@@ -76,19 +106,10 @@ pub fn build_input(cfg: &ModelConfig, cam: usize, arena: &mut Arena) -> Result<(
         BufferId::LutAMask,
         BufferId::RvtIn,
     ])?;
-    let context: &[f32] = cast_mut(ctx_b)?;
-    let depth: &[f32] = cast_mut(depth_b)?;
-    let occupancy: &[f32] = cast_mut(occ_b)?;
-    let v_all: &[u32] = cast_mut(v_b)?;
-    let a_all: &[u32] = cast_mut(a_b)?;
+    let RvtInputs { context, depth, occupancy, v_mask, a_mask } =
+        RvtInputs::new(cfg, cam, [ctx_b, depth_b, occ_b, v_b, a_b])?;
     let out: &mut [f32] = cast_mut(out_b)?;
-    check_len(cn * hn * wn, context.len())?;
-    check_len(dn * hn * wn, depth.len())?;
-    check_len(dn * wn, occupancy.len())?;
     check_len(2 * cn * wn * dn, out.len())?;
-    let (vw, aw) = (mask_words(dn * hn * wn), mask_words(hn * wn));
-    let v_mask = v_all.get(cam * vw..(cam + 1) * vw).ok_or(Error::LutMissing)?;
-    let a_mask = a_all.get(cam * aw..(cam + 1) * aw).ok_or(Error::LutMissing)?;
     let (dep, rad) = out.split_at_mut(cn * wn * dn);
 
     // Depth path. Loops (w, d, h, c): each output element (c, w, d) receives its terms in

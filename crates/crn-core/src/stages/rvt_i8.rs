@@ -21,11 +21,12 @@ use crate::error::{Error, Result};
 use crate::geometry::v_bit;
 use crate::kernels::{check_len, Activation};
 use crate::pipeline::Observer;
-use crate::plan::{mask_words, BufferId};
+use crate::plan::BufferId;
 use crate::quant::tables::SOFTMAX_MAX_LEN;
 use crate::quant::{requantize, saturate_i8, QParams, QuantError, Requant, RoundingRule};
 use crate::stages::head::quantize_into;
 use crate::stages::image::observe_i8;
+use crate::stages::rvt::RvtInputs;
 use crate::stages::rvt::INPUT_HALF_NAMES;
 use crate::weights::blob::Blob;
 use crate::weights::manifest::LayerId;
@@ -132,23 +133,14 @@ pub fn build_input_q(cfg: &ModelConfig, q: &RvtQ, z_in: i32, cam: usize, arena: 
         BufferId::RvtIn,
         BufferId::RvtTmp,
     ])?;
-    let context: &[f32] = cast(ctx_b)?;
-    let depth: &[f32] = cast(depth_b)?;
-    let occupancy: &[f32] = cast(occ_b)?;
-    let v_all: &[u32] = cast(v_b)?;
-    let a_all: &[u32] = cast(a_b)?;
+    let RvtInputs { context, depth, occupancy, v_mask, a_mask } =
+        RvtInputs::new(cfg, cam, [ctx_b, depth_b, occ_b, v_b, a_b])?;
     let out: &mut [i8] = cast_mut(out_b)?;
     let fq: &mut [i8] = cast_mut(fq_b)?;
     let n_ctx = cn * hn * wn;
-    check_len(n_ctx, context.len())?;
-    check_len(dn * hn * wn, depth.len())?;
-    check_len(dn * wn, occupancy.len())?;
     check_len(2 * cn * wn * dn, out.len())?;
     let got = fq.len();
     let fq = fq.get_mut(..n_ctx).ok_or(Error::ShapeMismatch { expected: n_ctx, got })?;
-    let (vw, aw) = (mask_words(dn * hn * wn), mask_words(hn * wn));
-    let v_mask = v_all.get(cam * vw..(cam + 1) * vw).ok_or(Error::LutMissing)?;
-    let a_mask = a_all.get(cam * aw..(cam + 1) * aw).ok_or(Error::LutMissing)?;
 
     // The one floating-point step: F onto its int8 grid (f64 division, QParams::quantize).
     quantize_into(context, q.context, fq)?;
