@@ -19,7 +19,7 @@
 //! No floating-point operation runs inside the stage except the input quantization and the
 //! two output conversions (`acc · s`, `k · 2^−15`).
 
-use super::pillars::{cell_of, decorate, PFN_IN, PFN_INPUT_NAME};
+use super::pillars::{for_each_slot, PFN_IN};
 use super::project::PV_FEATURES;
 use crate::arena::{cast, cast_mut, Arena};
 use crate::config::ModelConfig;
@@ -163,23 +163,13 @@ pub fn pfn_i8(
     need(pillars * c1, features.len())?;
     need(pillars * pillar_len, pillar_points.len())?;
     need(pillars, counts.len())?;
-    let watch = obs.wants_layers();
     for (p, feature) in features.chunks_exact_mut(c1).take(pillars).enumerate() {
         let points = &pillar_points[p * pillar_len..(p + 1) * pillar_len];
         let count = usize::from(counts[p]).min(slots);
-        let cell = cell_of(cfg, &points[..PV_FEATURES]);
-        for (s, slot) in scratch.chunks_exact_mut(row).enumerate() {
-            let f = if s < count {
-                decorate(cfg, &points[s * PV_FEATURES..(s + 1) * PV_FEATURES], cell)
-            } else {
-                [0.0; PFN_IN]
-            };
-            if watch {
-                obs.layer_output(PFN_INPUT_NAME, &f);
-            }
+        for_each_slot(cfg, points, count, scratch, row, obs, |slot, f| {
             let fq = f.map(|v| q0.input.quantize(v));
-            linear_i8(&p0, &fq, q0.weight, q0.bias, rq0, &mut slot[..c0])?;
-        }
+            Ok(linear_i8(&p0, &fq, q0.weight, q0.bias, rq0, &mut slot[..c0])?)
+        })?;
         for c in 0..c0 {
             let m = slot_max(scratch, row, c);
             for slot in scratch.chunks_exact_mut(row) {

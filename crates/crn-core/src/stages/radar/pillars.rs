@@ -137,6 +137,34 @@ pub(super) fn decorate(cfg: &ModelConfig, point: &[f32], cell: (f32, f32, f32)) 
 
 /// Max over slots of column `c` of a row-major `slots × row` scratch, slots in increasing order
 /// (`v > max` replaces, so the first of equal values is kept).
+/// One pillar's slots, in order (the f32 and int8 PFN): for slot `s` its `row`-wide chunk of
+/// `scratch` and its PFN input — the decorated feature of stored point `s < count` (the grid
+/// cell from the first stored point), zeros for a padded slot — handed to the observer as
+/// [`PFN_INPUT_NAME`] when it wants layers, then to `each`.
+pub(super) fn for_each_slot<T>(
+    cfg: &ModelConfig,
+    points: &[f32],
+    count: usize,
+    scratch: &mut [T],
+    row: usize,
+    obs: &mut dyn Observer,
+    mut each: impl FnMut(&mut [T], &[f32; PFN_IN]) -> Result<()>,
+) -> Result<()> {
+    let cell = cell_of(cfg, points.get(..PV_FEATURES).unwrap_or(&[]));
+    let watch = obs.wants_layers();
+    for (s, slot) in scratch.chunks_exact_mut(row).enumerate() {
+        let f = match points.get(s * PV_FEATURES..(s + 1) * PV_FEATURES) {
+            Some(point) if s < count => decorate(cfg, point, cell),
+            _ => [0.0; PFN_IN],
+        };
+        if watch {
+            obs.layer_output(PFN_INPUT_NAME, &f);
+        }
+        each(slot, &f)?;
+    }
+    Ok(())
+}
+
 fn slot_max(scratch: &[f32], row: usize, slots: usize, c: usize) -> f32 {
     let mut max = scratch[c];
     for s in 1..slots {
@@ -211,18 +239,9 @@ pub fn pfn_observed(
     for (p, feature) in features.chunks_exact_mut(c1).take(pillars).enumerate() {
         let points = &pillar_points[p * pillar_len..(p + 1) * pillar_len];
         let count = usize::from(counts[p]).min(slots);
-        let cell = cell_of(cfg, &points[..PV_FEATURES]);
-        for (s, slot) in scratch.chunks_exact_mut(row).enumerate() {
-            let f = if s < count {
-                decorate(cfg, &points[s * PV_FEATURES..(s + 1) * PV_FEATURES], cell)
-            } else {
-                [0.0; PFN_IN]
-            };
-            if watch {
-                obs.layer_output(PFN_INPUT_NAME, &f);
-            }
-            l0.linear(&f, Activation::Relu, &mut slot[..c0])?;
-        }
+        for_each_slot(cfg, points, count, scratch, row, obs, |slot, f| {
+            l0.linear(f, Activation::Relu, &mut slot[..c0])
+        })?;
         for c in 0..c0 {
             let m = slot_max(scratch, row, slots, c);
             for slot in scratch.chunks_exact_mut(row) {
