@@ -256,41 +256,42 @@ fn corrupted_int8_depthnet_tensors_never_panic() {
     assert!(err > 4, "corruption should often be caught ({err})");
 }
 
-/// `tiny` with a ResNet-50 image backbone: its neck is f16 in an int8 blob, so DepthNet
-/// quantizes `camera.neck` at the stage boundary with the reduce_conv's input parameters
-/// (calibrated on `camera.neck`, §17).
-const TINY_R50: ModelConfig = ModelConfig {
-    name: "tiny-r50",
-    image: crn_core::stages::image::ImageConfig {
-        backbone: crn_core::stages::image::Backbone::ResNet50,
-        ..TINY.image
-    },
-    ..TINY
-};
+/// `tiny-r50`: its image neck is int8 (§21), so DepthNet quantizes each branch slice of the
+/// supplied `camera.neck` with that branch's output parameters, all on the reduce_conv's input
+/// zero point, the scale ratios folded into the reduce_conv (§17, as for ResNet-18); the
+/// `camera.neck` range is no longer a calibration input of the reduce_conv.
+const TINY_R50: ModelConfig = crn_core::config::TINY_R50;
 
-/// The boundary-quantized DepthNet of an f16 neck: the image layers are float, DepthNet's are
-/// int8 with the `camera.neck` range as their input; the outputs are on their grids and close
-/// to the f32 DepthNet's (bounds as for `tiny`).
+/// DepthNet of a ResNet-50 configuration alone on the f32 necks: its input grids are the int8
+/// neck branches' (the reduce_conv's input is their union, scale of the widest), the outputs
+/// on their grids and close to the f32 DepthNet's. Before the ResNet-50 neck was int8 the
+/// whole neck was quantized at the boundary with one grid (measured then: camera.depth rel L2
+/// 3.1e-2, cosine 0.99951 end to end; `tests/int8_r50.rs` measures the int8 neck end to end).
 #[test]
-fn int8_depthnet_quantizes_an_f16_neck_at_the_boundary() {
+fn int8_depthnet_reads_the_resnet50_neck_on_its_branch_grids() {
     let cfg = &TINY_R50;
     let necks = f32_necks(cfg, 2);
     let q = int8_blob(cfg);
     let aligned = checkpoint::AlignedBlob::new(&q);
     let b = blob::Blob::parse(aligned.as_bytes(), cfg).expect("parse");
-    assert!(b.qparams(&format!("{}.output", layer_name(cfg, LayerId::ImgNeck { branch: 0 }))).is_err());
     let input = b.qparams(&format!("{}.input", layer_name(cfg, LayerId::DepthReduce))).expect("input");
+    let branches: Vec<QParams> = (0..4u8)
+        .map(|branch| {
+            let name = format!("{}.output", layer_name(cfg, LayerId::ImgNeck { branch }));
+            b.qparams(&name).expect("the ResNet-50 neck branches are int8")
+        })
+        .collect();
+    let widest = branches.iter().map(|p| p.scale).fold(0.0f32, f32::max);
+    assert_eq!(input.scale, widest, "the reduce_conv's input scale is the widest branch's");
+    assert!(branches.iter().all(|p| p.zero_point == input.zero_point));
     let x = run_depthnet(cfg, &q, &necks).expect("int8");
     let reference = run_depthnet(cfg, &f32_blob(cfg), &necks).expect("f32");
-    // The input grid is the calibrated camera.neck range (ReLU outputs from 0; calibrated on
-    // other scenes, so it covers at least half of these scenes' maximum).
-    let lo = input.dequantize(-128) as f32;
-    let hi = input.dequantize(127) as f32;
-    let neck_max = necks.iter().flatten().fold(0.0f32, |m, &v| m.max(v));
-    assert!(lo <= 0.0 && hi > 0.5 * neck_max, "[{lo}, {hi}] vs max {neck_max}");
     for v in &x.stages["camera.depth"] {
         assert_eq!(v * 32768.0, (v * 32768.0).round());
     }
+    // Measured: camera.depth rel L2 3.316e-2, cosine 0.999451; camera.context 9.302e-3,
+    // 0.999957 (the f16 neck quantized at the boundary: 3.48e-2 / 0.999394, 8.40e-3). The
+    // bounds are the `tiny` ones.
     for (name, bound_rel, bound_cos) in [("camera.depth", 4e-2, 0.9993), ("camera.context", 1e-2, 0.99995)] {
         let c = compare_tensor(&reference.stages[name], &x.stages[name], None).expect("compare");
         println!("tiny-r50 {name:<15} rel L2 {:.3e} cosine {:.6}", c.rel_l2, c.cosine);

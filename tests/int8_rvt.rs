@@ -423,8 +423,9 @@ fn int8_plan_puts_the_rvt_activations_in_i8() {
     }
 }
 
-/// A ResNet-50 configuration's int8 blob (its image stream f16) runs the int8 RVT too: its
-/// context comes from the int8 DepthNet as in every configuration, quantized at RVT's input.
+/// A ResNet-50 configuration's int8 blob (its image stream int8 too, §21) runs the int8 RVT:
+/// its context comes from the int8 DepthNet as in every configuration, quantized at RVT's
+/// input. Alone on the f32 run's inputs, so the int8 backbone does not change the numbers.
 #[test]
 fn int8_rvt_runs_in_a_resnet50_configuration() {
     let cfg = &ModelConfig {

@@ -665,9 +665,22 @@ pub const ALL_CONFIGS: [&ModelConfig; 16] = [
     &CRN_R18_ONE_CAMERA_SPARSE,
 ];
 
-/// Looks a shipped configuration up by its name.
+/// [`TINY`] with a ResNet-50 image backbone (Bottleneck blocks of base width 8: layer outputs
+/// 32, 64, 128, 256): the small ResNet-50 configuration of the tests and of
+/// `crn report fidelity --config tiny-r50`. Not a shipped configuration (not in
+/// [`ALL_CONFIGS`]); [`by_name`] finds it ([`TEST_CONFIGS`]).
+pub const TINY_R50: ModelConfig = ModelConfig {
+    name: "tiny-r50",
+    image: ImageConfig { backbone: Backbone::ResNet50, ..TINY.image },
+    ..TINY
+};
+
+/// Configurations for tests and reports only, found by [`by_name`] after [`ALL_CONFIGS`].
+pub const TEST_CONFIGS: [&ModelConfig; 1] = [&TINY_R50];
+
+/// Looks a shipped (or test, [`TEST_CONFIGS`]) configuration up by its name.
 pub fn by_name(name: &str) -> Option<&'static ModelConfig> {
-    ALL_CONFIGS.iter().copied().find(|c| c.name == name)
+    ALL_CONFIGS.iter().chain(TEST_CONFIGS.iter()).copied().find(|c| c.name == name)
 }
 
 const _: () = {
@@ -676,6 +689,7 @@ const _: () = {
         assert!(ALL_CONFIGS[i].is_consistent());
         i += 1;
     }
+    assert!(TINY_R50.is_consistent());
 };
 
 #[cfg(test)]

@@ -22,6 +22,9 @@ use super::{check_len, check_zero_point, saturate_i8_relu, QParams, QuantError, 
 /// Largest shift.
 pub const RESIDUAL_SHIFT_MAX: u32 = 62;
 
+/// Most channels [`residual_multipliers`] computes multipliers for (ResNet-50's layer4: 2048).
+pub const RESIDUAL_CHANNELS_MAX: usize = 2048;
+
 /// Parameters of one fused residual sum (see the module documentation).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct ResidualI8<'a> {
@@ -60,7 +63,7 @@ pub fn residual_multipliers(
     acc_scales: &[f64],
     x: QParams,
     out: QParams,
-) -> Result<(heapless::Vec<i32, 1024>, i32, u32)> {
+) -> Result<(heapless::Vec<i32, RESIDUAL_CHANNELS_MAX>, i32, u32)> {
     let ok = |s: f64| s.is_finite() && s > 0.0;
     let (sx, sy) = (f64::from(x.scale), f64::from(out.scale));
     if !ok(sx) || !ok(sy) || acc_scales.iter().any(|&s| !ok(s)) {
@@ -73,7 +76,10 @@ pub fn residual_multipliers(
     let mul = |s: f64| libm::floor(s / sy * libm::exp2(t as f64) + 0.5) as i32;
     let mut a = heapless::Vec::new();
     for &s in acc_scales {
-        a.push(mul(s)).map_err(|_| QuantError::ShapeMismatch { expected: 1024, got: acc_scales.len() })?;
+        a.push(mul(s)).map_err(|_| QuantError::ShapeMismatch {
+            expected: RESIDUAL_CHANNELS_MAX,
+            got: acc_scales.len(),
+        })?;
     }
     Ok((a, mul(sx), t))
 }

@@ -472,10 +472,13 @@ impl LayerW<'_> {
     }
 }
 
-/// True when an int8 model of `cfg` runs the image backbone and neck in int8 (ResNet-18; a
-/// ResNet-50 backbone stays f16 in an int8 blob).
+/// True when an int8 model of `cfg` runs the image backbone and neck in int8: both backbones
+/// (ResNet-18's BasicBlocks §14/§16, ResNet-50's Bottlenecks §21).
 pub const fn int8_image(cfg: &ModelConfig) -> bool {
-    matches!(cfg.image.backbone, crate::stages::image::Backbone::ResNet18)
+    matches!(
+        cfg.image.backbone,
+        crate::stages::image::Backbone::ResNet18 | crate::stages::image::Backbone::ResNet50
+    )
 }
 
 /// True for the MFA layers an int8 blob of `cfg` stores in int8: every MFA layer but the two

@@ -29,6 +29,7 @@
 //! (4 × 12) is cropped to the neck size (4 × 11); the reference's `torch.cat` would fail there,
 //! so this is an engine rule for such reduced configurations only (exact for 256 × 704).
 
+mod bottleneck_i8;
 pub mod resize;
 
 use crate::arena::{cast, cast_mut, Arena};
@@ -44,6 +45,7 @@ use crate::quant::QParams;
 use crate::stages::head::{add_name, layer_name};
 use crate::weights::manifest::LayerId;
 use crate::weights::ModelWeights;
+use bottleneck_i8::{bottleneck_i8, BlockAt};
 use resize::{resize_rgb8, Resize, ResizeBuffers};
 
 /// ResNet variant of the image backbone.
@@ -452,10 +454,13 @@ pub fn run(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena, obs: &mut dyn
                 Backbone::ResNet50 => {
                     let t1 = sub(t, mid * hw.0 * hw.1)?;
                     w.layer(id(0))?.run_conv(x, hw.0, hw.1, Activation::Relu, t1, hw)?;
+                    observe(cfg, obs, id(0), false, t1);
                     let t2 = sub(u, mid * out_hw.0 * out_hw.1)?;
                     w.layer(id(1))?.run_conv(t1, hw.0, hw.1, Activation::Relu, t2, out_hw)?;
+                    observe(cfg, obs, id(1), false, t2);
                     let y = sub(t, out_len)?;
                     w.layer(id(2))?.run_conv(t2, out_hw.0, out_hw.1, Activation::None, y, out_hw)?;
+                    observe(cfg, obs, id(2), false, y);
                     y
                 }
             };
@@ -501,9 +506,6 @@ pub fn run(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena, obs: &mut dyn
 /// `act_a` the block input, `act_b` conv1's output, `act_c` the accumulators, `act_d` the
 /// downsample (after a downsampled block the roles of `act_a` and `act_d` swap).
 pub fn run_i8(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena, obs: &mut dyn Observer) -> Result<()> {
-    if cfg.image.backbone != Backbone::ResNet18 {
-        return Err(Error::BlobPrecision);
-    }
     let (ih, iw) = (cfg.image_h, cfg.image_w);
     let stem_out = stem_hw(cfg);
     let pooled = pool_hw(cfg);
@@ -533,6 +535,12 @@ pub fn run_i8(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena, obs: &mut 
     let mut hw = pooled;
     for (l, &n_blocks) in cfg.image.backbone.blocks().iter().enumerate() {
         for b in 0..n_blocks {
+            if cfg.image.backbone == Backbone::ResNet50 {
+                let at = BlockAt { layer: l, block: b, in_hw: hw, input_zero_point: x_zp };
+                x_zp = bottleneck_i8(cfg, w, arena, obs, &mut ids, at)?;
+                hw = layer_hw(cfg, l);
+                continue;
+            }
             let cin = if b == 0 { layer_in(cfg, l) } else { layer_out(cfg, l) };
             let out_hw = layer_hw(cfg, l);
             let id = |conv: u8| LayerId::ImgBlock { layer: l as u8, block: b as u8, conv };
