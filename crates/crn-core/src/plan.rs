@@ -910,9 +910,9 @@ pub const F32_MFA_TILE_BUFFERS: [BufferId; 10] = [
     BufferId::MfaProjT,
 ];
 
-/// The image backbone's buffers that hold one int8 value per element in an int8 model of a
-/// ResNet-18 configuration (`stages::image::run_i8`); `image.act_c` holds the i32 accumulators
-/// of each block's last conv there.
+/// The image backbone's buffers that hold one int8 value per element in an int8 model
+/// (`stages::image::run_i8`, both backbones); `image.act_c` holds the i32 accumulators of each
+/// block's last conv there.
 pub const INT8_IMAGE_BUFFERS: [BufferId; 4] =
     [BufferId::ImgStem, BufferId::ImgA, BufferId::ImgB, BufferId::ImgD];
 
@@ -949,7 +949,7 @@ pub const INT8_RVT_BUFFERS: [BufferId; 2] = [BufferId::RvtIn, BufferId::RvtTmp];
 ///   (`docs/int8-contract.md` §14); DepthNet's ([`INT8_CAMERA_BUFFERS`]) i8 and `camera.act_c`
 ///   i32 (§17); the exact-mode feature ring, the streaming output ring and the temporal
 ///   stack are i8 (§9, §14); a
-///   ResNet-18 image backbone's activations ([`INT8_IMAGE_BUFFERS`]) are i8 and `image.act_c`
+///   image backbone's activations ([`INT8_IMAGE_BUFFERS`]) are i8 and `image.act_c`
 ///   i32; RVT's ViewAggregation activations ([`INT8_RVT_BUFFERS`]) are i8, `rvt.agg_tmp` from
 ///   `RvtBuild` (§20); every other buffer as in f32 (those stages run f16 in an int8 model,
 ///   their values in f32 slots);

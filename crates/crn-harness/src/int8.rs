@@ -10,7 +10,7 @@
 //!   engine's zero-point chain check holds. The four neck branches, concatenated into the shared
 //!   conv's input, keep their own scales with one zero point: the shared conv's input scale is
 //!   the largest, and the other branches' scale ratios are folded into its weights.
-//! - Each BasicBlock's conv2 is fused with its residual sum (§16): its accumulators and the
+//! - Each BasicBlock's conv2 (a Bottleneck's conv3, §21) is fused with its residual sum (§16): its accumulators and the
 //!   identity go to the block output in one rounding, [`residual_multipliers`] stored as
 //!   `<conv2>.add` with the output parameters `<conv2>.add.output`.
 
@@ -33,7 +33,7 @@ use std::collections::BTreeMap;
 /// Calibration key of the neck's concatenated output (the union of the four branches).
 const NECK_UNION: &str = "(neck union)";
 /// Calibration key of the image neck's concatenated output (`camera.neck` as the union of the
-/// four branch ranges; DepthNet's reduce_conv input in a ResNet-18 configuration).
+/// four branch ranges; DepthNet's reduce_conv input, both backbones).
 const IMAGE_NECK_UNION: &str = "(image neck union)";
 
 /// Options of [`convert_int8`].

@@ -170,8 +170,8 @@ pub fn run_i8(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena, obs: &mut 
 /// layers of the blob), each branch's slice of `camera.neck` is quantized with that branch's
 /// output parameters, which gives back its int8 values exactly (the slice holds their grid
 /// values); the branches must share the reduce_conv's input zero point ([`Error::QuantChain`]),
-/// and the converter folded their scale ratios into the reduce_conv's weights. Otherwise (an
-/// f16 neck, ResNet-50) the whole tensor is quantized with the reduce_conv's input parameters.
+/// and the converter folded their scale ratios into the reduce_conv's weights. Otherwise (a
+/// blob with a float neck) the whole tensor is quantized with the reduce_conv's input parameters.
 fn quantize_neck(
     cfg: &ModelConfig,
     w: &ModelWeights,

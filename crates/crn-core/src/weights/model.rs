@@ -502,8 +502,8 @@ pub const fn int8_mfa_layer(cfg: &ModelConfig, id: LayerId) -> bool {
         )
 }
 
-/// True for the layers an int8 blob of `cfg` stores in int8: the image backbone and neck of a
-/// ResNet-18 configuration (`Img*`), DepthNet (every `Depth*` layer, §17), MFA of a dense
+/// True for the layers an int8 blob of `cfg` stores in int8: the image backbone and neck
+/// (`Img*`, both backbones, [`int8_image`]), DepthNet (every `Depth*` layer, §17), MFA of a dense
 /// configuration ([`int8_mfa_layer`], §18), the radar stream ([`int8_radar_layer`], §19),
 /// temporal fusion's reduce_conv and the BEV trunk, neck and CenterHead (every `Head*` layer)
 /// and RVT's ViewAggregation (§20, every configuration: its inputs come from the int8 DepthNet);
@@ -595,8 +595,8 @@ fn residual<'a>(blob: &Blob<'a>, spec: &super::manifest::LayerSpec) -> Result<(R
 
 /// True for the int8 layers whose i32 accumulators are not requantized to int8: the
 /// real-output layers ([`real_output_layer`], `docs/int8-contract.md` §15) and the last conv of
-/// each BasicBlock of the head trunk, the image backbone and DepthNet (fused with the residual
-/// sum, §16).
+/// each BasicBlock of the head trunk, the image backbone and DepthNet, and conv3 of each
+/// Bottleneck of a ResNet-50 backbone (fused with the residual sum, §16, §21).
 pub const fn acc_output_layer(cfg: &ModelConfig, id: LayerId) -> bool {
     match id {
         LayerId::HeadTaskOut { .. }
