@@ -282,6 +282,7 @@ fn int8_r50_plan_puts_the_image_activations_in_i8() {
         bytes(&crn_core::config::CRN_R50, Precision::Int8),
     ];
     println!("arena bytes {got:?}");
-    // tiny int8, tiny f32, tiny-r50 f32, crn-r50 f32 (as before), tiny-r50 int8, crn-r50 int8.
+    // tiny int8, tiny f32, tiny-r50 f32, crn-r50 f32 (as before the int8 Bottleneck), tiny-r50
+    // int8, crn-r50 int8 (before, with the image buffers f32: 0.73 MiB and 77.41 MiB).
     assert_eq!(got, [528_064, 1_739_584, 1_739_584, 164_821_888, 560_320, 55_215_488]);
 }
