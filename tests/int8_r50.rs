@@ -42,6 +42,7 @@ fn int8_blob() -> &'static [u8] {
 #[derive(Default)]
 struct Codes {
     int8: BTreeMap<String, (Vec<i8>, QParams)>,
+    f32: BTreeMap<String, Vec<f32>>,
     neck: Vec<f32>,
 }
 
@@ -54,6 +55,9 @@ impl Observer for Codes {
     fn wants_layers(&self) -> bool {
         true
     }
+    fn layer_output(&mut self, name: &str, data: &[f32]) {
+        self.f32.entry(name.to_string()).or_default().extend_from_slice(data);
+    }
     fn layer_output_i8(&mut self, name: &str, data: &[i8], q: QParams) {
         self.int8.entry(name.to_string()).or_insert_with(|| (Vec::new(), q)).0.extend_from_slice(data);
     }
@@ -63,7 +67,8 @@ impl Observer for Codes {
 fn run_image(blob: &[u8], seed: u64) -> crn_core::Result<Codes> {
     let cfg = &TINY_R50;
     let aligned = checkpoint::AlignedBlob::new(blob);
-    let mut arena = crn_harness::aligned::AlignedBuf::zeroed(plan_for(cfg, Precision::Int8).arena_bytes);
+    // The f32 plan is the largest of the three precisions.
+    let mut arena = crn_harness::aligned::AlignedBuf::zeroed(plan_for(cfg, Precision::F32).arena_bytes);
     let mut e = Engine::new(cfg, aligned.as_bytes(), arena.as_bytes_mut())?;
     let images = normalised_images(cfg, seed);
     let mut c = Codes::default();
@@ -122,6 +127,42 @@ fn int8_r50_image_stream_against_f32() {
             }
         }
     }
+}
+
+/// Layer by layer (printed): each int8 Bottleneck output against the f32 model's on the same
+/// images, the error accumulated up to it; the last block of each layer and the neck within
+/// the measured values with margin.
+#[test]
+fn int8_r50_layer_by_layer_against_f32() {
+    let cfg = &TINY_R50;
+    let reference = run_image(f32_blob(), 0).expect("f32 image stage");
+    let got = run_image(int8_blob(), 0).expect("int8 image stage");
+    let rel = |name: &str| {
+        let (q, p) = &got.int8[name];
+        let x: Vec<f32> = q.iter().map(|&v| p.dequantize(v) as f32).collect();
+        compare_tensor(&reference.f32[name], &x, None).expect("compare").rel_l2
+    };
+    let mut last = Vec::new();
+    for (l, &n) in cfg.image.backbone.blocks().iter().enumerate() {
+        for b in 0..n as u8 {
+            let row: Vec<String> =
+                (0..2u8).map(|c| format!("{:.3e}", rel(&layer_name(cfg, block(l as u8, b, c))))).collect();
+            let sum = rel(&add_name(cfg, block(l as u8, b, 2)));
+            println!("layer{}.{b}: conv1 {} conv2 {} sum {sum:.3e}", l + 1, row[0], row[1]);
+            if b as usize + 1 == n {
+                last.push(sum);
+            }
+        }
+    }
+    let neck = compare_tensor(&reference.neck, &got.neck, None).expect("compare").rel_l2;
+    println!("camera.neck {neck:.3e}");
+    // Relative L2 measured at the layer outputs 4.036e-2, 5.051e-2, 5.058e-2, 4.190e-2 and at
+    // camera.neck 4.859e-2 (on these synthetic normalised images, which the calibration scenes'
+    // raw images do not resemble: twice the neck's error on the sequence's images, 2.17e-2).
+    for (l, (&e, bound)) in last.iter().zip([5.3e-2, 6.6e-2, 6.6e-2, 5.5e-2]).enumerate() {
+        assert!(e < bound && e > 1e-3, "layer{} output: {e:.3e}", l + 1);
+    }
+    assert!(neck < 6.3e-2 && neck > 1e-3, "{neck:.3e}");
 }
 
 /// conv3 of a Bottleneck fused with its residual sum (§16, §21), evaluated here from the blob's
