@@ -132,18 +132,19 @@ fn tiny_r18_neck_matches_reference() {
     check_neck(&s, &normalised_images(&TINY, 21));
 }
 
-/// TINY with a ResNet-50 (Bottleneck) backbone of base width 8: C2..C5 = 32, 64, 128, 256.
-const TINY_R50: ModelConfig = ModelConfig {
-    name: "tiny-r50",
+/// TINY with a ResNet-50 (Bottleneck) backbone of base width 8: C2..C5 = 32, 64, 128, 256
+/// (narrower than `config::TINY_R50`, which keeps TINY's width).
+const TINY_R50_W8: ModelConfig = ModelConfig {
+    name: "tiny-r50-w8",
     image: ImageConfig { backbone: Backbone::ResNet50, base_width: 8, neck_branch_channels: 8, ..TINY.image },
     ..TINY
 };
 
 #[test]
 fn tiny_r50_neck_matches_reference() {
-    assert!(TINY_R50.check().is_ok());
-    let s = Setup::new(&TINY_R50, 22);
-    check_neck(&s, &normalised_images(&TINY_R50, 22));
+    assert!(TINY_R50_W8.check().is_ok());
+    let s = Setup::new(&TINY_R50_W8, 22);
+    check_neck(&s, &normalised_images(&TINY_R50_W8, 22));
 }
 
 #[test]
