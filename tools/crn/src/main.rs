@@ -282,7 +282,12 @@ type Res<T> = Result<T, String>;
 fn config_by_name(name: &str) -> Res<&'static ModelConfig> {
     config::by_name(name).ok_or_else(|| {
         let names: Vec<_> = config::ALL_CONFIGS.iter().map(|c| c.name).collect();
-        format!("unknown configuration {name:?}; known: {}", names.join(", "))
+        let tests: Vec<_> = config::TEST_CONFIGS.iter().map(|c| c.name).collect();
+        format!(
+            "unknown configuration {name:?}; known: {} (test configurations: {})",
+            names.join(", "),
+            tests.join(", ")
+        )
     })
 }
 
