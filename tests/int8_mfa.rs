@@ -1,7 +1,8 @@
 //! The int8 MFA (`docs/int8-contract.md` §18) against the f32 MFA on the same `pool.bev`: the
 //! issue's cosine target at `mfa.out`, the integer grid of its output, repeatability, what
 //! calibration records, blob consistency (`Error::QuantChain`), corrupted blobs, the int8 plan's
-//! MFA buffers, and sparse MFA staying f16 in an int8 model.
+//! MFA buffers; the sparse int8 MFA (§18.1) against the f32 sparse MFA, an independent integer
+//! evaluation and its blob errors.
 
 use crn_core::config::{ModelConfig, TINY, TINY_SPARSE};
 use crn_core::pipeline::{Engine, FrameInputs, Observer, Stage, StageRange, TensorData, TensorName};
@@ -248,39 +249,219 @@ fn int8_plan_shrinks_the_mfa_buffers() {
         assert!(q.arena_bytes < f.arena_bytes, "{}: {} vs {}", cfg.name, q.arena_bytes, f.arena_bytes);
         println!("{}: arena f32 {} int8 {}", cfg.name, f.arena_bytes, q.arena_bytes);
     }
-    // Sparse keeps its f32 MFA buffers (sparse MFA runs f16 in an int8 model).
-    let s = plan_for(&TINY_SPARSE, Precision::Int8);
-    for id in [BufferId::MfaZ, BufferId::MfaOut] {
-        assert_eq!(s.get(id).spec, plan(&TINY_SPARSE).get(id).spec);
+    // Sparse (§18.1): the Z block cache and mfa.out are i8, the tile buffers and the block
+    // scratch empty, the top-k list and slot map as in f32.
+    for cfg in [&TINY_SPARSE, &crn_core::config::CRN_R18_ONE_CAMERA_SPARSE] {
+        let (f, s) = (plan(cfg), plan_for(cfg, Precision::Int8));
+        for id in [BufferId::MfaZ, BufferId::MfaOut] {
+            assert_eq!(f.get(id).spec.bytes(), 4 * s.get(id).spec.bytes(), "{}", f.get(id).spec.name);
+            assert!(s.get(id).spec.bytes() > 0);
+        }
+        for id in [BufferId::MfaZBlock, BufferId::MfaTileX, BufferId::MfaProjT, BufferId::MfaValueImg] {
+            assert_eq!(s.get(id).spec.bytes(), 0, "{}", s.get(id).spec.name);
+        }
+        for id in [BufferId::MfaTopK, BufferId::MfaZSlot] {
+            assert_eq!(s.get(id).spec, f.get(id).spec);
+        }
+        println!("{}: arena f32 {} int8 {}", cfg.name, f.arena_bytes, s.arena_bytes);
     }
 }
 
-/// Sparse MFA stays f16 inside an int8 model (mixed precision, §18): its layers are f16 in the
-/// blob and it runs, close to the f32 sparse MFA.
+/// `pool.bev` and `pool.confidence` of each frame of the f32 run of seed 0.
+fn bevs_and_confidence(cfg: &ModelConfig, f32_blob: &[u8], frames: usize) -> Vec<(Vec<f32>, Vec<f32>)> {
+    let run = SequenceRun { seed: 0, frames, images: true, to: Stage::Mfa };
+    let out = run_sequence(cfg, f32_blob, &run, |_| {}).expect("run");
+    out.iter().map(|f| (f.tensors["pool.bev"].clone(), f.tensors["pool.confidence"].clone())).collect()
+}
+
+/// Sparse MFA alone on each (`pool.bev`, `pool.confidence`): one `mfa.out` per frame.
+fn sparse_alone(
+    cfg: &ModelConfig,
+    blob: &[u8],
+    frames: &[(Vec<f32>, Vec<f32>)],
+) -> crn_core::Result<Vec<Vec<f32>>> {
+    let mut arena = AlignedBuf::zeroed(plan(cfg).arena_bytes);
+    let blob = AlignedBuf::new(blob);
+    let mut e = Engine::new(cfg, blob.as_bytes(), arena.as_bytes_mut())?;
+    let range = StageRange::new(Stage::Mfa, Stage::Mfa)?;
+    let mut out = MfaOut(Vec::new());
+    for (b, c) in frames {
+        let inputs = FrameInputs { pool_bev: Some(b), pool_confidence: Some(c), ..FrameInputs::default() };
+        e.run(&inputs, range, &mut out)?;
+    }
+    Ok(out.0)
+}
+
+/// The selected cells of `conf` (the engine's rule, `stages::mfa::select_top_k`).
+fn selected(cfg: &ModelConfig, conf: &[f32]) -> Vec<u32> {
+    let mut top = vec![0u32; cfg.mfa_queries()];
+    crn_core::stages::mfa::select_top_k(conf, &mut top).unwrap();
+    top
+}
+
+/// Sparse MFA in an int8 model (§18.1): every MFA layer but the embeddings is int8 in the blob,
+/// and the int8 sparse MFA alone on the f32 run's `pool.bev` / `pool.confidence` (so both select
+/// the same queries) is close to the f32 sparse MFA, on its grid, zero at the cells not selected.
 #[test]
-fn sparse_mfa_stays_f16_in_an_int8_model() {
+fn sparse_int8_mfa_alone_is_close_to_the_f32_sparse_mfa() {
     let cfg = &TINY_SPARSE;
     let (a, q) = (f32_blob(cfg), int8_blob(cfg));
     let aligned = checkpoint::AlignedBlob::new(&q);
     let blob = blob::Blob::parse(aligned.as_bytes(), cfg).unwrap();
     assert_eq!(blob.precision(), Precision::Int8);
     let proj = name(cfg, LayerId::MfaInputProj);
-    assert_eq!(blob.find(&format!("{proj}.weight")).map(|e| e.dtype), Some(DType::F16));
-    let run = SequenceRun { seed: 0, frames: 2, images: true, to: Stage::Mfa };
-    let (r, g) = (run_sequence(cfg, &a, &run, |_| {}).unwrap(), run_sequence(cfg, &q, &run, |_| {}).unwrap());
-    for (x, y) in r.iter().zip(&g) {
-        let c = compare_tensor(&x.tensors["mfa.out"], &y.tensors["mfa.out"], None).unwrap();
-        println!("sparse mfa.out in the int8 model: rel L2 {:.3e} cosine {:.6}", c.rel_l2, c.cosine);
-        // End to end from the images: the int8 backbone's error moves some of the top-k
-        // selection (measured cosine 0.9958).
-        assert!(c.cosine > 0.99, "{c:?}");
+    assert_eq!(blob.find(&format!("{proj}.weight")).map(|e| e.dtype), Some(DType::I8));
+    // §18.1: the value projections have no requantization and no output grid.
+    let v = name(cfg, LayerId::MfaValueImg { l: 0 });
+    assert!(blob.find(&format!("{v}.requant")).is_none() && blob.find(&format!("{v}.output")).is_none());
+    // The int8 model stores supplied inputs as f16 (as its f16 pool would): both runs get the
+    // f16 values, so near-ties of pool.confidence select the same cells in both.
+    let f16 = |v: &Vec<f32>| v.iter().map(|&x| half::f16::from_f32(x).to_f32()).collect::<Vec<f32>>();
+    let frames: Vec<_> = bevs_and_confidence(cfg, &a, 3).iter().map(|(b, c)| (f16(b), f16(c))).collect();
+    let (reference, got) = (sparse_alone(cfg, &a, &frames).unwrap(), sparse_alone(cfg, &q, &frames).unwrap());
+    let last = LayerId::MfaNorm2 { l: (cfg.mfa_layers - 1) as u8 };
+    let grid = blob.qparams(&format!("{}.output", name(cfg, last))).unwrap();
+    let cells = cfg.bev_cells();
+    let mut worst = (1.0f64, 0.0f64);
+    for (f, ((r, g), (_, conf))) in reference.iter().zip(&got).zip(&frames).enumerate() {
+        let c = compare_tensor(r, g, Some(f64::from(grid.scale))).unwrap();
+        let h = c.lsb.as_ref().unwrap();
+        println!(
+            "frame {f}: sparse mfa.out rel L2 {:.3e} cosine {:.6} max abs {:.3e}, LSB {:?} max {}",
+            c.rel_l2, c.cosine, c.max_abs, h.bins, h.max_lsb
+        );
+        worst = (worst.0.min(c.cosine), worst.1.max(c.rel_l2));
+        // Measured (3 frames of seed 0): cosine 0.999420–0.999446, rel L2 3.33e-2–3.41e-2,
+        // largest error 8 LSB (dense int8 MFA on `tiny`: 0.9984, 5.6 %, 27 LSB).
+        assert!(c.cosine >= 0.999, "frame {f}: {c:?}");
+        assert!(c.rel_l2 > 1e-2 && c.rel_l2 < 4.5e-2, "frame {f}: {c:?}");
+        assert!(h.max_lsb <= 12, "frame {f}: {c:?}");
+        let sel = selected(cfg, conf);
+        let mut is_sel = vec![false; cells];
+        for &s in &sel {
+            is_sel[s as usize] = true;
+        }
+        for (k, (&gv, &rv)) in g.iter().zip(r).enumerate() {
+            if !is_sel[k % cells] {
+                assert_eq!((gv.to_bits(), rv.to_bits()), (0, 0), "cell {} not selected", k % cells);
+            }
+            let code = (gv / grid.scale).round() as i32 + grid.zero_point;
+            assert!((-128..=127).contains(&code));
+            assert_eq!(((code - grid.zero_point) as f32 * grid.scale).to_bits(), gv.to_bits(), "{gv}");
+        }
     }
-    // A dense int8 blob is not a sparse one: loading it for the sparse configuration (same
-    // fingerprint) is a typed error, not a panic.
+    println!("worst frame cosine {:.6}, rel L2 {:.3e}", worst.0, worst.1);
+    assert_eq!(sparse_alone(cfg, &q, &frames).unwrap(), got);
+    // A dense int8 blob is not a sparse one (same fingerprint): a typed error, not a panic.
     let dense = int8_blob(&TINY);
     let mut arena = AlignedBuf::zeroed(plan(cfg).arena_bytes);
     let dense = AlignedBuf::new(&dense);
-    assert!(Engine::new(cfg, dense.as_bytes(), arena.as_bytes_mut()).is_err());
+    assert!(matches!(
+        Engine::new(cfg, dense.as_bytes(), arena.as_bytes_mut()).err(),
+        Some(crn_core::Error::WeightShape | crn_core::Error::WeightMissing)
+    ));
+}
+
+/// The int8 sparse MFA equals an independent integer evaluation of §18.1 (reference module
+/// below: Z recomputed per cell without a cache, `S`, `β` and `P` in i128, the residual
+/// rounding written out) byte for byte at a few selected queries, on the scene's `pool.bev`
+/// with NaN, ±huge and empty cells, and with a `mfa.z` cache too small for the frame (flushes).
+#[test]
+fn sparse_int8_mfa_equals_an_independent_integer_evaluation() {
+    let cfg = &TINY_SPARSE;
+    let (a, q) = (f32_blob(cfg), int8_blob(cfg));
+    let mut frames = bevs_and_confidence(cfg, &a, 1);
+    let cells = cfg.bev_cells();
+    let sel = selected(cfg, &frames[0].1);
+    let (b, _) = &mut frames[0];
+    b[sel[0] as usize] = f32::NAN;
+    b[cells + sel[1] as usize] = 1e9;
+    b[3 * cells + sel[2] as usize] = -1e9;
+    for ch in 0..cfg.bev_channels() {
+        b[ch * cells + sel[3] as usize] = 0.0;
+    }
+    let got = sparse_alone(cfg, &q, &frames).unwrap();
+    let aligned = checkpoint::AlignedBlob::new(&q);
+    let blob = blob::Blob::parse(aligned.as_bytes(), cfg).unwrap();
+    let model =
+        reference::Model { blob: &blob, cfg: *cfg, rule: crn_core::quant::RoundingRule::SingleRoundHalfUp };
+    let stored: Vec<f32> = frames[0].0.iter().map(|&v| half::f16::from_f32(v).to_f32()).collect();
+    let n = sel.len();
+    let queries: Vec<usize> = [0, 1, 2, 3, 4, n / 2, n - 2, n - 1].iter().map(|&k| sel[k] as usize).collect();
+    let want = model.run_sparse(&stored, &queries);
+    let last = blob
+        .qparams(&format!("{}.output", name(cfg, LayerId::MfaNorm2 { l: cfg.mfa_layers as u8 - 1 })))
+        .unwrap();
+    let mut diff = 0;
+    for (&qc, w) in queries.iter().zip(&want) {
+        for (ch, &code) in w.iter().enumerate() {
+            let g = got[0][ch * cells + qc];
+            let wv = (code as i32 - last.zero_point) as f32 * last.scale;
+            if g.to_bits() != wv.to_bits() {
+                println!("cell {qc} ch {ch}: engine {g} reference {wv}");
+                diff += 1;
+            }
+        }
+    }
+    assert_eq!(diff, 0, "{diff} values differ");
+}
+
+/// Zero points, multipliers and shifts of the sparse blob are checked (`QuantChain`,
+/// `RequantInvalid`), tables renamed or cut are `WeightMissing` / `WeightShape`, and random
+/// bytes in the MFA tensors never panic.
+#[test]
+fn sparse_int8_mfa_blob_errors_are_typed() {
+    let cfg = &TINY_SPARSE;
+    let good = int8_blob(cfg);
+    let frames = vec![(synthetic_bev(cfg), (0..cfg.bev_cells()).map(|i| (i % 7) as f32).collect::<Vec<_>>())];
+    sparse_alone(cfg, &good, &frames).expect("the converter's blob runs");
+    let aligned = checkpoint::AlignedBlob::new(&good);
+    let parsed = blob::Blob::parse(aligned.as_bytes(), cfg).unwrap();
+    let zp = |n: &str| parsed.qparams(n).unwrap().zero_point;
+    let other = |z: i32| if z == 0 { 1 } else { 0 };
+    for id in [
+        LayerId::MfaOffsets { l: 1 },
+        LayerId::MfaAttnWeights { l: 0 },
+        LayerId::MfaInputProj,
+        LayerId::MfaValuePts { l: 1 },
+        LayerId::MfaValueImg { l: 0 },
+        LayerId::MfaFfn1 { l: 0 },
+        LayerId::MfaNorm1 { l: 1 },
+    ] {
+        let input = format!("{}.input", name(cfg, id));
+        let bad = crn_tests::patched_zero_point(&good, &input, other(zp(&input)));
+        assert_eq!(sparse_alone(cfg, &bad, &frames).err(), Some(crn_core::Error::QuantChain), "{input}");
+    }
+    let add = format!("{}.add", name(cfg, LayerId::MfaNorm1 { l: 0 }));
+    let at = crn_tests::blob_entry(&good, &add).at;
+    // (t, A_x, z_Z, z_x, z_y, A_img.., A_rad..): t > 62, A_x < 0, a negative row multiplier.
+    for (k, v) in [(0usize, 63), (0, -1), (1, -5), (5 + 3, -1), (5 + cfg.mfa_embed + 1, i32::MIN)] {
+        let bad = crn_tests::patched_i32(&good, at + 4 * k, v);
+        assert_eq!(
+            sparse_alone(cfg, &bad, &frames).err(),
+            Some(crn_core::Error::Quant(crn_core::quant::QuantError::RequantInvalid)),
+            "entry {k} = {v}"
+        );
+    }
+    for k in [2usize, 3, 4] {
+        let old = i32::from_le_bytes(good[at + 4 * k..at + 4 * k + 4].try_into().unwrap());
+        let bad = crn_tests::patched_i32(&good, at + 4 * k, old + 1);
+        assert_eq!(sparse_alone(cfg, &bad, &frames).err(), Some(crn_core::Error::QuantChain), "entry {k}");
+    }
+    for suffix in [".add", ".table"] {
+        let n = format!("{}{suffix}", name(cfg, LayerId::MfaNorm1 { l: 0 }));
+        let bad = crn_tests::renamed_entry(&good, &n);
+        assert_eq!(sparse_alone(cfg, &bad, &frames).err(), Some(crn_core::Error::WeightMissing), "{n}");
+    }
+    let regions: Vec<_> = crn_tests::blob_regions(&good)
+        .into_iter()
+        .filter(|r| r.name.starts_with("model.fuser.") && r.dtype != DType::F16 as u8)
+        .collect();
+    assert!(regions.len() > 60, "{}", regions.len());
+    let (_, err) = crn_tests::corrupt_and_run(&good, &regions, 150, 0x9e37_79b9_7f4a_7c15, |bad| {
+        sparse_alone(cfg, bad, &frames).is_ok()
+    });
+    assert!(err > 4, "corruption should often be caught ({err})");
 }
 
 /// An independent integer evaluation of the int8 MFA written from `docs/int8-contract.md` §18
@@ -388,6 +569,140 @@ mod reference {
             let sum: u64 = e.iter().sum();
             let r = (1u64 << 53) / sum;
             e.iter().map(|&v| (v * r + (1 << 37)) >> 38).collect()
+        }
+
+        /// Z of cell `q`: §18 step 1 on its own (no cache).
+        fn z_cell(&self, bev: &[f32], q: usize) -> Vec<i8> {
+            let (c, cells) = (self.cfg.context_channels, self.cfg.bev_cells());
+            let mut z = Vec::new();
+            for (m, id) in [LayerId::MfaNormImg, LayerId::MfaNormPts].into_iter().enumerate() {
+                let s = self.q(id, ".input").scale as f64;
+                let v: Vec<i64> = (0..c)
+                    .map(|ch| {
+                        let f = bev[(m * c + ch) * cells + q] as f64;
+                        if f.is_nan() {
+                            0
+                        } else {
+                            (f / s + 0.5).floor().clamp(-32767.0, 32767.0) as i64
+                        }
+                    })
+                    .collect();
+                z.extend(self.layer_norm(id, &v));
+            }
+            z
+        }
+
+        /// §18.1 for the queries at `cells` (the final int8 codes of each), written from the
+        /// contract: per head and modality `S[c] = Σ_k a_k·Σ_corners w·(Z − z_Z)`,
+        /// `β = Σ_k a_k·mass_k`, `P[o] = b[o]·β + Σ_c W[o][c]·S[c]` (i128), then
+        /// `⌊(P_img·A_img[o] + P_rad·A_rad[o] + dx·A_x·2^31 + 2^(t+30)) / 2^(t+31)⌋`.
+        pub fn run_sparse(&self, bev: &[f32], cells: &[usize]) -> Vec<Vec<i8>> {
+            let cfg = &self.cfg;
+            let (c, e, heads, kp) = (cfg.context_channels, cfg.mfa_embed, cfg.mfa_heads, cfg.mfa_points);
+            let (bx, by, hd, mk) =
+                (cfg.bev_x as i64, cfg.bev_y as i64, cfg.mfa_head_dim(), 2 * cfg.mfa_points);
+            let zz = self.q(LayerId::MfaNormImg, ".output").zero_point as i64;
+            let mut out = Vec::new();
+            for &q in cells {
+                let mut x = self.linear(LayerId::MfaInputProj, &self.z_cell(bev, q), false, &[]);
+                let (i, j) = ((q / cfg.bev_x) as i64, (q % cfg.bev_x) as i64);
+                for l in 0..cfg.mfa_layers as u8 {
+                    let ids = [LayerId::MfaValueImg { l }, LayerId::MfaValuePts { l }];
+                    let (off_id, att_id) = (LayerId::MfaOffsets { l }, LayerId::MfaAttnWeights { l });
+                    let exp =
+                        self.i32(att_id, ".table")[(cfg.bev_x + cfg.bev_y) * cfg.mfa_logits()..].to_vec();
+                    let add1 = self.i32(LayerId::MfaNorm1 { l }, ".add");
+                    let add2 = self.i32(LayerId::MfaNorm2 { l }, ".add");
+                    let zx = self.q(off_id, ".input").zero_point as i64;
+                    let zl = self.q(att_id, ".output").zero_point;
+                    let off: Vec<i64> = self
+                        .acc(off_id, &x, &self.pos(off_id, i as usize, j as usize))
+                        .iter()
+                        .zip(&self.rq(off_id))
+                        .map(|(&a, &r)| requantize(a, r, self.rule) as i64)
+                        .collect();
+                    let logits: Vec<i8> = self
+                        .acc(att_id, &x, &self.pos(att_id, i as usize, j as usize))
+                        .iter()
+                        .zip(&self.rq(att_id))
+                        .map(|(&a, &r)| {
+                            (requantize(a, r, self.rule) as i64 + zl as i64).clamp(-128, 127) as i8
+                        })
+                        .collect();
+                    let mut y = vec![0i64; e];
+                    for h in 0..heads {
+                        let a = Self::softmax(&exp, &logits[h * mk..(h + 1) * mk]);
+                        let mut p = [vec![0i128; hd], vec![0i128; hd]];
+                        for m in 0..2 {
+                            let (mut sum, mut beta) = (vec![0i128; c], 0i128);
+                            for k in 0..kp {
+                                let pt = m * kp + k;
+                                let o = 2 * (h * mk + pt);
+                                let (wq, hq) = (256 * j + off[o], 256 * i + off[o + 1]);
+                                if !(hq > -256 && wq > -256 && hq < 256 * by && wq < 256 * bx) {
+                                    continue;
+                                }
+                                let (r0, c0, lh, lw) = (
+                                    hq.div_euclid(256),
+                                    wq.div_euclid(256),
+                                    hq.rem_euclid(256),
+                                    wq.rem_euclid(256),
+                                );
+                                for (r, cc, wt) in [
+                                    (r0, c0, (256 - lh) * (256 - lw)),
+                                    (r0, c0 + 1, (256 - lh) * lw),
+                                    (r0 + 1, c0, lh * (256 - lw)),
+                                    (r0 + 1, c0 + 1, lh * lw),
+                                ] {
+                                    if r >= 0 && cc >= 0 && r < by && cc < bx {
+                                        let zc = self.z_cell(bev, (r * bx + cc) as usize);
+                                        for ch in 0..c {
+                                            let d = zc[m * c + ch] as i64 - zz;
+                                            sum[ch] += (a[pt] as i64 * wt * d) as i128;
+                                        }
+                                        beta += (a[pt] as i64 * wt) as i128;
+                                    }
+                                }
+                            }
+                            let w = self.blob.find(&self.name(ids[m], ".weight")).unwrap().data;
+                            let bias = self.i32(ids[m], ".bias");
+                            for oo in 0..hd {
+                                let o = h * hd + oo;
+                                let mut acc = bias[o] as i128 * beta;
+                                for ch in 0..c {
+                                    acc += (w[o * c + ch] as i8 as i128) * sum[ch];
+                                }
+                                p[m][oo] = acc;
+                            }
+                        }
+                        let t = add1[0] as u32 + 31;
+                        for oo in 0..hd {
+                            let o = h * hd + oo;
+                            let dx = x[o] as i128 - zx as i128;
+                            let r = p[0][oo] * add1[5 + o] as i128
+                                + p[1][oo] * add1[5 + e + o] as i128
+                                + dx * add1[1] as i128 * (1i128 << 31);
+                            y[o] = ((r + (1i128 << (t - 1))) >> t).clamp(-32767, 32767) as i64;
+                        }
+                    }
+                    let x1 = self.layer_norm(LayerId::MfaNorm1 { l }, &y);
+                    let hid = self.linear(LayerId::MfaFfn1 { l }, &x1, true, &[]);
+                    let f = self.linear(LayerId::MfaFfn2 { l }, &hid, false, &[]);
+                    let y2: Vec<i64> = x1
+                        .iter()
+                        .zip(&f)
+                        .map(|(&a, &b)| {
+                            let r = (a as i64 - add2[3] as i64) * add2[1] as i64
+                                + (b as i64 - add2[4] as i64) * add2[2] as i64;
+                            let r = if add2[0] == 0 { r } else { (r + (1i64 << (add2[0] - 1))) >> add2[0] };
+                            r.clamp(-32767, 32767)
+                        })
+                        .collect();
+                    x = self.layer_norm(LayerId::MfaNorm2 { l }, &y2);
+                }
+                out.push(x);
+            }
+            out
         }
 
         /// mfa.out (feature-major f32 grid values) for `bev`.

@@ -890,13 +890,13 @@ pub const INT8_HEAD_BUFFERS: [BufferId; 7] = [
 /// Dense MFA's buffers that hold one int8 value per element in an int8 model
 /// (`stages::mfa_i8`, `docs/int8-contract.md` §18): Z and the two value maps, cell-major, and
 /// `mfa.out`, the query state, which ends on the temporal stack's grid (observers receive its
-/// codes with their parameters, [`crate::pipeline::TensorData`]). Sparse MFA runs f16 in an
-/// int8 model and keeps its f32 buffers.
+/// codes with their parameters, [`crate::pipeline::TensorData`]). Sparse int8 MFA (§18.1)
+/// uses the same: `mfa.z` is its i8 block cache, the value maps are empty.
 pub const INT8_MFA_BUFFERS: [BufferId; 4] =
     [BufferId::MfaZ, BufferId::MfaValueImg, BufferId::MfaValueRad, BufferId::MfaOut];
 
-/// The f32 MFA tile buffers, empty in the int8 plan of a dense configuration (the int8 MFA
-/// runs one query at a time on stack arrays).
+/// The f32 MFA tile buffers, empty in the int8 plan (the int8 MFA, dense or sparse, runs one
+/// query at a time on stack arrays; `mfa.z_block` is empty there too).
 pub const F32_MFA_TILE_BUFFERS: [BufferId; 10] = [
     BufferId::MfaTileIn,
     BufferId::MfaTileX,
@@ -986,18 +986,19 @@ pub const fn buffers_for(cfg: &ModelConfig, precision: Precision) -> [BufferSpec
                 i += 1;
             }
             specs[BufferId::RvtTmp as usize].first = Step::RvtBuild;
-            if !cfg.mfa_sparse() {
-                let mut i = 0;
-                while i < INT8_MFA_BUFFERS.len() {
-                    specs[INT8_MFA_BUFFERS[i] as usize].dtype = DType::I8;
-                    i += 1;
-                }
-                let mut i = 0;
-                while i < F32_MFA_TILE_BUFFERS.len() {
-                    specs[F32_MFA_TILE_BUFFERS[i] as usize].shape = [0, 1, 1, 1];
-                    i += 1;
-                }
+            // Dense (§18) and sparse (§18.1) int8 MFA: i8 Z (sparse: the block cache), value
+            // maps (empty when sparse) and `mfa.out`; one query at a time on stack arrays.
+            i = 0;
+            while i < INT8_MFA_BUFFERS.len() {
+                specs[INT8_MFA_BUFFERS[i] as usize].dtype = DType::I8;
+                i += 1;
             }
+            i = 0;
+            while i < F32_MFA_TILE_BUFFERS.len() {
+                specs[F32_MFA_TILE_BUFFERS[i] as usize].shape = [0, 1, 1, 1];
+                i += 1;
+            }
+            specs[BufferId::MfaZBlock as usize].shape = [0, 1, 1, 1];
             if crate::weights::model::int8_image(cfg) {
                 let mut i = 0;
                 while i < INT8_IMAGE_BUFFERS.len() {

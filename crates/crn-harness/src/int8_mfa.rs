@@ -9,6 +9,7 @@ use crn_core::quant::tables::{layer_norm_affine, layer_norm_eps_q, ExpTable};
 use crn_core::quant::{QParams, Requant, WeightScales};
 use crn_core::stages::mfa::input_name;
 use crn_core::stages::mfa_i8::attn_residual_multipliers;
+use crn_core::stages::mfa_sparse_i8::sparse_attn_multipliers;
 use crn_core::weights::blob::{DType, Quant};
 use crn_core::weights::manifest::{layer_spec, LayerId, LayerKind, MFA_LN_EPS};
 use crn_core::ModelConfig;
@@ -87,6 +88,21 @@ pub fn symmetric_i16(q: QParams) -> Result<QParams, crn_core::quant::QuantError>
     QParams::new((lo.abs().max(hi.abs()) / 32767.0) as f32, 0)
 }
 
+/// Per output row `o`: `s_w[o] = max|w[o]| / 127` (1 for an all-zero row), §14.
+fn row_scales(weight: &[f32], n_in: usize) -> Vec<f32> {
+    weight
+        .chunks_exact(n_in.max(1))
+        .map(|row| {
+            let m = row.iter().fold(0f32, |m, v| m.max(v.abs()));
+            if m > 0.0 {
+                m / 127.0
+            } else {
+                1.0
+            }
+        })
+        .collect()
+}
+
 fn round_i32(v: f64) -> i32 {
     (v + 0.5).floor().clamp(i32::MIN as f64, i32::MAX as f64) as i32
 }
@@ -125,6 +141,27 @@ pub fn write_layer(
             }
             push_i32(w, &format!("{n}.table"), &table)?;
             match id {
+                LayerId::MfaNorm1 { l } if cfg.mfa_sparse() => {
+                    // §18.1: (t, A_x, z_Z, z_x, 0, A_img[E], A_rad[E]).
+                    let z = get(Z_UNION)?;
+                    let x = get(&query_key(cfg, l))?;
+                    let rows = [LayerId::MfaValueImg { l }, LayerId::MfaValuePts { l }].map(|v| {
+                        let spec = layer_spec(cfg, v);
+                        tensor(".weight", spec.name.as_str()).map(|t| row_scales(&t.data, spec.in_ch))
+                    });
+                    let [ri, rr] = rows;
+                    let (ri, rr) = (ri?, rr?);
+                    let e = cfg.mfa_embed;
+                    let mut a = vec![0i32; 2 * e];
+                    let (t, ax) =
+                        sparse_attn_multipliers(z.scale, [&ri, &rr], x.scale, input.scale, |m, o, v| {
+                            a[m * e + o] = v
+                        })
+                        .map_err(err)?;
+                    let mut add = vec![t as i32, ax, z.zero_point, x.zero_point, input.zero_point];
+                    add.extend_from_slice(&a);
+                    push_i32(w, &format!("{n}.add"), &add)?;
+                }
                 LayerId::MfaNorm1 { l } => {
                     let vi = get(&output_key(cfg, LayerId::MfaValueImg { l }))?;
                     let vr = get(&output_key(cfg, LayerId::MfaValuePts { l }))?;
@@ -165,25 +202,17 @@ pub fn write_layer(
         LayerKind::Linear => {
             let (n_in, n_out) = (spec.in_ch, spec.out_ch);
             let offsets = matches!(id, LayerId::MfaOffsets { .. });
-            let scales: Vec<f32> = weight
-                .data
-                .chunks_exact(n_in)
-                .map(|row| {
-                    let m = row.iter().fold(0f32, |m, v| m.max(v.abs()));
-                    if m > 0.0 {
-                        m / 127.0
-                    } else {
-                        1.0
-                    }
-                })
-                .collect();
+            let scales = row_scales(&weight.data, n_in);
+            // §18.1: a sparse value projection has no requantization and no output grid.
+            let value =
+                cfg.mfa_sparse() && matches!(id, LayerId::MfaValueImg { .. } | LayerId::MfaValuePts { .. });
             let ws = WeightScales { scales: &scales };
             let wq: Vec<u8> =
                 weight.data.iter().enumerate().map(|(i, &v)| ws.quantize(i / n_in, v) as u8).collect();
             let bq: Vec<i32> = bias.data.iter().enumerate().map(|(o, &b)| ws.bias(o, b, input)).collect();
-            let output = if offsets { None } else { Some(get(&output_key(cfg, id))?) };
+            let output = if offsets || value { None } else { Some(get(&output_key(cfg, id))?) };
             let mut rq = Vec::with_capacity(2 * n_out);
-            for (o, &sw) in scales.iter().enumerate() {
+            for (o, &sw) in scales.iter().enumerate().filter(|_| !value) {
                 let r = match output {
                     Some(out) => ws.requant(o, input, out),
                     // Q.8 cells: one output unit is 1/256 cell.
@@ -201,8 +230,10 @@ pub fn write_layer(
                 wq,
             )
             .map_err(|e| e.to_string())?;
-            w.push(&format!("{n}.requant"), DType::I32, &[n_out, 2], Quant::None, i32_bytes(&rq))
-                .map_err(|e| e.to_string())?;
+            if !value {
+                w.push(&format!("{n}.requant"), DType::I32, &[n_out, 2], Quant::None, i32_bytes(&rq))
+                    .map_err(|e| e.to_string())?;
+            }
             w.push(&format!("{n}.bias"), DType::I32, &[n_out], Quant::None, i32_bytes(&bq))
                 .map_err(|e| e.to_string())?;
             if offsets || matches!(id, LayerId::MfaAttnWeights { .. }) {

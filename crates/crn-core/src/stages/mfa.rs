@@ -128,6 +128,10 @@ pub fn run_with_bev(
     check_config(cfg)?;
     *diag = MfaDiag::default();
     if crate::stages::mfa_i8::is_int8(w) {
+        if let Some(b) = bev {
+            check_len(cfg.bev_channels() * cfg.bev_cells(), b.len())?;
+        }
+        // Dense §18 or, for a sparse configuration, §18.1 (`stages::mfa_sparse_i8`).
         return crate::stages::mfa_i8::run(cfg, w, arena, bev, diag);
     }
     if cfg.mfa_sparse() {
@@ -167,6 +171,18 @@ fn run_sparse(
 ) -> Result<()> {
     select(cfg, arena)?;
     normalize(cfg, w, arena)?;
+    if obs.wants_layers() {
+        // The same calibration keys as dense: both halves of the whole `pool.bev`.
+        let [bev_b] = arena.views([BufferId::Bev])?;
+        let own: &[f32] = cast_mut(bev_b)?;
+        let bev = ext.unwrap_or(own);
+        let half = cfg.context_channels * cfg.bev_cells();
+        check_len(2 * half, bev.len())?;
+        let (img, rad) = bev.split_at(half);
+        obs.layer_output(&input_name(cfg, LayerId::MfaNormImg), img);
+        obs.layer_output(&input_name(cfg, LayerId::MfaNormPts), rad);
+        observe_z(cfg, w, arena, ext, obs)?;
+    }
     let mut zs = ZState { used: 0, cap: cap.min(mfa_z_slots(cfg)), flushes: 0, ln_cells: 0 };
     if eager {
         let mut lz = LazyZ::new(cfg, w, arena, &mut zs, ext)?;
@@ -185,6 +201,40 @@ fn run_sparse(
     }
     diag.ln_cells = zs.ln_cells;
     diag.z_flushes = zs.flushes;
+    Ok(())
+}
+
+/// Sparse calibration: Z of every cell (any cell may be sampled), block by block in
+/// `MfaZBlock`, handed to the observer under the dense keys (the input LayerNorms' names).
+fn observe_z(
+    cfg: &ModelConfig,
+    w: &ModelWeights,
+    arena: &mut Arena,
+    ext: Option<&[f32]>,
+    obs: &mut dyn Observer,
+) -> Result<()> {
+    let (c, cells) = (cfg.context_channels, cfg.bev_cells());
+    let c2 = 2 * c;
+    let ln_img = w.layer(LayerId::MfaNormImg)?;
+    let ln_rad = w.layer(LayerId::MfaNormPts)?;
+    let [bev_b, block_b] = arena.views([BufferId::Bev, BufferId::MfaZBlock])?;
+    let own: &[f32] = cast_mut(bev_b)?;
+    let bev = ext.unwrap_or(own);
+    let block: &mut [f32] = cast_mut(block_b)?;
+    check_len((c2 + 2) * MFA_Z_BLOCK, block.len())?;
+    let (tin, stats) = block.split_at_mut(c2 * MFA_Z_BLOCK);
+    let mut start = 0;
+    while start < cells {
+        let n = (cells - start).min(MFA_Z_BLOCK);
+        let t = tin.get_mut(..c2 * n).ok_or(Error::ShapeMismatch { expected: c2 * n, got: 0 })?;
+        gather_columns(bev, cells, c2, n, |k| start + k, t)?;
+        let (img, rad) = t.split_at_mut(c * n);
+        ln_img.layer_norm_cols(img, n, MFA_LN_EPS, stats)?;
+        ln_rad.layer_norm_cols(rad, n, MFA_LN_EPS, stats)?;
+        observe(cfg, obs, LayerId::MfaNormImg, img);
+        observe(cfg, obs, LayerId::MfaNormPts, rad);
+        start += n;
+    }
     Ok(())
 }
 
@@ -631,6 +681,8 @@ fn sparse_tile(
         }
         let tx = cast_mut::<f32>(tile_x)?.get_mut(..e * n).ok_or(short)?;
         proj.linear_cols(tin, n, Activation::None, tx)?;
+        // q0 at the selected cells (dense: at every cell).
+        observe(cfg, obs, LayerId::MfaInputProj, tx);
     }
     for l in 0..cfg.mfa_layers {
         layer_tile(cfg, w, l, arena, list, Some(&mut *zs), ext, diag, &mut *obs)?;

@@ -57,7 +57,8 @@ pub const FFN_ADD_LEN: usize = 6;
 /// Largest shift `t` of the fused attention residual (the total shift is `t + 31`).
 pub const ATTN_SHIFT_MAX: u32 = 62;
 
-/// True when `w` holds MFA in int8 (an int8 blob of a dense configuration).
+/// True when `w` holds MFA in int8 (an int8 blob, dense or sparse configuration: `mfa.out` is
+/// then int8 codes on [`output_q`]'s grid).
 pub fn is_int8(w: &ModelWeights) -> bool {
     w.layer(LayerId::MfaInputProj).is_ok_and(|l| l.q.is_some())
 }
@@ -109,17 +110,17 @@ pub fn ffn_residual(p: &AddI8, a: i8, b: i8) -> i16 {
 }
 
 /// One int8 LayerNorm of the blob, ready to run: `E`, the affine with β widened to i64.
-struct Ln<'a> {
+pub(crate) struct Ln<'a> {
     eps: u64,
-    gamma: &'a [i32],
+    pub(crate) gamma: &'a [i32],
     beta: [i64; MAX_WIDTH],
     frac: u32,
-    input: QParams,
-    output: QParams,
+    pub(crate) input: QParams,
+    pub(crate) output: QParams,
 }
 
 impl<'a> Ln<'a> {
-    fn new(l: &LayerW<'a>) -> Result<Self> {
+    pub(crate) fn new(l: &LayerW<'a>) -> Result<Self> {
         let q = l.q.ok_or(Error::BlobPrecision)?;
         let c = l.out_ch;
         if c == 0 || c > MAX_WIDTH {
@@ -145,7 +146,7 @@ impl<'a> Ln<'a> {
     }
 
     /// The LayerNorm of one position (16-bit input grid).
-    fn run(&self, x: &[i16], out: &mut [i8]) -> Result<()> {
+    pub(crate) fn run(&self, x: &[i16], out: &mut [i8]) -> Result<()> {
         let c = self.gamma.len();
         let affine = LayerNormAffine {
             gamma: self.gamma,
@@ -168,7 +169,7 @@ pub fn quantize_i16(x: f32, scale: f32) -> i16 {
 }
 
 /// An int8 linear layer ready to run on many vectors: its (M, shift) pairs checked once.
-struct LinQ<'a, const N: usize> {
+pub(crate) struct LinQ<'a, const N: usize> {
     l: LayerW<'a>,
     p: LinearI8,
     rq: [Requant; N],
@@ -176,7 +177,7 @@ struct LinQ<'a, const N: usize> {
 
 impl<'a, const N: usize> LinQ<'a, N> {
     /// `zx` must be the layer's input zero point; at most `N` outputs.
-    fn new(l: &LayerW<'a>, zx: i32, act: Activation) -> Result<Self> {
+    pub(crate) fn new(l: &LayerW<'a>, zx: i32, act: Activation) -> Result<Self> {
         let q = l.q.ok_or(Error::BlobPrecision)?;
         if q.input.zero_point != zx {
             return Err(Error::QuantChain);
@@ -195,7 +196,7 @@ impl<'a, const N: usize> LinQ<'a, N> {
     }
 
     /// `y = requant(W·(x − z_x) + b)` ([`linear_i8`]).
-    fn run(&self, x: &[i8], y: &mut [i8]) -> Result<()> {
+    pub(crate) fn run(&self, x: &[i8], y: &mut [i8]) -> Result<()> {
         let q = self.l.q.as_ref().ok_or(Error::BlobPrecision)?;
         let rq = self.rq.get(..self.l.out_ch).ok_or(Error::WeightShape)?;
         Ok(linear_i8(&self.p, x, q.weight, q.bias, rq, y)?)
@@ -205,14 +206,14 @@ impl<'a, const N: usize> LinQ<'a, N> {
 /// A linear layer of the query with the positional embedding folded into accumulator tables
 /// (sampling offsets, attention logits): `<layer>.table` starts with `pos_col[X][out]`, then
 /// `pos_row[Y][out]`.
-struct PosLinear<'a> {
+pub(crate) struct PosLinear<'a> {
     l: LayerW<'a>,
     pos: &'a [i32],
     rq: [Requant; MAX_OFFSETS],
 }
 
 impl<'a> PosLinear<'a> {
-    fn new(cfg: &ModelConfig, l: &LayerW<'a>, zx: i32) -> Result<Self> {
+    pub(crate) fn new(cfg: &ModelConfig, l: &LayerW<'a>, zx: i32) -> Result<Self> {
         let q = l.q.ok_or(Error::BlobPrecision)?;
         if q.input.zero_point != zx {
             return Err(Error::QuantChain);
@@ -240,7 +241,7 @@ impl<'a> PosLinear<'a> {
     }
 
     /// The requantized outputs `f(o, requantize(acc[o]))` for the query at row `i`, column `j`.
-    fn run(
+    pub(crate) fn run(
         &self,
         cfg: &ModelConfig,
         x: &[i8],
@@ -268,7 +269,7 @@ impl<'a> PosLinear<'a> {
 }
 
 /// The exp table of an attention-logit layer: the 256 entries after its positional tables.
-fn exp_table(cfg: &ModelConfig, l: &LayerW) -> Result<ExpTable> {
+pub(crate) fn exp_table(cfg: &ModelConfig, l: &LayerW) -> Result<ExpTable> {
     let q = l.int8()?;
     let start = (cfg.bev_x + cfg.bev_y) * l.out_ch;
     check_len(start + 256, q.table.len())?;
@@ -285,7 +286,7 @@ fn exp_table(cfg: &ModelConfig, l: &LayerW) -> Result<ExpTable> {
     Ok(ExpTable { entries })
 }
 
-fn check_config(cfg: &ModelConfig) -> Result<()> {
+pub(crate) fn check_config(cfg: &ModelConfig) -> Result<()> {
     let c = cfg.context_channels;
     let e = cfg.mfa_embed;
     let bad = |expected: usize, got: usize| Err(Error::ShapeMismatch { expected, got });
@@ -318,8 +319,7 @@ pub fn run(
     cfg.check()?;
     check_config(cfg)?;
     if cfg.mfa_sparse() {
-        // An int8 MFA blob is converted for a dense configuration (§18).
-        return Err(Error::BlobPrecision);
+        return crate::stages::mfa_sparse_i8::run(cfg, w, arena, bev, diag);
     }
     *diag = MfaDiag::default();
     let zx = normalize(cfg, w, arena, bev)?;

@@ -9,6 +9,7 @@ pub mod head;
 pub mod image;
 pub mod mfa;
 pub mod mfa_i8;
+pub mod mfa_sparse_i8;
 pub mod pool;
 pub mod radar;
 pub mod rvt;

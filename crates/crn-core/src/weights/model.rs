@@ -480,23 +480,22 @@ pub const fn int8_image(cfg: &ModelConfig) -> bool {
 
 /// True for the MFA layers an int8 blob of `cfg` stores in int8: every MFA layer but the two
 /// positional embeddings (folded into the offsets' and logits' tables, stored f16) in a dense
-/// configuration; sparse MFA stays f16 in an int8 model (`docs/int8-contract.md` §18).
-pub const fn int8_mfa_layer(cfg: &ModelConfig, id: LayerId) -> bool {
-    !cfg.mfa_sparse()
-        && matches!(
-            id,
-            LayerId::MfaNormImg
-                | LayerId::MfaNormPts
-                | LayerId::MfaInputProj
-                | LayerId::MfaOffsets { .. }
-                | LayerId::MfaAttnWeights { .. }
-                | LayerId::MfaValueImg { .. }
-                | LayerId::MfaValuePts { .. }
-                | LayerId::MfaFfn1 { .. }
-                | LayerId::MfaFfn2 { .. }
-                | LayerId::MfaNorm1 { .. }
-                | LayerId::MfaNorm2 { .. }
-        )
+/// configuration, dense or sparse (`docs/int8-contract.md` §18, §18.1).
+pub const fn int8_mfa_layer(_cfg: &ModelConfig, id: LayerId) -> bool {
+    matches!(
+        id,
+        LayerId::MfaNormImg
+            | LayerId::MfaNormPts
+            | LayerId::MfaInputProj
+            | LayerId::MfaOffsets { .. }
+            | LayerId::MfaAttnWeights { .. }
+            | LayerId::MfaValueImg { .. }
+            | LayerId::MfaValuePts { .. }
+            | LayerId::MfaFfn1 { .. }
+            | LayerId::MfaFfn2 { .. }
+            | LayerId::MfaNorm1 { .. }
+            | LayerId::MfaNorm2 { .. }
+    )
 }
 
 /// True for the layers an int8 blob of `cfg` stores in int8: the image backbone and neck of a
@@ -628,6 +627,9 @@ fn mfa_layer_q<'a>(
         match spec.kind {
             LayerKind::LayerNorm => {
                 let add_len = match id {
+                    LayerId::MfaNorm1 { .. } if cfg.mfa_sparse() => {
+                        crate::stages::mfa_sparse_i8::sparse_add_len(cfg.mfa_embed)
+                    }
                     LayerId::MfaNorm1 { .. } => ATTN_ADD_LEN,
                     LayerId::MfaNorm2 { .. } => FFN_ADD_LEN,
                     _ => 0,
@@ -640,6 +642,10 @@ fn mfa_layer_q<'a>(
                 let (shape, rank) = spec.weight_shape();
                 let shape = shape.get(..rank).ok_or(Error::WeightShape)?;
                 let offsets = matches!(id, LayerId::MfaOffsets { .. });
+                // §18.1: a sparse value projection is applied to sums of Z samples in wide
+                // integers; it has no requantization and no output grid.
+                let value = cfg.mfa_sparse()
+                    && matches!(id, LayerId::MfaValueImg { .. } | LayerId::MfaValuePts { .. });
                 let tbl = match id {
                     LayerId::MfaOffsets { .. } => table(blob, pos)?,
                     LayerId::MfaAttnWeights { .. } => table(blob, pos + 256)?,
@@ -648,8 +654,8 @@ fn mfa_layer_q<'a>(
                 (
                     blob.i8(&tensor_name(spec, ".weight")?, shape)?,
                     blob.i32(&tensor_name(spec, ".bias")?, &[spec.out_ch])?,
-                    blob.i32(&tensor_name(spec, ".requant")?, &[spec.out_ch, 2])?,
-                    if offsets { None } else { Some(blob.qparams(&tensor_name(spec, ".output")?)?) },
+                    if value { &[] } else { blob.i32(&tensor_name(spec, ".requant")?, &[spec.out_ch, 2])? },
+                    if offsets || value { None } else { Some(blob.qparams(&tensor_name(spec, ".output")?)?) },
                     tbl,
                     &[],
                 )
