@@ -365,7 +365,7 @@ fn sparse_int8_mfa_alone_is_close_to_the_f32_sparse_mfa() {
 /// The int8 sparse MFA equals an independent integer evaluation of §18.1 (reference module
 /// below: Z recomputed per cell without a cache, `S`, `β` and `P` in i128, the residual
 /// rounding written out) byte for byte at a few selected queries, on the scene's `pool.bev`
-/// with NaN, ±huge and empty cells, and with a `mfa.z` cache too small for the frame (flushes).
+/// with NaN, ±huge and empty cells.
 #[test]
 fn sparse_int8_mfa_equals_an_independent_integer_evaluation() {
     let cfg = &TINY_SPARSE;
@@ -404,6 +404,50 @@ fn sparse_int8_mfa_equals_an_independent_integer_evaluation() {
         }
     }
     assert_eq!(diff, 0, "{diff} values differ");
+}
+
+/// The lazy `mfa.z` cache changes cost, never values (§18.1 point 2): the int8 sparse MFA with
+/// a cache of 4 or 5 blocks (flushing many times a frame) gives the bytes of the plan's cache
+/// (every block of `tiny-sparse`, no flush), and a 1-block cache is a typed error or the same
+/// bytes, never a panic.
+#[test]
+fn sparse_int8_z_cache_flushes_keep_the_bytes() {
+    use crn_core::arena::Arena;
+    use crn_core::stages::mfa::MfaDiag;
+    use crn_core::stages::mfa_sparse_i8::run_with_z_slots;
+    use crn_core::weights::ModelWeights;
+    let cfg = &TINY_SPARSE;
+    let (a, q) = (f32_blob(cfg), int8_blob(cfg));
+    let frames = bevs_and_confidence(cfg, &a, 1);
+    let (bev, conf) = &frames[0];
+    let aligned = checkpoint::AlignedBlob::new(&q);
+    let parsed = blob::Blob::parse(aligned.as_bytes(), cfg).unwrap();
+    let w = ModelWeights::from_blob(cfg, &parsed).unwrap();
+    let run = |slots: usize| -> crn_core::Result<(Vec<u8>, MfaDiag)> {
+        let p = plan_for(cfg, Precision::Int8);
+        let mut bytes = AlignedBuf::zeroed(p.arena_bytes);
+        let mut arena = Arena::new(bytes.as_bytes_mut(), p)?;
+        arena.f32(BufferId::PoolConfidence)?.copy_from_slice(conf);
+        let mut diag = MfaDiag::default();
+        run_with_z_slots(cfg, &w, &mut arena, Some(bev), &mut diag, slots)?;
+        let [out] = arena.views([BufferId::MfaOut])?;
+        Ok((out.to_vec(), diag))
+    };
+    let (full, d) = run(usize::MAX).unwrap();
+    println!("plan cache: {d:?}");
+    assert_eq!(d.z_flushes, 0);
+    assert_eq!(d.queries as usize, cfg.mfa_queries());
+    for slots in [4, 5] {
+        let (got, ds) = run(slots).unwrap();
+        println!("{slots} slots: {ds:?}");
+        assert!(ds.z_flushes > 10 && ds.ln_cells > d.ln_cells, "{ds:?}");
+        assert_eq!((ds.samples, ds.off_map), (d.samples, d.off_map));
+        assert!(got == full, "{slots} slots: other bytes");
+    }
+    match run(1) {
+        Ok((got, _)) => assert!(got == full),
+        Err(e) => assert!(matches!(e, crn_core::Error::ShapeMismatch { .. }), "{e:?}"),
+    }
 }
 
 /// Zero points, multipliers and shifts of the sparse blob are checked (`QuantChain`,

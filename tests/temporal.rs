@@ -301,9 +301,9 @@ fn with_a_static_ego_both_modes_agree() {
 }
 
 /// Runs an int8 model of `cfg` over `seq` from the neck (camera → temporal), returning each
-/// frame's `temporal.bev`. Dense: the accessor `Engine::mfa_out` (read from the i8 stack after
-/// the temporal stage) gives the current frame's observed `mfa.out` (the int8 MFA's codes are
-/// the stack's); sparse: the f16 `mfa.out` on the stack's grid.
+/// frame's `temporal.bev`. The accessor `Engine::mfa_out` (read from the i8 stack after the
+/// temporal stage) gives the current frame's observed `mfa.out`: the int8 MFA's codes, dense
+/// (§18) or sparse (§18.1), are the stack's.
 fn run_int8(cfg: &ModelConfig, blob: &AlignedBuf, seq: &[SequenceFrame]) -> Vec<Vec<f32>> {
     let mut arena = AlignedBuf::zeroed(
         crn_core::plan::plan_for(cfg, crn_core::weights::blob::Precision::Int8).arena_bytes,
@@ -316,13 +316,7 @@ fn run_int8(cfg: &ModelConfig, blob: &AlignedBuf, seq: &[SequenceFrame]) -> Vec<
             let mut c = Collect { cfg: *cfg, tensors: BTreeMap::new() };
             engine.run(&inputs, StageRange::WITH_TEMPORAL, &mut c).expect("int8 run");
             let after: Vec<f32> = engine.mfa_out().unwrap().iter().collect();
-            let stack_q = crn_core::stages::temporal::stack_q(engine.weights()).unwrap().unwrap();
-            let want: Vec<f32> = if cfg.mfa_sparse() {
-                let q: Vec<i8> = c.get(T::MfaOut).iter().map(|&x| stack_q.quantize(x)).collect();
-                TensorData::I8(&q, stack_q).iter().collect()
-            } else {
-                c.get(T::MfaOut).to_vec()
-            };
+            let want: Vec<f32> = c.get(T::MfaOut).to_vec();
             // (not assert_eq!: a failure would print two whole BEV maps)
             let same =
                 after.len() == want.len() && after.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits());
@@ -365,8 +359,9 @@ fn int8_exact_mode_repools_the_ring_like_the_current_frame() {
             println!("{} int8 exact frame {i}: cosine {:.6} rel_l2 {:.3e}", cfg.name, c.cosine, c.rel_l2);
             // Sparse: cells near the k-th confidence are selected by one model only. Measured
             // with the int8 radar stream (int8-contract §19, whose occupancy feeds the radar
-            // confidence) and RVT (§20): sparse 0.960606–0.976639 over the 6 frames, **below
-            // the 0.99 target** (0.9969 with the f16 radar stream and RVT; the
+            // confidence) and RVT (§20) and the int8 sparse MFA (§18.1): sparse
+            // 0.960301–0.976388 over the 6 frames (0.960606–0.976639 with the f16 sparse MFA),
+            // **below the 0.99 target** (0.9969 with the f16 radar stream and RVT; the
             // occupancy's relative L2 grew from 3.5e-4 to 1.2e-2, so more cells near the k-th
             // confidence swap); this pins the miss. Dense, with MFA, the radar stream and RVT
             // int8 too: 0.995740–0.996056 (0.99821 with the f16 radar stream and RVT).

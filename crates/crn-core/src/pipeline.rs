@@ -1026,7 +1026,7 @@ impl<'w, 'a> Engine<'w, 'a> {
     /// `mfa.out` of the last run that included MFA (the current frame's, also after an
     /// exact-mode temporal stage, which reruns MFA for past frames: then read from the stack's
     /// first entry). int8 codes with their parameters when the int8 MFA produced it, or when
-    /// read from an int8 model's stack (a sparse MFA's f16 output is there on the stack's grid,
+    /// read from an int8 model's stack (the int8 MFA's codes, dense or sparse, are the stack's,
     /// `docs/int8-contract.md` §14).
     pub fn mfa_out(&mut self) -> Result<TensorData<'_>> {
         let len = TensorName::MfaOut.len(&self.cfg);

@@ -318,7 +318,7 @@ pub fn fidelity_report(
             "; int8 stages: image backbone and neck, DepthNet, radar stream, RVT, BEV pooling, MFA, temporal fusion, head (the others run f16, docs/int8-contract.md §14)"
         }
         (crate::fidelity::Precision::Int8, true) => {
-            "; int8 stages: image backbone and neck, DepthNet, radar stream, RVT, BEV pooling, temporal fusion, head (sparse MFA and the others run f16, docs/int8-contract.md §14, §18)"
+            "; int8 stages: image backbone and neck, DepthNet, radar stream, RVT, BEV pooling, temporal fusion, MFA (dense and sparse), head (the others run f16, docs/int8-contract.md §14, §18)"
         }
         _ => "",
     };

@@ -45,8 +45,8 @@
 //! Sparse output: zero everywhere except the selected cells, which match dense to f32
 //! rounding (tested).
 //!
-//! In an int8 blob of a dense configuration the stage runs integer-only in
-//! [`crate::stages::mfa_i8`] (`docs/int8-contract.md` §18); sparse MFA stays f16 there. For
+//! In an int8 blob the stage runs integer-only: dense in [`crate::stages::mfa_i8`]
+//! (`docs/int8-contract.md` §18), sparse in [`crate::stages::mfa_sparse_i8`] (§18.1). For
 //! int8 calibration the f32 path hands its inner tensors to [`Observer::layer_output`] (keys:
 //! the producing layer's name, [`input_name`] for a LayerNorm input).
 
@@ -114,7 +114,7 @@ pub fn run(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena, diag: &mut Mf
 /// [`run`], with sparse MFA reading `pool.bev` from `bev` (2C × Y × X, the caller's tensor) in
 /// place instead of from the arena's `Bev` buffer, so a frame started from a supplied `pool.bev`
 /// needs no copy of the map. Dense MFA (and `bev = None`) reads the arena buffer. An int8 MFA
-/// (an int8 blob of a dense configuration) runs [`crate::stages::mfa_i8::run`]. The f32 path
+/// runs [`crate::stages::mfa_i8::run`] (dense) or [`crate::stages::mfa_sparse_i8::run`]. The f32 path
 /// hands its inner tensors to [`Observer::layer_output`] when the observer asks
 /// (named by the producing layer, or [`input_name`] for a LayerNorm input).
 pub fn run_with_bev(

@@ -62,11 +62,14 @@ pub fn sparse_attn_residual(
     a_x: i32,
     t: u32,
 ) -> i16 {
-    let r = p[0].saturating_mul(a[0] as i128)
-        + p[1].saturating_mul(a[1] as i128)
-        + ((dx as i128 * a_x as i128) << 31);
-    let sh = t + 31;
-    let r = (r + (1i128 << (sh - 1))) >> sh;
+    // Saturating: out of the engine's bounds (only reachable by a direct call) the result
+    // clamps instead of wrapping.
+    let r = p[0]
+        .saturating_mul(a[0] as i128)
+        .saturating_add(p[1].saturating_mul(a[1] as i128))
+        .saturating_add((dx as i128 * a_x as i128) << 31);
+    let sh = t.min(ATTN_SHIFT_MAX) + 31;
+    let r = r.saturating_add(1i128 << (sh - 1)) >> sh;
     r.clamp(-(LN_I16_MAX as i128), LN_I16_MAX as i128) as i16
 }
 
@@ -284,6 +287,20 @@ pub fn run(
     bev: Option<&[f32]>,
     diag: &mut MfaDiag,
 ) -> Result<()> {
+    run_with_z_slots(cfg, w, arena, bev, diag, mfa_z_slots(cfg))
+}
+
+/// [`run`] with a `mfa.z` cache of `slots` blocks (at most the plan's [`mfa_z_slots`]): a
+/// smaller cache flushes more often and must give the same bytes (tests); a point whose
+/// corners need more blocks than the cache holds is [`Error::ShapeMismatch`].
+pub fn run_with_z_slots(
+    cfg: &ModelConfig,
+    w: &ModelWeights,
+    arena: &mut Arena,
+    bev: Option<&[f32]>,
+    diag: &mut MfaDiag,
+    slots: usize,
+) -> Result<()> {
     cfg.check()?;
     check_config(cfg)?;
     if !cfg.mfa_sparse() {
@@ -320,7 +337,7 @@ pub fn run(
     let slot: &mut [u32] = cast_mut(slot_b)?;
     check_len(mfa_z_blocks(cfg), slot.len())?;
     slot.fill(NO_SLOT);
-    let cap = mfa_z_slots(cfg);
+    let cap = slots.min(mfa_z_slots(cfg));
     if cap < 1 || cap * MFA_Z_BLOCK * c2 > z.len() {
         return Err(Error::ShapeMismatch { expected: cap * MFA_Z_BLOCK * c2, got: z.len() });
     }
@@ -427,12 +444,12 @@ fn attend(
                 beta += ak * taps.mass() as i64;
             }
             let (wm, bm) = (layer.vw[m], layer.vb[m]);
-            for o in h * hd..(h + 1) * hd {
+            for (o, pv) in pm.iter_mut().enumerate().take((h + 1) * hd).skip(h * hd) {
                 let wrow = wm.get(o * c..(o + 1) * c).ok_or(Error::WeightShape)?;
                 // |W·S| ≤ C·127·2^43 < 2^58 for C ≤ 128 (2C ≤ 256).
                 let dot: i64 = wrow.iter().zip(s.iter()).map(|(&wv, &sv)| wv as i64 * sv).sum();
                 let b = *bm.get(o).ok_or(Error::WeightShape)? as i128;
-                pm[o] = b * beta as i128 + dot as i128;
+                *pv = b * beta as i128 + dot as i128;
             }
         }
         for o in h * hd..(h + 1) * hd {
@@ -487,8 +504,10 @@ mod tests {
                 .unwrap();
         // Largest S: s_x/s16 = 100 → t = 24 (100·2^24 < 2^31 ≤ 100·2^25).
         assert_eq!(t, 24);
-        assert_eq!(ax, 1_677_721_600);
-        assert_eq!(got[0], (0, 0, (5.0f64 * (1u64 << 24) as f64 + 0.5).floor() as i32));
+        let exact = |s: f64| (s * (1u64 << 24) as f64 + 0.5).floor() as i32;
+        assert_eq!(ax, exact(0.1f32 as f64 / 1e-3f32 as f64));
+        assert_eq!(got[0], (0, 0, exact(0.5f64 * 0.01f32 as f64 / 1e-3f32 as f64)));
+        assert_eq!(got[2], (0, 2, exact(0.5f64 * 0.04f32 as f64 / 1e-3f32 as f64)));
         assert_eq!(got.len(), 4);
         assert!(sparse_attn_multipliers(0.0, [&rows, &rows], 0.1, 1e-3, |_, _, _| {}).is_err());
         assert!(sparse_attn_multipliers(0.5, [&[f32::NAN], &rows], 0.1, 1e-3, |_, _, _| {}).is_err());

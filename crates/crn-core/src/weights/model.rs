@@ -499,8 +499,8 @@ pub const fn int8_mfa_layer(_cfg: &ModelConfig, id: LayerId) -> bool {
 }
 
 /// True for the layers an int8 blob of `cfg` stores in int8: the image backbone and neck of a
-/// ResNet-18 configuration (`Img*`), DepthNet (every `Depth*` layer, §17), MFA of a dense
-/// configuration ([`int8_mfa_layer`], §18), the radar stream ([`int8_radar_layer`], §19),
+/// ResNet-18 configuration (`Img*`), DepthNet (every `Depth*` layer, §17), MFA
+/// ([`int8_mfa_layer`], §18, §18.1), the radar stream ([`int8_radar_layer`], §19),
 /// temporal fusion's reduce_conv and the BEV trunk, neck and CenterHead (every `Head*` layer)
 /// and RVT's ViewAggregation (§20, every configuration: its inputs come from the int8 DepthNet);
 /// the other stages of an int8 model run f16 (`docs/int8-contract.md` §14).
