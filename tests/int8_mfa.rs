@@ -111,7 +111,15 @@ fn int8_mfa_alone_meets_the_cosine_target_on_its_grid() {
 /// the blob holds every int8 MFA entry of §18 with the stated types.
 #[test]
 fn calibration_and_blob_hold_every_mfa_tensor() {
-    let cfg = &TINY;
+    for cfg in [&TINY, &TINY_SPARSE] {
+        calibration_and_blob_hold_every_mfa_tensor_of(cfg);
+    }
+}
+
+/// Dense (§18) or sparse (§18.1: the f32 sparse stage records the dense keys; value
+/// projections without `.requant` / `.output`, a longer `norm_layers1.l.add`).
+fn calibration_and_blob_hold_every_mfa_tensor_of(cfg: &ModelConfig) {
+    let sparse = cfg.mfa_sparse();
     let a = f32_blob(cfg);
     let calib = calibrate_sequence(cfg, &a, &default_calibration_run(0), None).unwrap();
     let q = int8_blob(cfg);
@@ -123,13 +131,24 @@ fn calibration_and_blob_hold_every_mfa_tensor() {
             continue;
         }
         layers += 1;
-        let offsets = matches!(id, LayerId::MfaOffsets { .. });
+        let value = matches!(id, LayerId::MfaValueImg { .. } | LayerId::MfaValuePts { .. });
+        let no_output = matches!(id, LayerId::MfaOffsets { .. }) || (sparse && value);
         let keys =
-            if offsets { vec![input_key(cfg, id)] } else { vec![input_key(cfg, id), output_key(cfg, id)] };
+            if no_output { vec![input_key(cfg, id)] } else { vec![input_key(cfg, id), output_key(cfg, id)] };
         for key in keys {
             if key != Z_UNION {
                 assert!(calib.tensors.iter().any(|t| t.name == key && t.count > 0), "{id:?}: {key}");
             }
+        }
+        if matches!(id, LayerId::MfaNormImg | LayerId::MfaNormPts) {
+            // Z's two ranges (Z_UNION is their union): every cell, dense and sparse.
+            let t = calib.tensors.iter().find(|t| t.name == name(cfg, id)).expect("Z range");
+            let frames = default_calibration_run(0).frames;
+            assert!(
+                t.count as usize >= frames * cfg.context_channels * cfg.bev_cells(),
+                "{id:?}: {}",
+                t.count
+            );
         }
         let n = name(cfg, id);
         let has = |suffix: &str| blob.find(&format!("{n}{suffix}")).map(|e| e.dtype);
@@ -145,16 +164,21 @@ fn calibration_and_blob_hold_every_mfa_tensor() {
                 );
                 let add = matches!(id, LayerId::MfaNorm1 { .. } | LayerId::MfaNorm2 { .. });
                 assert_eq!(has(".add").is_some(), add, "{n}");
+                if matches!(id, LayerId::MfaNorm1 { .. }) {
+                    let len = blob.find(&format!("{n}.add")).unwrap().data.len() / 4;
+                    assert_eq!(len, if sparse { 5 + 2 * cfg.mfa_embed } else { 8 }, "{n}");
+                }
                 // LayerNorm inputs are a symmetric 16-bit grid.
                 assert_eq!(blob.qparams(&format!("{n}.input")).unwrap().zero_point, 0);
             }
             _ => {
+                let requant = if sparse && value { None } else { Some(DType::I32) };
                 assert_eq!(
                     (has(".weight"), has(".bias"), has(".requant")),
-                    (Some(DType::I8), Some(DType::I32), Some(DType::I32))
+                    (Some(DType::I8), Some(DType::I32), requant)
                 );
                 let offsets = matches!(id, LayerId::MfaOffsets { .. });
-                assert_eq!(has(".output").is_none(), offsets, "{n}");
+                assert_eq!(has(".output").is_none(), no_output, "{n}");
                 let table = offsets || matches!(id, LayerId::MfaAttnWeights { .. });
                 assert_eq!(has(".table").is_some(), table, "{n}");
             }
@@ -640,6 +664,7 @@ mod reference {
         /// contract: per head and modality `S[c] = Σ_k a_k·Σ_corners w·(Z − z_Z)`,
         /// `β = Σ_k a_k·mass_k`, `P[o] = b[o]·β + Σ_c W[o][c]·S[c]` (i128), then
         /// `⌊(P_img·A_img[o] + P_rad·A_rad[o] + dx·A_x·2^31 + 2^(t+30)) / 2^(t+31)⌋`.
+        #[allow(clippy::needless_range_loop)] // the contract's index formulas, written out
         pub fn run_sparse(&self, bev: &[f32], cells: &[usize]) -> Vec<Vec<i8>> {
             let cfg = &self.cfg;
             let (c, e, heads, kp) = (cfg.context_channels, cfg.mfa_embed, cfg.mfa_heads, cfg.mfa_points);
