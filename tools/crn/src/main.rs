@@ -394,7 +394,7 @@ fn cmd_plan(
             )
         })
         .collect();
-    println!("arena by precision: {} (f16 values sit in f32 slots; int8: i8 and i32 buffers of the int8 stages, dense MFA's incl. mfa.out, the temporal rings and stack, docs/int8-contract.md §14)", side.join(", "));
+    println!("arena by precision: {} (f16 values sit in f32 slots; int8: i8 and i32 buffers of the int8 stages, MFA's (dense and sparse) incl. mfa.out, the temporal rings and stack, docs/int8-contract.md §14)", side.join(", "));
     Ok(())
 }
 
