@@ -386,6 +386,40 @@ fn sparse_int8_mfa_alone_is_close_to_the_f32_sparse_mfa() {
     ));
 }
 
+/// How close §18.1 is to §18: with top-k = every cell the sparse int8 MFA computes the dense
+/// one's queries, on the same grids (the f32 sparse stage then observes every cell, so the two
+/// calibrations agree), and differs only by the value maps' int8 rounding, which the sparse
+/// order never does.
+#[test]
+fn sparse_int8_mfa_with_every_cell_selected_is_near_the_dense_int8_mfa() {
+    let dense = &TINY;
+    let all = crn_core::config::with_top_k(&TINY, TINY.bev_cells());
+    let (a, qd, qs) = (f32_blob(dense), int8_blob(dense), int8_blob(&all));
+    let frames = bevs_and_confidence(dense, &a, 2);
+    let b: Vec<Vec<f32>> = frames.iter().map(|f| f.0.clone()).collect();
+    let (d, s) = (mfa_alone(dense, &qd, &b).unwrap(), sparse_alone(&all, &qs, &frames).unwrap());
+    let reference = mfa_alone(dense, &a, &b).unwrap();
+    let aligned = checkpoint::AlignedBlob::new(&qd);
+    let blob = blob::Blob::parse(aligned.as_bytes(), dense).unwrap();
+    let last = LayerId::MfaNorm2 { l: (dense.mfa_layers - 1) as u8 };
+    let grid = blob.qparams(&format!("{}.output", name(dense, last))).unwrap();
+    let aligned_s = checkpoint::AlignedBlob::new(&qs);
+    let blob_s = blob::Blob::parse(aligned_s.as_bytes(), &all).unwrap();
+    assert_eq!(blob_s.qparams(&format!("{}.output", name(&all, last))).unwrap(), grid);
+    for (f, ((dv, sv), r)) in d.iter().zip(&s).zip(&reference).enumerate() {
+        let c = compare_tensor(dv, sv, Some(f64::from(grid.scale))).unwrap();
+        let h = c.lsb.as_ref().unwrap();
+        let (cd, cs) = (compare_tensor(r, dv, None).unwrap(), compare_tensor(r, sv, None).unwrap());
+        println!(
+            "frame {f}: sparse vs dense int8 rel L2 {:.3e} cosine {:.6} LSB {:?} max {}; vs f32: dense {:.3e}, sparse {:.3e}",
+            c.rel_l2, c.cosine, h.bins, h.max_lsb, cd.rel_l2, cs.rel_l2
+        );
+        // Measured: see the printed line (contract §18.1).
+        assert!(c.cosine > 0.998 && c.rel_l2 > 0.0, "frame {f}: {c:?}");
+        assert!(cs.rel_l2 < cd.rel_l2, "frame {f}: sparse {cs:?} dense {cd:?}");
+    }
+}
+
 /// The int8 sparse MFA equals an independent integer evaluation of §18.1 (reference module
 /// below: Z recomputed per cell without a cache, `S`, `β` and `P` in i128, the residual
 /// rounding written out) byte for byte at a few selected queries, on the scene's `pool.bev`
