@@ -315,10 +315,10 @@ pub fn fidelity_report(
     };
     let mixed = match (precision, cfg.mfa_sparse()) {
         (crate::fidelity::Precision::Int8, false) => {
-            "; int8 stages: image backbone and neck, DepthNet, radar stream, RVT, BEV pooling, MFA, temporal fusion, head (the others run f16, docs/int8-contract.md §14)"
+            "; int8 stages: image backbone and neck, DepthNet, radar stream, RVT, BEV pooling, MFA, temporal fusion, head (the decoder reads the head's real outputs and runs f32, docs/int8-contract.md §14, §15)"
         }
         (crate::fidelity::Precision::Int8, true) => {
-            "; int8 stages: image backbone and neck, DepthNet, radar stream, RVT, BEV pooling, temporal fusion, head (sparse MFA and the others run f16, docs/int8-contract.md §14, §18)"
+            "; int8 stages: image backbone and neck, DepthNet, radar stream, RVT, BEV pooling, MFA, temporal fusion, head (sparse top-k MFA by §18.1; the decoder reads the head's real outputs and runs f32, docs/int8-contract.md §14, §15)"
         }
         _ => "",
     };
