@@ -679,6 +679,68 @@ mod reference {
         }
 
         /// Z of cell `q`: §18 step 1 on its own (no cache).
+        /// §8's Q.8 bilinear corners of the sample at (`wq`, `hq`) (Q.8 cells): each corner
+        /// inside the `bx`×`by` grid with its Q0.16 weight; none if the sample is a whole cell
+        /// or more outside.
+        fn corners(wq: i64, hq: i64, bx: i64, by: i64) -> Vec<(usize, i64)> {
+            if !(hq > -256 && wq > -256 && hq < 256 * by && wq < 256 * bx) {
+                return Vec::new();
+            }
+            let (r0, c0, lh, lw) =
+                (hq.div_euclid(256), wq.div_euclid(256), hq.rem_euclid(256), wq.rem_euclid(256));
+            [
+                (r0, c0, (256 - lh) * (256 - lw)),
+                (r0, c0 + 1, (256 - lh) * lw),
+                (r0 + 1, c0, lh * (256 - lw)),
+                (r0 + 1, c0 + 1, lh * lw),
+            ]
+            .into_iter()
+            .filter(|&(r, cc, _)| r >= 0 && cc >= 0 && r < by && cc < bx)
+            .map(|(r, cc, wt)| ((r * bx + cc) as usize, wt))
+            .collect()
+        }
+
+        /// Layer `l`'s requantized sampling offsets (Q.8 cells) and int8 attention logits of the
+        /// query `x` at row `i`, column `j` (positional tables folded in).
+        fn offsets_and_logits(&self, l: u8, x: &[i8], i: usize, j: usize) -> (Vec<i64>, Vec<i8>) {
+            let (off_id, att_id) = (LayerId::MfaOffsets { l }, LayerId::MfaAttnWeights { l });
+            let zl = self.q(att_id, ".output").zero_point as i64;
+            let off = self
+                .acc(off_id, x, &self.pos(off_id, i, j))
+                .iter()
+                .zip(&self.rq(off_id))
+                .map(|(&a, &r)| requantize(a, r, self.rule) as i64)
+                .collect();
+            let logits = self
+                .acc(att_id, x, &self.pos(att_id, i, j))
+                .iter()
+                .zip(&self.rq(att_id))
+                .map(|(&a, &r)| (requantize(a, r, self.rule) as i64 + zl).clamp(-128, 127) as i8)
+                .collect();
+            (off, logits)
+        }
+
+        /// The rest of layer `l` after the attention residual `y` (LN1's 16-bit grid): LN1, the
+        /// FFN, its residual add rounded once onto LN2's grid (`.add` = shift, multipliers, zero
+        /// points), LN2.
+        fn ffn_block(&self, l: u8, y: &[i64]) -> Vec<i8> {
+            let add2 = self.i32(LayerId::MfaNorm2 { l }, ".add");
+            let x1 = self.layer_norm(LayerId::MfaNorm1 { l }, y);
+            let hid = self.linear(LayerId::MfaFfn1 { l }, &x1, true, &[]);
+            let f = self.linear(LayerId::MfaFfn2 { l }, &hid, false, &[]);
+            let y2: Vec<i64> = x1
+                .iter()
+                .zip(&f)
+                .map(|(&a, &b)| {
+                    let r = (a as i64 - add2[3] as i64) * add2[1] as i64
+                        + (b as i64 - add2[4] as i64) * add2[2] as i64;
+                    let r = if add2[0] == 0 { r } else { (r + (1i64 << (add2[0] - 1))) >> add2[0] };
+                    r.clamp(-32767, 32767)
+                })
+                .collect();
+            self.layer_norm(LayerId::MfaNorm2 { l }, &y2)
+        }
+
         fn z_cell(&self, bev: &[f32], q: usize) -> Vec<i8> {
             let (c, cells) = (self.cfg.context_channels, self.cfg.bev_cells());
             let mut z = Vec::new();
@@ -720,23 +782,8 @@ mod reference {
                     let exp =
                         self.i32(att_id, ".table")[(cfg.bev_x + cfg.bev_y) * cfg.mfa_logits()..].to_vec();
                     let add1 = self.i32(LayerId::MfaNorm1 { l }, ".add");
-                    let add2 = self.i32(LayerId::MfaNorm2 { l }, ".add");
                     let zx = self.q(off_id, ".input").zero_point as i64;
-                    let zl = self.q(att_id, ".output").zero_point;
-                    let off: Vec<i64> = self
-                        .acc(off_id, &x, &self.pos(off_id, i as usize, j as usize))
-                        .iter()
-                        .zip(&self.rq(off_id))
-                        .map(|(&a, &r)| requantize(a, r, self.rule) as i64)
-                        .collect();
-                    let logits: Vec<i8> = self
-                        .acc(att_id, &x, &self.pos(att_id, i as usize, j as usize))
-                        .iter()
-                        .zip(&self.rq(att_id))
-                        .map(|(&a, &r)| {
-                            (requantize(a, r, self.rule) as i64 + zl as i64).clamp(-128, 127) as i8
-                        })
-                        .collect();
+                    let (off, logits) = self.offsets_and_logits(l, &x, i as usize, j as usize);
                     let mut y = vec![0i64; e];
                     for h in 0..heads {
                         let a = Self::softmax(&exp, &logits[h * mk..(h + 1) * mk]);
@@ -747,29 +794,13 @@ mod reference {
                                 let pt = m * kp + k;
                                 let o = 2 * (h * mk + pt);
                                 let (wq, hq) = (256 * j + off[o], 256 * i + off[o + 1]);
-                                if !(hq > -256 && wq > -256 && hq < 256 * by && wq < 256 * bx) {
-                                    continue;
-                                }
-                                let (r0, c0, lh, lw) = (
-                                    hq.div_euclid(256),
-                                    wq.div_euclid(256),
-                                    hq.rem_euclid(256),
-                                    wq.rem_euclid(256),
-                                );
-                                for (r, cc, wt) in [
-                                    (r0, c0, (256 - lh) * (256 - lw)),
-                                    (r0, c0 + 1, (256 - lh) * lw),
-                                    (r0 + 1, c0, lh * (256 - lw)),
-                                    (r0 + 1, c0 + 1, lh * lw),
-                                ] {
-                                    if r >= 0 && cc >= 0 && r < by && cc < bx {
-                                        let zc = self.z_cell(bev, (r * bx + cc) as usize);
-                                        for ch in 0..c {
-                                            let d = zc[m * c + ch] as i64 - zz;
-                                            sum[ch] += (a[pt] as i64 * wt * d) as i128;
-                                        }
-                                        beta += (a[pt] as i64 * wt) as i128;
+                                for (cell, wt) in Self::corners(wq, hq, bx, by) {
+                                    let zc = self.z_cell(bev, cell);
+                                    for ch in 0..c {
+                                        let d = zc[m * c + ch] as i64 - zz;
+                                        sum[ch] += (a[pt] as i64 * wt * d) as i128;
                                     }
+                                    beta += (a[pt] as i64 * wt) as i128;
                                 }
                             }
                             let w = self.blob.find(&self.name(ids[m], ".weight")).unwrap().data;
@@ -793,20 +824,7 @@ mod reference {
                             y[o] = ((r + (1i128 << (t - 1))) >> t).clamp(-32767, 32767) as i64;
                         }
                     }
-                    let x1 = self.layer_norm(LayerId::MfaNorm1 { l }, &y);
-                    let hid = self.linear(LayerId::MfaFfn1 { l }, &x1, true, &[]);
-                    let f = self.linear(LayerId::MfaFfn2 { l }, &hid, false, &[]);
-                    let y2: Vec<i64> = x1
-                        .iter()
-                        .zip(&f)
-                        .map(|(&a, &b)| {
-                            let r = (a as i64 - add2[3] as i64) * add2[1] as i64
-                                + (b as i64 - add2[4] as i64) * add2[2] as i64;
-                            let r = if add2[0] == 0 { r } else { (r + (1i64 << (add2[0] - 1))) >> add2[0] };
-                            r.clamp(-32767, 32767)
-                        })
-                        .collect();
-                    x = self.layer_norm(LayerId::MfaNorm2 { l }, &y2);
+                    x = self.ffn_block(l, &y);
                 }
                 out.push(x);
             }
@@ -853,29 +871,12 @@ mod reference {
                 let (off_id, att_id) = (LayerId::MfaOffsets { l }, LayerId::MfaAttnWeights { l });
                 let exp = self.i32(att_id, ".table")[(cfg.bev_x + cfg.bev_y) * cfg.mfa_logits()..].to_vec();
                 let add1 = self.i32(LayerId::MfaNorm1 { l }, ".add");
-                let add2 = self.i32(LayerId::MfaNorm2 { l }, ".add");
                 let zx = self.q(off_id, ".input").zero_point as i64;
-                let zl = self.q(att_id, ".output").zero_point;
-                let off_rq = self.rq(off_id);
-                let att_rq = self.rq(att_id);
                 let mut next = x.clone();
                 for q in 0..cells {
                     let (i, j) = ((q / cfg.bev_x) as i64, (q % cfg.bev_x) as i64);
                     let xq = &x[q];
-                    let off: Vec<i64> = self
-                        .acc(off_id, xq, &self.pos(off_id, i as usize, j as usize))
-                        .iter()
-                        .zip(&off_rq)
-                        .map(|(&a, &r)| requantize(a, r, self.rule) as i64)
-                        .collect();
-                    let logits: Vec<i8> = self
-                        .acc(att_id, xq, &self.pos(att_id, i as usize, j as usize))
-                        .iter()
-                        .zip(&att_rq)
-                        .map(|(&a, &r)| {
-                            (requantize(a, r, self.rule) as i64 + zl as i64).clamp(-128, 127) as i8
-                        })
-                        .collect();
+                    let (off, logits) = self.offsets_and_logits(l, xq, i as usize, j as usize);
                     let mut y = vec![0i64; e];
                     for h in 0..heads {
                         let a = Self::softmax(&exp, &logits[h * mk..(h + 1) * mk]);
@@ -885,27 +886,10 @@ mod reference {
                                 let p = m * kp + k;
                                 let o = 2 * (h * mk + p);
                                 let (wq, hq) = (256 * j + off[o], 256 * i + off[o + 1]);
-                                if !(hq > -256 && wq > -256 && hq < 256 * by && wq < 256 * bx) {
-                                    continue;
-                                }
-                                let (r0, c0, lh, lw) = (
-                                    hq.div_euclid(256),
-                                    wq.div_euclid(256),
-                                    hq.rem_euclid(256),
-                                    wq.rem_euclid(256),
-                                );
-                                for (r, cc, wt) in [
-                                    (r0, c0, (256 - lh) * (256 - lw)),
-                                    (r0, c0 + 1, (256 - lh) * lw),
-                                    (r0 + 1, c0, lh * (256 - lw)),
-                                    (r0 + 1, c0 + 1, lh * lw),
-                                ] {
-                                    if r >= 0 && cc >= 0 && r < by && cc < bx {
-                                        let cell = (r * bx + cc) as usize;
-                                        for ch in 0..hd {
-                                            let val = v[m][cell][h * hd + ch] as i64 - zv[m];
-                                            s[m][ch] += (a[p] as i64 * wt * val) as i128;
-                                        }
+                                for (cell, wt) in Self::corners(wq, hq, bx, by) {
+                                    for ch in 0..hd {
+                                        let val = v[m][cell][h * hd + ch] as i64 - zv[m];
+                                        s[m][ch] += (a[p] as i64 * wt * val) as i128;
                                     }
                                 }
                             }
@@ -919,20 +903,7 @@ mod reference {
                             y[h * hd + ch] = ((r + (1i128 << (t - 1))) >> t).clamp(-32767, 32767) as i64;
                         }
                     }
-                    let x1 = self.layer_norm(LayerId::MfaNorm1 { l }, &y);
-                    let hid = self.linear(LayerId::MfaFfn1 { l }, &x1, true, &[]);
-                    let f = self.linear(LayerId::MfaFfn2 { l }, &hid, false, &[]);
-                    let y2: Vec<i64> = x1
-                        .iter()
-                        .zip(&f)
-                        .map(|(&a, &b)| {
-                            let r = (a as i64 - add2[3] as i64) * add2[1] as i64
-                                + (b as i64 - add2[4] as i64) * add2[2] as i64;
-                            let r = if add2[0] == 0 { r } else { (r + (1i64 << (add2[0] - 1))) >> add2[0] };
-                            r.clamp(-32767, 32767)
-                        })
-                        .collect();
-                    next[q] = self.layer_norm(LayerId::MfaNorm2 { l }, &y2);
+                    next[q] = self.ffn_block(l, &y);
                 }
                 x = next;
             }
