@@ -470,6 +470,60 @@ impl ValueMap<'_> {
     }
 }
 
+/// Steps 3e–3g of one layer, checked once: LN1 of the attention residual, the FFN, its residual
+/// add (`<norm2>.add` = t, A, B, z_a, z_b, z_y, rounded once onto LN2's 16-bit input grid) and
+/// LN2. Dense (§18) and sparse (§18.1) MFA share it.
+pub(crate) struct FfnBlock<'a> {
+    pub(crate) ln1: Ln<'a>,
+    pub(crate) ln2: Ln<'a>,
+    ffn1: LinQ<'a, MAX_FFN>,
+    ffn2: LinQ<'a, MAX_WIDTH>,
+    add2: AddI8,
+}
+
+impl<'a> FfnBlock<'a> {
+    pub(crate) fn new(cfg: &ModelConfig, w: &'a ModelWeights, l: u8) -> Result<Self> {
+        let e = cfg.mfa_embed;
+        let ln1 = Ln::new(w.layer(LayerId::MfaNorm1 { l })?)?;
+        let ln2 = Ln::new(w.layer(LayerId::MfaNorm2 { l })?)?;
+        let ffn1_l = w.layer(LayerId::MfaFfn1 { l })?;
+        let ffn2_l = w.layer(LayerId::MfaFfn2 { l })?;
+        let ffn1 = LinQ::new(ffn1_l, ln1.output.zero_point, Activation::Relu)?;
+        let ffn2 = LinQ::new(ffn2_l, ffn1_l.output_q()?.zero_point, Activation::None)?;
+        check_len(e, ln1.gamma.len())?;
+        check_len(e, ln2.gamma.len())?;
+        let add2 = w.layer(LayerId::MfaNorm2 { l })?.int8()?.add;
+        check_len(FFN_ADD_LEN, add2.len())?;
+        let t2 = u32::try_from(add2[0]).map_err(|_| Error::Quant(QuantError::RequantInvalid))?;
+        let add2 = AddI8::new(add2[3], add2[4], add2[1], add2[2], t2, add2[5], false)?;
+        if [add2.a_zero_point, add2.b_zero_point, add2.output_zero_point]
+            != [ln1.output.zero_point, ffn2_l.output_q()?.zero_point, ln2.input.zero_point]
+        {
+            return Err(Error::QuantChain);
+        }
+        Ok(Self { ln1, ln2, ffn1, ffn2, add2 })
+    }
+
+    /// From the attention residual `y` (LN1's input grid, overwritten) to the layer's output `x`
+    /// (LN2's int8 grid); `x1`, `hidden` and `f` are scratch of E, FFN and E elements.
+    pub(crate) fn run(
+        &self,
+        y: &mut [i16],
+        x1: &mut [i8],
+        hidden: &mut [i8],
+        f: &mut [i8],
+        x: &mut [i8],
+    ) -> Result<()> {
+        self.ln1.run(y, x1)?;
+        self.ffn1.run(x1, hidden)?;
+        self.ffn2.run(hidden, f)?;
+        for ((yv, &a), &b) in y.iter_mut().zip(x1.iter()).zip(f.iter()) {
+            *yv = ffn_residual(&self.add2, a, b);
+        }
+        self.ln2.run(y, x)
+    }
+}
+
 /// Step 3: layer `l` for every query; returns the zero point of its output (LN2's).
 fn attend(
     cfg: &ModelConfig,
@@ -493,14 +547,8 @@ fn attend(
         w.layer(LayerId::MfaValueImg { l: l8 })?.output_q()?,
         w.layer(LayerId::MfaValuePts { l: l8 })?.output_q()?,
     ];
-    let ln1 = Ln::new(w.layer(LayerId::MfaNorm1 { l: l8 })?)?;
-    let ln2 = Ln::new(w.layer(LayerId::MfaNorm2 { l: l8 })?)?;
-    let ffn1_l = w.layer(LayerId::MfaFfn1 { l: l8 })?;
-    let ffn2_l = w.layer(LayerId::MfaFfn2 { l: l8 })?;
-    let ffn1 = LinQ::<MAX_FFN>::new(ffn1_l, ln1.output.zero_point, Activation::Relu)?;
-    let ffn2 = LinQ::<MAX_WIDTH>::new(ffn2_l, ffn1_l.output_q()?.zero_point, Activation::None)?;
-    check_len(e, ln1.gamma.len())?;
-    check_len(e, ln2.gamma.len())?;
+    let ffn = FfnBlock::new(cfg, w, l8)?;
+    let ln1 = &ffn.ln1;
     check_len(cfg.mfa_offsets(), off_l.l.out_ch)?;
     check_len(cfg.mfa_logits(), att_l.l.out_ch)?;
     // Fused attention residual (t, A_img, A_rad, A_x, z_img, z_rad, z_x, z_y).
@@ -513,16 +561,6 @@ fn attend(
     }
     if [add1[4], add1[5], add1[6], add1[7]]
         != [vq[0].zero_point, vq[1].zero_point, x_zp, ln1.input.zero_point]
-    {
-        return Err(Error::QuantChain);
-    }
-    // FFN residual (t, A, B, z_a, z_b, z_y).
-    let add2 = w.layer(LayerId::MfaNorm2 { l: l8 })?.int8()?.add;
-    check_len(FFN_ADD_LEN, add2.len())?;
-    let t2 = u32::try_from(add2[0]).map_err(|_| Error::Quant(QuantError::RequantInvalid))?;
-    let add2 = AddI8::new(add2[3], add2[4], add2[1], add2[2], t2, add2[5], false)?;
-    if [add2.a_zero_point, add2.b_zero_point, add2.output_zero_point]
-        != [ln1.output.zero_point, ffn2_l.output_q()?.zero_point, ln2.input.zero_point]
     {
         return Err(Error::QuantChain);
     }
@@ -571,18 +609,12 @@ fn attend(
                 *yv = attn_residual(si, sr, xv as i32 - x_zp, t1, a1);
             }
         }
-        ln1.run(y, x1)?;
-        ffn1.run(x1, hidden)?;
-        ffn2.run(hidden, f)?;
-        for ((yv, &a), &b) in y.iter_mut().zip(x1.iter()).zip(f.iter()) {
-            *yv = ffn_residual(&add2, a, b);
-        }
-        ln2.run(y, x)?;
+        ffn.run(y, x1, hidden, f, x)?;
         for (ch, &v) in x.iter().enumerate() {
             out[ch * cells + q] = v;
         }
     }
-    Ok(ln2.output.zero_point)
+    Ok(ffn.ln2.output.zero_point)
 }
 
 #[cfg(test)]

@@ -26,14 +26,13 @@ use crate::config::{ModelConfig, MFA_MODALITIES};
 use crate::error::{Error, Result};
 use crate::kernels::{check_len, Activation};
 use crate::plan::{mfa_z_blocks, mfa_z_slots, BufferId, MFA_Z_BLOCK};
-use crate::quant::add::AddI8;
 use crate::quant::sampling::{accumulate_i8, corners_q8, CornersQ, SAMPLE_FRAC};
 use crate::quant::tables::{softmax_q15, LN_I16_MAX};
 use crate::quant::{saturate_i8, QuantError};
 use crate::stages::mfa::{select, MfaDiag, MAX_HEAD_LOGITS};
 use crate::stages::mfa_i8::{
-    check_config, exp_table, ffn_residual, output_q, quantize_i16, LinQ, Ln, PosLinear, ATTN_SHIFT_MAX,
-    FFN_ADD_LEN, MAX_FFN, MAX_OFFSETS, MAX_WIDTH,
+    check_config, exp_table, output_q, quantize_i16, FfnBlock, LinQ, Ln, PosLinear, ATTN_SHIFT_MAX, MAX_FFN,
+    MAX_OFFSETS, MAX_WIDTH,
 };
 use crate::weights::manifest::LayerId;
 use crate::weights::ModelWeights;
@@ -193,15 +192,11 @@ struct Layer<'a> {
     /// Value projections: weights `[E][C]`, biases (units `s_Z·s_w[o]`).
     vw: [&'a [i8]; MFA_MODALITIES],
     vb: [&'a [i32]; MFA_MODALITIES],
-    ln1: Ln<'a>,
-    ln2: Ln<'a>,
-    ffn1: LinQ<'a, MAX_FFN>,
-    ffn2: LinQ<'a, MAX_WIDTH>,
+    ffn: FfnBlock<'a>,
     /// `<norm1>.add`: (t, A_x) and the rows `A_img`, `A_rad`.
     t1: u32,
     a_x: i32,
     a_rows: [&'a [i32]; MFA_MODALITIES],
-    add2: AddI8,
 }
 
 impl<'a> Layer<'a> {
@@ -231,14 +226,7 @@ impl<'a> Layer<'a> {
             vb[m] = q.bias;
         }
         let n1 = w.layer(LayerId::MfaNorm1 { l: l8 })?;
-        let ln1 = Ln::new(n1)?;
-        let ln2 = Ln::new(w.layer(LayerId::MfaNorm2 { l: l8 })?)?;
-        let ffn1_l = w.layer(LayerId::MfaFfn1 { l: l8 })?;
-        let ffn2_l = w.layer(LayerId::MfaFfn2 { l: l8 })?;
-        let ffn1 = LinQ::new(ffn1_l, ln1.output.zero_point, Activation::Relu)?;
-        let ffn2 = LinQ::new(ffn2_l, ffn1_l.output_q()?.zero_point, Activation::None)?;
-        check_len(e, ln1.gamma.len())?;
-        check_len(e, ln2.gamma.len())?;
+        let ffn = FfnBlock::new(cfg, w, l8)?;
         let add1 = n1.int8()?.add;
         check_len(sparse_add_len(e), add1.len())?;
         let (head, rows) = add1.split_at(SPARSE_ADD_HEAD);
@@ -246,35 +234,11 @@ impl<'a> Layer<'a> {
         if t1 > ATTN_SHIFT_MAX || head[1] < 0 || rows.iter().any(|&a| a < 0) {
             return Err(Error::Quant(QuantError::RequantInvalid));
         }
-        if [head[2], head[3], head[4]] != [z_zp, x_zp, ln1.input.zero_point] {
+        if [head[2], head[3], head[4]] != [z_zp, x_zp, ffn.ln1.input.zero_point] {
             return Err(Error::QuantChain);
         }
         let (a_img, a_rad) = rows.split_at(e);
-        let add2 = w.layer(LayerId::MfaNorm2 { l: l8 })?.int8()?.add;
-        check_len(FFN_ADD_LEN, add2.len())?;
-        let t2 = u32::try_from(add2[0]).map_err(|_| Error::Quant(QuantError::RequantInvalid))?;
-        let add2 = AddI8::new(add2[3], add2[4], add2[1], add2[2], t2, add2[5], false)?;
-        if [add2.a_zero_point, add2.b_zero_point, add2.output_zero_point]
-            != [ln1.output.zero_point, ffn2_l.output_q()?.zero_point, ln2.input.zero_point]
-        {
-            return Err(Error::QuantChain);
-        }
-        Ok(Layer {
-            off,
-            att,
-            att_zp,
-            exp,
-            vw,
-            vb,
-            ln1,
-            ln2,
-            ffn1,
-            ffn2,
-            t1,
-            a_x: head[1],
-            a_rows: [a_img, a_rad],
-            add2,
-        })
+        Ok(Layer { off, att, att_zp, exp, vw, vb, ffn, t1, a_x: head[1], a_rows: [a_img, a_rad] })
     }
 }
 
@@ -367,7 +331,7 @@ pub fn run_with_z_slots(
         for &q in top {
             attend(cfg, &layer, &mut lz, out, q as usize, x_zp, z_zp, diag)?;
         }
-        x_zp = layer.ln2.output.zero_point;
+        x_zp = layer.ffn.ln2.output.zero_point;
     }
     diag.ln_cells = lz.ln_cells;
     diag.z_flushes = lz.flushes;
@@ -460,13 +424,7 @@ fn attend(
             y[o] = sparse_attn_residual([p[0][o], p[1][o]], a, x[o] as i32 - x_zp, layer.a_x, layer.t1);
         }
     }
-    layer.ln1.run(y, x1)?;
-    layer.ffn1.run(x1, hidden)?;
-    layer.ffn2.run(hidden, f)?;
-    for ((yv, &a), &b) in y.iter_mut().zip(x1.iter()).zip(f.iter()) {
-        *yv = ffn_residual(&layer.add2, a, b);
-    }
-    layer.ln2.run(y, x)?;
+    layer.ffn.run(y, x1, hidden, f, x)?;
     for (ch, &v) in x.iter().enumerate() {
         if let Some(d) = out.get_mut(ch * cells + q) {
             *d = v;
