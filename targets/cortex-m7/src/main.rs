@@ -30,7 +30,9 @@ use core::fmt;
 use cortex_m_rt::entry;
 use crn_core::config::MAX_CAMERAS;
 use crn_core::input::{CameraCalib, RadarPoint};
-use crn_core::pipeline::{CrcObserver, Engine, FrameInputs, Observer, Stage, StageRange, TensorData, TensorName};
+use crn_core::pipeline::{
+    CrcObserver, Engine, FrameInputs, Observer, Stage, StageRange, TensorData, TensorName,
+};
 use crn_core::plan::{plan_for, Plan};
 use crn_core::stages::decode::Detection;
 use static_cell::ConstStaticCell;

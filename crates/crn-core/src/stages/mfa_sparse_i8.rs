@@ -4,13 +4,13 @@
 //!
 //! Per frame, layer-major (a query reads only its own state and Z, so the order of queries and
 //! layers does not change a bit):
-//! 1. [`select`](crate::stages::mfa::select) on `pool.confidence` (f32, the f32 path's rule);
+//! 1. [`select`] on `pool.confidence` (f32, the f32 path's rule);
 //!    every cell of `mfa.out` is set to the output zero point (real 0, what the f32 sparse
 //!    path leaves in a cell that is not selected).
 //! 2. Z lazily, in blocks of [`MFA_Z_BLOCK`] cells cached in `mfa.z` (i8, cell-major
 //!    `[Z_img | Z_rad]`, `mfa.z_slot` maps a block to its slot): a cell's Z is §18 step 1's
-//!    (16-bit input quantization, [`Ln`]), so the bits equal the dense evaluation; a full cache
-//!    is emptied and refilled. `q0 = input_proj(Z)` at the selected cells, into their columns
+//!    (16-bit input quantization, the integer LayerNorm of §7), so the bits equal the dense
+//!    evaluation; a full cache is emptied and refilled. `q0 = input_proj(Z)` at the selected cells, into their columns
 //!    of `mfa.out` (feature-major).
 //! 3. Per layer and selected query: offsets, logits, `softmax_q15` and the Q.8 corners exactly
 //!    as §18 step 3a–c, but the samples are taken on Z (sample-then-project): per head h and

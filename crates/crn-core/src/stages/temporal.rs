@@ -448,7 +448,8 @@ fn warp_position(cfg: &ModelConfig, now_to_past: &EgoPose, iy: usize, ix: usize)
 }
 
 /// The int8 streaming warp's sampling position of current cell (iy, ix) in Q.8 cells (§14):
-/// `(⌊fx·256 + ½⌋, ⌊fy·256 + ½⌋)` of [`warp_position`] in f64, saturated to i32; NaN gives
+/// `(⌊fx·256 + ½⌋, ⌊fy·256 + ½⌋)` of the continuous past-grid position `(fx, fy)` (cell centres
+/// at integers, f64, the one the f32 warp samples at; module docs), saturated to i32; NaN gives
 /// `i32::MIN` (outside the map).
 pub fn warp_position_q8(cfg: &ModelConfig, now_to_past: &EgoPose, iy: usize, ix: usize) -> (i32, i32) {
     let (fx, fy) = warp_position(cfg, now_to_past, iy, ix);

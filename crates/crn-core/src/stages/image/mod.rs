@@ -497,16 +497,17 @@ pub fn run(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena, obs: &mut dyn
 }
 
 /// The int8 backbone and neck (`docs/int8-contract.md` §14; ResNet-50's Bottleneck blocks §21,
-/// [`bottleneck_i8`]):
+/// `bottleneck_i8`):
 /// `camera.image` quantized once into `image.input_q` with the stem's input parameters, the
 /// stem `conv2d_i8`, the i8 max pool (the input's parameters), each BasicBlock's conv1
 /// requantized and conv2 fused with its residual sum (§16: accumulators in `image.act_c`, the
 /// sum written over the identity), each neck branch requantized with its own output parameters
 /// into the first bytes of its slice of `camera.neck` and rewritten there as the f32 values
-/// `(q − z)·s` (the stage output stays f32 for DepthNet, which runs f16). Fixed buffer roles:
+/// `(q − z)·s` (the stage output stays f32; the int8 DepthNet, `docs/int8-contract.md` §17,
+/// quantizes each branch's slice with that branch's parameters again). Fixed buffer roles:
 /// `act_a` the block input, `act_b` conv1's output, `act_c` the accumulators, `act_d` the
 /// downsample (after a downsampled block the roles of `act_a` and `act_d` swap). A Bottleneck's
-/// roles are in [`bottleneck_i8`].
+/// roles are in the `bottleneck_i8` module (§21).
 pub fn run_i8(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena, obs: &mut dyn Observer) -> Result<()> {
     let (ih, iw) = (cfg.image_h, cfg.image_w);
     let stem_out = stem_hw(cfg);

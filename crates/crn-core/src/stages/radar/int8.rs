@@ -118,7 +118,7 @@ fn slot_max(scratch: &[i8], row: usize, c: usize) -> i8 {
 /// `x = linear_i8(PFN1, f_q)` with ReLU; `m[c] = max_s x[s][c]`; `y = linear_i8(PFN2, [x | m])`
 /// with ReLU (PFN2's input zero point must be PFN1's output zero point, [`Error::QuantChain`]);
 /// `features[pillar][c] = max_s y[s][c]`. `scratch` holds per slot `[x | m | y]` (i8,
-/// `slots × (2·pfn0 + pfn1)`). The observer gets every slot's f32 input ([`PFN_INPUT_NAME`])
+/// `slots × (2·pfn0 + pfn1)`). The observer gets every slot's f32 input ([`PFN_INPUT_NAME`](super::PFN_INPUT_NAME))
 /// and each pillar's int8 output (PFN2's name).
 #[allow(clippy::too_many_arguments)]
 pub fn pfn_i8(
