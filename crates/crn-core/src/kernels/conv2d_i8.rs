@@ -1051,7 +1051,8 @@ pub(crate) mod tests {
         }
     }
 
-    /// Timing of the two versions on ResNet-like 3×3 and 1×1 layers (`--release --ignored`).
+    /// Timing of the specification, the engine kernel and the accumulator kernel (§15, requantized
+    /// after it) on ResNet-like 3×3 and 1×1 layers (`--release --ignored`).
     #[test]
     #[ignore]
     fn timing() {
@@ -1077,6 +1078,16 @@ pub(crate) mod tests {
             let out2 =
                 time_kernel(&std::format!("k={k} fast"), macs, n, &|o| conv2d_i8(&p, &input, &w, o).unwrap());
             assert_eq!(out, out2);
+            let g0 = Conv2d { act: Activation::None, ..g };
+            let out3 = time_kernel(&std::format!("k={k} acc rows"), macs, n, &|o| {
+                let mut acc = std::vec![0i32; n];
+                super::super::conv2d_i8_acc::conv2d_i8_acc(&g0, -3, &input, &weight, &bias, &mut acc)
+                    .unwrap();
+                for (i, (d, &a)) in o.iter_mut().zip(&acc).enumerate() {
+                    *d = p.finish(a, requant[i / (32 * 44)]);
+                }
+            });
+            assert_eq!(out, out3);
         }
     }
 

@@ -25,6 +25,17 @@ fn inside(off: isize, s: isize, n: usize, ow: usize) -> (usize, usize) {
     (lo, hi.clamp(lo, ow))
 }
 
+/// `dst[i] += w·(src[i] − z)` for the contiguous (stride 1) columns of one tap. The product
+/// fits i16 (`|w| ≤ 128`, `|src − z| ≤ 255`: at most 32 640), so it is formed in 16-bit lanes
+/// and widened once, which the compiler vectorises; the sum is the same integer.
+#[inline(always)]
+fn axpy_i8(dst: &mut [i32], src: &[i8], w: i32, z: i32) {
+    let (w, z) = (w as i16, z as i16);
+    for (a, &v) in dst.iter_mut().zip(src) {
+        *a = a.wrapping_add(i32::from(w.wrapping_mul((v as i16).wrapping_sub(z))));
+    }
+}
+
 /// [`conv2d_i8_acc`]'s checks: geometry (the f32 rules, `act` must be `None`), zero point,
 /// lengths and the i32 accumulator bound.
 fn validate(g: &Conv2d, zx: i32, input: usize, weight: usize, bias: &[i32], out: usize) -> Result<()> {
@@ -74,10 +85,13 @@ pub fn conv2d_i8_acc(
                     let dst = &mut acc[oy * ow..(oy + 1) * ow];
                     // Exact: the validated bound keeps every partial sum in i32.
                     let ix0 = (lo as isize * s + kx - pad) as usize;
-                    for (a, &v) in
-                        dst[lo..hi].iter_mut().zip(row[ix0.min(row.len())..].iter().step_by(s as usize))
-                    {
-                        *a = a.wrapping_add(wv * (v as i32 - input_zero_point));
+                    let src = &row[ix0.min(row.len())..];
+                    if s == 1 {
+                        axpy_i8(&mut dst[lo..hi], src, wv, input_zero_point);
+                    } else {
+                        for (a, &v) in dst[lo..hi].iter_mut().zip(src.iter().step_by(s as usize)) {
+                            *a = a.wrapping_add(wv * (v as i32 - input_zero_point));
+                        }
                     }
                     if g.mode == Padding::Reflect {
                         // Border columns read the mirrored input (zero padding adds nothing).
