@@ -171,19 +171,178 @@ fn mac_row(acc: &mut [[i32; 2]; 2], w0: &[i8], w1: &[i8], xa: &[i8], xb: &[i8]) 
 /// column is computed twice and stored once. Under the validated accumulator bound the
 /// final sums are exact whatever the order (wrapping i32 arithmetic is exact modulo 2^32 and
 /// the true value lies in i32), hence identical to the specification.
+///
+/// Off 32-bit Arm (x86-64, AArch64: SIMD units with 16 or 32 vector registers) the layers
+/// whose rows fit its stack buffers run the wide-tile kernel instead ([`wide`]: 4 output
+/// channels × 8 output columns per register tile over staged rows); a 32-bit Arm build (whose
+/// int8 engine convs take [`conv2d_i8_dsp`]) keeps the 2×2 tiles. Both are tested against the
+/// specification on every host.
 pub fn conv2d_i8(p: &Conv2dI8, input: &[i8], w: &Conv2dI8Weights<'_>, out: &mut [i8]) -> Result<()> {
     p.validate(input.len(), w, out.len())?;
     let g = &p.geom;
     if g.k > MAX_K || g.out_ch == 0 || g.in_ch == 0 {
         return conv2d_i8_spec(p, input, w, out);
     }
-    // Constant kernel sizes for the shapes CRN runs, so the tap loops unroll.
-    match g.k {
+    #[cfg(not(target_arch = "arm"))]
+    if wide_fits(g, WIDE_STAGE) {
+        wide_dispatch(p, WIDE_STAGE, input, w, out);
+        return Ok(());
+    }
+    pairs_dispatch(p, input, w, out);
+    Ok(())
+}
+
+/// The 2×2-tile kernel for a validated `p` (constant kernel sizes for the shapes CRN runs, so
+/// the tap loops unroll).
+fn pairs_dispatch(p: &Conv2dI8, input: &[i8], w: &Conv2dI8Weights<'_>, out: &mut [i8]) {
+    match p.geom.k {
         1 => tiles(p, 1, input, w, out),
         3 => tiles(p, 3, input, w, out),
         k => tiles(p, k, input, w, out),
     }
-    Ok(())
+}
+
+/// Output channels of one register tile of [`wide`].
+const WIDE_OC: usize = 4;
+/// Output columns of one register tile of [`wide`] (4×8 i32 sums: eight 4-lane vectors).
+const WIDE_OX: usize = 8;
+/// Bytes of [`wide`]'s staged input rows (a block of input channels, `k` padded rows each).
+const WIDE_STAGE: usize = 8192;
+/// Widest output row of [`wide`], rounded up to whole tiles (its parked sums are
+/// `WIDE_OC × WIDE_MAX_OW` i32, 16 KiB of stack).
+const WIDE_MAX_OW: usize = 1024;
+
+/// Bytes of one staged padded input row of [`wide`]: every column the row's tiles read,
+/// including the discarded columns of its last tile.
+fn wide_row(g: &Conv2d) -> usize {
+    let (_, ow) = g.out_hw();
+    (ow.div_ceil(WIDE_OX) * WIDE_OX - 1) * g.stride + g.k
+}
+
+/// True if [`wide`] can run `g` with `stage` bytes of staged rows (one input channel's `k`
+/// rows at least) and [`WIDE_MAX_OW`] parked columns.
+fn wide_fits(g: &Conv2d, stage: usize) -> bool {
+    let (_, ow) = g.out_hw();
+    ow.div_ceil(WIDE_OX) * WIDE_OX <= WIDE_MAX_OW && g.k * wide_row(g) <= stage.min(WIDE_STAGE)
+}
+
+/// [`wide`] with the common (k, stride) pairs as constants, so the tap loops unroll and a
+/// stride-1 tile reads its 8 columns as one contiguous run.
+fn wide_dispatch(p: &Conv2dI8, stage: usize, input: &[i8], w: &Conv2dI8Weights<'_>, out: &mut [i8]) {
+    match (p.geom.k, p.geom.stride) {
+        (1, 1) => wide(p, 1, 1, stage, input, w, out),
+        (3, 1) => wide(p, 3, 1, stage, input, w, out),
+        (3, 2) => wide(p, 3, 2, stage, input, w, out),
+        (k, s) => wide(p, k, s, stage, input, w, out),
+    }
+}
+
+/// The wide-tile int8 convolution for a validated `p` that [`wide_fits`] `stage` bytes.
+///
+/// Per group of [`WIDE_OC`] output channels and output row: the sums of the row start at
+/// `bias[oc] − zx·Σ w[oc]` (the zero-point fold of [`conv2d_i8`]) in a parked i32 row per
+/// channel; the input channels run in blocks whose `k` padded rows each fit `stage` bytes,
+/// staged with the padding written out (`zx` for zero padding, the mirrored value for reflect),
+/// so every tap reads the buffer without a test; each tile of [`WIDE_OX`] columns loads its
+/// parked sums, adds `w·x` (raw values: `|w·x| ≤ 2^14` fits i16, the product widened once) for
+/// every (ic, ky, kx) of the block, and parks them again; after the last block each sum is
+/// requantized. A short last channel group repeats its last channel and a row's last tile
+/// computes columns past the row end; those are discarded. Under the validated accumulator
+/// bound the wrapping sums are exact in any order, so the bytes are the specification's.
+#[inline(always)]
+fn wide(
+    p: &Conv2dI8,
+    k: usize,
+    s: usize,
+    stage_cap: usize,
+    input: &[i8],
+    w: &Conv2dI8Weights<'_>,
+    out: &mut [i8],
+) {
+    let g = &p.geom;
+    let (oh, ow) = g.out_hw();
+    let (pad, zx) = (g.pad as isize, p.input_zero_point);
+    let plane = g.in_h * g.in_w;
+    let per_oc = g.in_ch * k * k;
+    let sw = wide_row(g);
+    let block = (stage_cap.min(WIDE_STAGE) / (k * sw)).clamp(1, g.in_ch);
+    let tiles = ow.div_ceil(WIDE_OX);
+    let offset = |oc: usize| {
+        let sum_w = w.weight[oc * per_oc..][..per_oc].iter().fold(0i32, |a, &v| a.wrapping_add(v as i32));
+        w.bias[oc].wrapping_sub(zx.wrapping_mul(sum_w))
+    };
+    let mut stage = [0i8; WIDE_STAGE];
+    let mut park = [[0i32; WIDE_MAX_OW]; WIDE_OC];
+    let mut oc0 = 0;
+    while oc0 < g.out_ch {
+        let real = WIDE_OC.min(g.out_ch - oc0);
+        let ocs: [usize; WIDE_OC] = core::array::from_fn(|t| oc0 + t.min(real - 1));
+        let ws: [&[i8]; WIDE_OC] = ocs.map(|oc| &w.weight[oc * per_oc..][..per_oc]);
+        let start = ocs.map(offset);
+        for oy in 0..oh {
+            for (row, &v) in park.iter_mut().zip(&start) {
+                row[..tiles * WIDE_OX].fill(v);
+            }
+            let mut ic0 = 0;
+            while ic0 < g.in_ch {
+                let n = block.min(g.in_ch - ic0);
+                for b in 0..n {
+                    let src = &input[(ic0 + b) * plane..][..plane];
+                    for ky in 0..k {
+                        let dst = &mut stage[(b * k + ky) * sw..][..sw];
+                        match source((oy * s + ky) as isize - pad, g.in_h, g.mode) {
+                            None => dst.fill(zx as i8),
+                            Some(iy) => {
+                                let row = &src[iy * g.in_w..][..g.in_w];
+                                for (c, d) in dst.iter_mut().enumerate() {
+                                    *d = match source(c as isize - pad, g.in_w, g.mode) {
+                                        Some(ix) => row[ix],
+                                        None => zx as i8,
+                                    };
+                                }
+                            }
+                        }
+                    }
+                }
+                for tx in 0..tiles {
+                    let c0 = tx * WIDE_OX;
+                    let mut acc = [[0i32; WIDE_OX]; WIDE_OC];
+                    for (a, row) in acc.iter_mut().zip(&park) {
+                        a.copy_from_slice(&row[c0..c0 + WIDE_OX]);
+                    }
+                    for b in 0..n {
+                        for ky in 0..k {
+                            let srow = &stage[(b * k + ky) * sw..][..sw];
+                            let taps = ((ic0 + b) * k + ky) * k;
+                            for kx in 0..k {
+                                let base = c0 * s + kx;
+                                let xs = &srow[base..base + (WIDE_OX - 1) * s + 1];
+                                let x: [i16; WIDE_OX] = core::array::from_fn(|j| xs[j * s] as i16);
+                                for (a, wr) in acc.iter_mut().zip(&ws) {
+                                    let wv = wr[taps + kx] as i16;
+                                    for (a, &xv) in a.iter_mut().zip(&x) {
+                                        *a = a.wrapping_add(i32::from(wv * xv));
+                                    }
+                                }
+                            }
+                        }
+                    }
+                    for (a, row) in acc.iter().zip(park.iter_mut()) {
+                        row[c0..c0 + WIDE_OX].copy_from_slice(a);
+                    }
+                }
+                ic0 += n;
+            }
+            for (t, &oc) in ocs.iter().enumerate().take(real) {
+                let rq = w.requant[oc];
+                let at = (oc * oh + oy) * ow;
+                for (o, &a) in out[at..at + ow].iter_mut().zip(&park[t][..ow]) {
+                    *o = p.finish(a, rq);
+                }
+            }
+        }
+        oc0 += WIDE_OC;
+    }
 }
 
 /// [`conv2d_i8`] for kernel size `k` (validated; inlined so the constant propagates).
@@ -1051,6 +1210,47 @@ pub(crate) mod tests {
         }
     }
 
+    /// The wide kernel on rows of several tiles (a partial last one), both paddings, strides
+    /// 1 and 2, a channel count that splits into staged blocks, extreme values; also the
+    /// capacity test that sends a too-wide row to the 2×2 kernel.
+    #[test]
+    fn wide_tiles_match_spec_on_wide_rows() {
+        for (k, pad, stride, mode) in [
+            (3, 1, 1, Padding::Zeros),
+            (3, 1, 2, Padding::Zeros),
+            (1, 0, 1, Padding::Zeros),
+            (3, 1, 1, Padding::Reflect),
+            (7, 3, 2, Padding::Zeros),
+        ] {
+            let g = Conv2d { act: Activation::Relu, mode, ..geom(19, 7, 45, 6, k, stride, pad) };
+            let p = Conv2dI8 {
+                geom: g,
+                input_zero_point: -128,
+                output_zero_point: 3,
+                rule: RoundingRule::SingleRoundHalfUp,
+            };
+            let mut rng = Rng(31 + k as u64);
+            let input: Vec<i8> = (0..19 * 7 * 45).map(|_| rng.int8()).collect();
+            let weight: Vec<i8> = (0..6 * 19 * k * k).map(|_| rng.int8()).collect();
+            let bias = std::vec![-777i32, 0, 5, 100_000, -100_000, 1];
+            let requant = std::vec![Requant::new(P30 + 99, 9).unwrap(); 6];
+            let w = Conv2dI8Weights { weight: &weight, bias: &bias, requant: &requant };
+            let (oh, ow) = g.out_hw();
+            let mut spec = std::vec![0i8; 6 * oh * ow];
+            conv2d_i8_spec(&p, &input, &w, &mut spec).unwrap();
+            assert!(spec.iter().any(|&v| v != spec[0]), "degenerate output");
+            for cap in [k * wide_row(&g), 5 * k * wide_row(&g), WIDE_STAGE] {
+                assert!(wide_fits(&g, cap));
+                let mut fast = std::vec![0i8; spec.len()];
+                wide_dispatch(&p, cap, &input, &w, &mut fast);
+                assert_eq!(spec, fast, "k={k} stride={stride} {mode:?} stage {cap}");
+            }
+        }
+        let g = geom(1, 1, WIDE_MAX_OW + 1, 1, 1, 1, 0);
+        assert!(!wide_fits(&g, WIDE_STAGE));
+        assert!(!wide_fits(&geom(1, 1, 64, 1, 1, 1, 0), 63));
+    }
+
     /// Timing of the specification, the engine kernel and the accumulator kernel (§15, requantized
     /// after it) on ResNet-like 3×3 and 1×1 layers (`--release --ignored`).
     #[test]
@@ -1077,6 +1277,10 @@ pub(crate) mod tests {
             });
             let out2 =
                 time_kernel(&std::format!("k={k} fast"), macs, n, &|o| conv2d_i8(&p, &input, &w, o).unwrap());
+            assert_eq!(out, out2);
+            let out2 = time_kernel(&std::format!("k={k} 2x2 tiles"), macs, n, &|o| {
+                pairs_dispatch(&p, &input, &w, o)
+            });
             assert_eq!(out, out2);
             let g0 = Conv2d { act: Activation::None, ..g };
             let out3 = time_kernel(&std::format!("k={k} acc rows"), macs, n, &|o| {
@@ -1128,6 +1332,18 @@ pub(crate) mod tests {
             conv2d_i8_spec(&p, &input, &w, &mut spec).unwrap();
             conv2d_i8(&p, &input, &w, &mut fast).unwrap();
             prop_assert_eq!(&spec, &fast);
+            // Both portable kernels whatever this host's dispatch: the 2×2 tiles, and the wide
+            // tiles with one, two or all input channels per staged block.
+            fast.fill(3);
+            pairs_dispatch(&p, &input, &w, &mut fast);
+            prop_assert_eq!(&spec, &fast);
+            for cap in [k * wide_row(&g), 2 * k * wide_row(&g) + 1, WIDE_STAGE] {
+                if wide_fits(&g, cap) {
+                    fast.fill(4);
+                    wide_dispatch(&p, cap, &input, &w, &mut fast);
+                    prop_assert_eq!(&spec, &fast, "wide, stage {}", cap);
+                }
+            }
             let mut dsp = std::vec![2i8; out_ch * oh * ow];
             let mut scratch = std::vec![0xdead_beef_u32; p.dsp_scratch_words()];
             conv2d_i8_dsp(&p, &input, &w, &mut scratch, &mut dsp).unwrap();
