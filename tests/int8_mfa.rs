@@ -198,11 +198,7 @@ fn int8_mfa_blob_consistency_is_checked() {
     let good = int8_blob(cfg);
     let b = vec![vec![0.3f32; cfg.bev_channels() * cfg.bev_cells()]];
     mfa_alone(cfg, &good, &b).expect("the converter's blob runs");
-    let aligned = checkpoint::AlignedBlob::new(&good);
-    let parsed = blob::Blob::parse(aligned.as_bytes(), cfg).unwrap();
-    let zp = |n: &str| parsed.qparams(n).unwrap().zero_point;
-    let other = |z: i32| if z == 0 { 1 } else { 0 };
-    for id in [
+    let inputs = [
         LayerId::MfaOffsets { l: 1 },
         LayerId::MfaAttnWeights { l: 0 },
         LayerId::MfaInputProj,
@@ -211,11 +207,11 @@ fn int8_mfa_blob_consistency_is_checked() {
         LayerId::MfaFfn2 { l: 1 },
         LayerId::MfaNormImg,
         LayerId::MfaNorm1 { l: 1 },
-    ] {
-        let input = format!("{}.input", name(cfg, id));
-        let bad = crn_tests::patched_zero_point(&good, &input, other(zp(&input)));
-        assert_eq!(mfa_alone(cfg, &bad, &b).err(), Some(crn_core::Error::QuantChain), "{input}");
-    }
+    ];
+    chain_and_table_checks(cfg, &good, &inputs, |bad| mfa_alone(cfg, bad, &b));
+    let aligned = checkpoint::AlignedBlob::new(&good);
+    let parsed = blob::Blob::parse(aligned.as_bytes(), cfg).unwrap();
+    let zp = |n: &str| parsed.qparams(n).unwrap().zero_point;
     // The two halves of Z must share one grid.
     let out = format!("{}.output", name(cfg, LayerId::MfaNormPts));
     let bad = crn_tests::patched_zero_point(&good, &out, other(zp(&out)));
@@ -227,11 +223,38 @@ fn int8_mfa_blob_consistency_is_checked() {
     // An out-of-range zero point is rejected when the weights are read.
     let bad = crn_tests::patched_zero_point(&good, &last, 300);
     assert!(matches!(mfa_alone(cfg, &bad, &b), Err(crn_core::Error::Quant(_))));
-    // Renamed tables leave the layer without them.
+}
+
+/// A zero point other than `z` (both in range).
+fn other(z: i32) -> i32 {
+    if z == 0 {
+        1
+    } else {
+        0
+    }
+}
+
+/// The checks both MFA orders share: a changed `.input` zero point of each layer of `inputs`
+/// breaks the chain (`QuantChain`), and renamed `.add` / `.table` entries of the first
+/// layer's LN1 leave it without them (`WeightMissing`).
+fn chain_and_table_checks<T: std::fmt::Debug>(
+    cfg: &ModelConfig,
+    good: &[u8],
+    inputs: &[LayerId],
+    run: impl Fn(&[u8]) -> crn_core::Result<T>,
+) {
+    let aligned = checkpoint::AlignedBlob::new(good);
+    let parsed = blob::Blob::parse(aligned.as_bytes(), cfg).unwrap();
+    let zp = |n: &str| parsed.qparams(n).unwrap().zero_point;
+    for &id in inputs {
+        let input = format!("{}.input", name(cfg, id));
+        let bad = crn_tests::patched_zero_point(good, &input, other(zp(&input)));
+        assert_eq!(run(&bad).err(), Some(crn_core::Error::QuantChain), "{input}");
+    }
     for suffix in [".add", ".table"] {
         let n = format!("{}{suffix}", name(cfg, LayerId::MfaNorm1 { l: 0 }));
-        let bad = crn_tests::renamed_entry(&good, &n);
-        assert_eq!(mfa_alone(cfg, &bad, &b).err(), Some(crn_core::Error::WeightMissing), "{n}");
+        let bad = crn_tests::renamed_entry(good, &n);
+        assert_eq!(run(&bad).err(), Some(crn_core::Error::WeightMissing), "{n}");
     }
 }
 
@@ -522,11 +545,7 @@ fn sparse_int8_mfa_blob_errors_are_typed() {
     let good = int8_blob(cfg);
     let frames = vec![(synthetic_bev(cfg), (0..cfg.bev_cells()).map(|i| (i % 7) as f32).collect::<Vec<_>>())];
     sparse_alone(cfg, &good, &frames).expect("the converter's blob runs");
-    let aligned = checkpoint::AlignedBlob::new(&good);
-    let parsed = blob::Blob::parse(aligned.as_bytes(), cfg).unwrap();
-    let zp = |n: &str| parsed.qparams(n).unwrap().zero_point;
-    let other = |z: i32| if z == 0 { 1 } else { 0 };
-    for id in [
+    let inputs = [
         LayerId::MfaOffsets { l: 1 },
         LayerId::MfaAttnWeights { l: 0 },
         LayerId::MfaInputProj,
@@ -534,11 +553,8 @@ fn sparse_int8_mfa_blob_errors_are_typed() {
         LayerId::MfaValueImg { l: 0 },
         LayerId::MfaFfn1 { l: 0 },
         LayerId::MfaNorm1 { l: 1 },
-    ] {
-        let input = format!("{}.input", name(cfg, id));
-        let bad = crn_tests::patched_zero_point(&good, &input, other(zp(&input)));
-        assert_eq!(sparse_alone(cfg, &bad, &frames).err(), Some(crn_core::Error::QuantChain), "{input}");
-    }
+    ];
+    chain_and_table_checks(cfg, &good, &inputs, |bad| sparse_alone(cfg, bad, &frames));
     let add = format!("{}.add", name(cfg, LayerId::MfaNorm1 { l: 0 }));
     let at = crn_tests::blob_entry(&good, &add).at;
     // (t, A_x, z_Z, z_x, z_y, A_img.., A_rad..): t > 62, A_x < 0, a negative row multiplier.
@@ -554,11 +570,6 @@ fn sparse_int8_mfa_blob_errors_are_typed() {
         let old = i32::from_le_bytes(good[at + 4 * k..at + 4 * k + 4].try_into().unwrap());
         let bad = crn_tests::patched_i32(&good, at + 4 * k, old + 1);
         assert_eq!(sparse_alone(cfg, &bad, &frames).err(), Some(crn_core::Error::QuantChain), "entry {k}");
-    }
-    for suffix in [".add", ".table"] {
-        let n = format!("{}{suffix}", name(cfg, LayerId::MfaNorm1 { l: 0 }));
-        let bad = crn_tests::renamed_entry(&good, &n);
-        assert_eq!(sparse_alone(cfg, &bad, &frames).err(), Some(crn_core::Error::WeightMissing), "{n}");
     }
     let regions: Vec<_> = crn_tests::blob_regions(&good)
         .into_iter()

@@ -173,7 +173,7 @@ fn mac_row(acc: &mut [[i32; 2]; 2], w0: &[i8], w1: &[i8], xa: &[i8], xb: &[i8]) 
 /// the true value lies in i32), hence identical to the specification.
 ///
 /// Off 32-bit Arm (x86-64, AArch64: SIMD units with 16 or 32 vector registers) the layers
-/// whose rows fit its stack buffers run the wide-tile kernel instead ([`wide`]: 4 output
+/// whose rows fit its stack buffers run the wide-tile kernel instead (`wide`: 4 output
 /// channels × 8 output columns per register tile over staged rows); a 32-bit Arm build (whose
 /// int8 engine convs take [`conv2d_i8_dsp`]) keeps the 2×2 tiles. Both are tested against the
 /// specification on every host.
