@@ -203,17 +203,22 @@ fn pairs_dispatch(p: &Conv2dI8, input: &[i8], w: &Conv2dI8Weights<'_>, out: &mut
 }
 
 /// Output channels of one register tile of [`wide`].
+#[cfg(any(test, not(target_arch = "arm")))]
 const WIDE_OC: usize = 4;
 /// Output columns of one register tile of [`wide`] (4×8 i32 sums: eight 4-lane vectors).
+#[cfg(any(test, not(target_arch = "arm")))]
 const WIDE_OX: usize = 8;
 /// Bytes of [`wide`]'s staged input rows (a block of input channels, `k` padded rows each).
+#[cfg(any(test, not(target_arch = "arm")))]
 const WIDE_STAGE: usize = 8192;
 /// Widest output row of [`wide`], rounded up to whole tiles (its parked sums are
 /// `WIDE_OC × WIDE_MAX_OW` i32, 16 KiB of stack).
+#[cfg(any(test, not(target_arch = "arm")))]
 const WIDE_MAX_OW: usize = 1024;
 
 /// Bytes of one staged padded input row of [`wide`]: every column the row's tiles read,
 /// including the discarded columns of its last tile.
+#[cfg(any(test, not(target_arch = "arm")))]
 fn wide_row(g: &Conv2d) -> usize {
     let (_, ow) = g.out_hw();
     (ow.div_ceil(WIDE_OX) * WIDE_OX - 1) * g.stride + g.k
@@ -221,6 +226,7 @@ fn wide_row(g: &Conv2d) -> usize {
 
 /// True if [`wide`] can run `g` with `stage` bytes of staged rows (one input channel's `k`
 /// rows at least) and [`WIDE_MAX_OW`] parked columns.
+#[cfg(any(test, not(target_arch = "arm")))]
 fn wide_fits(g: &Conv2d, stage: usize) -> bool {
     let (_, ow) = g.out_hw();
     ow.div_ceil(WIDE_OX) * WIDE_OX <= WIDE_MAX_OW && g.k * wide_row(g) <= stage.min(WIDE_STAGE)
@@ -228,6 +234,7 @@ fn wide_fits(g: &Conv2d, stage: usize) -> bool {
 
 /// [`wide`] with the common (k, stride) pairs as constants, so the tap loops unroll and a
 /// stride-1 tile reads its 8 columns as one contiguous run.
+#[cfg(any(test, not(target_arch = "arm")))]
 fn wide_dispatch(p: &Conv2dI8, stage: usize, input: &[i8], w: &Conv2dI8Weights<'_>, out: &mut [i8]) {
     match (p.geom.k, p.geom.stride) {
         (1, 1) => wide(p, 1, 1, stage, input, w, out),
@@ -249,6 +256,7 @@ fn wide_dispatch(p: &Conv2dI8, stage: usize, input: &[i8], w: &Conv2dI8Weights<'
 /// requantized. A short last channel group repeats its last channel and a row's last tile
 /// computes columns past the row end; those are discarded. Under the validated accumulator
 /// bound the wrapping sums are exact in any order, so the bytes are the specification's.
+#[cfg(any(test, not(target_arch = "arm")))]
 #[inline(always)]
 fn wide(
     p: &Conv2dI8,

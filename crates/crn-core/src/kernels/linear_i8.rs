@@ -8,7 +8,7 @@
 //! order of summation gives the same exact sum, so [`linear_i8`] matches [`linear_i8_spec`]
 //! byte for byte (property-tested).
 
-use super::conv2d_i8::{epi_mode, smlad, Epilogue, EPI_DOUBLE, EPI_GENERAL, EPI_SINGLE};
+use super::conv2d_i8::{epi_mode, Epilogue, EPI_DOUBLE, EPI_GENERAL, EPI_SINGLE};
 use super::dsp::{splat16, Dsp, Native};
 use super::Activation;
 use crate::quant::{
@@ -76,9 +76,12 @@ pub fn linear_i8_spec(
 
 /// The engine's int8 linear layer, byte-identical to [`linear_i8_spec`].
 ///
-/// Two output rows per step, inputs in pairs (one `SMLAD` per row and pair), the input zero
-/// point folded into the start value `bias[o] − zx·Σ_i w[o][i]`; an odd last row is computed
-/// twice and stored once, an odd last input is a plain multiply-accumulate.
+/// On 32-bit Arm: two output rows per step, inputs in pairs (one `SMLAD` per row and pair), the
+/// input zero point folded into the start value `bias[o] − zx·Σ_i w[o][i]`; an odd last row is
+/// computed twice and stored once, an odd last input is a plain multiply-accumulate. Elsewhere
+/// (x86-64, AArch64) each row is one dot product of 16-bit lanes, `bias[o] + Σ_i w·(x − zx)`
+/// (`|w·(x − zx)| ≤ 32 640`), the form their compilers vectorise (multiply-add of 16-bit pairs).
+/// Both are tested against the specification on every host.
 pub fn linear_i8(
     p: &LinearI8,
     x: &[i8],
@@ -88,10 +91,37 @@ pub fn linear_i8(
     y: &mut [i8],
 ) -> Result<()> {
     p.validate(x, weight, bias, requant, y)?;
-    let (n_in, n_out) = (x.len(), y.len());
-    if n_in == 0 {
+    if x.is_empty() {
         return linear_i8_spec(p, x, weight, bias, requant, y);
     }
+    #[cfg(not(target_arch = "arm"))]
+    dot_rows(p, x, weight, bias, requant, y);
+    #[cfg(target_arch = "arm")]
+    row_pairs(p, x, weight, bias, requant, y);
+    Ok(())
+}
+
+/// [`linear_i8`] off 32-bit Arm, for validated non-empty operands: one 16-bit dot product per
+/// output row.
+#[cfg(any(test, not(target_arch = "arm")))]
+fn dot_rows(p: &LinearI8, x: &[i8], weight: &[i8], bias: &[i32], requant: &[Requant], y: &mut [i8]) {
+    let zx = p.input_zero_point as i16;
+    for (((yo, row), &b), &rq) in y.iter_mut().zip(weight.chunks_exact(x.len())).zip(bias).zip(requant) {
+        let dot = row
+            .iter()
+            .zip(x)
+            .map(|(&w, &v)| i32::from(w as i16) * i32::from(v as i16 - zx))
+            .fold(0i32, |a, t| a.wrapping_add(t));
+        let acc = b.wrapping_add(dot);
+        *yo = p.finish(acc, rq);
+    }
+}
+
+/// [`linear_i8`] on 32-bit Arm (and in the tests), for validated non-empty operands: two
+/// output rows per step, inputs in `SMLAD` pairs.
+#[cfg(any(test, target_arch = "arm"))]
+fn row_pairs(p: &LinearI8, x: &[i8], weight: &[i8], bias: &[i32], requant: &[Requant], y: &mut [i8]) {
+    let (n_in, n_out) = (x.len(), y.len());
     let zx = p.input_zero_point;
     let start = |o: usize, row: &[i8]| {
         let sum_w = row.iter().fold(0i32, |a, &v| a.wrapping_add(v as i32));
@@ -104,8 +134,8 @@ pub fn linear_i8(
         let (mut a0, mut a1) = (start(o0, w0), start(o1, w1));
         for ((w0, w1), x) in w0.chunks_exact(2).zip(w1.chunks_exact(2)).zip(x.chunks_exact(2)) {
             let xv = [x[0] as i16, x[1] as i16];
-            a0 = smlad(a0, [w0[0] as i16, w0[1] as i16], xv);
-            a1 = smlad(a1, [w1[0] as i16, w1[1] as i16], xv);
+            a0 = super::conv2d_i8::smlad(a0, [w0[0] as i16, w0[1] as i16], xv);
+            a1 = super::conv2d_i8::smlad(a1, [w1[0] as i16, w1[1] as i16], xv);
         }
         if n_in % 2 == 1 {
             let last = n_in - 1;
@@ -118,7 +148,6 @@ pub fn linear_i8(
         }
         o0 += 2;
     }
-    Ok(())
 }
 
 /// Scratch words [`linear_i8_dsp`] needs for `n_in` inputs: the packed input vector, 2 words
@@ -305,6 +334,46 @@ mod tests {
         assert_eq!(linear_i8(&p, &[1], &[1], &[0], &rq, &mut y), Err(QuantError::ZeroPointInvalid));
     }
 
+    /// Timing of the specification and the two portable forms on MFA-like layers, 4096 rows
+    /// of inputs (`--release --ignored`).
+    #[test]
+    #[ignore]
+    fn timing() {
+        use super::super::conv2d_i8::tests::{time_kernel, Rng};
+        for (n_in, n_out) in [(128usize, 128usize), (128, 512), (10, 32)] {
+            let mut rng = Rng(5);
+            let rows = 4096;
+            let x: Vec<i8> = (0..rows * n_in).map(|_| rng.int8()).collect();
+            let w: Vec<i8> = (0..n_in * n_out).map(|_| rng.int8()).collect();
+            let bias = std::vec![100i32; n_out];
+            let rq = std::vec![Requant::new(P30 + 7, 10).unwrap(); n_out];
+            let p = LinearI8 {
+                input_zero_point: -5,
+                output_zero_point: 1,
+                act: Activation::Relu,
+                rule: RoundingRule::SingleRoundHalfUp,
+            };
+            let macs = (rows * n_in * n_out) as f64;
+            let per_row = |o: &mut [i8], f: &dyn Fn(&[i8], &mut [i8])| {
+                for (xr, yr) in x.chunks_exact(n_in).zip(o.chunks_exact_mut(n_out)) {
+                    f(xr, yr);
+                }
+            };
+            let n = rows * n_out;
+            let a = time_kernel(&std::format!("{n_in}→{n_out} spec"), macs, n, &|o| {
+                per_row(o, &|xr, yr| linear_i8_spec(&p, xr, &w, &bias, &rq, yr).unwrap())
+            });
+            let b = time_kernel(&std::format!("{n_in}→{n_out} row pairs"), macs, n, &|o| {
+                per_row(o, &|xr, yr| row_pairs(&p, xr, &w, &bias, &rq, yr))
+            });
+            let c = time_kernel(&std::format!("{n_in}→{n_out} dot rows"), macs, n, &|o| {
+                per_row(o, &|xr, yr| dot_rows(&p, xr, &w, &bias, &rq, yr))
+            });
+            assert_eq!(a, b);
+            assert_eq!(a, c);
+        }
+    }
+
     proptest! {
         #![proptest_config(ProptestConfig::with_cases(500))]
 
@@ -337,6 +406,15 @@ mod tests {
             linear_i8_spec(&p, &x, &w, &bias, &rq, &mut spec).unwrap();
             linear_i8(&p, &x, &w, &bias, &rq, &mut fast).unwrap();
             prop_assert_eq!(&spec, &fast);
+            // Both portable forms, whatever this host's dispatch.
+            if n_in > 0 {
+                fast.fill(3);
+                dot_rows(&p, &x, &w, &bias, &rq, &mut fast);
+                prop_assert_eq!(&spec, &fast);
+                fast.fill(4);
+                row_pairs(&p, &x, &w, &bias, &rq, &mut fast);
+                prop_assert_eq!(&spec, &fast);
+            }
             let mut dsp = std::vec![2i8; n_out];
             let mut scratch = std::vec![0xdead_beef_u32; linear_i8_dsp_scratch_words(n_in)];
             linear_i8_dsp(&p, &x, &w, &bias, &rq, &mut scratch, &mut dsp).unwrap();
