@@ -76,12 +76,14 @@ pub fn linear_i8_spec(
 
 /// The engine's int8 linear layer, byte-identical to [`linear_i8_spec`].
 ///
-/// On 32-bit Arm: two output rows per step, inputs in pairs (one `SMLAD` per row and pair), the
-/// input zero point folded into the start value `bias[o] − zx·Σ_i w[o][i]`; an odd last row is
-/// computed twice and stored once, an odd last input is a plain multiply-accumulate. Elsewhere
-/// (x86-64, AArch64) each row is one dot product of 16-bit lanes, `bias[o] + Σ_i w·(x − zx)`
-/// (`|w·(x − zx)| ≤ 32 640`), the form their compilers vectorise (multiply-add of 16-bit pairs).
-/// Both are tested against the specification on every host.
+/// Two output rows per step, inputs in pairs (one `SMLAD` per row and pair), the input zero
+/// point folded into the start value `bias[o] − zx·Σ_i w[o][i]`; an odd last row is computed
+/// twice and stored once, an odd last input is a plain multiply-accumulate. On x86-64 each row
+/// is instead one dot product, `bias[o] + Σ_i w·(x − zx)` in i32 products of 16-bit values
+/// (`|w·(x − zx)| ≤ 32 640`), which the compiler turns into 16-bit multiply-adds: 2.2× faster
+/// there (`tests::timing`), but more instructions on AArch64 (MFA of `tiny@int8` under QEMU:
+/// 210.7 M vs 188.8 M), so AArch64 and Arm keep the pairs. Both forms are tested against the
+/// specification on every host.
 pub fn linear_i8(
     p: &LinearI8,
     x: &[i8],
@@ -94,16 +96,15 @@ pub fn linear_i8(
     if x.is_empty() {
         return linear_i8_spec(p, x, weight, bias, requant, y);
     }
-    #[cfg(not(target_arch = "arm"))]
+    #[cfg(target_arch = "x86_64")]
     dot_rows(p, x, weight, bias, requant, y);
-    #[cfg(target_arch = "arm")]
+    #[cfg(not(target_arch = "x86_64"))]
     row_pairs(p, x, weight, bias, requant, y);
     Ok(())
 }
 
-/// [`linear_i8`] off 32-bit Arm, for validated non-empty operands: one 16-bit dot product per
-/// output row.
-#[cfg(any(test, not(target_arch = "arm")))]
+/// [`linear_i8`] on x86-64, for validated non-empty operands: one dot product per output row.
+#[cfg(any(test, target_arch = "x86_64"))]
 fn dot_rows(p: &LinearI8, x: &[i8], weight: &[i8], bias: &[i32], requant: &[Requant], y: &mut [i8]) {
     let zx = p.input_zero_point as i16;
     for (((yo, row), &b), &rq) in y.iter_mut().zip(weight.chunks_exact(x.len())).zip(bias).zip(requant) {
@@ -117,9 +118,9 @@ fn dot_rows(p: &LinearI8, x: &[i8], weight: &[i8], bias: &[i32], requant: &[Requ
     }
 }
 
-/// [`linear_i8`] on 32-bit Arm (and in the tests), for validated non-empty operands: two
-/// output rows per step, inputs in `SMLAD` pairs.
-#[cfg(any(test, target_arch = "arm"))]
+/// [`linear_i8`] off x86-64 (and in the tests), for validated non-empty operands: two output
+/// rows per step, inputs in `SMLAD` pairs.
+#[cfg(any(test, not(target_arch = "x86_64")))]
 fn row_pairs(p: &LinearI8, x: &[i8], weight: &[i8], bias: &[i32], requant: &[Requant], y: &mut [i8]) {
     let (n_in, n_out) = (x.len(), y.len());
     let zx = p.input_zero_point;
