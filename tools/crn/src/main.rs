@@ -1160,14 +1160,21 @@ fn report(which: &str, as_json: bool, results: Option<PathBuf>) -> Res<()> {
         .filter(|p| p.extension().is_some_and(|x| x == "json"))
         .collect();
     paths.sort();
+    let mut other = Vec::new();
     for p in &paths {
         let text = std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?;
         let v: serde_json::Value =
             serde_json::from_str(&text).map_err(|e| format!("{}: {e}", p.display()))?;
-        runs.push(v);
+        // A firmware run names its configuration; other results in the directory (the
+        // Cortex-M7 kernel bench, `docs/int8-m7.md`) are listed, not tabulated.
+        if v["config"].is_string() {
+            runs.push(v);
+        } else {
+            other.push(p.display().to_string());
+        }
     }
     if runs.is_empty() {
-        return Err(format!("no results in {}", dir.display()));
+        return Err(format!("no firmware results in {}", dir.display()));
     }
     if as_json {
         println!("{}", serde_json::to_string_pretty(&runs).map_err(|e| e.to_string())?);
@@ -1219,6 +1226,10 @@ fn report(which: &str, as_json: bool, results: Option<PathBuf>) -> Res<()> {
             total,
             r["qemu_wall_s"].as_f64().unwrap_or(f64::NAN)
         );
+    }
+    if !other.is_empty() {
+        println!();
+        println!("Other results (not firmware runs): {}", other.join(", "));
     }
     Ok(())
 }

@@ -190,8 +190,16 @@ fn report_targets_reads_the_results_of_the_equality_test() {
         "stages": {"camera": {"insns": 111, "calls": 6}, "lut": {"insns": 7, "calls": 1}},
     });
     std::fs::write(dir.join("cortex-m7-tiny.json"), run.to_string()).unwrap();
+    // The kernel bench's result has no configuration: listed, not a table row.
+    let bench = serde_json::json!({"equal": true, "runs": [{"layer": "conv3x3", "insns": 5}]});
+    std::fs::write(dir.join("cortex-m7-kernels.json"), bench.to_string()).unwrap();
     let (ok, out, err) = crn(&["report", "targets", "--results", dir.to_str().unwrap()]);
     assert!(ok, "{err}");
+    assert!(!out.contains("| ? |"), "{out}");
+    assert!(
+        out.contains("Other results (not firmware runs): ") && out.contains("cortex-m7-kernels.json"),
+        "{out}"
+    );
     assert!(out.contains("| cortex-m7 | tiny | 10 | 20 | 0 | 30 | 1234 | 40 / 50 | yes"), "{out}");
     // Columns: lut, then every stage (image first, which this run did not count).
     assert!(out.contains("| cortex-m7 | tiny | 7 | – | 111 |"), "{out}");
@@ -199,6 +207,7 @@ fn report_targets_reads_the_results_of_the_equality_test() {
     assert!(ok);
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     assert_eq!(v[0]["insns_total"], 999);
+    assert_eq!(v.as_array().map(Vec::len), Some(1), "{out}");
     let (ok, _, err) = crn(&["report", "targets", "--results", tmp("nothing-here").to_str().unwrap()]);
     assert!(!ok && err.contains("cargo test"), "{err}");
 }
