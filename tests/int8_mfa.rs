@@ -852,21 +852,7 @@ mod reference {
             let mut z = vec![Vec::new(); cells];
             let mut x = vec![Vec::new(); cells];
             for q in 0..cells {
-                for (m, id) in [LayerId::MfaNormImg, LayerId::MfaNormPts].into_iter().enumerate() {
-                    let s = self.q(id, ".input").scale as f64;
-                    let v: Vec<i64> = (0..c)
-                        .map(|ch| {
-                            let f = bev[(m * c + ch) * cells + q] as f64;
-                            if f.is_nan() {
-                                0
-                            } else {
-                                (f / s + 0.5).floor().clamp(-32767.0, 32767.0) as i64
-                            }
-                        })
-                        .collect();
-                    let zz = self.layer_norm(id, &v);
-                    z[q].extend(zz);
-                }
+                z[q] = self.z_cell(bev, q);
                 x[q] = self.linear(LayerId::MfaInputProj, &z[q], false, &[]);
             }
             for l in 0..cfg.mfa_layers as u8 {

@@ -944,6 +944,24 @@ pub const INT8_RADAR_BUFFERS: [BufferId; 11] = [
 /// during `RvtBuild`, so it lives from there. `rvt.frustum` stays f32.
 pub const INT8_RVT_BUFFERS: [BufferId; 2] = [BufferId::RvtIn, BufferId::RvtTmp];
 
+/// Sets the element type of every buffer of `ids` (a [`buffers_for`] step).
+const fn set_dtype(specs: &mut [BufferSpec; BUFFER_COUNT], ids: &[BufferId], dtype: DType) {
+    let mut i = 0;
+    while i < ids.len() {
+        specs[ids[i] as usize].dtype = dtype;
+        i += 1;
+    }
+}
+
+/// Gives every buffer of `ids` zero bytes (a [`buffers_for`] step: unused in that precision).
+const fn set_empty(specs: &mut [BufferSpec; BUFFER_COUNT], ids: &[BufferId]) {
+    let mut i = 0;
+    while i < ids.len() {
+        specs[ids[i] as usize].shape = [0, 1, 1, 1];
+        i += 1;
+    }
+}
+
 /// The buffers of `cfg` with the element types a weight blob of `precision` runs with:
 /// - int8: the head's activations ([`INT8_HEAD_BUFFERS`]) are i8 and `head.tmp_b` i32
 ///   (`docs/int8-contract.md` §14); DepthNet's ([`INT8_CAMERA_BUFFERS`]) i8 and `camera.act_c`
@@ -959,60 +977,31 @@ pub const fn buffers_for(cfg: &ModelConfig, precision: Precision) -> [BufferSpec
     let mut specs = buffers(cfg);
     match precision {
         Precision::Int8 => {
-            let mut i = 0;
-            while i < INT8_HEAD_BUFFERS.len() {
-                specs[INT8_HEAD_BUFFERS[i] as usize].dtype = DType::I8;
-                i += 1;
-            }
+            set_dtype(&mut specs, &INT8_HEAD_BUFFERS, DType::I8);
             specs[BufferId::HeadTmpB as usize].dtype = DType::I32;
-            specs[BufferId::TemporalRingFeatures as usize].dtype = DType::I8;
-            specs[BufferId::TemporalRingMfa as usize].dtype = DType::I8;
-            specs[BufferId::TemporalStack as usize].dtype = DType::I8;
-            i = 0;
-            while i < INT8_CAMERA_BUFFERS.len() {
-                specs[INT8_CAMERA_BUFFERS[i] as usize].dtype = DType::I8;
-                i += 1;
-            }
+            let temporal =
+                [BufferId::TemporalRingFeatures, BufferId::TemporalRingMfa, BufferId::TemporalStack];
+            set_dtype(&mut specs, &temporal, DType::I8);
+            set_dtype(&mut specs, &INT8_CAMERA_BUFFERS, DType::I8);
             specs[BufferId::CamC as usize].dtype = DType::I32;
             specs[BufferId::CamC as usize].first = Step::CamReduce;
-            i = 0;
-            while i < INT8_RADAR_BUFFERS.len() {
-                specs[INT8_RADAR_BUFFERS[i] as usize].dtype = DType::I8;
-                i += 1;
-            }
-            i = 0;
-            while i < INT8_RVT_BUFFERS.len() {
-                specs[INT8_RVT_BUFFERS[i] as usize].dtype = DType::I8;
-                i += 1;
-            }
+            set_dtype(&mut specs, &INT8_RADAR_BUFFERS, DType::I8);
+            set_dtype(&mut specs, &INT8_RVT_BUFFERS, DType::I8);
             specs[BufferId::RvtTmp as usize].first = Step::RvtBuild;
             // Dense (§18) and sparse (§18.1) int8 MFA: i8 Z (sparse: the block cache), value
             // maps (empty when sparse) and `mfa.out`; one query at a time on stack arrays.
-            i = 0;
-            while i < INT8_MFA_BUFFERS.len() {
-                specs[INT8_MFA_BUFFERS[i] as usize].dtype = DType::I8;
-                i += 1;
-            }
-            i = 0;
-            while i < F32_MFA_TILE_BUFFERS.len() {
-                specs[F32_MFA_TILE_BUFFERS[i] as usize].shape = [0, 1, 1, 1];
-                i += 1;
-            }
-            specs[BufferId::MfaZBlock as usize].shape = [0, 1, 1, 1];
+            set_dtype(&mut specs, &INT8_MFA_BUFFERS, DType::I8);
+            set_empty(&mut specs, &F32_MFA_TILE_BUFFERS);
+            set_empty(&mut specs, &[BufferId::MfaZBlock]);
             if crate::weights::model::int8_image(cfg) {
-                let mut i = 0;
-                while i < INT8_IMAGE_BUFFERS.len() {
-                    specs[INT8_IMAGE_BUFFERS[i] as usize].dtype = DType::I8;
-                    i += 1;
-                }
+                set_dtype(&mut specs, &INT8_IMAGE_BUFFERS, DType::I8);
                 specs[BufferId::ImgC as usize].dtype = DType::I32;
             } else {
-                specs[BufferId::ImgInputQ as usize].shape = [0, 1, 1, 1];
+                set_empty(&mut specs, &[BufferId::ImgInputQ]);
             }
         }
         Precision::F32 | Precision::F16 => {
-            specs[BufferId::HeadInputQ as usize].shape = [0, 1, 1, 1];
-            specs[BufferId::ImgInputQ as usize].shape = [0, 1, 1, 1];
+            set_empty(&mut specs, &[BufferId::HeadInputQ, BufferId::ImgInputQ]);
         }
     }
     specs

@@ -1172,6 +1172,18 @@ pub(crate) mod tests {
         }
     }
 
+    /// A layer of geometry `g` with 6 output channels: xorshift input and weights from
+    /// `seed` (a quarter at the extremes), fixed biases from −10^5 to 10^5, one requantization
+    /// `(2^30 + 99, shift)` for every channel.
+    fn six_channel_case(g: &Conv2d, seed: u64, shift: i32) -> (Vec<i8>, Vec<i8>, Vec<i32>, Vec<Requant>) {
+        assert_eq!(g.out_ch, 6);
+        let mut rng = Rng(seed);
+        let input = (0..g.in_ch * g.in_h * g.in_w).map(|_| rng.int8()).collect();
+        let weight = (0..6 * g.in_ch * g.k * g.k).map(|_| rng.int8()).collect();
+        let bias = std::vec![-777i32, 0, 5, 100_000, -100_000, 1];
+        (input, weight, bias, std::vec![Requant::new(P30 + 99, shift).unwrap(); 6])
+    }
+
     #[test]
     fn dsp_matches_spec_on_wide_layers() {
         // Interior word-read paths (3×3 and 1×1, stride 1) need rows wider than the proptest's.
@@ -1192,11 +1204,7 @@ pub(crate) mod tests {
         for (k, pad, stride, in_ch, mode, rule) in cases {
             let g = Conv2d { act: Activation::Relu, mode, ..geom(in_ch, 9, 23, 6, k, stride, pad) };
             let p = Conv2dI8 { geom: g, input_zero_point: 127, output_zero_point: -4, rule };
-            let mut rng = Rng(7 + k as u64);
-            let input: Vec<i8> = (0..in_ch * 9 * 23).map(|_| rng.int8()).collect();
-            let weight: Vec<i8> = (0..6 * in_ch * k * k).map(|_| rng.int8()).collect();
-            let bias = std::vec![-777i32, 0, 5, 100_000, -100_000, 1];
-            let requant = std::vec![Requant::new(P30 + 99, 8).unwrap(); 6];
+            let (input, weight, bias, requant) = six_channel_case(&g, 7 + k as u64, 8);
             let w = Conv2dI8Weights { weight: &weight, bias: &bias, requant: &requant };
             let (oh, ow) = g.out_hw();
             let mut spec = std::vec![0i8; 6 * oh * ow];
@@ -1237,11 +1245,7 @@ pub(crate) mod tests {
                 output_zero_point: 3,
                 rule: RoundingRule::SingleRoundHalfUp,
             };
-            let mut rng = Rng(31 + k as u64);
-            let input: Vec<i8> = (0..19 * 7 * 45).map(|_| rng.int8()).collect();
-            let weight: Vec<i8> = (0..6 * 19 * k * k).map(|_| rng.int8()).collect();
-            let bias = std::vec![-777i32, 0, 5, 100_000, -100_000, 1];
-            let requant = std::vec![Requant::new(P30 + 99, 9).unwrap(); 6];
+            let (input, weight, bias, requant) = six_channel_case(&g, 31 + k as u64, 9);
             let w = Conv2dI8Weights { weight: &weight, bias: &bias, requant: &requant };
             let (oh, ow) = g.out_hw();
             let mut spec = std::vec![0i8; 6 * oh * ow];
