@@ -180,13 +180,14 @@ fn check_head(cfg: &ModelConfig, seed: u64, heat_scale: f32) {
     }
     // Decode + NMS on the engine's own logits against the reference decoder.
     let ref_dets = rh::decode(&dims(cfg), &params(cfg), &head_out(&col));
-    assert!(!ref_dets.is_empty(), "a random model with heatmap bias −2.19 gives detections");
+    assert!(!ref_dets.is_empty(), "a random model with heatmap logits around −2.19 gives detections");
     if heat_scale == 1.0 {
         assert_same_detections(&list, &ref_dets);
     } else {
-        // The synthetic model's logits saturate (|logit| up to ~40): thousands of f32 scores
-        // are exactly 1.0, and a one-ulp difference between two sigmoids reorders whole tie
-        // groups. Decode the engine's tensors again with the logits scaled into a trained
+        // Large logits saturate (|logit| reached ~40 with the synthetic head's plain fan-in
+        // output convs; they are rescaled now, `synthetic_weights::HEAD_OUTPUT_TARGETS`):
+        // thousands of f32 scores are then exactly 1.0, and a one-ulp difference between two
+        // sigmoids reorders whole tie groups. Decode the engine's tensors again with the logits scaled into a trained
         // model's range, in the engine (from the decode stage) and in the reference.
         let mut scaled: BTreeMap<&'static str, Vec<f32>> = col.tensors.clone();
         for v in scaled.get_mut("head.heatmap").unwrap() {
@@ -588,4 +589,37 @@ fn non_finite_head_values_are_dropped_not_fatal() {
     let (dets, diag, _) = h.run(&b);
     assert_eq!(dets.len(), 1);
     assert_eq!(diag.out_of_range, 1);
+}
+
+/// The synthetic model's head outputs have a trained CenterPoint head's magnitudes
+/// (`synthetic_weights::HEAD_OUTPUT_TARGETS`, set on a random input and checked there by the
+/// harness's unit test): here on the built-in sequence, 3 frames of `tiny`, raw images →
+/// decode, f32. Every box is 0.2–20 m in each dimension (exp of a log size), every velocity
+/// component within ±10 m/s, 98 % of the sub-cell offsets within [−0.5, 1.5] cells, and the
+/// scores are not saturated (fewer than 5 % of the cell-class pairs above score 0.99). With
+/// plain fan-in output convs the boxes reached hundreds of metres and the offsets tens of cells.
+#[test]
+fn synthetic_model_outputs_have_trained_magnitudes() {
+    use crn_harness::sequence::{run_sequence, SequenceRun};
+    let cfg = &TINY;
+    let blob = checkpoint::convert(cfg, &synthetic_weights::synthetic_state_dict(cfg, 0)).expect("convert");
+    let frames =
+        run_sequence(cfg, &blob, &SequenceRun { frames: 3, ..SequenceRun::default() }, |_| {}).expect("run");
+    let mut boxes = 0;
+    for f in &frames {
+        assert!(f.detections.len() > 50, "{}", f.detections.len());
+        for d in &f.detections {
+            assert!(d.size_m.iter().all(|s| (0.2..=20.0).contains(s)), "{d:?}");
+            assert!(d.velocity_mps.iter().all(|v| v.abs() <= 10.0), "{d:?}");
+            boxes += 1;
+        }
+        let reg = &f.tensors["head.reg"];
+        let inside = reg.iter().filter(|v| (-0.5..=1.5).contains(*v)).count();
+        assert!(inside * 50 >= reg.len() * 49, "{inside} of {} offsets within [−0.5, 1.5]", reg.len());
+        let heat = &f.tensors["head.heatmap"];
+        // sigmoid(x) > 0.99 ⇔ x > ln 99.
+        let saturated = heat.iter().filter(|&&x| x > 99f32.ln()).count();
+        assert!(saturated * 20 < heat.len(), "{saturated} of {} scores above 0.99", heat.len());
+    }
+    println!("{boxes} boxes over {} frames", frames.len());
 }

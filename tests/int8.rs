@@ -77,13 +77,15 @@ fn int8_fidelity_targets() {
             assert!(h.max_lsb < 64, "{}: {h:?}", row.name);
         }
         if int8_stage {
-            // The int8 stages: far from f16's error (they ran), but close. Measured: cosine
-            // ≥ 0.99392 (head.height) at the head outputs, 0.99612 at temporal.bev, 0.99670 at
+            // The int8 stages: far from f16's error (they ran), but at least the cosine
+            // target for the named tensors (0.99) at every int8 stage output. Measured: cosine
+            // ≥ 0.99220 (head.vel) at the head outputs, 0.99612 at temporal.bev, 0.99670 at
             // mfa.out, 0.99965 at rvt.frustum (rel L2 2.75e-2), 0.99876 at radar.context (rel
-            // L2 4.99e-2), 0.99993 at radar.occupancy (1.17e-2); the bound moved down (0.998 →
-            // 0.995 → 0.993) as DepthNet, the pooling, MFA, the radar stream and RVT became
-            // int8, each adding its roundings upstream of the head.
-            assert!(c.rel_l2 > 1e-2 && c.cosine > 0.993, "{}: {c:?}", row.name);
+            // L2 4.99e-2), 0.99993 at radar.occupancy (1.17e-2). Since the synthetic head's
+            // output convs have a trained head's magnitudes (`synthetic_weights`), the velocity
+            // and yaw outputs are small next to the error carried in from temporal.bev (head.vel
+            // 0.99420 → 0.99220, head.rot 0.99508 → 0.99317; the int8 arithmetic is unchanged).
+            assert!(c.rel_l2 > 1e-2 && c.cosine > 0.99, "{}: {c:?}", row.name);
         } else if row.name == "camera.image" {
             // The f16 stage with no int8 stage before it.
             assert!(c.rel_l2 < 1e-2 && c.cosine > 0.9999, "{}: {c:?}", row.name);
@@ -93,14 +95,15 @@ fn int8_fidelity_targets() {
         }
     }
     // The heatmap cosine target (≥ 0.99) is met; the detection target (≥ 95 % of the f32
-    // detections with score > 0.3 matched within 0.5 m) is not: measured 64.6 % (1146 / 1773).
-    // Stage by stage: 90.6 % with the image backbone, reduce_conv and head in int8; 89.8 % with
-    // DepthNet (§17); 85.3 % with the pooling (§9); 71.6 % with dense MFA (§18); 66.2 % with the
-    // radar stream (§19); 64.6 % with RVT (§20) as well. The synthetic
-    // head's sub-cell offsets span ±45 cells, so the int8 path's 9.4 % relative error on
-    // head.reg moves many centres by more than 0.5 m (docs/int8-contract.md §14). The
-    // test pins the miss: it fails if another target is missed, or if this one starts being met
-    // (then the docs and the closing note must say so).
+    // detections with score > 0.3 matched within 0.5 m) is not: measured 88.2 % (1578 / 1789).
+    // With the earlier synthetic head (plain fan-in output convs: offsets of tens of cells,
+    // scores saturated at 1 on half the map) it was 64.6 % (1146 / 1773): the 9.4 % relative
+    // error on head.reg moved most centres by more than 0.5 m. With a trained head's output
+    // magnitudes (`synthetic_weights::HEAD_OUTPUT_TARGETS`) the misses are peaks that move to
+    // a neighbouring cell or swap in NMS: of the 211, 76 have a same-class int8 detection
+    // within 1 m (docs/int8-contract.md §14). The test pins the miss: it fails if another
+    // target is missed, or if this one starts being met (then the docs and the closing note
+    // must say so).
     let violations: Vec<String> = Thresholds::default()
         .check(&r)
         .into_iter()
@@ -109,7 +112,7 @@ fn int8_fidelity_targets() {
     assert_eq!(violations, ["detections:detection_match"]);
     let d = r.detections.as_ref().expect("detections compared");
     println!("int8 detections matched {} / {} = {:.4}", d.matched, d.total, d.ratio);
-    assert!(d.total > 1000 && d.ratio >= 0.63 && d.ratio < 0.95, "{d:?}");
+    assert!(d.total > 1000 && d.ratio >= 0.87 && d.ratio < 0.95, "{d:?}");
 
     // The head's own int8 error: the int8 head alone on the f32 run's temporal.bev.
     let reference = run_sequence(cfg, &a, &seq, |_| {}).expect("f32");
@@ -290,13 +293,13 @@ const GOLDEN_INT8: &[(&str, u32)] = &[
     ("pool.bev", 0xb189a836),
     ("mfa.out", 0x2244050f),
     ("temporal.bev", 0x63216b47),
-    ("head.heatmap", 0x786135d4),
-    ("head.reg", 0x54578d52),
-    ("head.height", 0x0743aaca),
-    ("head.dim", 0x5880bab6),
-    ("head.rot", 0x7cf0dfeb),
-    ("head.vel", 0x83236271),
-    ("detections", 0x340cc856),
+    ("head.heatmap", 0x6948173c),
+    ("head.reg", 0xf1cb087a),
+    ("head.height", 0x21009fb2),
+    ("head.dim", 0x4d5efde8),
+    ("head.rot", 0xf5e82e08),
+    ("head.vel", 0x9e3d096e),
+    ("detections", 0x0909e7d9),
 ];
 
 /// The per-layer report: a row for every int8 output of the head (conv2 outputs are fused into

@@ -38,17 +38,14 @@ const ABOVE_TARGET_END_TO_END: &[&str] = &[
     "head.rot",
     "head.vel",
 ];
-const ABOVE_TARGET_ALONE: &[&str] = &[
-    "camera.depth",
-    "mfa.out",
-    "temporal.bev",
-    "head.heatmap",
-    "head.reg",
-    "head.height",
-    "head.dim",
-    "head.rot",
-    "head.vel",
-];
+///
+/// Alone, `head.reg`, `head.height` and `head.dim` meet the target since the synthetic head's
+/// output convs were rescaled to a trained head's magnitudes (`synthetic_weights`): their
+/// channel means (offsets near 0.5, log sizes up to 1.5) now dominate their norms, and relative
+/// L2 is relative to the norm (measured 7.0e-4, 9.3e-4, 4.9e-4; before 1.1e-3 … 3.5e-3 with
+/// zero-mean outputs). The f16 arithmetic did not change.
+const ABOVE_TARGET_ALONE: &[&str] =
+    &["camera.depth", "mfa.out", "temporal.bev", "head.heatmap", "head.rot", "head.vel"];
 
 #[test]
 fn f16_fidelity_report_and_targets() {
@@ -140,13 +137,13 @@ const GOLDEN_F32: &[(&str, u32)] = &[
     ("pool.bev", 0x4f9aeeab),
     ("mfa.out", 0x9ddd204b),
     ("temporal.bev", 0x549b4488),
-    ("head.heatmap", 0x6f6ff517),
-    ("head.reg", 0x484cac87),
-    ("head.height", 0xf92a5fa8),
-    ("head.dim", 0x4c224a94),
-    ("head.rot", 0x2e568214),
-    ("head.vel", 0x70376d83),
-    ("detections", 0x541b98cc),
+    ("head.heatmap", 0x1d72a428),
+    ("head.reg", 0x47563066),
+    ("head.height", 0x8221d92b),
+    ("head.dim", 0x240c87e7),
+    ("head.rot", 0x968c5d50),
+    ("head.vel", 0x0cff86c6),
+    ("detections", 0x780ce8eb),
 ];
 const GOLDEN_F16: &[(&str, u32)] = &[
     ("camera.image", 0xde0e7a93),
@@ -159,11 +156,11 @@ const GOLDEN_F16: &[(&str, u32)] = &[
     ("pool.bev", 0x36a9c8e1),
     ("mfa.out", 0xd9c0e5b2),
     ("temporal.bev", 0x823917f2),
-    ("head.heatmap", 0x9cc79657),
-    ("head.reg", 0xecac12dc),
-    ("head.height", 0xe92e706c),
-    ("head.dim", 0xfa7eb4f0),
-    ("head.rot", 0xcc09869a),
-    ("head.vel", 0x4dce58e6),
-    ("detections", 0xb7ed462c),
+    ("head.heatmap", 0x26fae677),
+    ("head.reg", 0x5c61d884),
+    ("head.height", 0xc20b7e78),
+    ("head.dim", 0x3be40576),
+    ("head.rot", 0xc0d97464),
+    ("head.vel", 0x8f54b2a7),
+    ("detections", 0x2a2bba9b),
 ];

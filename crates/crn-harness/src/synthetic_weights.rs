@@ -24,19 +24,30 @@
 //!   tested in crn-core's MFA tests through the engine's off-map counter) and most land at
 //!   fractional positions. `model.fuser.ref_2d` holds the reference points of CRN-SPEC §13.
 //!
-//! - Head (CRN-SPEC §7): weights as above; the heatmap output biases
-//!   (`task_heads.{t}.heatmap.1.bias`) are the reference's init −2.19 + U(−0.05, 0.05)
-//!   (sigmoid ≈ 0.1), so a random model's scores straddle the 0.01 threshold and the decoder
-//!   outputs detections.
+//! - Head (CRN-SPEC §7): weights as above, except the 36 output convs
+//!   (`task_heads.{t}.{reg,height,dim,rot,vel,heatmap}.1`), which are rescaled per output
+//!   channel so that the outputs have the magnitudes of a trained CenterPoint head
+//!   ([`HEAD_OUTPUT_TARGETS`], [`normalise_head_outputs`]): sub-cell offsets near 0.5, log sizes
+//!   of 1–4.5 m boxes, yaw components inside ±1, velocities of a few m/s, and heatmap logits
+//!   around the reference's init bias −2.19 (sigmoid ≈ 0.1) with a spread of 1.5, so a random
+//!   model's scores straddle the 0.01 threshold and the decoder outputs detections. With
+//!   plain fan-in scaling the outputs had a spread of ≈ 4 on `tiny` and up to ≈ 45 cells of
+//!   offset on the deeper configurations: boxes hundreds of metres long, centres tens of
+//!   cells away from their peak, scores saturated at 1 on half the map — a regime in which a
+//!   detection comparison measures how a random head amplifies its input error, not whether
+//!   two runs find the same objects.
 //!
 //! Each tensor draws from its own stream, `Rng::new(seed).fork(fnv1a(name))`, so adding or
-//! removing a tensor never changes the values of another.
+//! removing a tensor never changes the values of another; the head's output convs are then
+//! rescaled from statistics of the head run on a fixed random input, so they also depend on
+//! the head's other weights.
 
 use crate::checkpoint::{expected_tensors, ref_2d_shape, ref_2d_values, Role};
+use crate::reference::head::{head, HeadDims};
 use crate::rng::Rng;
 use crate::tensor::{Tensor, TensorMap};
 use crn_core::config::MFA_MODALITIES;
-use crn_core::stages::head::HeadOutput;
+use crn_core::stages::head::{HeadOutput, HEAD_OUTPUTS};
 use crn_core::weights::manifest::{LayerId, LayerKind, MFA_REF_2D};
 use crn_core::ModelConfig;
 
@@ -82,7 +93,10 @@ pub fn synthetic_state_dict(cfg: &ModelConfig, seed: u64) -> TensorMap {
                 uniform(-bound, bound)
             }
             Role::Bias if t.layer.id == LayerId::RadarOccupancyOut => uniform(-1.05, -0.95),
-            Role::Bias if is_heatmap_out(t.layer.id) => uniform(-2.19 - 0.05, -2.19 + 0.05),
+            Role::Bias if matches!(t.layer.id, LayerId::HeadTaskOut { .. }) => {
+                let (lo, hi) = head_target(t.layer.id).mean;
+                uniform(lo, hi)
+            }
             Role::Bias if matches!(t.layer.id, LayerId::MfaOffsets { .. }) => {
                 let noise = uniform(-0.5, 0.5);
                 offset_init(cfg).iter().zip(noise).map(|(&a, b)| a + b).collect()
@@ -95,12 +109,107 @@ pub fn synthetic_state_dict(cfg: &ModelConfig, seed: u64) -> TensorMap {
         out.insert(t.name, Tensor { shape: t.shape, data });
     }
     out.insert(MFA_REF_2D.into(), Tensor { shape: ref_2d_shape(cfg), data: ref_2d_values(cfg) });
+    normalise_head_outputs(cfg, &root, &mut out);
     out
 }
 
-/// True for the CenterHead heatmap output convs (`task_heads.{t}.heatmap.1`).
-fn is_heatmap_out(id: LayerId) -> bool {
-    matches!(id, LayerId::HeadTaskOut { out, .. } if out == HeadOutput::Heatmap as u8)
+/// What a head output channel is rescaled to: its mean is the channel's drawn bias, uniform in
+/// `mean`, and its standard deviation over the normalisation grid is `std`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct OutputTarget {
+    /// Range of the per-channel mean (the bias draw).
+    pub mean: (f64, f64),
+    /// Standard deviation of every channel.
+    pub std: f64,
+}
+
+/// Per head output (in [`HeadOutput`] order: reg, height, dim, rot, vel, heatmap), the
+/// magnitudes of a trained CenterPoint head (CRN-SPEC §7's decode): the sub-cell offset in
+/// [0, 1), the box-centre z within about ±1.5 m, log(l, w, h) of 1–4.5 m boxes, (sin, cos)
+/// inside ±1, velocities of a few m/s, and class logits around the reference's init bias
+/// −2.19 (the spread 1.5 puts about one cell-class pair in six above score 0.3).
+pub const HEAD_OUTPUT_TARGETS: [OutputTarget; 6] = [
+    OutputTarget { mean: (0.4, 0.6), std: 0.15 },
+    OutputTarget { mean: (-1.0, 1.0), std: 0.3 },
+    OutputTarget { mean: (0.0, 1.5), std: 0.15 },
+    OutputTarget { mean: (-0.5, 0.5), std: 0.3 },
+    OutputTarget { mean: (-1.0, 1.0), std: 1.0 },
+    OutputTarget { mean: (-2.19 - 0.05, -2.19 + 0.05), std: 1.5 },
+];
+
+/// Side of the BEV grid the head runs on to measure its output statistics (the trunk's
+/// stride is 8; the head's weights do not depend on the grid).
+pub const HEAD_NORMALISATION_GRID: usize = 16;
+
+/// The target of a head output conv.
+fn head_target(id: LayerId) -> OutputTarget {
+    match id {
+        LayerId::HeadTaskOut { out, .. } => HEAD_OUTPUT_TARGETS[usize::from(out).min(5)],
+        _ => HEAD_OUTPUT_TARGETS[HeadOutput::Heatmap as usize],
+    }
+}
+
+/// The head's dimensions on the normalisation grid.
+fn normalisation_dims(cfg: &ModelConfig) -> HeadDims {
+    let h = &cfg.head;
+    HeadDims {
+        embed: cfg.mfa_embed,
+        bev_x: HEAD_NORMALISATION_GRID,
+        bev_y: HEAD_NORMALISATION_GRID,
+        trunk: h.trunk_channels,
+        neck: h.neck_channels,
+        shared: h.shared_channels,
+        mid: h.task_mid_channels,
+        task_classes: h.task_classes,
+    }
+}
+
+/// Rescales every head output conv per output channel (a data-dependent initialisation in the
+/// manner of LSUV): the f64 reference head runs on a fixed input — E channels of
+/// `√2·max(0, N(0, 1))` (rms 1, non-negative like `temporal.bev` after reduce_conv's ReLU) on
+/// a [`HEAD_NORMALISATION_GRID`]² grid, stream `fork(fnv1a("head-normalisation-input"))` —
+/// and channel `k` of `task_heads.{t}.{o}.1`, whose output there has mean `m` and standard
+/// deviation `s`, gets weights `·σ/s` and bias `b − (σ/s)(m − b)`: mean `b` (its drawn bias)
+/// and standard deviation `σ` ([`HEAD_OUTPUT_TARGETS`]) on that input. On the pipeline's real
+/// `temporal.bev` the statistics differ somewhat (docs/head.md lists them).
+pub fn normalise_head_outputs(cfg: &ModelConfig, root: &Rng, sd: &mut TensorMap) {
+    let d = normalisation_dims(cfg);
+    let plane = d.bev_x * d.bev_y;
+    let mut rng = root.fork(fnv1a("head-normalisation-input"));
+    let bev: Vec<f64> =
+        (0..d.embed * plane).map(|_| rng.normal().max(0.0) * std::f64::consts::SQRT_2).collect();
+    let out = head(&d, sd, &bev).expect("the synthetic state_dict runs through the reference head");
+    let mut first = [0usize; 6];
+    for (t, &classes) in d.task_classes.iter().enumerate() {
+        for o in HEAD_OUTPUTS {
+            let channels = o.channels(classes);
+            let data = match o {
+                HeadOutput::Reg => &out.reg,
+                HeadOutput::Height => &out.height,
+                HeadOutput::Dim => &out.dim,
+                HeadOutput::Rot => &out.rot,
+                HeadOutput::Vel => &out.vel,
+                HeadOutput::Heatmap => &out.heatmap,
+            };
+            let target = HEAD_OUTPUT_TARGETS[o as usize];
+            let name = format!("model.head.task_heads.{t}.{}.1", o.name());
+            for k in 0..channels {
+                let ch = first[o as usize] + k;
+                let v = &data[ch * plane..(ch + 1) * plane];
+                let m = v.iter().sum::<f64>() / plane as f64;
+                let s = (v.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / plane as f64).sqrt();
+                let scale = if s > 1e-9 { target.std / s } else { 1.0 };
+                let w = &mut sd.get_mut(&format!("{name}.weight")).expect("output conv weight").data;
+                let per = w.len() / channels;
+                for x in &mut w[k * per..(k + 1) * per] {
+                    *x = (*x as f64 * scale) as f32;
+                }
+                let b = &mut sd.get_mut(&format!("{name}.bias")).expect("output conv bias").data[k];
+                *b = (*b as f64 - scale * (m - *b as f64)) as f32;
+            }
+            first[o as usize] += channels;
+        }
+    }
 }
 
 /// The reference's `sampling_offsets` bias init (CRN-SPEC §5), order (head, modality, point,
@@ -183,6 +292,50 @@ mod tests {
         assert_eq!(folded[&format!("{emb}.bias")].data, vec![0.0; 16]);
         let ln = "model.fuser.norm_layers2.1.weight";
         assert_eq!(folded[ln], synthetic_state_dict(&TINY, 3)[ln]);
+    }
+
+    /// Mean and population standard deviation of each `plane`-sized channel of `v`.
+    fn channel_stats(v: &[f64], plane: usize) -> Vec<(f64, f64)> {
+        v.chunks_exact(plane)
+            .map(|c| {
+                let m = c.iter().sum::<f64>() / plane as f64;
+                (m, (c.iter().map(|x| (x - m).powi(2)).sum::<f64>() / plane as f64).sqrt())
+            })
+            .collect()
+    }
+
+    #[test]
+    fn head_outputs_have_their_target_statistics_on_the_normalisation_input() {
+        for cfg in [TINY, CRN_R18] {
+            let sd = synthetic_state_dict(&cfg, 5);
+            let d = normalisation_dims(&cfg);
+            let plane = HEAD_NORMALISATION_GRID * HEAD_NORMALISATION_GRID;
+            // The same input as `normalise_head_outputs` (same stream).
+            let mut rng = Rng::new(5).fork(fnv1a("head-normalisation-input"));
+            let bev: Vec<f64> =
+                (0..d.embed * plane).map(|_| rng.normal().max(0.0) * std::f64::consts::SQRT_2).collect();
+            let out = head(&d, &sd, &bev).unwrap();
+            let tensors = [&out.reg, &out.height, &out.dim, &out.rot, &out.vel, &out.heatmap];
+            for (o, data) in HEAD_OUTPUTS.iter().zip(tensors) {
+                let target = HEAD_OUTPUT_TARGETS[*o as usize];
+                let stats = channel_stats(data, plane);
+                let channels = match o {
+                    HeadOutput::Heatmap => cfg.head.classes(),
+                    _ => o.channels(0) * d.task_classes.len(),
+                };
+                assert_eq!(stats.len(), channels, "{o:?}");
+                for (ch, &(m, sd)) in stats.iter().enumerate() {
+                    // f32 weights: the rescaled statistics hold to f32 rounding.
+                    assert!(
+                        (sd - target.std).abs() <= 1e-5 * target.std.max(1.0),
+                        "{} {o:?} ch {ch}: std {sd}",
+                        cfg.name
+                    );
+                    let (lo, hi) = target.mean;
+                    assert!(m >= lo - 1e-5 && m <= hi + 1e-5, "{} {o:?} ch {ch}: mean {m}", cfg.name);
+                }
+            }
+        }
     }
 
     #[test]
