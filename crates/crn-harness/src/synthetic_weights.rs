@@ -31,9 +31,9 @@
 //!   of 1–4.5 m boxes, yaw components inside ±1, velocities of a few m/s, and heatmap logits
 //!   around the reference's init bias −2.19 (sigmoid ≈ 0.1) with a spread of 1.5, so a random
 //!   model's scores straddle the 0.01 threshold and the decoder outputs detections. With
-//!   plain fan-in scaling the outputs had a spread of ≈ 4 on `tiny` and up to ≈ 45 cells of
-//!   offset on the deeper configurations: boxes hundreds of metres long, centres tens of
-//!   cells away from their peak, scores saturated at 1 on half the map — a regime in which a
+//!   plain fan-in scaling the outputs had a spread of ≈ 4 on `tiny` (offsets from −14 to +22
+//!   cells, log sizes from −18 to +15): boxes hundreds of metres long, centres tens of cells away
+//!   from their peak, scores saturated at 1 on half the map — a regime in which a
 //!   detection comparison measures how a random head amplifies its input error, not whether
 //!   two runs find the same objects.
 //!
