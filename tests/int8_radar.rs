@@ -294,12 +294,15 @@ fn int8_radar_sigmoid_table_against_f64() {
 }
 
 /// The int8 plan holds the radar stream's activations in i8 (a quarter of the f32 bytes);
-/// `radar.context` and `radar.occupancy` stay f32; the f32 and f16 plans keep f32.
+/// `radar.context` and `radar.occupancy` stay f32; the f32 and f16 plans keep every radar
+/// buffer f32 (the f16 plan differs from the f32 one only in the temporal feature ring).
 #[test]
 fn int8_plan_puts_the_radar_buffers_in_i8() {
     for cfg in crn_core::config::ALL_CONFIGS {
         let (f, h, q) = (plan(cfg), plan_for(cfg, Precision::F16), plan_for(cfg, Precision::Int8));
-        assert_eq!(f, h, "{}", cfg.name);
+        for id in INT8_RADAR_BUFFERS.iter().chain(&[BufferId::RadarContext, BufferId::RadarOccupancy]) {
+            assert_eq!(f.get(*id).spec, h.get(*id).spec, "{}", cfg.name);
+        }
         for id in INT8_RADAR_BUFFERS {
             let (a, b) = (f.get(id).spec, q.get(id).spec);
             assert_eq!((a.dtype, b.dtype, a.bytes()), (DType::F32, DType::I8, 4 * b.bytes()), "{}", a.name);

@@ -384,7 +384,10 @@ fn int8_plan_puts_the_rvt_activations_in_i8() {
         assert_eq!(q.get(BufferId::RvtTmp).spec.first, Step::RvtBuild);
         assert_eq!(f.get(BufferId::RvtTmp).spec.first, Step::ViewAgg);
         assert_eq!(q.get(BufferId::RvtFrustum).spec, f.get(BufferId::RvtFrustum).spec);
-        assert_eq!(plan_for(cfg, Precision::F16).arena_bytes, f.arena_bytes);
+        let h = plan_for(cfg, Precision::F16);
+        for id in [BufferId::RvtIn, BufferId::RvtTmp, BufferId::RvtFrustum] {
+            assert_eq!(h.get(id).spec, f.get(id).spec, "f16 plan's RVT buffers are f32's");
+        }
         assert!(q.arena_bytes < f.arena_bytes);
         println!("{}: arena f32 {} int8 {}", cfg.name, f.arena_bytes, q.arena_bytes);
     }

@@ -1000,8 +1000,15 @@ pub const fn buffers_for(cfg: &ModelConfig, precision: Precision) -> [BufferSpec
                 set_empty(&mut specs, &[BufferId::ImgInputQ]);
             }
         }
-        Precision::F32 | Precision::F16 => {
+        Precision::F32 => {
             set_empty(&mut specs, &[BufferId::HeadInputQ, BufferId::ImgInputQ]);
+        }
+        Precision::F16 => {
+            set_empty(&mut specs, &[BufferId::HeadInputQ, BufferId::ImgInputQ]);
+            // The exact-mode feature ring holds f16 values in two bytes each
+            // (`stages::temporal::store_features` / `pool_past`); every other f16 value still
+            // sits in an f32 slot.
+            specs[BufferId::TemporalRingFeatures as usize].dtype = DType::U16;
         }
     }
     specs
@@ -1148,7 +1155,17 @@ mod tests {
     fn element_sizes_follow_the_precision() {
         for cfg in ALL_CONFIGS {
             let (f, q) = (plan(cfg), plan_for(cfg, Precision::Int8));
-            assert_eq!(f, plan_for(cfg, Precision::F16), "{}", cfg.name);
+            // f16: the feature ring in two bytes per value, every other buffer as in f32.
+            let h = plan_for(cfg, Precision::F16);
+            for (a, b) in f.buffers.iter().zip(&h.buffers).map(|(a, b)| (a.spec, b.spec)) {
+                if a.id == BufferId::TemporalRingFeatures {
+                    assert_eq!((a.dtype, b.dtype), (DType::F32, DType::U16), "{}", cfg.name);
+                    assert_eq!(a.bytes(), 2 * b.bytes(), "{}", cfg.name);
+                } else {
+                    assert_eq!(a, b, "{} {}", cfg.name, a.name);
+                }
+            }
+            assert!(h.arena_bytes <= f.arena_bytes, "{}", cfg.name);
             for id in INT8_HEAD_BUFFERS {
                 let (a, b) = (f.get(id).spec, q.get(id).spec);
                 assert_eq!((a.dtype, b.dtype), (DType::F32, DType::I8), "{}", a.name);

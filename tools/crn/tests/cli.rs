@@ -31,7 +31,8 @@ fn plan_json_lists_every_buffer_within_the_bound() {
     }
     let (ok, out, _) = crn(&["plan", "--config", "crn-r18"]);
     assert!(ok && out.contains("arena / lower bound"), "{out}");
-    assert!(out.contains("arena by precision: f32 155.41 MiB (100.0 %), f16"), "{out}");
+    // f16: the exact-mode feature ring (82.8 MB in f32) in two bytes per value.
+    assert!(out.contains("arena by precision: f32 155.41 MiB (100.0 %), f16 115.93 MiB (74.6 %)"), "{out}");
     // The int8 plan: the head's activations are i8, the arenas side by side in JSON.
     let (ok, out, err) = crn(&["plan", "--config", "tiny", "--precision", "int8", "--json"]);
     assert!(ok, "{err}");
@@ -39,7 +40,8 @@ fn plan_json_lists_every_buffer_within_the_bound() {
     assert_eq!(v["precision"], "int8");
     let by = &v["arena_bytes_by_precision"];
     let f32_bytes = by["f32"].as_u64().unwrap();
-    assert_eq!(by["f16"].as_u64(), Some(f32_bytes));
+    let f16_bytes = by["f16"].as_u64().unwrap();
+    assert!(f16_bytes < f32_bytes && f16_bytes > by["int8"].as_u64().unwrap(), "{by}");
     assert!(by["int8"].as_u64().unwrap() <= f32_bytes);
     let layer1 =
         v["buffers"].as_array().unwrap().iter().find(|b| b["name"] == "head.layer1").unwrap().clone();

@@ -34,9 +34,9 @@ use crate::config::ModelConfig;
 use crate::error::{Error, Result};
 use crate::geometry::{self, invert4, mul4, mul4v, v_bit};
 use crate::input::{CameraCalib, EgoPose};
-use crate::kernels::{check_len, Activation};
+use crate::kernels::{check_len, Activation, Elem};
 use crate::pipeline::Observer;
-use crate::plan::{mask_words, BufferId};
+use crate::plan::{mask_words, BufferId, DType};
 use crate::quant::pool::PoolQ;
 use crate::quant::sampling::corners_q8;
 use crate::quant::QParams;
@@ -147,11 +147,56 @@ const fn feature_frame_len(cfg: &ModelConfig) -> usize {
     cfg.cameras * 2 * cfg.context_channels * cfg.frustum_columns()
 }
 
+/// True when the plan stores the feature ring in two bytes per value (the f16 plan,
+/// `plan::buffers_for`).
+fn ring_is_f16(arena: &Arena) -> bool {
+    arena.plan().get(BufferId::TemporalRingFeatures).spec.dtype == DType::U16
+}
+
+/// Sums the columns of one ring frame (any stored element, read as f32 exactly) into the
+/// `2C` planes of `bev` through the past table, then scales every cell by its reciprocal:
+/// `stages::pool`'s order (camera 0..N, d, w) and rounding.
+fn pool_frame<T: Elem>(
+    cfg: &ModelConfig,
+    cell_all: &[i32],
+    recip: &[f32],
+    frame: &[T],
+    bev: &mut [f32],
+) -> Result<()> {
+    let (cn, cols, cells, n) = (cfg.context_channels, cfg.frustum_columns(), cfg.bev_cells(), cfg.cameras);
+    check_len(2 * cn * cells, bev.len())?;
+    check_len(n * cols, cell_all.len())?;
+    check_len(cells, recip.len())?;
+    check_len(n * 2 * cn * cols, frame.len())?;
+    if cell_all.iter().any(|&c| c < -1 || c >= cells as i32) {
+        return Err(Error::LutMissing);
+    }
+    bev.fill(0.0);
+    for (lut, features) in cell_all.chunks_exact(cols).zip(frame.chunks_exact(2 * cn * cols)) {
+        for (bev_plane, plane) in bev.chunks_exact_mut(cells).zip(features.chunks_exact(cols)) {
+            for (&entry, &value) in lut.iter().zip(plane) {
+                if let Ok(cell) = usize::try_from(entry) {
+                    if let Some(sum) = bev_plane.get_mut(cell) {
+                        *sum += value.f32();
+                    }
+                }
+            }
+        }
+    }
+    for plane in bev.chunks_exact_mut(cells) {
+        for (v, &r) in plane.iter_mut().zip(recip) {
+            *v *= r;
+        }
+    }
+    Ok(())
+}
+
 /// Exact mode, after camera `cam`'s RVT: copies `[rvt.frustum | radar.context]` (and for sparse
 /// MFA the column confidences `p_img = max_h V·P`, `O_R`) into ring frame `slot`.
 ///
 /// In an int8 model (`pool` given) the ring is i8: the columns quantized as the pooling
-/// quantizes them ([`pool::quantize_columns`]), so a re-pooled frame adds the same terms.
+/// quantizes them ([`pool::quantize_columns`]), so a re-pooled frame adds the same terms. In an
+/// f16 model it holds the f16 values in two bytes each (exact: they are f16 values already).
 pub fn store_features(
     cfg: &ModelConfig,
     pool_q: Option<&PoolQ>,
@@ -162,6 +207,7 @@ pub fn store_features(
     let cols = cfg.frustum_columns();
     let cn = cfg.context_channels;
     let per_cam = 2 * cn * cols;
+    let f16_ring = ring_is_f16(arena);
     {
         let [ring_b, frustum_b, radar_b] =
             arena.views([BufferId::TemporalRingFeatures, BufferId::RvtFrustum, BufferId::RadarContext])?;
@@ -177,6 +223,16 @@ pub fn store_features(
                 let ring: &mut [i8] = cast_mut(ring_b)?;
                 check_len(total, ring.len())?;
                 pool::quantize_columns(q, frustum, radar, ring.get_mut(range).ok_or(missing)?)?;
+            }
+            None if f16_ring => {
+                // f16 model: the columns are f16 values already (one rounding per stored
+                // value), so the 2-byte store is exact.
+                let ring: &mut [half::f16] = cast_mut(ring_b)?;
+                check_len(total, ring.len())?;
+                let (a, b) = ring.get_mut(range).ok_or(missing)?.split_at_mut(cn * cols);
+                for (d, &v) in a.iter_mut().zip(frustum).chain(b.iter_mut().zip(radar)) {
+                    *d = half::f16::from_f32(v);
+                }
             }
             None => {
                 let ring: &mut [f32] = cast_mut(ring_b)?;
@@ -249,7 +305,7 @@ pub fn build_past_lut(
 /// int8 model (`pool_q` given): the i8 ring frame's terms are summed in i32 and averaged as
 /// `stages::pool::finish_i8` does, with the past table's counts.
 pub fn pool_past(cfg: &ModelConfig, pool_q: Option<&PoolQ>, slot: usize, arena: &mut Arena) -> Result<()> {
-    let (cn, cols, cells, n) = (cfg.context_channels, cfg.frustum_columns(), cfg.bev_cells(), cfg.cameras);
+    let (cols, cells, n) = (cfg.frustum_columns(), cfg.bev_cells(), cfg.cameras);
     if let Some(q) = pool_q {
         let [bev_b, cell_b, count_b, ring_b] = arena.views([
             BufferId::Bev,
@@ -267,6 +323,7 @@ pub fn pool_past(cfg: &ModelConfig, pool_q: Option<&PoolQ>, slot: usize, arena: 
         pool::accumulate_frame_i8(cfg, q, cast_mut(cell_b)?, frame, sums)?;
         pool::finish_sums_i8(cfg, q, cast_mut(count_b)?, sums)?;
     } else {
+        let f16_ring = ring_is_f16(arena);
         let [bev_b, cell_b, recip_b, ring_b] = arena.views([
             BufferId::Bev,
             BufferId::TemporalLutCell,
@@ -276,33 +333,15 @@ pub fn pool_past(cfg: &ModelConfig, pool_q: Option<&PoolQ>, slot: usize, arena: 
         let bev: &mut [f32] = cast_mut(bev_b)?;
         let cell_all: &[i32] = cast_mut(cell_b)?;
         let recip: &[f32] = cast_mut(recip_b)?;
-        let ring: &[f32] = cast_mut(ring_b)?;
-        check_len(2 * cn * cells, bev.len())?;
-        check_len(n * cols, cell_all.len())?;
-        check_len(cells, recip.len())?;
-        if cell_all.iter().any(|&c| c < -1 || c >= cells as i32) {
-            return Err(Error::LutMissing);
-        }
         let frame_len = feature_frame_len(cfg);
-        let frame = ring
-            .get(slot * frame_len..(slot + 1) * frame_len)
-            .ok_or(Error::ShapeMismatch { expected: cfg.temporal.exact_slots(), got: slot })?;
-        bev.fill(0.0);
-        for (lut, features) in cell_all.chunks_exact(cols).zip(frame.chunks_exact(2 * cn * cols)) {
-            for (bev_plane, plane) in bev.chunks_exact_mut(cells).zip(features.chunks_exact(cols)) {
-                for (&entry, &value) in lut.iter().zip(plane) {
-                    if let Ok(cell) = usize::try_from(entry) {
-                        if let Some(sum) = bev_plane.get_mut(cell) {
-                            *sum += value;
-                        }
-                    }
-                }
-            }
-        }
-        for plane in bev.chunks_exact_mut(cells) {
-            for (v, &r) in plane.iter_mut().zip(recip) {
-                *v *= r;
-            }
+        let bad_slot = Error::ShapeMismatch { expected: cfg.temporal.exact_slots(), got: slot };
+        let frame = slot * frame_len..(slot + 1) * frame_len;
+        if f16_ring {
+            let ring: &[half::f16] = cast_mut(ring_b)?;
+            pool_frame(cfg, cell_all, recip, ring.get(frame).ok_or(bad_slot)?, bev)?;
+        } else {
+            let ring: &[f32] = cast_mut(ring_b)?;
+            pool_frame(cfg, cell_all, recip, ring.get(frame).ok_or(bad_slot)?, bev)?;
         }
     }
     if !cfg.mfa_sparse() {
