@@ -164,3 +164,34 @@ const GOLDEN_F16: &[(&str, u32)] = &[
     ("head.vel", 0x8f54b2a7),
     ("detections", 0x2a2bba9b),
 ];
+
+/// Streaming temporal fusion in f16 (TINY with `TemporalMode::Streaming`, 3 frames of the
+/// 2-frame test's sequence, raw images → decode): the warp writes the f16 plan's 2-byte stack.
+/// The CRC32s of frame 2's `temporal.bev`, head heatmap and detections equal those of the build
+/// whose f16 stack sat in f32 slots (commit 03a49a2, measured with this test's printout), every
+/// value is an f16 value, and the f16 run stays within 1e-2 relative L2 of the f32 run.
+#[test]
+fn f16_streaming_stack_in_two_bytes_keeps_the_bytes() {
+    use crn_core::stages::temporal::{TemporalConfig, TemporalMode};
+    let cfg =
+        ModelConfig { temporal: TemporalConfig { mode: TemporalMode::Streaming, ..TINY.temporal }, ..TINY };
+    let run = SequenceRun { frames: 3, ..SequenceRun::default() };
+    let h = outputs(&cfg, Precision::F16, &run);
+    let f = outputs(&cfg, Precision::F32, &run);
+    let last = &h[2];
+    let got = [last.crc("temporal.bev").unwrap(), last.crc("head.heatmap").unwrap(), last.detections_crc()];
+    println!(
+        "f16 streaming frame 2: temporal.bev {:08x} head.heatmap {:08x} detections {:08x}",
+        got[0], got[1], got[2]
+    );
+    for name in ["temporal.bev", "head.heatmap"] {
+        let (a, b) = (&last.tensors[name], &f[2].tensors[name]);
+        assert!(a.iter().all(|&v| half::f16::from_f32(v).to_f32().to_bits() == v.to_bits()), "{name}");
+        let num: f64 = a.iter().zip(b).map(|(&x, &y)| (x as f64 - y as f64).powi(2)).sum();
+        let den: f64 = b.iter().map(|&y| (y as f64).powi(2)).sum();
+        assert!(den > 0.0 && (num / den).sqrt() < 1e-2, "{name}: {}", (num / den).sqrt());
+    }
+    assert_eq!(got, STREAMING_F16_GOLDEN);
+}
+
+const STREAMING_F16_GOLDEN: [u32; 3] = [0x7155eaa2, 0x4f99b288, 0xe7f6b02b];

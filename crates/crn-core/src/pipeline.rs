@@ -483,6 +483,8 @@ pub enum TensorData<'a> {
     /// int8 codes; value `i` is `(codes[i] − q.zero_point) as f32 · q.scale`, in f32 (the rule
     /// of [`crate::quant::dequantize_in_place`]).
     I8(&'a [i8], crate::quant::QParams),
+    /// f16 values in two bytes (the f16 plan's temporal stack), widened exactly.
+    F16(&'a [half::f16]),
 }
 
 impl<'a> From<&'a [f32]> for TensorData<'a> {
@@ -503,6 +505,7 @@ impl<'a> TensorData<'a> {
         match self {
             TensorData::F32(d) => d.len(),
             TensorData::I8(d, _) => d.len(),
+            TensorData::F16(d) => d.len(),
         }
     }
 
@@ -513,13 +516,15 @@ impl<'a> TensorData<'a> {
 
     /// The real values, in order.
     pub fn iter(&self) -> impl Iterator<Item = f32> + 'a {
-        // One of the two parts is empty.
-        let (real, codes, q): (&'a [f32], &'a [i8], _) = match *self {
-            TensorData::F32(d) => (d, &[], crate::quant::QParams { scale: 1.0, zero_point: 0 }),
-            TensorData::I8(c, q) => (&[], c, q),
+        // All but one of the three parts are empty.
+        let unit = crate::quant::QParams { scale: 1.0, zero_point: 0 };
+        let (real, codes, q, halves): (&'a [f32], &'a [i8], _, &'a [half::f16]) = match *self {
+            TensorData::F32(d) => (d, &[], unit, &[]),
+            TensorData::I8(c, q) => (&[], c, q, &[]),
+            TensorData::F16(h) => (&[], &[], unit, h),
         };
         let dequantized = codes.iter().map(move |&c| (i32::from(c) - q.zero_point) as f32 * q.scale);
-        real.iter().copied().chain(dequantized)
+        real.iter().copied().chain(dequantized).chain(halves.iter().map(|h| h.to_f32()))
     }
 
     /// Writes the real values into `dst` (same length; [`Error::ShapeMismatch`] otherwise).
@@ -1027,7 +1032,7 @@ impl<'w, 'a> Engine<'w, 'a> {
     /// exact-mode temporal stage, which reruns MFA for past frames: then read from the stack's
     /// first entry). int8 codes with their parameters when the int8 MFA produced it, or when
     /// read from an int8 model's stack (the int8 MFA's codes, dense or sparse, are the stack's,
-    /// `docs/int8-contract.md` §14).
+    /// `docs/int8-contract.md` §14); f16 values in two bytes when read from an f16 model's stack.
     pub fn mfa_out(&mut self) -> Result<TensorData<'_>> {
         let len = TensorName::MfaOut.len(&self.cfg);
         let (id, q) = if self.seq.stacked {
@@ -1038,6 +1043,12 @@ impl<'w, 'a> Engine<'w, 'a> {
             (BufferId::MfaOut, None)
         };
         let short = |got| Error::ShapeMismatch { expected: len, got };
+        if q.is_none() && self.arena.plan().get(id).spec.dtype == crate::plan::DType::U16 {
+            // The f16 plan's stack: f16 values in two bytes.
+            let [b] = self.arena.views([id])?;
+            let halves: &[half::f16] = crate::arena::cast(b)?;
+            return Ok(TensorData::F16(halves.get(..len).ok_or(short(halves.len()))?));
+        }
         Ok(match q {
             Some(q) => {
                 let [b] = self.arena.views([id])?;

@@ -1006,9 +1006,12 @@ pub const fn buffers_for(cfg: &ModelConfig, precision: Precision) -> [BufferSpec
         Precision::F16 => {
             set_empty(&mut specs, &[BufferId::HeadInputQ, BufferId::ImgInputQ]);
             // The exact-mode feature ring holds f16 values in two bytes each
-            // (`stages::temporal::store_features` / `pool_past`); every other f16 value still
-            // sits in an f32 slot.
+            // (`stages::temporal::store_features` / `pool_past`); every other f16 value except
+            // the stack's still sits in an f32 slot.
             specs[BufferId::TemporalRingFeatures as usize].dtype = DType::U16;
+            // The temporal stack too (`stages::temporal::stack_mfa` / `warp` write it, the
+            // reduce_conv reads it through `LayerW::run_conv_f16_input`).
+            specs[BufferId::TemporalStack as usize].dtype = DType::U16;
         }
     }
     specs
@@ -1158,7 +1161,7 @@ mod tests {
             // f16: the feature ring in two bytes per value, every other buffer as in f32.
             let h = plan_for(cfg, Precision::F16);
             for (a, b) in f.buffers.iter().zip(&h.buffers).map(|(a, b)| (a.spec, b.spec)) {
-                if a.id == BufferId::TemporalRingFeatures {
+                if [BufferId::TemporalRingFeatures, BufferId::TemporalStack].contains(&a.id) {
                     assert_eq!((a.dtype, b.dtype), (DType::F32, DType::U16), "{}", cfg.name);
                     assert_eq!(a.bytes(), 2 * b.bytes(), "{}", cfg.name);
                 } else {

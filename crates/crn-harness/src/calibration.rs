@@ -358,7 +358,9 @@ impl Observer for RangeCollector {
         }
         match data {
             TensorData::F32(d) => self.add(name.name(), d),
-            TensorData::I8(..) => self.add(name.name(), &data.iter().collect::<Vec<f32>>()),
+            TensorData::I8(..) | TensorData::F16(_) => {
+                self.add(name.name(), &data.iter().collect::<Vec<f32>>())
+            }
         }
     }
     fn wants_layers(&self) -> bool {

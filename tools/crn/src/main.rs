@@ -399,7 +399,7 @@ fn cmd_plan(
             )
         })
         .collect();
-    println!("arena by precision: {} (f16: the exact-mode feature ring in 2 bytes per value, every other f16 value in an f32 slot; int8: i8 and i32 buffers of the int8 stages, MFA's (dense and sparse) incl. mfa.out, the temporal rings and stack, docs/int8-contract.md §14)", side.join(", "));
+    println!("arena by precision: {} (f16: the exact-mode feature ring and the temporal stack in 2 bytes per value, every other f16 value in an f32 slot; int8: i8 and i32 buffers of the int8 stages, MFA's (dense and sparse) incl. mfa.out, the temporal rings and stack, docs/int8-contract.md §14)", side.join(", "));
     Ok(())
 }
 

@@ -31,8 +31,9 @@ fn plan_json_lists_every_buffer_within_the_bound() {
     }
     let (ok, out, _) = crn(&["plan", "--config", "crn-r18"]);
     assert!(ok && out.contains("arena / lower bound"), "{out}");
-    // f16: the exact-mode feature ring (82.8 MB in f32) in two bytes per value.
-    assert!(out.contains("arena by precision: f32 155.41 MiB (100.0 %), f16 115.93 MiB (74.6 %)"), "{out}");
+    // f16: the exact-mode feature ring (82.8 MB in f32) and the stack (33.6 MB) in two bytes
+    // per value.
+    assert!(out.contains("arena by precision: f32 155.41 MiB (100.0 %), f16 99.93 MiB (64.3 %)"), "{out}");
     // The int8 plan: the head's activations are i8, the arenas side by side in JSON.
     let (ok, out, err) = crn(&["plan", "--config", "tiny", "--precision", "int8", "--json"]);
     assert!(ok, "{err}");

@@ -98,17 +98,18 @@ pub(crate) fn source(i: isize, n: usize, mode: Padding) -> Option<usize> {
 
 /// Input value at padded coordinates (`iy`, `ix`) of plane `plane`.
 #[inline(always)]
-fn value(p: &Conv2d, input: &[f32], plane: usize, iy: isize, ix: isize) -> f32 {
+fn value<I: Elem>(p: &Conv2d, input: &[I], plane: usize, iy: isize, ix: isize) -> f32 {
     match (source(iy, p.in_h, p.mode), source(ix, p.in_w, p.mode)) {
-        (Some(y), Some(x)) => input[(plane * p.in_h + y) * p.in_w + x],
+        (Some(y), Some(x)) => input[(plane * p.in_h + y) * p.in_w + x].f32(),
         _ => 0.0,
     }
 }
 
-/// The scalar specification: one output element at a time.
-pub fn conv2d_spec<W: Elem>(
+/// The scalar specification: one output element at a time. The input elements are read as f32
+/// exactly (f32, or the f16 plan's 2-byte values).
+pub fn conv2d_spec<W: Elem, I: Elem>(
     p: &Conv2d,
-    input: &[f32],
+    input: &[I],
     weight: &[W],
     bias: &[W],
     out: &mut [f32],
@@ -161,7 +162,13 @@ const STAGE_LEN: usize = if cfg!(target_pointer_width = "64") { 4096 } else { 10
 /// block of channels repeats its last channel and a row's last tile computes a few columns past
 /// the row end (reading the buffer's zero tail); those copies are discarded. Every output element
 /// therefore receives the same terms in the same order as the specification.
-pub fn conv2d<W: Elem>(p: &Conv2d, input: &[f32], weight: &[W], bias: &[W], out: &mut [f32]) -> Result<()> {
+pub fn conv2d<W: Elem, I: Elem>(
+    p: &Conv2d,
+    input: &[I],
+    weight: &[W],
+    bias: &[W],
+    out: &mut [f32],
+) -> Result<()> {
     p.validate(input.len(), weight.len(), bias.len(), out.len())?;
     // Constant kernel size and stride for the shapes CRN runs, so the tap loops unroll.
     match (p.k, p.stride) {
@@ -175,11 +182,11 @@ pub fn conv2d<W: Elem>(p: &Conv2d, input: &[f32], weight: &[W], bias: &[W], out:
 
 /// [`conv2d`] for kernel size `k` and stride `s` (`p` validated; inlined so constants propagate).
 #[inline(always)]
-fn staged<W: Elem>(
+fn staged<W: Elem, I: Elem>(
     p: &Conv2d,
     k: usize,
     s: usize,
-    input: &[f32],
+    input: &[I],
     weight: &[W],
     bias: &[W],
     out: &mut [f32],
@@ -267,15 +274,18 @@ fn staged<W: Elem>(
 
 /// Writes `dst[q]` = the input value at padded column `col0 + q` of row `src` (zero or reflected
 /// outside the row; zero past the padded width, which only discarded columns read).
-fn stage_row(src: &[f32], dst: &mut [f32], col0: isize, mode: Padding) {
+fn stage_row<I: Elem>(src: &[I], dst: &mut [f32], col0: isize, mode: Padding) {
     let (n, len) = (src.len() as isize, dst.len() as isize);
     let lo = (-col0).max(0).min(len);
     let hi = (n - col0).max(lo).min(len);
     if lo < hi {
-        dst[lo as usize..hi as usize].copy_from_slice(&src[(col0 + lo) as usize..(col0 + hi) as usize]);
+        let from = &src[(col0 + lo) as usize..(col0 + hi) as usize];
+        for (d, v) in dst[lo as usize..hi as usize].iter_mut().zip(from) {
+            *d = v.f32();
+        }
     }
     for q in (0..lo).chain(hi..len) {
-        dst[q as usize] = source(col0 + q, src.len(), mode).map_or(0.0, |i| src[i]);
+        dst[q as usize] = source(col0 + q, src.len(), mode).map_or(0.0, |i| src[i].f32());
     }
 }
 
@@ -390,6 +400,16 @@ mod tests {
         let ab: std::vec::Vec<u32> = a.iter().map(|v| v.to_bits()).collect();
         let rb: std::vec::Vec<u32> = r.iter().map(|v| v.to_bits()).collect();
         assert_eq!(ab, rb, "{p:?}");
+        // 2-byte f16 input (the f16 plan's stack): the same bits as the f32 specification on
+        // the widened values.
+        let h: std::vec::Vec<half::f16> = input.iter().map(|&v| half::f16::from_f32(v)).collect();
+        let wide: std::vec::Vec<f32> = h.iter().map(|v| v.to_f32()).collect();
+        a.fill(f32::NAN);
+        conv2d(p, &h, &wt, &b, &mut a).unwrap();
+        conv2d_spec(p, &wide, &wt, &b, &mut r).unwrap();
+        let ab: std::vec::Vec<u32> = a.iter().map(|v| v.to_bits()).collect();
+        let rb: std::vec::Vec<u32> = r.iter().map(|v| v.to_bits()).collect();
+        assert_eq!(ab, rb, "f16 input {p:?}");
     }
 
     #[test]

@@ -153,6 +153,11 @@ fn ring_is_f16(arena: &Arena) -> bool {
     arena.plan().get(BufferId::TemporalRingFeatures).spec.dtype == DType::U16
 }
 
+/// True when the plan stores the temporal stack in two bytes per value (the f16 plan).
+fn stack_is_f16(arena: &Arena) -> bool {
+    arena.plan().get(BufferId::TemporalStack).spec.dtype == DType::U16
+}
+
 /// Sums the columns of one ring frame (any stored element, read as f32 exactly) into the
 /// `2C` planes of `bev` through the past table, then scales every cell by its reciprocal:
 /// `stages::pool`'s order (camera 0..N, d, w) and rounding.
@@ -398,6 +403,7 @@ pub fn stack_q(w: &ModelWeights) -> Result<Option<QParams>> {
 /// §14).
 pub fn stack_mfa(cfg: &ModelConfig, w: &ModelWeights, k: usize, arena: &mut Arena) -> Result<()> {
     let len = cfg.mfa_embed * cfg.bev_cells();
+    let f16_stack = stack_is_f16(arena);
     let [stack_b, mfa_b] = arena.views([BufferId::TemporalStack, BufferId::MfaOut])?;
     let range = k * len..(k + 1) * len;
     if crate::stages::mfa_i8::is_int8(w) {
@@ -417,6 +423,14 @@ pub fn stack_mfa(cfg: &ModelConfig, w: &ModelWeights, k: usize, arena: &mut Aren
             let dst = stack.get_mut(range).ok_or(Error::ShapeMismatch { expected: 0, got: k })?;
             crate::stages::head::quantize_into(mfa, q, dst)?;
         }
+        None if f16_stack => {
+            // f16 model: `mfa.out` holds f16 values, so the 2-byte store is exact.
+            let stack: &mut [half::f16] = cast_mut(stack_b)?;
+            let dst = stack.get_mut(range).ok_or(Error::ShapeMismatch { expected: 0, got: k })?;
+            for (d, &v) in dst.iter_mut().zip(mfa) {
+                *d = half::f16::from_f32(v);
+            }
+        }
         None => {
             let stack: &mut [f32] = cast_mut(stack_b)?;
             let dst = stack.get_mut(range).ok_or(Error::ShapeMismatch { expected: 0, got: k })?;
@@ -434,9 +448,9 @@ pub fn copy_stack(cfg: &ModelConfig, from: usize, to: usize, arena: &mut Arena) 
     if from >= frames || to >= frames {
         return Err(Error::ShapeMismatch { expected: frames, got: from.max(to) });
     }
-    // Bytes per element: 4 (f32) or 1 (i8), from the buffer's size.
+    // Bytes per element: 4 (f32), 2 (f16) or 1 (i8), from the buffer's size.
     let entry = stack.len() / frames.max(1);
-    if entry != len && entry != 4 * len {
+    if entry != len && entry != 2 * len && entry != 4 * len {
         return Err(Error::ShapeMismatch { expected: frames * len, got: stack.len() });
     }
     stack.copy_within(from * entry..(from + 1) * entry, to * entry);
@@ -542,6 +556,7 @@ pub fn warp(
 ) -> Result<()> {
     let cells = cfg.bev_cells();
     let len = cfg.mfa_embed * cells;
+    let f16_stack = stack_is_f16(arena);
     let [stack_b, ring_b] = arena.views([BufferId::TemporalStack, BufferId::TemporalRingMfa])?;
     let src_range = slot * len..(slot + 1) * len;
     let bad_slot = Error::ShapeMismatch { expected: 0, got: slot };
@@ -554,20 +569,35 @@ pub fn warp(
             let src = ring.get(src_range).ok_or(bad_slot)?;
             warp_i8(cfg, now_to_past, src, stack.get_mut(range).ok_or(bad_k)?, q.zero_point)?;
         }
+        None if f16_stack => {
+            // f16 model: each warped value is rounded once to f16 (as `narrow` rounds it) and
+            // stored in two bytes.
+            let ring: &[f32] = cast_mut(ring_b)?;
+            let stack: &mut [half::f16] = cast_mut(stack_b)?;
+            let src = ring.get(src_range).ok_or(bad_slot)?;
+            warp_f32(cfg, now_to_past, src, stack.get_mut(range).ok_or(bad_k)?, half::f16::from_f32);
+        }
         None => {
             let ring: &[f32] = cast_mut(ring_b)?;
             let stack: &mut [f32] = cast_mut(stack_b)?;
             let src = ring.get(src_range).ok_or(bad_slot)?;
             let dst = stack.get_mut(range).ok_or(bad_k)?;
-            warp_f32(cfg, now_to_past, src, dst);
+            warp_f32(cfg, now_to_past, src, dst, |v| v);
             w.narrow(dst);
         }
     }
     Ok(())
 }
 
-/// The f32 warp of one ring frame `src` into one stack entry `dst` (module docs).
-fn warp_f32(cfg: &ModelConfig, now_to_past: &EgoPose, src: &[f32], dst: &mut [f32]) {
+/// The f32 warp of one ring frame `src` into one stack entry `dst` (module docs), each sum
+/// stored through `store`.
+fn warp_f32<T>(
+    cfg: &ModelConfig,
+    now_to_past: &EgoPose,
+    src: &[f32],
+    dst: &mut [T],
+    store: impl Fn(f32) -> T,
+) {
     let cells = cfg.bev_cells();
     for iy in 0..cfg.bev_y {
         for ix in 0..cfg.bev_x {
@@ -579,7 +609,7 @@ fn warp_f32(cfg: &ModelConfig, now_to_past: &EgoPose, src: &[f32], dst: &mut [f3
                     v += w * in_plane.get(c).copied().unwrap_or(0.0);
                 }
                 if let Some(o) = out_plane.get_mut(me) {
-                    *o = v;
+                    *o = store(v);
                 }
             }
         }
@@ -629,11 +659,17 @@ pub fn reduce(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena, obs: &mut 
     if layer.q.is_some() {
         return reduce_i8(cfg, w, arena);
     }
+    let (by, bx) = (cfg.bev_y, cfg.bev_x);
+    if stack_is_f16(arena) {
+        // The f16 plan's 2-byte stack (no layer observation: calibration runs f32 models).
+        let [stack_b, out] = arena.views([BufferId::TemporalStack, BufferId::TemporalBev])?;
+        let stack: &[half::f16] = cast_mut(stack_b)?;
+        return layer.run_conv_f16_input(stack, by, bx, Activation::Relu, cast_mut(out)?, (by, bx));
+    }
     let [stack, out] = arena.f32s([BufferId::TemporalStack, BufferId::TemporalBev])?;
     if obs.wants_layers() {
         obs.layer_output(STACK_NAME, stack);
     }
-    let (by, bx) = (cfg.bev_y, cfg.bev_x);
     layer.run_conv(stack, by, bx, Activation::Relu, out, (by, bx))
 }
 

@@ -252,6 +252,30 @@ impl LayerW<'_> {
         Ok(())
     }
 
+    /// [`LayerW::run_conv`] of a `Conv2d` layer on 2-byte f16 input (the f16 plan's temporal
+    /// stack): the same f32 arithmetic on the exactly widened values, the output rounded once
+    /// to f16 in an f16 model. A transposed or non-conv layer is [`Error::WeightShape`].
+    pub fn run_conv_f16_input(
+        &self,
+        input: &[half::f16],
+        in_h: usize,
+        in_w: usize,
+        act: Activation,
+        out: &mut [f32],
+        out_hw: (usize, usize),
+    ) -> Result<()> {
+        let LayerKind::Conv2d { k, stride, pad, mode } = self.kind else {
+            return Err(Error::WeightShape);
+        };
+        let p = Conv2d { in_ch: self.in_ch, in_h, in_w, out_ch: self.out_ch, k, stride, pad, mode, act };
+        if p.out_hw() != out_hw {
+            return Err(Error::ShapeMismatch { expected: p.out_hw().0, got: out_hw.0 });
+        }
+        with_wt!(self, |w, b| conv2d(&p, input, w, b, &mut *out))?;
+        self.narrow(out);
+        Ok(())
+    }
+
     /// [`LayerW::run_conv`] without the f16 rounding of the output: for logits that a fused
     /// non-linearity consumes in f32 before its result is stored (depth softmax, occupancy
     /// sigmoid; `docs/f16-contract.md`).
