@@ -264,6 +264,22 @@ impl LayerW<'_> {
         out: &mut [f32],
         out_hw: (usize, usize),
     ) -> Result<()> {
+        self.run_conv2d(input, in_h, in_w, act, out, out_hw)?;
+        self.narrow(out);
+        Ok(())
+    }
+
+    /// A `Conv2d` layer on any input element read as f32 ([`Error::WeightShape`] otherwise),
+    /// output not rounded.
+    fn run_conv2d<I: crate::kernels::Elem>(
+        &self,
+        input: &[I],
+        in_h: usize,
+        in_w: usize,
+        act: Activation,
+        out: &mut [f32],
+        out_hw: (usize, usize),
+    ) -> Result<()> {
         let LayerKind::Conv2d { k, stride, pad, mode } = self.kind else {
             return Err(Error::WeightShape);
         };
@@ -271,9 +287,7 @@ impl LayerW<'_> {
         if p.out_hw() != out_hw {
             return Err(Error::ShapeMismatch { expected: p.out_hw().0, got: out_hw.0 });
         }
-        with_wt!(self, |w, b| conv2d(&p, input, w, b, &mut *out))?;
-        self.narrow(out);
-        Ok(())
+        with_wt!(self, |w, b| conv2d(&p, input, w, b, &mut *out))
     }
 
     /// [`LayerW::run_conv`] without the f16 rounding of the output: for logits that a fused
@@ -289,14 +303,7 @@ impl LayerW<'_> {
         out_hw: (usize, usize),
     ) -> Result<()> {
         match self.kind {
-            LayerKind::Conv2d { k, stride, pad, mode } => {
-                let p =
-                    Conv2d { in_ch: self.in_ch, in_h, in_w, out_ch: self.out_ch, k, stride, pad, mode, act };
-                if p.out_hw() != out_hw {
-                    return Err(Error::ShapeMismatch { expected: p.out_hw().0, got: out_hw.0 });
-                }
-                with_wt!(self, |w, b| conv2d(&p, input, w, b, &mut *out))
-            }
+            LayerKind::Conv2d { .. } => self.run_conv2d(input, in_h, in_w, act, out, out_hw),
             LayerKind::ConvTranspose2d { k } => {
                 let p = ConvTranspose2d {
                     in_ch: self.in_ch,
