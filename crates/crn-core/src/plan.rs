@@ -1010,7 +1010,7 @@ pub const fn buffers_for(cfg: &ModelConfig, precision: Precision) -> [BufferSpec
             // the stack's still sits in an f32 slot.
             specs[BufferId::TemporalRingFeatures as usize].dtype = DType::U16;
             // The temporal stack too (`stages::temporal::stack_mfa` / `warp` write it, the
-            // reduce_conv reads it through `LayerW::run_conv_f16_input`).
+            // reduce_conv reads it through `LayerW::run_conv`).
             specs[BufferId::TemporalStack as usize].dtype = DType::U16;
         }
     }

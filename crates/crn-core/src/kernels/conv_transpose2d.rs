@@ -44,10 +44,10 @@ impl ConvTranspose2d {
     }
 }
 
-/// The scalar specification.
-pub fn conv_transpose2d_spec<W: Elem>(
+/// The scalar specification. The input elements are read as f32 exactly (f32, or 2-byte f16).
+pub fn conv_transpose2d_spec<W: Elem, I: Elem>(
     p: &ConvTranspose2d,
-    input: &[f32],
+    input: &[I],
     weight: &[W],
     bias: &[W],
     out: &mut [f32],
@@ -60,7 +60,7 @@ pub fn conv_transpose2d_spec<W: Elem>(
                 let (y, a, x, b) = (oy / k, oy % k, ox / k, ox % k);
                 let mut acc = bias[o].f32();
                 for i in 0..p.in_ch {
-                    acc += input[(i * p.in_h + y) * p.in_w + x]
+                    acc += input[(i * p.in_h + y) * p.in_w + x].f32()
                         * weight[((i * p.out_ch + o) * k + a) * k + b].f32();
                 }
                 out[(o * p.out_h + oy) * p.out_w + ox] = p.act.apply(acc);
@@ -72,9 +72,9 @@ pub fn conv_transpose2d_spec<W: Elem>(
 
 /// The engine's transposed convolution (same order per element as the specification, with the
 /// input channel loop outside so rows are contiguous).
-pub fn conv_transpose2d<W: Elem>(
+pub fn conv_transpose2d<W: Elem, I: Elem>(
     p: &ConvTranspose2d,
-    input: &[f32],
+    input: &[I],
     weight: &[W],
     bias: &[W],
     out: &mut [f32],
@@ -92,7 +92,7 @@ pub fn conv_transpose2d<W: Elem>(
                 let in_row = &in_plane[y * p.in_w..(y + 1) * p.in_w];
                 let out_row = &mut plane[oy * p.out_w..(oy + 1) * p.out_w];
                 for (ox, v) in out_row.iter_mut().enumerate() {
-                    *v += in_row[ox / k] * wk[a * k + ox % k].f32();
+                    *v += in_row[ox / k].f32() * wk[a * k + ox % k].f32();
                 }
             }
         }
@@ -156,6 +156,12 @@ mod tests {
         let mut s = a.clone();
         conv_transpose2d(&p, &input, &w, &b, &mut a).unwrap();
         conv_transpose2d_spec(&p, &input, &w, &b, &mut s).unwrap();
+        assert!(a.iter().zip(&s).all(|(x, y)| x.to_bits() == y.to_bits()));
+        // 2-byte f16 input: the same bits as the specification on the widened values.
+        let h: std::vec::Vec<half::f16> = input.iter().map(|&v| half::f16::from_f32(v)).collect();
+        let wide: std::vec::Vec<f32> = h.iter().map(|v| v.to_f32()).collect();
+        conv_transpose2d(&p, &h, &w, &b, &mut a).unwrap();
+        conv_transpose2d_spec(&p, &wide, &w, &b, &mut s).unwrap();
         assert!(a.iter().zip(&s).all(|(x, y)| x.to_bits() == y.to_bits()));
         assert!(conv_transpose2d(&ConvTranspose2d { out_h: 7, ..p }, &input, &w, &b, &mut a).is_err());
     }

@@ -664,7 +664,7 @@ pub fn reduce(cfg: &ModelConfig, w: &ModelWeights, arena: &mut Arena, obs: &mut 
         // The f16 plan's 2-byte stack (no layer observation: calibration runs f32 models).
         let [stack_b, out] = arena.views([BufferId::TemporalStack, BufferId::TemporalBev])?;
         let stack: &[half::f16] = cast_mut(stack_b)?;
-        return layer.run_conv_f16_input(stack, by, bx, Activation::Relu, cast_mut(out)?, (by, bx));
+        return layer.run_conv(stack, by, bx, Activation::Relu, cast_mut(out)?, (by, bx));
     }
     let [stack, out] = arena.f32s([BufferId::TemporalStack, BufferId::TemporalBev])?;
     if obs.wants_layers() {

@@ -237,10 +237,12 @@ impl LayerW<'_> {
     }
 
     /// Runs a conv or transposed-conv layer on a CHW input of `in_h × in_w`, writing a CHW
-    /// output of `out_h × out_w` (for transposed convs `out_h`/`out_w` may crop).
-    pub fn run_conv(
+    /// output of `out_h × out_w` (for transposed convs `out_h`/`out_w` may crop). The input is
+    /// f32, or 2-byte f16 (the f16 plan's temporal stack), read as f32 exactly; the output is
+    /// rounded once to f16 in an f16 model.
+    pub fn run_conv<I: crate::kernels::Elem>(
         &self,
-        input: &[f32],
+        input: &[I],
         in_h: usize,
         in_w: usize,
         act: Activation,
@@ -252,26 +254,10 @@ impl LayerW<'_> {
         Ok(())
     }
 
-    /// [`LayerW::run_conv`] of a `Conv2d` layer on 2-byte f16 input (the f16 plan's temporal
-    /// stack): the same f32 arithmetic on the exactly widened values, the output rounded once
-    /// to f16 in an f16 model. A transposed or non-conv layer is [`Error::WeightShape`].
-    pub fn run_conv_f16_input(
-        &self,
-        input: &[half::f16],
-        in_h: usize,
-        in_w: usize,
-        act: Activation,
-        out: &mut [f32],
-        out_hw: (usize, usize),
-    ) -> Result<()> {
-        self.run_conv2d(input, in_h, in_w, act, out, out_hw)?;
-        self.narrow(out);
-        Ok(())
-    }
-
-    /// A `Conv2d` layer on any input element read as f32 ([`Error::WeightShape`] otherwise),
-    /// output not rounded.
-    fn run_conv2d<I: crate::kernels::Elem>(
+    /// [`LayerW::run_conv`] without the f16 rounding of the output: for logits that a fused
+    /// non-linearity consumes in f32 before its result is stored (depth softmax, occupancy
+    /// sigmoid; `docs/f16-contract.md`).
+    pub fn run_conv_unrounded<I: crate::kernels::Elem>(
         &self,
         input: &[I],
         in_h: usize,
@@ -280,30 +266,15 @@ impl LayerW<'_> {
         out: &mut [f32],
         out_hw: (usize, usize),
     ) -> Result<()> {
-        let LayerKind::Conv2d { k, stride, pad, mode } = self.kind else {
-            return Err(Error::WeightShape);
-        };
-        let p = Conv2d { in_ch: self.in_ch, in_h, in_w, out_ch: self.out_ch, k, stride, pad, mode, act };
-        if p.out_hw() != out_hw {
-            return Err(Error::ShapeMismatch { expected: p.out_hw().0, got: out_hw.0 });
-        }
-        with_wt!(self, |w, b| conv2d(&p, input, w, b, &mut *out))
-    }
-
-    /// [`LayerW::run_conv`] without the f16 rounding of the output: for logits that a fused
-    /// non-linearity consumes in f32 before its result is stored (depth softmax, occupancy
-    /// sigmoid; `docs/f16-contract.md`).
-    pub fn run_conv_unrounded(
-        &self,
-        input: &[f32],
-        in_h: usize,
-        in_w: usize,
-        act: Activation,
-        out: &mut [f32],
-        out_hw: (usize, usize),
-    ) -> Result<()> {
         match self.kind {
-            LayerKind::Conv2d { .. } => self.run_conv2d(input, in_h, in_w, act, out, out_hw),
+            LayerKind::Conv2d { k, stride, pad, mode } => {
+                let p =
+                    Conv2d { in_ch: self.in_ch, in_h, in_w, out_ch: self.out_ch, k, stride, pad, mode, act };
+                if p.out_hw() != out_hw {
+                    return Err(Error::ShapeMismatch { expected: p.out_hw().0, got: out_hw.0 });
+                }
+                with_wt!(self, |w, b| conv2d(&p, input, w, b, &mut *out))
+            }
             LayerKind::ConvTranspose2d { k } => {
                 let p = ConvTranspose2d {
                     in_ch: self.in_ch,
