@@ -140,21 +140,205 @@ pub fn run_stage_alone(
         s => s,
     };
     let range = StageRange::new(from, stage).map_err(|e| e.to_string())?;
-    let supplied = |i: usize| -> Vec<(TensorName, &[f32])> {
-        let Some(r) = reference.get(i) else { return Vec::new() };
+    // Only the stage's own outputs (a temporal run also reports its pool and MFA).
+    let own = |name: &str| TENSORS.iter().any(|t| t.name() == name && t.producer() == stage);
+    let out = collect(cfg, blob, run, range, produced_before(reference, from), own, |_| {})?;
+    if out.len() != reference.len() {
+        return Err(format!("{} reference frames for a {}-frame run", reference.len(), out.len()));
+    }
+    Ok(out)
+}
+
+/// The tensors of `frames[i]` that stages before `from` produce: what a run starting at `from`
+/// is supplied with.
+fn produced_before<'r>(
+    frames: &'r [FrameOutputs],
+    from: Stage,
+) -> impl Fn(usize) -> Vec<(TensorName, &'r [f32])> + 'r {
+    move |i| {
+        let Some(r) = frames.get(i) else { return Vec::new() };
         TENSORS
             .into_iter()
             .filter(|t| t.producer() < from)
             .filter_map(|t| r.tensors.get(t.name()).map(|d| (t, d.as_slice())))
             .collect()
-    };
-    // Only the stage's own outputs (a temporal run also reports its pool and MFA).
-    let own = |name: &str| TENSORS.iter().any(|t| t.name() == name && t.producer() == stage);
-    let out = collect(cfg, blob, run, range, supplied, own, |_| {})?;
-    if out.len() != reference.len() {
-        return Err(format!("{} reference frames for a {}-frame run", reference.len(), out.len()));
+    }
+}
+
+/// The stages at which one path can hand over to another for the rest of the run (through
+/// `run.to`): every stage after the first of the run, except those whose state the stage
+/// before builds in the same run. Temporal fusion runs with its MFA (exact mode: also with
+/// its pooling, which fills the feature ring), so neither `temporal` nor, in exact mode,
+/// `mfa` is a handover point.
+pub fn handover_stages(cfg: &ModelConfig, run: &SequenceRun) -> Vec<Stage> {
+    let first = if run.images { Stage::Image } else { Stage::Camera };
+    let exact = cfg.temporal.mode == crn_core::config::TemporalMode::Exact;
+    crn_core::pipeline::STAGES
+        .into_iter()
+        .filter(|&s| s > first && s <= run.to)
+        .filter(|&s| s != Stage::Temporal && !(exact && s == Stage::Mfa && run.to >= Stage::Temporal))
+        .collect()
+}
+
+/// `Ok` when `from` is one of [`handover_stages`], else an error naming them.
+pub fn check_handover(cfg: &ModelConfig, run: &SequenceRun, from: Stage) -> Result<(), String> {
+    let all = handover_stages(cfg, run);
+    if all.contains(&from) {
+        return Ok(());
+    }
+    Err(format!(
+        "cannot hand over at {} ({} temporal fusion, from {} through {}): use one of {}",
+        from.name(),
+        if cfg.temporal.mode == crn_core::config::TemporalMode::Exact { "exact" } else { "streaming" },
+        if run.images { "image" } else { "camera" },
+        run.to.name(),
+        all.iter().map(|s| s.name()).collect::<Vec<_>>().join(", ")
+    ))
+}
+
+/// Runs `blob` from stage `from` through `run.to` on every frame of the sequence, supplied
+/// with the tensors that the stages before `from` produced in `upstream` (the same sequence,
+/// frame for frame, usually run in another precision): the second half of a run that hands
+/// over from one path to another at `from`. `from` must be one of [`handover_stages`].
+pub fn run_from(
+    cfg: &ModelConfig,
+    blob: &[u8],
+    run: &SequenceRun,
+    upstream: &[FrameOutputs],
+    from: Stage,
+) -> Result<Vec<FrameOutputs>, String> {
+    check_handover(cfg, run, from)?;
+    let range = StageRange::new(from, run.to).map_err(|e| e.to_string())?;
+    let out = collect(cfg, blob, run, range, produced_before(upstream, from), |_| true, |_| {})?;
+    if out.len() != upstream.len() {
+        return Err(format!("{} upstream frames for a {}-frame run", upstream.len(), out.len()));
     }
     Ok(out)
+}
+
+/// The detections of every frame of `candidate` matched with those of `reference`
+/// ([`crate::fidelity::match_detections`] with the rule), totals summed over frames.
+pub fn match_sequence(
+    reference: &[FrameOutputs],
+    candidate: &[FrameOutputs],
+) -> crate::fidelity::DetectionMatch {
+    use crate::fidelity::{match_detections, DetectionMatch, MatchRule};
+    let rule = MatchRule::default();
+    let mut total = DetectionMatch {
+        total: 0,
+        matched: 0,
+        ratio: 1.0,
+        pairs: Vec::new(),
+        unmatched: Vec::new(),
+        misses: Default::default(),
+    };
+    for (r, c) in reference.iter().zip(candidate) {
+        let m = match_detections(&r.detections, &c.detections, &rule);
+        total.total += m.total;
+        total.matched += m.matched;
+        total.misses.add(&m.misses);
+    }
+    total.ratio = if total.total == 0 { 1.0 } else { total.matched as f64 / total.total as f64 };
+    total
+}
+
+/// One handover point of the error budget ([`error_budget`]).
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct BudgetRow {
+    /// The stage at which the paths hand over.
+    pub stage: &'static str,
+    /// The candidate path before `stage`, f32 from it: what the stages before `stage` cost.
+    pub candidate_then_f32: BudgetMatch,
+    /// f32 before `stage`, the candidate path from it: what `stage` and the stages after it
+    /// cost on their own.
+    pub f32_then_candidate: BudgetMatch,
+}
+
+/// Detections matched with the f32 run's (the rule), summed over frames.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct BudgetMatch {
+    /// f32 detections with score above the rule's threshold.
+    pub total: usize,
+    /// Of those, matched.
+    pub matched: usize,
+    /// `matched / total` (1 when there are none).
+    pub ratio: f64,
+}
+
+impl From<&crate::fidelity::DetectionMatch> for BudgetMatch {
+    fn from(m: &crate::fidelity::DetectionMatch) -> Self {
+        BudgetMatch { total: m.total, matched: m.matched, ratio: m.ratio }
+    }
+}
+
+/// The detection error budget of a reduced-precision path ([`error_budget`]).
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct ErrorBudget {
+    /// The candidate path end to end.
+    pub end_to_end: BudgetMatch,
+    /// One row per handover stage, in stage order.
+    pub rows: Vec<BudgetRow>,
+}
+
+/// The detection error budget of the path of `blob` against `f32_blob` (same weights) over
+/// `run` (through decode): its end-to-end detection match and, for each stage `s` of `stages`
+/// (default: [`handover_stages`]), the detections of two mixed runs matched with the f32
+/// detections: the candidate path up to `s` and f32 from it, and f32 up to `s` and the
+/// candidate from it. The two columns show which part of the network loses the detections;
+/// at `head` the second column is the head (and the decoder) alone.
+pub fn error_budget(
+    cfg: &ModelConfig,
+    f32_blob: &[u8],
+    blob: &[u8],
+    run: &SequenceRun,
+    stages: Option<&[Stage]>,
+    mut progress: impl FnMut(&str),
+) -> Result<ErrorBudget, String> {
+    if run.to != Stage::Decode {
+        return Err(format!(
+            "the error budget matches detections: run through decode, not {}",
+            run.to.name()
+        ));
+    }
+    let all = handover_stages(cfg, run);
+    let stages = stages.unwrap_or(&all);
+    // Every stage is checked before the first run.
+    for &s in stages {
+        check_handover(cfg, run, s)?;
+    }
+    progress("budget: f32 end to end");
+    let reference = run_sequence(cfg, f32_blob, run, |_| {})?;
+    progress("budget: candidate end to end");
+    let candidate = run_sequence(cfg, blob, run, |_| {})?;
+    let mut rows = Vec::with_capacity(stages.len());
+    for &s in stages {
+        progress(&format!("budget: handover at {}", s.name()));
+        let tail_f32 = run_from(cfg, f32_blob, run, &candidate, s)?;
+        let tail_candidate = run_from(cfg, blob, run, &reference, s)?;
+        rows.push(BudgetRow {
+            stage: s.name(),
+            candidate_then_f32: (&match_sequence(&reference, &tail_f32)).into(),
+            f32_then_candidate: (&match_sequence(&reference, &tail_candidate)).into(),
+        });
+    }
+    Ok(ErrorBudget { end_to_end: (&match_sequence(&reference, &candidate)).into(), rows })
+}
+
+/// The error budget as an aligned text table (`what`: the candidate path's name, e.g. `int8`).
+pub fn error_budget_text(what: &str, budget: &ErrorBudget) -> String {
+    let pct = |m: &BudgetMatch| format!("{:.2} % ({}/{})", 100.0 * m.ratio, m.matched, m.total);
+    let a = format!("{what} before, f32 from");
+    let b = format!("f32 before, {what} from");
+    let table: Vec<Vec<String>> = budget
+        .rows
+        .iter()
+        .map(|r| vec![r.stage.to_string(), pct(&r.candidate_then_f32), pct(&r.f32_then_candidate)])
+        .collect();
+    format!(
+        "error budget: f32 detections matched when the {what} and f32 paths hand over at a stage (same rule; {what} end to end: {})\n{}",
+        pct(&budget.end_to_end),
+        crate::report::text_table(&["handover at", &a, &b], &table)
+    )
 }
 
 /// [`drive`] with a [`Collector`]: one [`FrameOutputs`] per frame, keeping the outputs whose
@@ -265,7 +449,7 @@ pub fn fidelity_report(
     comparison: Comparison,
     mut progress: impl FnMut(&str),
 ) -> Result<crate::fidelity::FidelityReport, String> {
-    use crate::fidelity::{compare_tensor_maps, match_detections, DetectionMatch, FidelityReport, MatchRule};
+    use crate::fidelity::{compare_tensor_maps, FidelityReport};
     let reference = run_sequence(cfg, f32_blob, run, |i| progress(&format!("f32 frame {i}")))?;
     let candidate = match comparison {
         Comparison::EndToEnd => {
@@ -290,25 +474,8 @@ pub fn fidelity_report(
     // int8: the int8 stage outputs' errors also in their output LSBs.
     let lsb = crate::int8::stage_output_lsb(cfg, blob)?;
     let rows = compare_tensor_maps(&pooled(&reference), &pooled(&candidate), Some(&lsb));
-    let detections = (comparison == Comparison::EndToEnd && run.to == Stage::Decode).then(|| {
-        let rule = MatchRule::default();
-        let mut total = DetectionMatch {
-            total: 0,
-            matched: 0,
-            ratio: 1.0,
-            pairs: Vec::new(),
-            unmatched: Vec::new(),
-            misses: Default::default(),
-        };
-        for (r, c) in reference.iter().zip(&candidate) {
-            let m = match_detections(&r.detections, &c.detections, &rule);
-            total.total += m.total;
-            total.matched += m.matched;
-            total.misses.add(&m.misses);
-        }
-        total.ratio = if total.total == 0 { 1.0 } else { total.matched as f64 / total.total as f64 };
-        total
-    });
+    let detections = (comparison == Comparison::EndToEnd && run.to == Stage::Decode)
+        .then(|| match_sequence(&reference, &candidate));
     let how = match comparison {
         Comparison::EndToEnd => "end to end",
         Comparison::StageAlone => "each stage alone on the f32 inputs",

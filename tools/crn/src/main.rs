@@ -1026,6 +1026,11 @@ struct FidelityArgs {
     /// (error accumulated up to the layer, its own rounding, saturation, LSB histogram).
     #[arg(long)]
     layers: bool,
+    /// fidelity: also print the detection error budget: the detections matched when the
+    /// `--precision` path hands over to f32 (and f32 to it) at each stage where a run can be
+    /// split (`crn_harness::sequence::error_budget`).
+    #[arg(long)]
+    budget: bool,
     /// fidelity: exit with status 1 when a target of the issue is violated.
     #[arg(long)]
     check: bool,
@@ -1077,6 +1082,14 @@ fn fidelity(a: &FidelityArgs) -> Res<()> {
     } else {
         None
     };
+    let budget = if a.budget {
+        let b = crn_harness::sequence::error_budget(cfg, &reference, &candidate, &run, None, |what| {
+            bar.set_message(what.to_string())
+        })?;
+        Some(b)
+    } else {
+        None
+    };
     bar.finish_and_clear();
     let thresholds = Thresholds::default();
     // Detections are matched end to end only (the first report): a stage-alone report has none.
@@ -1096,8 +1109,7 @@ fn fidelity(a: &FidelityArgs) -> Res<()> {
             .iter()
             .map(|r| serde_json::from_str(&r.to_json()).unwrap_or(serde_json::Value::Null))
             .collect();
-        let out =
-            json!({ "reports": rs, "layers": layers, "thresholds": thresholds, "violations": violations });
+        let out = json!({ "reports": rs, "layers": layers, "budget": budget, "thresholds": thresholds, "violations": violations });
         println!("{}", serde_json::to_string_pretty(&out).map_err(|e| e.to_string())?);
     } else {
         for r in &reports {
@@ -1105,6 +1117,9 @@ fn fidelity(a: &FidelityArgs) -> Res<()> {
         }
         if let Some(rows) = &layers {
             println!("{}", crn_harness::int8::layer_report_text(rows));
+        }
+        if let Some(b) = &budget {
+            println!("{}", crn_harness::sequence::error_budget_text(precision_name(precision), b));
         }
         if violations.is_empty() {
             println!("all targets met");

@@ -275,3 +275,37 @@ fn sequence_from_images_to_detections_json_png_and_dump() {
         assert!(m.contains_key(name), "{name} not dumped");
     }
 }
+
+#[test]
+fn fidelity_report_prints_the_error_budget() {
+    // f16 on `tiny`, 2 frames: the budget rows in the text and in JSON, one per handover stage.
+    let args = ["report", "fidelity", "--config", "tiny", "--precision", "f16", "--frames", "2", "--budget"];
+    let (ok, out, err) = crn(&args);
+    assert!(ok, "{err}");
+    assert!(
+        out.contains("error budget: f32 detections matched when the f16 and f32 paths hand over"),
+        "{out}"
+    );
+    assert!(out.contains("handover at  f16 before, f32 from  f32 before, f16 from"), "{out}");
+    let (ok, out, err) = crn(&[&args[..], &["--json"]].concat());
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let rows = v["budget"]["rows"].as_array().unwrap();
+    let stages: Vec<&str> = rows.iter().map(|r| r["stage"].as_str().unwrap()).collect();
+    assert_eq!(stages, ["camera", "radar", "rvt", "pool", "head", "decode"]);
+    let e2e = &v["budget"]["end_to_end"];
+    assert_eq!(e2e["total"], v["reports"][0]["detections"]["total"]);
+    assert_eq!(e2e["matched"], v["reports"][0]["detections"]["matched"]);
+    for r in rows {
+        for side in ["candidate_then_f32", "f32_then_candidate"] {
+            let m = &r[side];
+            assert_eq!(m["total"], e2e["total"], "{r}");
+            assert!(m["ratio"].as_f64().unwrap() > 0.9, "{r}"); // f16: measured ≥ 0.99
+        }
+    }
+    // Without --budget there is none.
+    let (ok, out, _) =
+        crn(&["report", "fidelity", "--config", "tiny", "--precision", "f16", "--frames", "1", "--json"]);
+    assert!(ok);
+    assert!(serde_json::from_str::<serde_json::Value>(&out).unwrap()["budget"].is_null());
+}
