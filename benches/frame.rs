@@ -16,7 +16,7 @@
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use crn_benches::{Keep, Setup};
-use crn_core::config::{ModelConfig, ALL_CONFIGS, CRN_R18};
+use crn_core::config::{ALL_CONFIGS, CRN_R18};
 use crn_core::macs;
 use crn_core::pipeline::{Engine, ImageInput, Observer, Stage, StageRange, TensorData, TensorName, STAGES};
 use crn_core::plan::plan;
@@ -44,20 +44,6 @@ impl Observer for StageClock {
                 self.spent += t.elapsed();
             }
         }
-    }
-}
-
-fn stage_macs(cfg: &ModelConfig, s: Stage) -> u64 {
-    match s {
-        Stage::Image => crn_core::stages::image::macs(cfg),
-        Stage::Camera => macs::camera(cfg),
-        Stage::Radar => macs::radar(cfg),
-        Stage::Rvt => macs::rvt(cfg),
-        Stage::Pool => 0,
-        Stage::Mfa => macs::mfa(cfg),
-        Stage::Temporal => crn_core::stages::temporal::macs(cfg),
-        Stage::Head => crn_core::stages::head::macs(cfg),
-        Stage::Decode => 0,
     }
 }
 
@@ -134,7 +120,7 @@ fn frame(c: &mut Criterion) {
     println!("|---|---:|---:|---:|---:|---:|---:|---:|");
     let (mut total, mut total_macs) = ([0.0f64; 3], 0u64);
     for (s, ms) in medians {
-        let m = stage_macs(&cfg, s);
+        let m = macs::stage(&cfg, s);
         for (t, v) in total.iter_mut().zip(ms) {
             *t += v;
         }

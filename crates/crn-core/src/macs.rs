@@ -7,6 +7,7 @@
 //! PillarFeatureNet is counted at capacity (every pillar slot is processed, CRN-SPEC §2).
 
 use crate::config::{ModelConfig, MFA_MODALITIES};
+use crate::pipeline::Stage;
 
 /// MACs of a `k×k` convolution producing `out_ch × out_pixels` from `in_ch` channels.
 pub const fn conv(in_ch: usize, out_ch: usize, k: usize, out_pixels: usize) -> u64 {
@@ -97,10 +98,40 @@ pub const fn mfa(cfg: &ModelConfig) -> u64 {
     }
 }
 
+/// MACs of stage `s` for one frame of `cfg` (0 for the stages without multiply-accumulates:
+/// pooling and decode). Temporal fusion is its reduce_conv (a frame at a sequence start; a
+/// later exact-mode frame also re-pools and runs MFA for its past keyframes).
+pub const fn stage(cfg: &ModelConfig, s: Stage) -> u64 {
+    match s {
+        Stage::Image => crate::stages::image::macs(cfg),
+        Stage::Camera => camera(cfg),
+        Stage::Radar => radar(cfg),
+        Stage::Rvt => rvt(cfg),
+        Stage::Pool | Stage::Decode => 0,
+        Stage::Mfa => mfa(cfg),
+        Stage::Temporal => crate::stages::temporal::macs(cfg),
+        Stage::Head => crate::stages::head::macs(cfg),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::config::{with_top_k, CRN_R18, CRN_R18_RANGE_102};
+
+    #[test]
+    fn stage_counts_are_the_stage_functions() {
+        for cfg in [&CRN_R18, &crate::config::TINY] {
+            assert_eq!(stage(cfg, Stage::Image), crate::stages::image::macs(cfg));
+            assert_eq!(stage(cfg, Stage::Camera), camera(cfg));
+            assert_eq!(stage(cfg, Stage::Radar), radar(cfg));
+            assert_eq!(stage(cfg, Stage::Rvt), rvt(cfg));
+            assert_eq!(stage(cfg, Stage::Mfa), mfa(cfg));
+            assert_eq!(stage(cfg, Stage::Temporal), crate::stages::temporal::macs(cfg));
+            assert_eq!(stage(cfg, Stage::Head), crate::stages::head::macs(cfg));
+            assert_eq!((stage(cfg, Stage::Pool), stage(cfg, Stage::Decode)), (0, 0));
+        }
+    }
 
     // Expected values written out from CRN-SPEC's layer lists with the CRN-R18 numbers.
     #[test]

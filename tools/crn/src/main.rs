@@ -1242,6 +1242,35 @@ fn report(which: &str, as_json: bool, results: Option<PathBuf>) -> Res<()> {
             r["qemu_wall_s"].as_f64().unwrap_or(f64::NAN)
         );
     }
+    // Instructions per MAC of the stages that multiply-accumulate (MACs of one frame from
+    // `crn_core::macs::stage`; the firmware runs one frame, a sequence start).
+    let with_macs: Vec<crn_core::pipeline::Stage> =
+        crn_core::pipeline::STAGES.into_iter().filter(|&s| s != Stage::Pool && s != Stage::Decode).collect();
+    println!();
+    println!("Executed instructions per MAC (MACs of one frame from `crn_core::macs`; – where a stage did not run):");
+    println!();
+    println!("| target | config | {} |", with_macs.iter().map(|s| s.name()).collect::<Vec<_>>().join(" | "));
+    println!("|---|---|{}", "---|".repeat(with_macs.len()));
+    for r in &runs {
+        let config = r["config"].as_str().unwrap_or("?");
+        let Ok(cfg) = config_by_name(config.split('@').next().unwrap_or(config)) else { continue };
+        let per: Vec<String> = with_macs
+            .iter()
+            .map(|&s| {
+                let macs = crn_core::macs::stage(cfg, s);
+                match r["stages"][s.name()]["insns"].as_u64() {
+                    Some(n) if n > 0 && macs > 0 => format!("{:.2}", n as f64 / macs as f64),
+                    _ => "–".to_string(),
+                }
+            })
+            .collect();
+        println!(
+            "| {} | {} | {} |",
+            r["target"].as_str().or(r["name"].as_str()).unwrap_or("?"),
+            config,
+            per.join(" | ")
+        );
+    }
     if !other.is_empty() {
         println!();
         println!("Other results (not firmware runs): {}", other.join(", "));

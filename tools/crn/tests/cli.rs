@@ -193,6 +193,14 @@ fn report_targets_reads_the_results_of_the_equality_test() {
         "stages": {"camera": {"insns": 111, "calls": 6}, "lut": {"insns": 7, "calls": 1}},
     });
     std::fs::write(dir.join("cortex-m7-tiny.json"), run.to_string()).unwrap();
+    // A precision-suffixed configuration: its stages' instructions per MAC use the base
+    // configuration's MAC counts (1.5 instructions per camera MAC here).
+    let camera_macs = crn_core::macs::camera(&crn_core::config::TINY);
+    let int8 = serde_json::json!({
+        "target": "cortex-m7", "config": "tiny@int8", "equal": true, "arena_bytes": 1,
+        "stages": {"camera": {"insns": camera_macs * 3 / 2, "calls": 6}},
+    });
+    std::fs::write(dir.join("cortex-m7-tiny@int8.json"), int8.to_string()).unwrap();
     // The kernel bench's result has no configuration: listed, not a table row.
     let bench = serde_json::json!({"equal": true, "runs": [{"layer": "conv3x3", "insns": 5}]});
     std::fs::write(dir.join("cortex-m7-kernels.json"), bench.to_string()).unwrap();
@@ -206,11 +214,17 @@ fn report_targets_reads_the_results_of_the_equality_test() {
     assert!(out.contains("| cortex-m7 | tiny | 10 | 20 | 0 | 30 | 1234 | 40 / 50 | yes"), "{out}");
     // Columns: lut, then every stage (image first, which this run did not count).
     assert!(out.contains("| cortex-m7 | tiny | 7 | – | 111 |"), "{out}");
+    // Instructions per MAC: image, camera, radar, … (stages without MACs have no column).
+    assert!(
+        out.contains("| target | config | image | camera | radar | rvt | mfa | temporal | head |"),
+        "{out}"
+    );
+    assert!(out.contains("| cortex-m7 | tiny@int8 | – | 1.50 | – | – | – | – | – |"), "{out}");
     let (ok, out, _) = crn(&["report", "targets", "--json", "--results", dir.to_str().unwrap()]);
     assert!(ok);
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     assert_eq!(v[0]["insns_total"], 999);
-    assert_eq!(v.as_array().map(Vec::len), Some(1), "{out}");
+    assert_eq!(v.as_array().map(Vec::len), Some(2), "{out}");
     let (ok, _, err) = crn(&["report", "targets", "--results", tmp("nothing-here").to_str().unwrap()]);
     assert!(!ok && err.contains("cargo test"), "{err}");
 }

@@ -202,20 +202,21 @@ fn pairs_dispatch(p: &Conv2dI8, input: &[i8], w: &Conv2dI8Weights<'_>, out: &mut
     }
 }
 
-/// Output channels of one register tile of [`wide`].
 #[cfg(any(test, not(target_arch = "arm")))]
-const WIDE_OC: usize = 4;
-/// Output columns of one register tile of [`wide`] (4×8 i32 sums: eight 4-lane vectors).
-#[cfg(any(test, not(target_arch = "arm")))]
-const WIDE_OX: usize = 8;
+use super::dsp::{Taps, WideMac, WIDE_OC, WIDE_OX};
 /// Bytes of [`wide`]'s staged input rows (a block of input channels, `k` padded rows each).
 #[cfg(any(test, not(target_arch = "arm")))]
-const WIDE_STAGE: usize = 8192;
+pub(crate) const WIDE_STAGE: usize = 8192;
 /// Widest output row of [`wide`], rounded up to whole tiles (its parked sums are
 /// `WIDE_OC × WIDE_MAX_OW` i32, 16 KiB of stack).
 #[cfg(any(test, not(target_arch = "arm")))]
 const WIDE_MAX_OW: usize = 1024;
 
+/// Most taps (input channels × k × k) of one output channel in [`wide`] (its packed weights
+/// are `WIDE_OC × WIDE_MAX_TAPS` i16, 36 KiB of stack): a 3×3 conv over 512 channels, a 1×1
+/// over 4608.
+#[cfg(any(test, not(target_arch = "arm")))]
+const WIDE_MAX_TAPS: usize = 4608;
 /// Bytes of one staged padded input row of [`wide`]: every column the row's tiles read,
 /// including the discarded columns of its last tile.
 #[cfg(any(test, not(target_arch = "arm")))]
@@ -227,24 +228,70 @@ fn wide_row(g: &Conv2d) -> usize {
 /// True if [`wide`] can run `g` with `stage` bytes of staged rows (one input channel's `k`
 /// rows at least) and [`WIDE_MAX_OW`] parked columns.
 #[cfg(any(test, not(target_arch = "arm")))]
-fn wide_fits(g: &Conv2d, stage: usize) -> bool {
+pub(crate) fn wide_fits(g: &Conv2d, stage: usize) -> bool {
     let (_, ow) = g.out_hw();
-    ow.div_ceil(WIDE_OX) * WIDE_OX <= WIDE_MAX_OW && g.k * wide_row(g) <= stage.min(WIDE_STAGE)
+    ow.div_ceil(WIDE_OX) * WIDE_OX <= WIDE_MAX_OW
+        && g.k * wide_row(g) <= stage.min(WIDE_STAGE)
+        && g.in_ch * g.k * g.k <= WIDE_MAX_TAPS
 }
 
 /// [`wide`] with the common (k, stride) pairs as constants, so the tap loops unroll and a
-/// stride-1 tile reads its 8 columns as one contiguous run.
+/// stride-1 tile reads its 8 columns as one contiguous run; the sums requantized into `out`.
 #[cfg(any(test, not(target_arch = "arm")))]
 fn wide_dispatch(p: &Conv2dI8, stage: usize, input: &[i8], w: &Conv2dI8Weights<'_>, out: &mut [i8]) {
-    match (p.geom.k, p.geom.stride) {
-        (1, 1) => wide(p, 1, 1, stage, input, w, out),
-        (3, 1) => wide(p, 3, 1, stage, input, w, out),
-        (3, 2) => wide(p, 3, 2, stage, input, w, out),
-        (k, s) => wide(p, k, s, stage, input, w, out),
+    let (oh, ow) = p.geom.out_hw();
+    let emit = |oc: usize, oy: usize, sums: &[i32]| {
+        let rq = w.requant[oc];
+        let at = (oc * oh + oy) * ow;
+        for (o, &a) in out[at..at + ow].iter_mut().zip(sums) {
+            *o = p.finish(a, rq);
+        }
+    };
+    wide_k(&p.geom, p.input_zero_point, stage, input, w.weight, w.bias, emit);
+}
+
+/// [`wide`] with the raw i32 sums written to `out` (the accumulator outputs of
+/// [`super::conv2d_i8_acc::conv2d_i8_acc`], §15); `g` validated, `g.act` unused.
+#[cfg(any(test, not(target_arch = "arm")))]
+pub(crate) fn wide_acc(
+    g: &Conv2d,
+    zx: i32,
+    stage: usize,
+    input: &[i8],
+    weight: &[i8],
+    bias: &[i32],
+    out: &mut [i32],
+) {
+    let (oh, ow) = g.out_hw();
+    let emit = |oc: usize, oy: usize, sums: &[i32]| {
+        let at = (oc * oh + oy) * ow;
+        out[at..at + ow].copy_from_slice(&sums[..ow]);
+    };
+    wide_k(g, zx, stage, input, weight, bias, emit);
+}
+
+/// [`wide`] for the (k, stride) pairs CRN runs, as constants.
+#[cfg(any(test, not(target_arch = "arm")))]
+#[inline(always)]
+fn wide_k(
+    g: &Conv2d,
+    zx: i32,
+    stage: usize,
+    input: &[i8],
+    weight: &[i8],
+    bias: &[i32],
+    emit: impl FnMut(usize, usize, &[i32]),
+) {
+    match (g.k, g.stride) {
+        (1, 1) => wide(g, zx, 1, 1, stage, input, weight, bias, emit),
+        (3, 1) => wide(g, zx, 3, 1, stage, input, weight, bias, emit),
+        (3, 2) => wide(g, zx, 3, 2, stage, input, weight, bias, emit),
+        (k, s) => wide(g, zx, k, s, stage, input, weight, bias, emit),
     }
 }
 
-/// The wide-tile int8 convolution for a validated `p` that [`wide_fits`] `stage` bytes.
+/// The wide-tile int8 convolution for a validated geometry `g` (input zero point `zx`) that
+/// [`wide_fits`] `stage` bytes; `emit(oc, oy, sums)` receives each output row's `ow` i32 sums.
 ///
 /// Per group of [`WIDE_OC`] output channels and output row: the sums of the row start at
 /// `bias[oc] − zx·Σ w[oc]` (the zero-point fold of [`conv2d_i8`]) in a parked i32 row per
@@ -252,40 +299,47 @@ fn wide_dispatch(p: &Conv2dI8, stage: usize, input: &[i8], w: &Conv2dI8Weights<'
 /// staged with the padding written out (`zx` for zero padding, the mirrored value for reflect),
 /// so every tap reads the buffer without a test; each tile of [`WIDE_OX`] columns loads its
 /// parked sums, adds `w·x` (raw values: `|w·x| ≤ 2^14` fits i16, the product widened once) for
-/// every (ic, ky, kx) of the block, and parks them again; after the last block each sum is
-/// requantized. A short last channel group repeats its last channel and a row's last tile
+/// every (ic, ky, kx) of the block, and parks them again; after the last block the row goes
+/// to `emit`. A short last channel group repeats its last channel and a row's last tile
 /// computes columns past the row end; those are discarded. Under the validated accumulator
 /// bound the wrapping sums are exact in any order, so the bytes are the specification's.
 #[cfg(any(test, not(target_arch = "arm")))]
 #[inline(always)]
+#[allow(clippy::too_many_arguments)] // geometry, zero point, constants, data and the sink
 fn wide(
-    p: &Conv2dI8,
+    g: &Conv2d,
+    zx: i32,
     k: usize,
     s: usize,
     stage_cap: usize,
     input: &[i8],
-    w: &Conv2dI8Weights<'_>,
-    out: &mut [i8],
+    weight: &[i8],
+    bias: &[i32],
+    mut emit: impl FnMut(usize, usize, &[i32]),
 ) {
-    let g = &p.geom;
     let (oh, ow) = g.out_hw();
-    let (pad, zx) = (g.pad as isize, p.input_zero_point);
+    let pad = g.pad as isize;
     let plane = g.in_h * g.in_w;
     let per_oc = g.in_ch * k * k;
     let sw = wide_row(g);
     let block = (stage_cap.min(WIDE_STAGE) / (k * sw)).clamp(1, g.in_ch);
     let tiles = ow.div_ceil(WIDE_OX);
     let offset = |oc: usize| {
-        let sum_w = w.weight[oc * per_oc..][..per_oc].iter().fold(0i32, |a, &v| a.wrapping_add(v as i32));
-        w.bias[oc].wrapping_sub(zx.wrapping_mul(sum_w))
+        let sum_w = weight[oc * per_oc..][..per_oc].iter().fold(0i32, |a, &v| a.wrapping_add(v as i32));
+        bias[oc].wrapping_sub(zx.wrapping_mul(sum_w))
     };
     let mut stage = [0i8; WIDE_STAGE];
+    let mut packed = [Taps::default(); WIDE_MAX_TAPS];
     let mut park = [[0i32; WIDE_MAX_OW]; WIDE_OC];
     let mut oc0 = 0;
     while oc0 < g.out_ch {
         let real = WIDE_OC.min(g.out_ch - oc0);
         let ocs: [usize; WIDE_OC] = core::array::from_fn(|t| oc0 + t.min(real - 1));
-        let ws: [&[i8]; WIDE_OC] = ocs.map(|oc| &w.weight[oc * per_oc..][..per_oc]);
+        let ws: [&[i8]; WIDE_OC] = ocs.map(|oc| &weight[oc * per_oc..][..per_oc]);
+        // The group's weights tap-major: one 4-lane load per tap.
+        for (t, q) in packed[..per_oc].iter_mut().enumerate() {
+            *q = Taps(ws.map(|r| r[t] as i16));
+        }
         let start = ocs.map(offset);
         for oy in 0..oh {
             for (row, &v) in park.iter_mut().zip(&start) {
@@ -302,8 +356,16 @@ fn wide(
                             None => dst.fill(zx as i8),
                             Some(iy) => {
                                 let row = &src[iy * g.in_w..][..g.in_w];
-                                for (c, d) in dst.iter_mut().enumerate() {
-                                    *d = match source(c as isize - pad, g.in_w, g.mode) {
+                                // Columns [lo, hi) read the row itself (one copy); the
+                                // padding columns on either side follow the mode.
+                                let lo = g.pad.min(sw);
+                                let hi = (g.pad + g.in_w).min(sw).max(lo);
+                                if hi > lo {
+                                    // Then lo = pad and hi ≤ pad + in_w: both ends lie in the row.
+                                    dst[lo..hi].copy_from_slice(&row[lo - g.pad..hi - g.pad]);
+                                }
+                                for c in (0..lo).chain(hi..sw) {
+                                    dst[c] = match source(c as isize - pad, g.in_w, g.mode) {
                                         Some(ix) => row[ix],
                                         None => zx as i8,
                                     };
@@ -318,23 +380,14 @@ fn wide(
                     for (a, row) in acc.iter_mut().zip(&park) {
                         a.copy_from_slice(&row[c0..c0 + WIDE_OX]);
                     }
-                    for b in 0..n {
-                        for ky in 0..k {
-                            let srow = &stage[(b * k + ky) * sw..][..sw];
-                            let taps = ((ic0 + b) * k + ky) * k;
-                            for kx in 0..k {
-                                let base = c0 * s + kx;
-                                let xs = &srow[base..base + (WIDE_OX - 1) * s + 1];
-                                let x: [i16; WIDE_OX] = core::array::from_fn(|j| xs[j * s] as i16);
-                                for (a, wr) in acc.iter_mut().zip(&ws) {
-                                    let wv = wr[taps + kx] as i16;
-                                    for (a, &xv) in a.iter_mut().zip(&x) {
-                                        *a = a.wrapping_add(i32::from(wv * xv));
-                                    }
-                                }
-                            }
-                        }
-                    }
+                    // The block's n·k staged rows against its taps, packed from ic0·k·k on.
+                    let taps = &packed[ic0 * k * k..(ic0 + n) * k * k];
+                    let done = match s {
+                        1 => Native::wide_block::<1>(&mut acc, &stage, sw, n * k, k, c0, taps),
+                        2 => Native::wide_block::<2>(&mut acc, &stage, sw, n * k, k, c0, taps),
+                        _ => wide_block_any(&mut acc, &stage, sw, n * k, k, s, c0, taps),
+                    };
+                    debug_assert!(done, "wide block out of the staged rows");
                     for (a, row) in acc.iter().zip(park.iter_mut()) {
                         row[c0..c0 + WIDE_OX].copy_from_slice(a);
                     }
@@ -342,15 +395,43 @@ fn wide(
                 ic0 += n;
             }
             for (t, &oc) in ocs.iter().enumerate().take(real) {
-                let rq = w.requant[oc];
-                let at = (oc * oh + oy) * ow;
-                for (o, &a) in out[at..at + ow].iter_mut().zip(&park[t][..ow]) {
-                    *o = p.finish(a, rq);
-                }
+                emit(oc, oy, &park[t][..ow]);
             }
         }
         oc0 += WIDE_OC;
     }
+}
+
+/// [`WideMac::wide_block`]'s sum for a column stride other than 1 and 2 (the portable loop
+/// with a run-time stride); `false` when a read would leave the slices.
+#[cfg(any(test, not(target_arch = "arm")))]
+#[allow(clippy::too_many_arguments)] // the tile, its staged rows and its geometry
+fn wide_block_any(
+    acc: &mut [[i32; WIDE_OX]; WIDE_OC],
+    stage: &[i8],
+    sw: usize,
+    rows: usize,
+    k: usize,
+    s: usize,
+    c0: usize,
+    packed: &[Taps],
+) -> bool {
+    if rows * k > packed.len() || (rows > 0 && (rows - 1) * sw + c0 * s + k + (WIDE_OX - 1) * s > stage.len())
+    {
+        return false;
+    }
+    for r in 0..rows {
+        let srow = &stage[r * sw + c0 * s..];
+        for (kx, wv) in packed[r * k..(r + 1) * k].iter().enumerate() {
+            let x: [i16; WIDE_OX] = core::array::from_fn(|j| srow[kx + j * s] as i16);
+            for (a, &wv) in acc.iter_mut().zip(&wv.0) {
+                for (a, &xv) in a.iter_mut().zip(&x) {
+                    *a = a.wrapping_add(i32::from(wv * xv));
+                }
+            }
+        }
+    }
+    true
 }
 
 /// [`conv2d_i8`] for kernel size `k` (validated; inlined so the constant propagates).
@@ -1237,6 +1318,7 @@ pub(crate) mod tests {
             (1, 0, 1, Padding::Zeros),
             (3, 1, 1, Padding::Reflect),
             (7, 3, 2, Padding::Zeros),
+            (3, 1, 3, Padding::Zeros),
         ] {
             let g = Conv2d { act: Activation::Relu, mode, ..geom(19, 7, 45, 6, k, stride, pad) };
             let p = Conv2dI8 {

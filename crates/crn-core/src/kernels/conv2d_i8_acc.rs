@@ -67,6 +67,31 @@ pub fn conv2d_i8_acc(
     out: &mut [i32],
 ) -> Result<()> {
     validate(g, input_zero_point, input.len(), weight.len(), bias, out.len())?;
+    // Off 32-bit Arm the wide-tile kernel of `conv2d_i8` computes the same sums (its rows
+    // emitted before requantization) when the layer fits its buffers.
+    #[cfg(not(target_arch = "arm"))]
+    {
+        use super::conv2d_i8::{wide_acc, wide_fits, WIDE_STAGE};
+        if g.in_ch > 0 && g.out_ch > 0 && wide_fits(g, WIDE_STAGE) {
+            wide_acc(g, input_zero_point, WIDE_STAGE, input, weight, bias, out);
+            return Ok(());
+        }
+    }
+    conv2d_i8_acc_rows(g, input_zero_point, input, weight, bias, out);
+    Ok(())
+}
+
+/// [`conv2d_i8_acc`]'s row form on validated arguments (module documentation): every target,
+/// and off 32-bit Arm the layers the wide kernel cannot hold.
+#[inline(always)]
+fn conv2d_i8_acc_rows(
+    g: &Conv2d,
+    input_zero_point: i32,
+    input: &[i8],
+    weight: &[i8],
+    bias: &[i32],
+    out: &mut [i32],
+) {
     let (oh, ow) = g.out_hw();
     let (k, s, pad) = (g.k, g.stride as isize, g.pad as isize);
     let plane = oh * ow;
@@ -105,7 +130,6 @@ pub fn conv2d_i8_acc(
             }
         }
     }
-    Ok(())
 }
 
 #[cfg(test)]
@@ -175,7 +199,7 @@ mod tests {
 
     proptest! {
         /// Requantizing the accumulators gives the int8 specification's bytes (independent:
-        /// the specification's own loop and rounding).
+        /// the specification's own loop and rounding), and both kernel forms agree.
         #[test]
         fn requantized_accumulators_equal_the_int8_spec(
             in_ch in 1usize..4, out_ch in 1usize..4, h in 1usize..7, w in 1usize..7, k in 1usize..4,
@@ -195,6 +219,11 @@ mod tests {
             let (oh, ow) = g.out_hw();
             let mut acc = std::vec![0i32; out_ch * oh * ow];
             conv2d_i8_acc(&g, zx, &x, &wt, &bias, &mut acc).unwrap();
+            // The row form (32-bit Arm; off it, the layers the wide kernel cannot hold) gives
+            // the same integers as the kernel the host dispatches to (the wide tiles).
+            let mut rows = std::vec![0i32; acc.len()];
+            conv2d_i8_acc_rows(&g, zx, &x, &wt, &bias, &mut rows);
+            prop_assert_eq!(&acc, &rows);
             let p = Conv2dI8 { geom: g, input_zero_point: zx, output_zero_point: zy, rule };
             let mut spec = std::vec![0i8; acc.len()];
             conv2d_i8_spec(&p, &x, &Conv2dI8Weights { weight: &wt, bias: &bias, requant: &rq }, &mut spec).unwrap();

@@ -25,6 +25,16 @@
 //! `SMLAD` also sets the sticky `Q` flag when the 32-bit addition overflows; nothing in
 //! crn-core reads `Q`, and the kernels validate an accumulator bound under which no sum
 //! overflows anyway.
+//!
+//! The second family is the block of the wide-tile int8 convolution (`conv2d_i8` off 32-bit
+//! Arm), [`WideMac::wide_block`]: 4 output channels × 8 output columns of i32 sums, each tap's
+//! 8 staged inputs times its 4 packed weights. [`Portable`] is plain Rust (auto-vectorised on
+//! x86-64); [`Native`] on AArch64 is the NEON form — `LD1`/`LD2` the inputs, `SSHLL` them to
+//! 16 bits, `LD1` the 4 weights, 8 `SMLAL`/`SMLAL2` by element (32 MACs in 11 instructions) —
+//! with the accumulators in registers for the whole block. Both compute the exact wrapping i32
+//! sums, so their bytes are equal by construction; the host tests the portable twin against the
+//! scalar specification and `tests/targets.rs` the AArch64 firmware's stage CRCs (`tiny@int8`,
+//! `tiny-sparse@int8`) against the host's.
 
 /// The DSP operations of the int8 kernels (see the module table).
 pub trait Dsp: Copy {
@@ -359,6 +369,180 @@ impl Dsp for Native {
     }
 }
 
+/// Output channels of one [`WideMac::wide_block`] tile.
+pub const WIDE_OC: usize = 4;
+/// Output columns of one [`WideMac::wide_block`] tile.
+pub const WIDE_OX: usize = 8;
+
+/// One tap's weights of the 4 output channels of a [`WideMac::wide_block`] tile, aligned to
+/// 8 bytes so the NEON form loads them in one 64-bit load (the AArch64 target is built with
+/// strict alignment: a 2-aligned vector load would be split into four).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[repr(C, align(8))]
+pub struct Taps(pub [i16; WIDE_OC]);
+
+/// The block of the wide-tile int8 convolution (module docs).
+pub trait WideMac: Copy {
+    /// `acc[o][j] += Σ_{r < rows, kx < k} packed[r·k + kx][o] · stage[r·sw + c0·S + kx + j·S]`
+    /// (wrapping i32; each product is at most 2^14 in magnitude, so it is exact in i16) for
+    /// the column stride `S`. Rows or taps outside the slices are not read: when any would be
+    /// (a caller bug), nothing is added and the result is `false`.
+    #[allow(clippy::too_many_arguments)] // the tile, its staged rows and its geometry
+    fn wide_block<const S: usize>(
+        acc: &mut [[i32; WIDE_OX]; WIDE_OC],
+        stage: &[i8],
+        sw: usize,
+        rows: usize,
+        k: usize,
+        c0: usize,
+        packed: &[Taps],
+    ) -> bool;
+}
+
+/// The last byte index + 1 that [`WideMac::wide_block`] reads for `bytes` bytes per load, or
+/// `None` on overflow; `packed` must hold `rows·k` taps.
+#[inline(always)]
+fn wide_reach(sw: usize, rows: usize, k: usize, c0: usize, s: usize, bytes: usize) -> Option<usize> {
+    if rows == 0 || k == 0 {
+        return Some(0);
+    }
+    (rows - 1).checked_mul(sw)?.checked_add(c0.checked_mul(s)?)?.checked_add(k - 1)?.checked_add(bytes)
+}
+
+impl WideMac for Portable {
+    #[inline(always)]
+    fn wide_block<const S: usize>(
+        acc: &mut [[i32; WIDE_OX]; WIDE_OC],
+        stage: &[i8],
+        sw: usize,
+        rows: usize,
+        k: usize,
+        c0: usize,
+        packed: &[Taps],
+    ) -> bool {
+        let fits = wide_reach(sw, rows, k, c0, S, (WIDE_OX - 1) * S + 1).is_some_and(|e| e <= stage.len());
+        if !fits || rows.checked_mul(k).is_none_or(|t| t > packed.len()) {
+            return false;
+        }
+        for r in 0..rows {
+            let srow = &stage[r * sw + c0 * S..];
+            for (kx, wv) in packed[r * k..(r + 1) * k].iter().enumerate() {
+                let xs = &srow[kx..kx + (WIDE_OX - 1) * S + 1];
+                let x: [i16; WIDE_OX] = core::array::from_fn(|j| xs[j * S] as i16);
+                for (a, &wv) in acc.iter_mut().zip(&wv.0) {
+                    for (a, &xv) in a.iter_mut().zip(&x) {
+                        // |w·x| ≤ 127·128 < 2^15: the i16 product is exact.
+                        *a = a.wrapping_add(i32::from(wv * xv));
+                    }
+                }
+            }
+        }
+        true
+    }
+}
+
+#[cfg(not(target_arch = "aarch64"))]
+impl WideMac for Native {
+    #[inline(always)]
+    fn wide_block<const S: usize>(
+        acc: &mut [[i32; WIDE_OX]; WIDE_OC],
+        stage: &[i8],
+        sw: usize,
+        rows: usize,
+        k: usize,
+        c0: usize,
+        packed: &[Taps],
+    ) -> bool {
+        Portable::wide_block::<S>(acc, stage, sw, rows, k, c0, packed)
+    }
+}
+
+#[cfg(target_arch = "aarch64")]
+impl WideMac for Native {
+    #[inline(always)]
+    fn wide_block<const S: usize>(
+        acc: &mut [[i32; WIDE_OX]; WIDE_OC],
+        stage: &[i8],
+        sw: usize,
+        rows: usize,
+        k: usize,
+        c0: usize,
+        packed: &[Taps],
+    ) -> bool {
+        // Stride 1 loads 8 bytes (`LD1`), stride 2 loads 16 and keeps the even ones (`LD2`).
+        let bytes = match S {
+            1 => 8,
+            2 => 16,
+            _ => return Portable::wide_block::<S>(acc, stage, sw, rows, k, c0, packed),
+        };
+        let fits = wide_reach(sw, rows, k, c0, S, bytes).is_some_and(|e| e <= stage.len());
+        if !fits {
+            // A 16-byte load would pass the end of the staged rows: the portable loop reads
+            // only the bytes it uses.
+            return Portable::wide_block::<S>(acc, stage, sw, rows, k, c0, packed);
+        }
+        if rows.checked_mul(k).is_none_or(|t| t > packed.len()) {
+            return false;
+        }
+        // SAFETY: `wide_reach` bounds every input load: row `r < rows`, tap `kx < k` reads
+        // `bytes` bytes from `r·sw + c0·S + kx`, whose end is at most the checked reach
+        // `≤ stage.len()`; the weight loads read `packed[r·k + kx]` (8 bytes, 8-aligned) with
+        // `r·k + kx < rows·k ≤ packed.len()`; the accumulator loads and stores are the 32
+        // elements of `acc`. NEON is part of the AArch64 base architecture (the target enables
+        // it); the instructions have no other memory or flag effect.
+        unsafe { neon::wide_block::<S>(acc, stage.as_ptr(), sw, rows, k, c0, packed.as_ptr()) };
+        true
+    }
+}
+
+#[cfg(target_arch = "aarch64")]
+mod neon {
+    use super::{Taps, WIDE_OC, WIDE_OX};
+    use core::arch::aarch64::*;
+
+    /// [`super::WideMac::wide_block`] on NEON.
+    ///
+    /// # Safety
+    /// `x` must be readable for every load of the block (`S = 1`: 8 bytes, `S = 2`: 16 bytes
+    /// at `r·sw + c0·S + kx` for `r < rows`, `kx < k`) and `w` for `rows·k` taps.
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)] // the tile, its staged rows and its geometry
+    pub(super) unsafe fn wide_block<const S: usize>(
+        acc: &mut [[i32; WIDE_OX]; WIDE_OC],
+        x: *const i8,
+        sw: usize,
+        rows: usize,
+        k: usize,
+        c0: usize,
+        w: *const Taps,
+    ) {
+        let p = acc.as_mut_ptr().cast::<i32>();
+        // a[2o] holds columns 0–3 of channel o, a[2o + 1] columns 4–7.
+        let mut a: [int32x4_t; 8] = core::array::from_fn(|i| vld1q_s32(p.add(4 * i)));
+        for r in 0..rows {
+            let row = x.add(r * sw + c0 * S);
+            let wr = w.add(r * k).cast::<u64>();
+            for kx in 0..k {
+                let v = if S == 1 { vld1_s8(row.add(kx)) } else { vld2_s8(row.add(kx)).0 };
+                let v = vmovl_s8(v);
+                // `Taps` is 8 bytes, 8-aligned: one 64-bit load.
+                let (lo, wt) = (vget_low_s16(v), vcreate_s16(wr.add(kx).read()));
+                a[0] = vmlal_lane_s16::<0>(a[0], lo, wt);
+                a[1] = vmlal_high_lane_s16::<0>(a[1], v, wt);
+                a[2] = vmlal_lane_s16::<1>(a[2], lo, wt);
+                a[3] = vmlal_high_lane_s16::<1>(a[3], v, wt);
+                a[4] = vmlal_lane_s16::<2>(a[4], lo, wt);
+                a[5] = vmlal_high_lane_s16::<2>(a[5], v, wt);
+                a[6] = vmlal_lane_s16::<3>(a[6], lo, wt);
+                a[7] = vmlal_high_lane_s16::<3>(a[7], v, wt);
+            }
+        }
+        for (i, v) in a.iter().enumerate() {
+            vst1q_s32(p.add(4 * i), *v);
+        }
+    }
+}
+
 /// Both 16-bit lanes set to `v` (wrapping), e.g. the offset `−z_x` for [`Dsp::sxtab16`].
 #[inline(always)]
 pub const fn splat16(v: i32) -> u32 {
@@ -368,6 +552,65 @@ pub const fn splat16(v: i32) -> u32 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The wide block against the sum written out, for strides 1 and 2, rows wider than the
+    /// tile, extreme values; and the refusals when a read would leave the slices.
+    #[test]
+    fn wide_block_sums_and_bounds() {
+        let (sw, rows, k, c0) = (40usize, 5usize, 3usize, 2usize);
+        let mut seed = 7u32;
+        let mut next = move || {
+            seed = seed.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+            (seed >> 24) as u8 as i8
+        };
+        let mut stage: std::vec::Vec<i8> = (0..sw * rows).map(|_| next()).collect();
+        stage[3] = -128;
+        stage[4] = 127;
+        let mut packed: std::vec::Vec<Taps> =
+            (0..rows * k).map(|_| Taps(core::array::from_fn(|_| next() as i16))).collect();
+        packed[0] = Taps([-128, 127, -127, 0]);
+        fn check<const S: usize, D: WideMac>(
+            stage: &[i8],
+            packed: &[Taps],
+            sw: usize,
+            rows: usize,
+            k: usize,
+            c0: usize,
+        ) {
+            let start: [[i32; WIDE_OX]; WIDE_OC] =
+                core::array::from_fn(|o| core::array::from_fn(|j| (o * 8 + j) as i32 - 9));
+            let mut want = start;
+            for r in 0..rows {
+                for kx in 0..k {
+                    for (o, row) in want.iter_mut().enumerate() {
+                        for (j, v) in row.iter_mut().enumerate() {
+                            let x = stage[r * sw + c0 * S + kx + j * S] as i32;
+                            *v += packed[r * k + kx].0[o] as i32 * x;
+                        }
+                    }
+                }
+            }
+            let mut acc = start;
+            assert!(D::wide_block::<S>(&mut acc, stage, sw, rows, k, c0, packed));
+            assert_eq!(acc, want, "stride {S}");
+            // One tap too few, or the last row's reads past the staged bytes: nothing added.
+            let mut acc = start;
+            assert!(!D::wide_block::<S>(&mut acc, stage, sw, rows, k, c0, &packed[..rows * k - 1]));
+            let end = (rows - 1) * sw + c0 * S + (k - 1) + (WIDE_OX - 1) * S;
+            assert!(!D::wide_block::<S>(&mut acc, &stage[..end], sw, rows, k, c0, packed));
+            assert_eq!(acc, start);
+            // Exactly the bytes read is enough.
+            assert!(D::wide_block::<S>(&mut acc, &stage[..end + 1], sw, rows, k, c0, packed));
+        }
+        check::<1, Portable>(&stage, &packed, sw, rows, k, c0);
+        check::<2, Portable>(&stage, &packed, sw, rows, k, c0);
+        check::<1, Native>(&stage, &packed, sw, rows, k, c0);
+        check::<2, Native>(&stage, &packed, sw, rows, k, c0);
+        // No rows: nothing to add, nothing read.
+        let mut acc = [[5i32; WIDE_OX]; WIDE_OC];
+        assert!(Portable::wide_block::<1>(&mut acc, &[], sw, 0, k, c0, &[]));
+        assert_eq!(acc, [[5; WIDE_OX]; WIDE_OC]);
+    }
 
     #[test]
     fn portable_twin_hand_worked() {
