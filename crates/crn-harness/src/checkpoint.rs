@@ -530,3 +530,30 @@ pub fn convert_to(cfg: &ModelConfig, sd: &TensorMap, precision: Precision) -> Re
 
 /// Aligned host bytes for [`blob::Blob::parse`] (the harness-wide aligned buffer).
 pub use crate::aligned::AlignedBuf as AlignedBlob;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `Blob::find` compares the raw name fields before it parses an entry: names that are
+    /// prefixes of each other, a name of the field's full length, and absent names.
+    #[test]
+    fn blob_lookup_by_name_is_exact() {
+        let long = "n".repeat(NAME_LEN);
+        let names = ["a.b", "a", "a.bc", "ab", long.as_str()];
+        let mut w = BlobWriter::new(&crn_core::config::TINY, Precision::F32, Rounding::SingleTiesUp);
+        for (i, name) in names.iter().enumerate() {
+            w.push_f32(name, &Tensor { shape: vec![1], data: vec![i as f32] }).expect("push");
+        }
+        let bytes = crate::aligned::AlignedBuf::new(&w.to_bytes().expect("bytes"));
+        let blob =
+            crn_core::weights::blob::Blob::parse(bytes.as_bytes(), &crn_core::config::TINY).expect("parse");
+        for (i, name) in names.iter().enumerate() {
+            assert_eq!(blob.f32(name, &[1]), Ok(&[i as f32][..]), "{name}");
+        }
+        let too_long = "n".repeat(NAME_LEN + 1);
+        for absent in ["", "a.", "a.bcd", "b", "a\0", &long[1..], too_long.as_str()] {
+            assert!(blob.find(absent).is_none(), "{absent:?}");
+        }
+    }
+}

@@ -472,9 +472,19 @@ impl<'a> Blob<'a> {
         Ok(q)
     }
 
-    /// The first tensor called `name`.
+    /// The first tensor called `name`. The raw name fields are compared first, so only a
+    /// candidate entry is parsed (a model's load looks up every layer: a full parse of every
+    /// entry per lookup made it quadratic in the tensor count).
     pub fn find(&self, name: &str) -> Option<TensorEntry<'a>> {
-        (0..self.tensor_count).filter_map(|i| self.entry(i).ok()).find(|e| e.name == name)
+        let n = name.as_bytes();
+        let named = |i: usize| {
+            let field = self.raw_entry(i).ok().and_then(|e| e.get(entry::NAME..entry::DTYPE));
+            field.is_some_and(|f| f.starts_with(n) && f.get(n.len()).is_none_or(|&b| b == 0))
+        };
+        (0..self.tensor_count)
+            .filter(|&i| named(i))
+            .filter_map(|i| self.entry(i).ok())
+            .find(|e| e.name == name)
     }
 
     /// The f32 tensor `name` with exactly `shape` (rank = `shape.len()`), viewed in place.
