@@ -578,16 +578,66 @@ pub fn conv2d_i8_dsp_using<D: Dsp>(
         // The requantization form decided once for all channels (the epilogue then needs no
         // per-block branch on it).
         1 => match epi_mode(p.rule, w.requant) {
-            EPI_SINGLE => dsp_blocks::<D, 1, EPI_SINGLE>(p, input, w, cols, out),
-            EPI_DOUBLE => dsp_blocks::<D, 1, EPI_DOUBLE>(p, input, w, cols, out),
-            _ => dsp_blocks::<D, 1, EPI_GENERAL>(p, input, w, cols, out),
+            EPI_SINGLE => dsp_requant::<D, 1, EPI_SINGLE>(p, input, w, cols, out),
+            EPI_DOUBLE => dsp_requant::<D, 1, EPI_DOUBLE>(p, input, w, cols, out),
+            _ => dsp_requant::<D, 1, EPI_GENERAL>(p, input, w, cols, out),
         },
         3 => match epi_mode(p.rule, w.requant) {
-            EPI_SINGLE => dsp_blocks::<D, 3, EPI_SINGLE>(p, input, w, cols, out),
-            EPI_DOUBLE => dsp_blocks::<D, 3, EPI_DOUBLE>(p, input, w, cols, out),
-            _ => dsp_blocks::<D, 3, EPI_GENERAL>(p, input, w, cols, out),
+            EPI_SINGLE => dsp_requant::<D, 3, EPI_SINGLE>(p, input, w, cols, out),
+            EPI_DOUBLE => dsp_requant::<D, 3, EPI_DOUBLE>(p, input, w, cols, out),
+            _ => dsp_requant::<D, 3, EPI_GENERAL>(p, input, w, cols, out),
         },
-        _ => dsp_blocks::<D, 0, EPI_GENERAL>(p, input, w, cols, out),
+        _ => dsp_requant::<D, 0, EPI_GENERAL>(p, input, w, cols, out),
+    }
+    Ok(())
+}
+
+/// The accumulators of an int8 convolution (§15, [`super::conv2d_i8_acc::conv2d_i8_acc`]'s
+/// definition) on the DSP blocks of [`conv2d_i8_dsp`]: the same packed columns and dot
+/// products, each block's sums written out instead of requantized. `scratch` as for
+/// [`conv2d_i8_dsp`] ([`Conv2dI8::dsp_scratch_words`] of the same geometry).
+pub fn conv2d_i8_acc_dsp(
+    g: &Conv2d,
+    input_zero_point: i32,
+    input: &[i8],
+    weight: &[i8],
+    bias: &[i32],
+    scratch: &mut [u32],
+    out: &mut [i32],
+) -> Result<()> {
+    conv2d_i8_acc_dsp_using::<Native>(g, input_zero_point, input, weight, bias, scratch, out)
+}
+
+/// [`conv2d_i8_acc_dsp`] on the operations `D` (the portable twin on the host tests).
+pub fn conv2d_i8_acc_dsp_using<D: Dsp>(
+    g: &Conv2d,
+    input_zero_point: i32,
+    input: &[i8],
+    weight: &[i8],
+    bias: &[i32],
+    scratch: &mut [u32],
+    out: &mut [i32],
+) -> Result<()> {
+    super::conv2d_i8_acc::validate(g, input_zero_point, input.len(), weight.len(), bias, out.len())?;
+    let p =
+        Conv2dI8 { geom: *g, input_zero_point, output_zero_point: 0, rule: RoundingRule::SingleRoundHalfUp };
+    let need = p.dsp_scratch_words();
+    let got = scratch.len();
+    let cols = scratch.get_mut(..need).ok_or(QuantError::ShapeMismatch { expected: need, got })?;
+    if g.k > MAX_K || g.out_ch == 0 || g.in_ch == 0 {
+        return super::conv2d_i8_acc::conv2d_i8_acc(g, input_zero_point, input, weight, bias, out);
+    }
+    let (oh, ow) = g.out_hw();
+    let emit = |oc: usize, at: usize, acc: &[i32; PX], valid: usize| {
+        let at = oc * oh * ow + at;
+        if let (Some(o), Some(a)) = (out.get_mut(at..at + valid), acc.get(..valid)) {
+            o.copy_from_slice(a);
+        }
+    };
+    match g.k {
+        1 => dsp_blocks::<D, 1>(g, input_zero_point, input, weight, bias, cols, emit),
+        3 => dsp_blocks::<D, 3>(g, input_zero_point, input, weight, bias, cols, emit),
+        _ => dsp_blocks::<D, 0>(g, input_zero_point, input, weight, bias, cols, emit),
     }
     Ok(())
 }
@@ -859,21 +909,49 @@ impl Epilogue {
     }
 }
 
-/// [`conv2d_i8_dsp`] for kernel size `KC` (0: the runtime `k`); geometry validated.
+/// [`dsp_blocks`] with the requantizing epilogue of form `MODE` into `out` (CHW int8).
 #[inline(always)]
-fn dsp_blocks<D: Dsp, const KC: usize, const MODE: u8>(
+fn dsp_requant<D: Dsp, const KC: usize, const MODE: u8>(
     p: &Conv2dI8,
     input: &[i8],
     w: &Conv2dI8Weights<'_>,
     cols: &mut [u32],
     out: &mut [i8],
 ) {
-    let g = &p.geom;
+    let (oh, ow) = p.geom.out_hw();
+    let emit = |oc: usize, at: usize, acc: &[i32; PX], valid: usize| {
+        let Some(&rq) = w.requant.get(oc) else { return };
+        let epi = Epilogue::with_mode::<MODE>(rq, p.rule, p.geom.act, p.output_zero_point);
+        let at = oc * oh * ow + at;
+        if valid == PX {
+            if let Some(o) = out.get_mut(at..at + PX) {
+                epi.store(acc, o);
+            }
+        } else if let Some(o) = out.get_mut(at..at + valid) {
+            epi.store(acc, o);
+        }
+    };
+    dsp_blocks::<D, KC>(&p.geom, p.input_zero_point, input, w.weight, w.bias, cols, emit);
+}
+
+/// The DSP convolution's blocks for kernel size `KC` (0: the runtime `k`), geometry validated:
+/// for each block of [`PX`] output pixels of a row, its packed columns, then for each output
+/// channel `oc` its [`PX`] i32 sums `emit(oc, oy·ow + ox0, sums, valid)` (`valid` of them
+/// inside the row).
+#[inline(always)]
+fn dsp_blocks<D: Dsp, const KC: usize>(
+    g: &Conv2d,
+    zx: i32,
+    input: &[i8],
+    weight: &[i8],
+    bias: &[i32],
+    cols: &mut [u32],
+    mut emit: impl FnMut(usize, usize, &[i32; PX], usize),
+) {
     let k = if KC == 0 { g.k } else { KC };
     let (oh, ow) = g.out_hw();
     let (s, pad) = (g.stride, g.pad as isize);
     let (terms, rows, plane) = (g.in_ch * k * k, g.in_ch * k, g.in_h * g.in_w);
-    let zx = p.input_zero_point;
     let offset = splat16(-zx);
     let zx_byte = zx as i8 as u8;
     // Input columns one block's pixels span in a row.
@@ -1089,18 +1167,8 @@ fn dsp_blocks<D: Dsp, const KC: usize, const MODE: u8>(
                 groups += words;
                 r += 4;
             }
-            let channels = w.weight.chunks_exact(terms).zip(w.bias.iter().zip(w.requant));
-            for ((wc, (&bias, &rq)), plane_out) in channels.zip(out.chunks_exact_mut(oh * ow)) {
-                let acc = dot_block::<D>(bias, wc, cols);
-                let epi = Epilogue::with_mode::<MODE>(rq, p.rule, g.act, p.output_zero_point);
-                let at = oy * ow + ox0;
-                if valid == PX {
-                    if let Some(o) = plane_out.get_mut(at..at + PX) {
-                        epi.store(&acc, o);
-                    }
-                } else if let Some(o) = plane_out.get_mut(at..at + valid) {
-                    epi.store(&acc, o);
-                }
+            for (oc, (wc, &b)) in weight.chunks_exact(terms).zip(bias).enumerate() {
+                emit(oc, oy * ow + ox0, &dot_block::<D>(b, wc, cols), valid);
             }
             ox0 += PX;
         }
@@ -1444,6 +1512,29 @@ pub(crate) mod tests {
             prop_assert_eq!(&spec, &dsp);
             conv2d_i8_dsp_using::<super::super::dsp::Portable>(&p, &input, &w, &mut scratch, &mut dsp).unwrap();
             prop_assert_eq!(&spec, &dsp);
+            // The accumulator outputs (§15) on the DSP blocks equal the row kernel's sums, and
+            // requantized they are the specification's bytes.
+            let g0 = Conv2d { act: Activation::None, ..g };
+            let mut rows = std::vec![0i32; out_ch * oh * ow];
+            super::super::conv2d_i8_acc::conv2d_i8_acc(&g0, zx, &input, &weight, &bias, &mut rows).unwrap();
+            let mut acc = std::vec![7i32; rows.len()];
+            conv2d_i8_acc_dsp(&g0, zx, &input, &weight, &bias, &mut scratch, &mut acc).unwrap();
+            prop_assert_eq!(&rows, &acc);
+            acc.fill(-7);
+            conv2d_i8_acc_dsp_using::<super::super::dsp::Portable>(&g0, zx, &input, &weight, &bias, &mut scratch, &mut acc).unwrap();
+            prop_assert_eq!(&rows, &acc);
+            if !relu {
+                let plane = oh * ow;
+                let requantized: Vec<i8> = acc
+                    .iter()
+                    .enumerate()
+                    .map(|(i, &a)| crate::quant::saturate_i8(crate::quant::requantize(a, requant[i / plane], rule), zy))
+                    .collect();
+                prop_assert_eq!(&spec, &requantized);
+            }
+            // Too little scratch, an activation: typed errors.
+            prop_assert!(conv2d_i8_acc_dsp(&g0, zx, &input, &weight, &bias, &mut [], &mut acc).is_err());
+            prop_assert!(conv2d_i8_acc_dsp(&g, zx, &input, &weight, &bias, &mut scratch, &mut acc).is_err() || !relu);
         }
     }
 }

@@ -38,7 +38,14 @@ fn axpy_i8(dst: &mut [i32], src: &[i8], w: i32, z: i32) {
 
 /// [`conv2d_i8_acc`]'s checks: geometry (the f32 rules, `act` must be `None`), zero point,
 /// lengths and the i32 accumulator bound.
-fn validate(g: &Conv2d, zx: i32, input: usize, weight: usize, bias: &[i32], out: usize) -> Result<()> {
+pub(crate) fn validate(
+    g: &Conv2d,
+    zx: i32,
+    input: usize,
+    weight: usize,
+    bias: &[i32],
+    out: usize,
+) -> Result<()> {
     let bad = QuantError::ShapeMismatch { expected: g.k, got: g.in_h.min(g.in_w) };
     if !g.geometry_ok() || g.act != Activation::None {
         return Err(bad);

@@ -355,6 +355,23 @@ impl LayerW<'_> {
         if geom.out_hw() != out_hw {
             return Err(Error::ShapeMismatch { expected: geom.out_hw().0, got: out_hw.0 });
         }
+        #[cfg(all(target_arch = "arm", feature = "dsp"))]
+        {
+            // The DSP blocks of `conv_i8` with the sums written out (byte-equal, tested).
+            let mut scratch = [0u32; DSP_SCRATCH_WORDS];
+            let p = Conv2dI8 { geom, input_zero_point, output_zero_point: 0, rule: q.rule };
+            if p.dsp_scratch_words() <= scratch.len() {
+                return Ok(crate::kernels::conv2d_i8::conv2d_i8_acc_dsp(
+                    &geom,
+                    input_zero_point,
+                    input,
+                    q.weight,
+                    q.bias,
+                    &mut scratch,
+                    out,
+                )?);
+            }
+        }
         Ok(conv2d_i8_acc(&geom, input_zero_point, input, q.weight, q.bias, out)?)
     }
 
