@@ -103,6 +103,34 @@ pub fn linear_i8(
     Ok(())
 }
 
+/// Words of the stack scratch the engine's int8 linear layers get on Arm with the `dsp`
+/// feature (2 KiB: inputs up to 1024 values; a longer input runs [`linear_i8`]).
+#[cfg(all(target_arch = "arm", feature = "dsp"))]
+const ENGINE_DSP_SCRATCH_WORDS: usize = 512;
+
+/// The engine's int8 linear layer: on Arm with crn-core's `dsp` feature [`linear_i8_dsp`]
+/// (byte-equal to the specification, tested on the host with the portable twin and on the
+/// Cortex-M7 by the kernel bench) when its packed input fits a 2 KiB stack array; elsewhere
+/// [`linear_i8`].
+#[inline]
+pub fn linear_i8_engine(
+    p: &LinearI8,
+    x: &[i8],
+    weight: &[i8],
+    bias: &[i32],
+    requant: &[Requant],
+    y: &mut [i8],
+) -> Result<()> {
+    #[cfg(all(target_arch = "arm", feature = "dsp"))]
+    {
+        let mut scratch = [0u32; ENGINE_DSP_SCRATCH_WORDS];
+        if linear_i8_dsp_scratch_words(x.len()) <= scratch.len() {
+            return linear_i8_dsp(p, x, weight, bias, requant, &mut scratch, y);
+        }
+    }
+    linear_i8(p, x, weight, bias, requant, y)
+}
+
 /// [`linear_i8`] on x86-64, for validated non-empty operands: one dot product per output row.
 #[cfg(any(test, target_arch = "x86_64"))]
 fn dot_rows(p: &LinearI8, x: &[i8], weight: &[i8], bias: &[i32], requant: &[Requant], y: &mut [i8]) {

@@ -29,7 +29,7 @@
 use crate::arena::{cast, cast_mut, Arena};
 use crate::config::{ModelConfig, MFA_MODALITIES};
 use crate::error::{Error, Result};
-use crate::kernels::linear_i8::{linear_i8, LinearI8};
+use crate::kernels::linear_i8::{linear_i8_engine, LinearI8};
 use crate::kernels::{check_len, Activation};
 use crate::plan::BufferId;
 use crate::quant::add::AddI8;
@@ -195,11 +195,11 @@ impl<'a, const N: usize> LinQ<'a, N> {
         Ok(LinQ { l: *l, p, rq })
     }
 
-    /// `y = requant(W·(x − z_x) + b)` ([`linear_i8`]).
+    /// `y = requant(W·(x − z_x) + b)` ([`linear_i8_engine`]).
     pub(crate) fn run(&self, x: &[i8], y: &mut [i8]) -> Result<()> {
         let q = self.l.q.as_ref().ok_or(Error::BlobPrecision)?;
         let rq = self.rq.get(..self.l.out_ch).ok_or(Error::WeightShape)?;
-        Ok(linear_i8(&self.p, x, q.weight, q.bias, rq, y)?)
+        Ok(linear_i8_engine(&self.p, x, q.weight, q.bias, rq, y)?)
     }
 }
 

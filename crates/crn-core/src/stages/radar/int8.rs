@@ -5,7 +5,7 @@
 //! - PillarFeatureNet ([`pfn_i8`]): the 8-d point features (f32, as the f32 path computes them)
 //!   quantized per tensor with PFN1's input parameters (the stream's one boundary
 //!   quantization); padded slots are real 0, i.e. the zero point, and run through both layers;
-//!   PFN1 and PFN2 are [`linear_i8`] with fused ReLU; the max over slots is taken on int8 codes.
+//!   PFN1 and PFN2 are [`linear_i8_engine`] with fused ReLU; the max over slots is taken on int8 codes.
 //! - Scatter ([`super::scatter_into`]): an i8 canvas whose empty cells hold PFN2's output zero
 //!   point (real 0).
 //! - SECOND, the three FPN branches and both head trunks: requantized `conv2d_i8` /
@@ -24,7 +24,7 @@ use super::project::PV_FEATURES;
 use crate::arena::{cast, cast_mut, Arena};
 use crate::config::ModelConfig;
 use crate::error::{Error, Result};
-use crate::kernels::linear_i8::{linear_i8, LinearI8};
+use crate::kernels::linear_i8::{linear_i8_engine, LinearI8};
 use crate::kernels::{check_len, Activation};
 use crate::pipeline::Observer;
 use crate::plan::BufferId;
@@ -168,7 +168,7 @@ pub fn pfn_i8(
         let count = usize::from(counts[p]).min(slots);
         for_each_slot(cfg, points, count, scratch, row, obs, |slot, f| {
             let fq = f.map(|v| q0.input.quantize(v));
-            Ok(linear_i8(&p0, &fq, q0.weight, q0.bias, rq0, &mut slot[..c0])?)
+            Ok(linear_i8_engine(&p0, &fq, q0.weight, q0.bias, rq0, &mut slot[..c0])?)
         })?;
         for c in 0..c0 {
             let m = slot_max(scratch, row, c);
@@ -178,7 +178,7 @@ pub fn pfn_i8(
         }
         for slot in scratch.chunks_exact_mut(row) {
             let (xm, y) = slot.split_at_mut(2 * c0);
-            linear_i8(&p1, xm, q1.weight, q1.bias, rq1, y)?;
+            linear_i8_engine(&p1, xm, q1.weight, q1.bias, rq1, y)?;
         }
         for (c, v) in feature.iter_mut().enumerate() {
             *v = slot_max(scratch, row, 2 * c0 + c);
