@@ -203,7 +203,7 @@ fn pairs_dispatch(p: &Conv2dI8, input: &[i8], w: &Conv2dI8Weights<'_>, out: &mut
 }
 
 #[cfg(any(test, not(target_arch = "arm")))]
-use super::dsp::{Taps, WideMac, WIDE_OC, WIDE_OX};
+use super::dsp::{Taps, WideMac, WideNative, WIDE_OC, WIDE_OX};
 /// Bytes of [`wide`]'s staged input rows (a block of input channels, `k` padded rows each).
 #[cfg(any(test, not(target_arch = "arm")))]
 pub(crate) const WIDE_STAGE: usize = 8192;
@@ -383,8 +383,8 @@ fn wide(
                     // The block's n·k staged rows against its taps, packed from ic0·k·k on.
                     let taps = &packed[ic0 * k * k..(ic0 + n) * k * k];
                     let done = match s {
-                        1 => Native::wide_block::<1>(&mut acc, &stage, sw, n * k, k, c0, taps),
-                        2 => Native::wide_block::<2>(&mut acc, &stage, sw, n * k, k, c0, taps),
+                        1 => WideNative::wide_block::<1>(&mut acc, &stage, sw, n * k, k, c0, taps),
+                        2 => WideNative::wide_block::<2>(&mut acc, &stage, sw, n * k, k, c0, taps),
                         _ => wide_block_any(&mut acc, &stage, sw, n * k, k, s, c0, taps),
                     };
                     debug_assert!(done, "wide block out of the staged rows");
@@ -628,16 +628,11 @@ pub fn conv2d_i8_acc_dsp_using<D: Dsp>(
         return super::conv2d_i8_acc::conv2d_i8_acc(g, input_zero_point, input, weight, bias, out);
     }
     let (oh, ow) = g.out_hw();
-    let emit = |oc: usize, at: usize, acc: &[i32; PX], valid: usize| {
-        let at = oc * oh * ow + at;
-        if let (Some(o), Some(a)) = (out.get_mut(at..at + valid), acc.get(..valid)) {
-            o.copy_from_slice(a);
-        }
-    };
+    let mut sink = Sums { out, plane: oh * ow };
     match g.k {
-        1 => dsp_blocks::<D, 1>(g, input_zero_point, input, weight, bias, cols, emit),
-        3 => dsp_blocks::<D, 3>(g, input_zero_point, input, weight, bias, cols, emit),
-        _ => dsp_blocks::<D, 0>(g, input_zero_point, input, weight, bias, cols, emit),
+        1 => dsp_blocks::<D, 1>(g, input_zero_point, input, weight, bias, cols, &mut sink),
+        3 => dsp_blocks::<D, 3>(g, input_zero_point, input, weight, bias, cols, &mut sink),
+        _ => dsp_blocks::<D, 0>(g, input_zero_point, input, weight, bias, cols, &mut sink),
     }
     Ok(())
 }
@@ -909,6 +904,86 @@ impl Epilogue {
     }
 }
 
+/// Where [`dsp_blocks`] puts a block's sums: for each output channel (weights `terms` long,
+/// channel-major, with its bias) the [`PX`] sums of the block at output offset `at`, `valid` of
+/// them inside the row.
+trait BlockOut {
+    #[allow(clippy::too_many_arguments)] // the block, the channels' weights and the columns
+    fn block<D: Dsp>(
+        &mut self,
+        at: usize,
+        valid: usize,
+        weight: &[i8],
+        bias: &[i32],
+        terms: usize,
+        cols: &[u32],
+    );
+}
+
+/// Requantized with the epilogue of form `MODE` into CHW int8 planes.
+struct Requantized<'o, 'w, const MODE: u8> {
+    out: &'o mut [i8],
+    plane: usize,
+    requant: &'w [Requant],
+    rule: RoundingRule,
+    act: Activation,
+    zero_point: i32,
+}
+
+impl<const MODE: u8> BlockOut for Requantized<'_, '_, MODE> {
+    #[inline(always)]
+    fn block<D: Dsp>(
+        &mut self,
+        at: usize,
+        valid: usize,
+        weight: &[i8],
+        bias: &[i32],
+        terms: usize,
+        cols: &[u32],
+    ) {
+        let channels = weight.chunks_exact(terms).zip(bias.iter().zip(self.requant));
+        for ((wc, (&b, &rq)), plane_out) in channels.zip(self.out.chunks_exact_mut(self.plane)) {
+            let acc = dot_block::<D>(b, wc, cols);
+            let epi = Epilogue::with_mode::<MODE>(rq, self.rule, self.act, self.zero_point);
+            if valid == PX {
+                if let Some(o) = plane_out.get_mut(at..at + PX) {
+                    epi.store(&acc, o);
+                }
+            } else if let Some(o) = plane_out.get_mut(at..at + valid) {
+                epi.store(&acc, o);
+            }
+        }
+    }
+}
+
+/// The raw i32 sums into CHW planes (§15 accumulators).
+struct Sums<'o> {
+    out: &'o mut [i32],
+    plane: usize,
+}
+
+impl BlockOut for Sums<'_> {
+    #[inline(always)]
+    fn block<D: Dsp>(
+        &mut self,
+        at: usize,
+        valid: usize,
+        weight: &[i8],
+        bias: &[i32],
+        terms: usize,
+        cols: &[u32],
+    ) {
+        for ((wc, &b), plane_out) in
+            weight.chunks_exact(terms).zip(bias).zip(self.out.chunks_exact_mut(self.plane))
+        {
+            let acc = dot_block::<D>(b, wc, cols);
+            if let (Some(o), Some(a)) = (plane_out.get_mut(at..at + valid), acc.get(..valid)) {
+                o.copy_from_slice(a);
+            }
+        }
+    }
+}
+
 /// [`dsp_blocks`] with the requantizing epilogue of form `MODE` into `out` (CHW int8).
 #[inline(always)]
 fn dsp_requant<D: Dsp, const KC: usize, const MODE: u8>(
@@ -919,25 +994,20 @@ fn dsp_requant<D: Dsp, const KC: usize, const MODE: u8>(
     out: &mut [i8],
 ) {
     let (oh, ow) = p.geom.out_hw();
-    let emit = |oc: usize, at: usize, acc: &[i32; PX], valid: usize| {
-        let Some(&rq) = w.requant.get(oc) else { return };
-        let epi = Epilogue::with_mode::<MODE>(rq, p.rule, p.geom.act, p.output_zero_point);
-        let at = oc * oh * ow + at;
-        if valid == PX {
-            if let Some(o) = out.get_mut(at..at + PX) {
-                epi.store(acc, o);
-            }
-        } else if let Some(o) = out.get_mut(at..at + valid) {
-            epi.store(acc, o);
-        }
+    let mut sink = Requantized::<MODE> {
+        out,
+        plane: oh * ow,
+        requant: w.requant,
+        rule: p.rule,
+        act: p.geom.act,
+        zero_point: p.output_zero_point,
     };
-    dsp_blocks::<D, KC>(&p.geom, p.input_zero_point, input, w.weight, w.bias, cols, emit);
+    dsp_blocks::<D, KC>(&p.geom, p.input_zero_point, input, w.weight, w.bias, cols, &mut sink);
 }
 
 /// The DSP convolution's blocks for kernel size `KC` (0: the runtime `k`), geometry validated:
-/// for each block of [`PX`] output pixels of a row, its packed columns, then for each output
-/// channel `oc` its [`PX`] i32 sums `emit(oc, oy·ow + ox0, sums, valid)` (`valid` of them
-/// inside the row).
+/// for each block of [`PX`] output pixels of a row, its packed columns, then `out` takes the
+/// output channels' sums ([`BlockOut`]).
 #[inline(always)]
 fn dsp_blocks<D: Dsp, const KC: usize>(
     g: &Conv2d,
@@ -946,7 +1016,7 @@ fn dsp_blocks<D: Dsp, const KC: usize>(
     weight: &[i8],
     bias: &[i32],
     cols: &mut [u32],
-    mut emit: impl FnMut(usize, usize, &[i32; PX], usize),
+    out: &mut impl BlockOut,
 ) {
     let k = if KC == 0 { g.k } else { KC };
     let (oh, ow) = g.out_hw();
@@ -1167,9 +1237,7 @@ fn dsp_blocks<D: Dsp, const KC: usize>(
                 groups += words;
                 r += 4;
             }
-            for (oc, (wc, &b)) in weight.chunks_exact(terms).zip(bias).enumerate() {
-                emit(oc, oy * ow + ox0, &dot_block::<D>(b, wc, cols), valid);
-            }
+            out.block::<D>(oy * ow + ox0, valid, weight, bias, terms, cols);
             ox0 += PX;
         }
     }

@@ -30,11 +30,12 @@
 //! Arm), [`WideMac::wide_block`]: 4 output channels × 8 output columns of i32 sums, each tap's
 //! 8 staged inputs times its 4 packed weights. [`Portable`] is plain Rust (auto-vectorised on
 //! x86-64); [`Native`] on AArch64 is the NEON form — `LD1`/`LD2` the inputs, `SSHLL` them to
-//! 16 bits, `LD1` the 4 weights, 8 `SMLAL`/`SMLAL2` by element (32 MACs in 11 instructions) —
-//! with the accumulators in registers for the whole block. Both compute the exact wrapping i32
-//! sums, so their bytes are equal by construction; the host tests the portable twin against the
-//! scalar specification and `tests/targets.rs` the AArch64 firmware's stage CRCs (`tiny@int8`,
-//! `tiny-sparse@int8`) against the host's.
+//! 16 bits, one 64-bit load of the 4 weights, 8 `SMLAL`/`SMLAL2` by element (32 MACs in 11
+//! instructions) — with the accumulators in registers for the whole block; [`WideNative`]
+//! names the one a build runs. Both compute the exact wrapping i32 sums, so their bytes are
+//! equal by construction; the host tests the portable twin against the scalar specification
+//! and `tests/targets.rs` the AArch64 firmware's stage CRCs (`tiny@int8`, `tiny-sparse@int8`)
+//! against the host's.
 
 /// The DSP operations of the int8 kernels (see the module table).
 pub trait Dsp: Copy {
@@ -441,21 +442,14 @@ impl WideMac for Portable {
     }
 }
 
+/// The [`WideMac`] the wide-tile convolution runs: [`Native`] (NEON) on AArch64, the portable
+/// twin elsewhere.
+#[cfg(target_arch = "aarch64")]
+pub type WideNative = Native;
+/// The [`WideMac`] the wide-tile convolution runs: [`Native`] (NEON) on AArch64, the portable
+/// twin elsewhere.
 #[cfg(not(target_arch = "aarch64"))]
-impl WideMac for Native {
-    #[inline(always)]
-    fn wide_block<const S: usize>(
-        acc: &mut [[i32; WIDE_OX]; WIDE_OC],
-        stage: &[i8],
-        sw: usize,
-        rows: usize,
-        k: usize,
-        c0: usize,
-        packed: &[Taps],
-    ) -> bool {
-        Portable::wide_block::<S>(acc, stage, sw, rows, k, c0, packed)
-    }
-}
+pub type WideNative = Portable;
 
 #[cfg(target_arch = "aarch64")]
 impl WideMac for Native {
@@ -604,8 +598,8 @@ mod tests {
         }
         check::<1, Portable>(&stage, &packed, sw, rows, k, c0);
         check::<2, Portable>(&stage, &packed, sw, rows, k, c0);
-        check::<1, Native>(&stage, &packed, sw, rows, k, c0);
-        check::<2, Native>(&stage, &packed, sw, rows, k, c0);
+        check::<1, WideNative>(&stage, &packed, sw, rows, k, c0);
+        check::<2, WideNative>(&stage, &packed, sw, rows, k, c0);
         // No rows: nothing to add, nothing read.
         let mut acc = [[5i32; WIDE_OX]; WIDE_OC];
         assert!(Portable::wide_block::<1>(&mut acc, &[], sw, 0, k, c0, &[]));
