@@ -243,17 +243,7 @@ pub fn linear_i8_dsp_using<D: Dsp>(
     if n_in == 0 || n_out == 0 {
         return linear_i8_spec(p, x, weight, bias, requant, y);
     }
-    let offset = splat16(-p.input_zero_point);
-    let zx_byte = p.input_zero_point as i8 as u8;
-    for (pair, xs) in cols.chunks_exact_mut(2).zip(x.chunks(4)) {
-        let mut b = [zx_byte; 4];
-        for (d, &v) in b.iter_mut().zip(xs) {
-            *d = v as u8;
-        }
-        let v = u32::from_le_bytes(b);
-        pair[0] = D::sxtab16(offset, v);
-        pair[1] = D::sxtab16_ror8(offset, v);
-    }
+    pack_input::<D>(x, p.input_zero_point, cols);
     // The requantization form decided once for all rows.
     match epi_mode(p.rule, requant) {
         EPI_SINGLE => dsp_rows::<D, EPI_SINGLE>(p, weight, bias, requant, cols, y),
@@ -295,6 +285,64 @@ fn dsp_rows<D: Dsp, const MODE: u8>(
     }
 }
 
+/// The raw accumulators of an int8 linear layer on the DSP rows of [`linear_i8_dsp`]:
+/// `acc[o] = start[o] + Σ_i w[o][i]·(x[i] − zx)` (wrapping i32; exact when the caller has
+/// checked the accumulator bound of `start` and `n_in`, as [`LinearI8`]'s validation does for a
+/// bias). For layers whose outputs are not int8 codes (MFA's sampling offsets, §18, and the
+/// logits it adds positional tables to). `scratch`: [`linear_i8_dsp_scratch_words`]`(n_in)`.
+pub fn linear_i8_acc_dsp_using<D: Dsp>(
+    x: &[i8],
+    zx: i32,
+    weight: &[i8],
+    start: &[i32],
+    scratch: &mut [u32],
+    acc: &mut [i32],
+) -> Result<()> {
+    check_zero_point(zx)?;
+    let (n_in, n_out) = (x.len(), acc.len());
+    check_len(n_out, start.len())?;
+    check_len(
+        n_in.checked_mul(n_out).ok_or(QuantError::ShapeMismatch { expected: n_out, got: n_in })?,
+        weight.len(),
+    )?;
+    let need = linear_i8_dsp_scratch_words(n_in);
+    let got = scratch.len();
+    let cols = scratch.get_mut(..need).ok_or(QuantError::ShapeMismatch { expected: need, got })?;
+    if n_in == 0 {
+        acc.copy_from_slice(start);
+        return Ok(());
+    }
+    pack_input::<D>(x, zx, cols);
+    let full = n_in / 4 * 4;
+    for ((w, s), a) in weight.chunks_exact(2 * n_in).zip(start.chunks_exact(2)).zip(acc.chunks_exact_mut(2)) {
+        let (w0, w1) = w.split_at(n_in);
+        a.copy_from_slice(&rows_x2::<D>([s[0], s[1]], w0, w1, full, cols));
+    }
+    if n_out % 2 == 1 {
+        let o = n_out - 1;
+        let w0 = &weight[o * n_in..][..n_in];
+        acc[o] = rows_x2::<D>([start[o], start[o]], w0, w0, full, cols)[0];
+    }
+    Ok(())
+}
+
+/// Packs `x` into the DSP column words: per group of 4 inputs `(x₀ − zx, x₂ − zx)` and
+/// `(x₁ − zx, x₃ − zx)` (a short last group padded with `zx`, which contributes 0).
+#[inline(always)]
+fn pack_input<D: Dsp>(x: &[i8], zx: i32, cols: &mut [u32]) {
+    let offset = splat16(-zx);
+    let zx_byte = zx as i8 as u8;
+    for (pair, xs) in cols.chunks_exact_mut(2).zip(x.chunks(4)) {
+        let mut b = [zx_byte; 4];
+        for (d, &v) in b.iter_mut().zip(xs) {
+            *d = v as u8;
+        }
+        let v = u32::from_le_bytes(b);
+        pair[0] = D::sxtab16(offset, v);
+        pair[1] = D::sxtab16_ror8(offset, v);
+    }
+}
+
 /// Two rows' accumulators over the packed input (`full` = inputs in whole groups of 4).
 #[inline(always)]
 fn rows_x2<D: Dsp>(start: [i32; 2], w0: &[i8], w1: &[i8], full: usize, cols: &[u32]) -> [i32; 2] {
@@ -318,6 +366,36 @@ mod tests {
     use std::vec::Vec;
 
     const P30: i32 = 1 << 30;
+
+    proptest! {
+        /// The raw DSP accumulators (portable twin and `Native`) equal the sums written out.
+        #[test]
+        fn dsp_accumulators_equal_the_sums(
+            n_in in 0usize..19, n_out in 1usize..6, zx in -128i32..128, seed in any::<u64>(),
+        ) {
+            let mut r = seed | 1;
+            let mut next = move || { r ^= r << 13; r ^= r >> 7; r ^= r << 17; r };
+            let x: Vec<i8> = (0..n_in).map(|_| next() as i8).collect();
+            let w: Vec<i8> = (0..n_in * n_out).map(|_| next() as i8).collect();
+            let start: Vec<i32> = (0..n_out).map(|_| (next() % 2_000_001) as i32 - 1_000_000).collect();
+            let want: Vec<i32> = (0..n_out)
+                .map(|o| start[o] + (0..n_in).map(|i| w[o * n_in + i] as i32 * (x[i] as i32 - zx)).sum::<i32>())
+                .collect();
+            let mut scratch = std::vec![0u32; linear_i8_dsp_scratch_words(n_in)];
+            let mut acc = std::vec![9i32; n_out];
+            linear_i8_acc_dsp_using::<super::super::dsp::Portable>(&x, zx, &w, &start, &mut scratch, &mut acc).unwrap();
+            prop_assert_eq!(&acc, &want);
+            acc.fill(-9);
+            linear_i8_acc_dsp_using::<Native>(&x, zx, &w, &start, &mut scratch, &mut acc).unwrap();
+            prop_assert_eq!(&acc, &want);
+            // Wrong lengths and a bad zero point are typed errors.
+            prop_assert!(linear_i8_acc_dsp_using::<Native>(&x, zx, &w, &start[1..], &mut scratch, &mut acc).is_err());
+            prop_assert!(linear_i8_acc_dsp_using::<Native>(&x, 200, &w, &start, &mut scratch, &mut acc).is_err());
+            if n_in > 4 {
+                prop_assert!(linear_i8_acc_dsp_using::<Native>(&x, zx, &w, &start, &mut scratch[..1], &mut acc).is_err());
+            }
+        }
+    }
 
     #[test]
     fn hand_worked_vector() {

@@ -256,6 +256,32 @@ impl<'a> PosLinear<'a> {
         let r0 = (cfg.bev_x + i) * out;
         let row = self.pos.get(r0..r0 + out).ok_or(Error::WeightShape)?;
         let zx = q.input.zero_point;
+        #[cfg(all(target_arch = "arm", feature = "dsp"))]
+        {
+            // The DSP rows of the linear layers (the same exact sums, tested against them).
+            use crate::kernels::linear_i8::{linear_i8_acc_dsp_using, linear_i8_dsp_scratch_words};
+            let mut start = [0i32; MAX_OFFSETS];
+            let mut acc = [0i32; MAX_OFFSETS];
+            let mut scratch = [0u32; MAX_WIDTH / 2];
+            if out <= MAX_OFFSETS && linear_i8_dsp_scratch_words(n_in) <= scratch.len() {
+                for (s, ((&b, &c), &r)) in start.iter_mut().zip(q.bias.iter().zip(col).zip(row)) {
+                    *s = b.wrapping_add(c).wrapping_add(r);
+                }
+                let w = q.weight.get(..n_in * out).ok_or(Error::WeightShape)?;
+                linear_i8_acc_dsp_using::<crate::kernels::dsp::Native>(
+                    x,
+                    zx,
+                    w,
+                    &start[..out],
+                    &mut scratch,
+                    &mut acc[..out],
+                )?;
+                for (o, &a) in acc[..out].iter().enumerate() {
+                    f(o, requantize(a, self.rq[o], q.rule));
+                }
+                return Ok(());
+            }
+        }
         for (o, w) in q.weight.chunks_exact(n_in).enumerate().take(out) {
             // Exact: the bound checked in `new` keeps every partial sum in i32.
             let mut acc = q.bias[o].wrapping_add(col[o]).wrapping_add(row[o]);
