@@ -203,7 +203,7 @@ fn pairs_dispatch(p: &Conv2dI8, input: &[i8], w: &Conv2dI8Weights<'_>, out: &mut
 }
 
 #[cfg(any(test, not(target_arch = "arm")))]
-use super::dsp::{Taps, WideMac, WideNative, WIDE_OC, WIDE_OX};
+use super::dsp::{wide_block, wide_block_portable, Taps, WIDE_OC, WIDE_OX};
 /// Bytes of [`wide`]'s staged input rows (a block of input channels, `k` padded rows each).
 #[cfg(any(test, not(target_arch = "arm")))]
 pub(crate) const WIDE_STAGE: usize = 8192;
@@ -383,9 +383,9 @@ fn wide(
                     // The block's n·k staged rows against its taps, packed from ic0·k·k on.
                     let taps = &packed[ic0 * k * k..(ic0 + n) * k * k];
                     let done = match s {
-                        1 => WideNative::wide_block::<1>(&mut acc, &stage, sw, n * k, k, c0, taps),
-                        2 => WideNative::wide_block::<2>(&mut acc, &stage, sw, n * k, k, c0, taps),
-                        _ => wide_block_any(&mut acc, &stage, sw, n * k, k, s, c0, taps),
+                        1 => wide_block::<1>(&mut acc, &stage, (sw, n * k, k, c0), taps),
+                        2 => wide_block::<2>(&mut acc, &stage, (sw, n * k, k, c0), taps),
+                        _ => wide_block_portable(&mut acc, &stage, sw, n * k, k, s, c0, taps),
                     };
                     debug_assert!(done, "wide block out of the staged rows");
                     for (a, row) in acc.iter().zip(park.iter_mut()) {
@@ -400,38 +400,6 @@ fn wide(
         }
         oc0 += WIDE_OC;
     }
-}
-
-/// [`WideMac::wide_block`]'s sum for a column stride other than 1 and 2 (the portable loop
-/// with a run-time stride); `false` when a read would leave the slices.
-#[cfg(any(test, not(target_arch = "arm")))]
-#[allow(clippy::too_many_arguments)] // the tile, its staged rows and its geometry
-fn wide_block_any(
-    acc: &mut [[i32; WIDE_OX]; WIDE_OC],
-    stage: &[i8],
-    sw: usize,
-    rows: usize,
-    k: usize,
-    s: usize,
-    c0: usize,
-    packed: &[Taps],
-) -> bool {
-    if rows * k > packed.len() || (rows > 0 && (rows - 1) * sw + c0 * s + k + (WIDE_OX - 1) * s > stage.len())
-    {
-        return false;
-    }
-    for r in 0..rows {
-        let srow = &stage[r * sw + c0 * s..];
-        for (kx, wv) in packed[r * k..(r + 1) * k].iter().enumerate() {
-            let x: [i16; WIDE_OX] = core::array::from_fn(|j| srow[kx + j * s] as i16);
-            for (a, &wv) in acc.iter_mut().zip(&wv.0) {
-                for (a, &xv) in a.iter_mut().zip(&x) {
-                    *a = a.wrapping_add(i32::from(wv * xv));
-                }
-            }
-        }
-    }
-    true
 }
 
 /// [`conv2d_i8`] for kernel size `k` (validated; inlined so the constant propagates).
@@ -919,6 +887,11 @@ trait BlockOut {
         cols: &[u32],
     );
 }
+
+// The two sinks below run the same per-channel loop shape on purpose: merging them (a
+// per-channel closure, or an iterator of planes the block loop zips with the channels) measured
+// 1.50–1.55 instructions per MAC for the 16-channel 3×3 bench layer on the M7 instead of 1.47,
+// past the 1.5 target (`docs/int8-m7.md`).
 
 /// Requantized with the epilogue of form `MODE` into CHW int8 planes.
 struct Requantized<'o, 'w, const MODE: u8> {

@@ -27,15 +27,14 @@
 //! overflows anyway.
 //!
 //! The second family is the block of the wide-tile int8 convolution (`conv2d_i8` off 32-bit
-//! Arm), [`WideMac::wide_block`]: 4 output channels × 8 output columns of i32 sums, each tap's
-//! 8 staged inputs times its 4 packed weights. [`Portable`] is plain Rust (auto-vectorised on
-//! x86-64); [`Native`] on AArch64 is the NEON form — `LD1`/`LD2` the inputs, `SSHLL` them to
-//! 16 bits, one 64-bit load of the 4 weights, 8 `SMLAL`/`SMLAL2` by element (32 MACs in 11
-//! instructions) — with the accumulators in registers for the whole block; [`WideNative`]
-//! names the one a build runs. Both compute the exact wrapping i32 sums, so their bytes are
-//! equal by construction; the host tests the portable twin against the scalar specification
-//! and `tests/targets.rs` the AArch64 firmware's stage CRCs (`tiny@int8`, `tiny-sparse@int8`)
-//! against the host's.
+//! Arm), [`wide_block`]: 4 output channels × 8 output columns of i32 sums, each tap's 8 staged
+//! inputs times its 4 packed weights. [`wide_block_portable`] is plain Rust (auto-vectorised on
+//! x86-64); on AArch64 strides 1 and 2 run the NEON form — `LD1`/`LD2` the inputs, `SSHLL` them
+//! to 16 bits, one 64-bit load of the 4 weights, 8 `SMLAL`/`SMLAL2` by element (32 MACs in 11
+//! instructions) — with the accumulators in registers for the whole block. Both compute the
+//! exact wrapping i32 sums, so their bytes are equal by construction; the host tests the
+//! portable loop against the scalar specification and `tests/targets.rs` the AArch64
+//! firmware's stage CRCs (`tiny@int8`, `tiny-sparse@int8`) against the host's.
 
 /// The DSP operations of the int8 kernels (see the module table).
 pub trait Dsp: Copy {
@@ -370,123 +369,102 @@ impl Dsp for Native {
     }
 }
 
-/// Output channels of one [`WideMac::wide_block`] tile.
+/// Output channels of one [`wide_block`] tile.
 pub const WIDE_OC: usize = 4;
-/// Output columns of one [`WideMac::wide_block`] tile.
+/// Output columns of one [`wide_block`] tile.
 pub const WIDE_OX: usize = 8;
 
-/// One tap's weights of the 4 output channels of a [`WideMac::wide_block`] tile, aligned to
+/// One tap's weights of the 4 output channels of a [`wide_block`] tile, aligned to
 /// 8 bytes so the NEON form loads them in one 64-bit load (the AArch64 target is built with
 /// strict alignment: a 2-aligned vector load would be split into four).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 #[repr(C, align(8))]
 pub struct Taps(pub [i16; WIDE_OC]);
 
-/// The block of the wide-tile int8 convolution (module docs).
-pub trait WideMac: Copy {
-    /// `acc[o][j] += Σ_{r < rows, kx < k} packed[r·k + kx][o] · stage[r·sw + c0·S + kx + j·S]`
-    /// (wrapping i32; each product is at most 2^14 in magnitude, so it is exact in i16) for
-    /// the column stride `S`. Rows or taps outside the slices are not read: when any would be
-    /// (a caller bug), nothing is added and the result is `false`.
-    #[allow(clippy::too_many_arguments)] // the tile, its staged rows and its geometry
-    fn wide_block<const S: usize>(
-        acc: &mut [[i32; WIDE_OX]; WIDE_OC],
-        stage: &[i8],
-        sw: usize,
-        rows: usize,
-        k: usize,
-        c0: usize,
-        packed: &[Taps],
-    ) -> bool;
-}
-
-/// The last byte index + 1 that [`WideMac::wide_block`] reads for `bytes` bytes per load, or
-/// `None` on overflow; `packed` must hold `rows·k` taps.
+/// True when a [`wide_block`] of `rows` staged rows, `k` taps per row and column
+/// stride `s`, whose loads read `bytes` bytes from each tap's first input, stays inside
+/// `stage_len` staged bytes and `packed_len` taps (every index checked for overflow).
 #[inline(always)]
-fn wide_reach(sw: usize, rows: usize, k: usize, c0: usize, s: usize, bytes: usize) -> Option<usize> {
+fn wide_in_bounds(
+    stage_len: usize,
+    packed_len: usize,
+    (sw, rows, k, c0, s): (usize, usize, usize, usize, usize),
+    bytes: usize,
+) -> bool {
     if rows == 0 || k == 0 {
-        return Some(0);
+        return true;
     }
-    (rows - 1).checked_mul(sw)?.checked_add(c0.checked_mul(s)?)?.checked_add(k - 1)?.checked_add(bytes)
+    let reach = (|| {
+        (rows - 1).checked_mul(sw)?.checked_add(c0.checked_mul(s)?)?.checked_add(k - 1)?.checked_add(bytes)
+    })();
+    reach.is_some_and(|e| e <= stage_len) && rows.checked_mul(k).is_some_and(|t| t <= packed_len)
 }
 
-impl WideMac for Portable {
-    #[inline(always)]
-    fn wide_block<const S: usize>(
-        acc: &mut [[i32; WIDE_OX]; WIDE_OC],
-        stage: &[i8],
-        sw: usize,
-        rows: usize,
-        k: usize,
-        c0: usize,
-        packed: &[Taps],
-    ) -> bool {
-        let fits = wide_reach(sw, rows, k, c0, S, (WIDE_OX - 1) * S + 1).is_some_and(|e| e <= stage.len());
-        if !fits || rows.checked_mul(k).is_none_or(|t| t > packed.len()) {
-            return false;
-        }
-        for r in 0..rows {
-            let srow = &stage[r * sw + c0 * S..];
-            for (kx, wv) in packed[r * k..(r + 1) * k].iter().enumerate() {
-                let xs = &srow[kx..kx + (WIDE_OX - 1) * S + 1];
-                let x: [i16; WIDE_OX] = core::array::from_fn(|j| xs[j * S] as i16);
-                for (a, &wv) in acc.iter_mut().zip(&wv.0) {
-                    for (a, &xv) in a.iter_mut().zip(&x) {
-                        // |w·x| ≤ 127·128 < 2^15: the i16 product is exact.
-                        *a = a.wrapping_add(i32::from(wv * xv));
-                    }
+/// The portable block for column stride `s` (a constant when the caller's is: the
+/// [`Portable`] twin; a run-time stride for the strides other than 1 and 2).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)] // the tile, its staged rows and its geometry
+pub fn wide_block_portable(
+    acc: &mut [[i32; WIDE_OX]; WIDE_OC],
+    stage: &[i8],
+    sw: usize,
+    rows: usize,
+    k: usize,
+    s: usize,
+    c0: usize,
+    packed: &[Taps],
+) -> bool {
+    let used = (WIDE_OX - 1) * s + 1;
+    if !wide_in_bounds(stage.len(), packed.len(), (sw, rows, k, c0, s), used) {
+        return false;
+    }
+    for r in 0..rows {
+        let srow = &stage[r * sw + c0 * s..];
+        for (kx, wv) in packed[r * k..(r + 1) * k].iter().enumerate() {
+            let xs = &srow[kx..kx + used];
+            let x: [i16; WIDE_OX] = core::array::from_fn(|j| xs[j * s] as i16);
+            for (a, &wv) in acc.iter_mut().zip(&wv.0) {
+                for (a, &xv) in a.iter_mut().zip(&x) {
+                    // |w·x| ≤ 127·128 < 2^15: the i16 product is exact.
+                    *a = a.wrapping_add(i32::from(wv * xv));
                 }
             }
         }
-        true
     }
+    true
 }
 
-/// The [`WideMac`] the wide-tile convolution runs: [`Native`] (NEON) on AArch64, the portable
-/// twin elsewhere.
-#[cfg(target_arch = "aarch64")]
-pub type WideNative = Native;
-/// The [`WideMac`] the wide-tile convolution runs: [`Native`] (NEON) on AArch64, the portable
-/// twin elsewhere.
-#[cfg(not(target_arch = "aarch64"))]
-pub type WideNative = Portable;
-
-#[cfg(target_arch = "aarch64")]
-impl WideMac for Native {
-    #[inline(always)]
-    fn wide_block<const S: usize>(
-        acc: &mut [[i32; WIDE_OX]; WIDE_OC],
-        stage: &[i8],
-        sw: usize,
-        rows: usize,
-        k: usize,
-        c0: usize,
-        packed: &[Taps],
-    ) -> bool {
+/// The block of the wide-tile int8 convolution (module docs):
+/// `acc[o][j] += Σ_{r < rows, kx < k} packed[r·k + kx][o] · stage[r·sw + c0·S + kx + j·S]`
+/// (wrapping i32; each product is at most 2^14 in magnitude, so it is exact in i16) for the
+/// column stride `S`. On AArch64, strides 1 and 2 run on NEON when every 8- or 16-byte load
+/// lies inside `stage`; everything else is [`wide_block_portable`]. Rows or taps outside the
+/// slices are not read: when any would be (a caller bug), nothing is added and the result is
+/// `false`.
+#[inline(always)]
+pub fn wide_block<const S: usize>(
+    acc: &mut [[i32; WIDE_OX]; WIDE_OC],
+    stage: &[i8],
+    (sw, rows, k, c0): (usize, usize, usize, usize),
+    packed: &[Taps],
+) -> bool {
+    #[cfg(target_arch = "aarch64")]
+    {
         // Stride 1 loads 8 bytes (`LD1`), stride 2 loads 16 and keeps the even ones (`LD2`).
-        let bytes = match S {
-            1 => 8,
-            2 => 16,
-            _ => return Portable::wide_block::<S>(acc, stage, sw, rows, k, c0, packed),
-        };
-        let fits = wide_reach(sw, rows, k, c0, S, bytes).is_some_and(|e| e <= stage.len());
-        if !fits {
-            // A 16-byte load would pass the end of the staged rows: the portable loop reads
-            // only the bytes it uses.
-            return Portable::wide_block::<S>(acc, stage, sw, rows, k, c0, packed);
+        let bytes = if S == 1 { 8 } else { 16 };
+        if (S == 1 || S == 2) && wide_in_bounds(stage.len(), packed.len(), (sw, rows, k, c0, S), bytes) {
+            // SAFETY: `wide_in_bounds` bounds every input load: row `r < rows`, tap `kx < k`
+            // reads `bytes` bytes from `r·sw + c0·S + kx`, whose end is at most the checked
+            // reach `≤ stage.len()`; the weight loads read `packed[r·k + kx]` (8 bytes,
+            // 8-aligned) with `r·k + kx < rows·k ≤ packed.len()`; the accumulator loads and
+            // stores are the 32 elements of `acc`. NEON is part of the AArch64 base
+            // architecture (the target enables it); the instructions have no other memory or
+            // flag effect.
+            unsafe { neon::wide_block::<S>(acc, stage.as_ptr(), sw, rows, k, c0, packed.as_ptr()) };
+            return true;
         }
-        if rows.checked_mul(k).is_none_or(|t| t > packed.len()) {
-            return false;
-        }
-        // SAFETY: `wide_reach` bounds every input load: row `r < rows`, tap `kx < k` reads
-        // `bytes` bytes from `r·sw + c0·S + kx`, whose end is at most the checked reach
-        // `≤ stage.len()`; the weight loads read `packed[r·k + kx]` (8 bytes, 8-aligned) with
-        // `r·k + kx < rows·k ≤ packed.len()`; the accumulator loads and stores are the 32
-        // elements of `acc`. NEON is part of the AArch64 base architecture (the target enables
-        // it); the instructions have no other memory or flag effect.
-        unsafe { neon::wide_block::<S>(acc, stage.as_ptr(), sw, rows, k, c0, packed.as_ptr()) };
-        true
     }
+    wide_block_portable(acc, stage, sw, rows, k, S, c0, packed)
 }
 
 #[cfg(target_arch = "aarch64")]
@@ -494,7 +472,7 @@ mod neon {
     use super::{Taps, WIDE_OC, WIDE_OX};
     use core::arch::aarch64::*;
 
-    /// [`super::WideMac::wide_block`] on NEON.
+    /// [`super::wide_block`] on NEON.
     ///
     /// # Safety
     /// `x` must be readable for every load of the block (`S = 1`: 8 bytes, `S = 2`: 16 bytes
@@ -563,7 +541,8 @@ mod tests {
         let mut packed: std::vec::Vec<Taps> =
             (0..rows * k).map(|_| Taps(core::array::from_fn(|_| next() as i16))).collect();
         packed[0] = Taps([-128, 127, -127, 0]);
-        fn check<const S: usize, D: WideMac>(
+        fn check<const S: usize>(
+            block: impl Fn(&mut [[i32; WIDE_OX]; WIDE_OC], &[i8], &[Taps]) -> bool,
             stage: &[i8],
             packed: &[Taps],
             sw: usize,
@@ -585,24 +564,32 @@ mod tests {
                 }
             }
             let mut acc = start;
-            assert!(D::wide_block::<S>(&mut acc, stage, sw, rows, k, c0, packed));
+            assert!(block(&mut acc, stage, packed));
             assert_eq!(acc, want, "stride {S}");
             // One tap too few, or the last row's reads past the staged bytes: nothing added.
             let mut acc = start;
-            assert!(!D::wide_block::<S>(&mut acc, stage, sw, rows, k, c0, &packed[..rows * k - 1]));
+            assert!(!block(&mut acc, stage, &packed[..rows * k - 1]));
             let end = (rows - 1) * sw + c0 * S + (k - 1) + (WIDE_OX - 1) * S;
-            assert!(!D::wide_block::<S>(&mut acc, &stage[..end], sw, rows, k, c0, packed));
+            assert!(!block(&mut acc, &stage[..end], packed));
             assert_eq!(acc, start);
             // Exactly the bytes read is enough.
-            assert!(D::wide_block::<S>(&mut acc, &stage[..end + 1], sw, rows, k, c0, packed));
+            assert!(block(&mut acc, &stage[..end + 1], packed));
         }
-        check::<1, Portable>(&stage, &packed, sw, rows, k, c0);
-        check::<2, Portable>(&stage, &packed, sw, rows, k, c0);
-        check::<1, WideNative>(&stage, &packed, sw, rows, k, c0);
-        check::<2, WideNative>(&stage, &packed, sw, rows, k, c0);
+        let geo = (sw, rows, k, c0);
+        for s in [1, 2, 3] {
+            let portable =
+                |a: &mut _, st: &[i8], p: &[Taps]| wide_block_portable(a, st, sw, rows, k, s, c0, p);
+            match s {
+                1 => check::<1>(portable, &stage, &packed, sw, rows, k, c0),
+                2 => check::<2>(portable, &stage, &packed, sw, rows, k, c0),
+                _ => check::<3>(portable, &stage, &packed, sw, rows, k, c0),
+            }
+        }
+        check::<1>(|a, st, p| wide_block::<1>(a, st, geo, p), &stage, &packed, sw, rows, k, c0);
+        check::<2>(|a, st, p| wide_block::<2>(a, st, geo, p), &stage, &packed, sw, rows, k, c0);
         // No rows: nothing to add, nothing read.
         let mut acc = [[5i32; WIDE_OX]; WIDE_OC];
-        assert!(Portable::wide_block::<1>(&mut acc, &[], sw, 0, k, c0, &[]));
+        assert!(wide_block::<1>(&mut acc, &[], (sw, 0, k, c0), &[]));
         assert_eq!(acc, [[5; WIDE_OX]; WIDE_OC]);
     }
 
