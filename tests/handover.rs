@@ -138,3 +138,114 @@ fn int8_error_budget_locates_the_detection_miss() {
     assert!((0.85..0.95).contains(&r("pool", false)), "{b:?}");
     assert!((0.90..0.95).contains(&r("head", false)), "{b:?}");
 }
+
+/// The weight-rounding blob (`crn_harness::int8::weights_on_int8_grid`) checked against §14's
+/// weight rule written out here in f64: every int8 conv / linear weight of a selected stage is
+/// an integer multiple `q · max|w[oc]| / 127` with `|q| ≤ 127` within half a step of the f32
+/// weight; every other tensor is the f32 blob's, byte for byte; selecting nothing gives the
+/// f32 blob itself.
+#[test]
+fn weights_on_the_int8_grid_follow_the_weight_rule() {
+    use crn_core::weights::blob::Blob;
+    use crn_core::weights::manifest::{layer_ids, layer_spec, LayerKind};
+    use crn_harness::aligned::AlignedBuf;
+    use crn_harness::int8::{layer_stage, weights_on_int8_grid};
+    let cfg = &TINY;
+    let sd = synthetic_state_dict(cfg, 0);
+    let f = blob(cfg, Precision::F32);
+    assert_eq!(weights_on_int8_grid(cfg, &sd, |_| false).expect("none"), f);
+    let g = weights_on_int8_grid(cfg, &sd, |s| s != Stage::Head).expect("all but the head");
+    let (fb, gb) = (AlignedBuf::new(&f), AlignedBuf::new(&g));
+    let (fb, gb) =
+        (Blob::parse(fb.as_bytes(), cfg).expect("f32"), Blob::parse(gb.as_bytes(), cfg).expect("grid"));
+    assert_eq!(fb.tensor_count(), gb.tensor_count());
+    let floats = |b: &[u8]| -> Vec<f64> {
+        b.chunks_exact(4).map(|c| f64::from(f32::from_le_bytes([c[0], c[1], c[2], c[3]]))).collect()
+    };
+    let mut rounded = std::collections::BTreeMap::<&str, usize>::new();
+    let mut names = Vec::new();
+    for id in layer_ids(cfg) {
+        let Some(stage) = layer_stage(cfg, id) else { continue };
+        let spec = layer_spec(cfg, id);
+        *rounded.entry(stage.name()).or_default() += 1;
+        if stage == Stage::Head {
+            continue;
+        }
+        let name = format!("{}.weight", spec.name);
+        let (w, q) = (
+            floats(fb.find(&name).expect("f32 weight").data),
+            floats(gb.find(&name).expect("grid weight").data),
+        );
+        // Output channel of flat index i: axis 1 for a transposed conv (IOHW), else axis 0.
+        let per = w.len() / (spec.in_ch * spec.out_ch);
+        let oc = |i: usize| match spec.kind {
+            LayerKind::ConvTranspose2d { .. } => (i / per) % spec.out_ch,
+            _ => i / (per * spec.in_ch),
+        };
+        let mut max_abs = vec![0f64; spec.out_ch];
+        for (i, v) in w.iter().enumerate() {
+            max_abs[oc(i)] = max_abs[oc(i)].max(v.abs());
+        }
+        let mut moved = 0;
+        for (i, (&a, &b)) in w.iter().zip(&q).enumerate() {
+            let step = if max_abs[oc(i)] > 0.0 { max_abs[oc(i)] / 127.0 } else { 1.0 };
+            let k = b / step;
+            assert!(
+                (k - k.round()).abs() < 1e-3 && k.round().abs() <= 127.0,
+                "{name}[{i}]: {b} is not on the grid of step {step}"
+            );
+            assert!((a - b).abs() <= 0.5 * step * (1.0 + 1e-5), "{name}[{i}]: {a} → {b}, step {step}");
+            moved += usize::from(a != b);
+        }
+        assert!(moved > w.len() / 2, "{name}: only {moved} of {} weights rounded", w.len());
+        names.push(name);
+    }
+    // Every other tensor (biases, LayerNorms, embeddings, the head's weights) is unchanged.
+    for i in 0..fb.tensor_count() {
+        let (a, b) = (fb.entry(i).expect("entry"), gb.entry(i).expect("entry"));
+        assert_eq!(a.name, b.name);
+        if !names.iter().any(|n| n == a.name) {
+            assert_eq!(a.data, b.data, "{} changed", a.name);
+        }
+    }
+    // The int8 model's conv and linear layers, by the stage that runs them (tiny: 24 image,
+    // 10 DepthNet, 15 radar, 4 RVT, 13 MFA, 1 temporal reduce_conv, 92 head convs).
+    let expect = [
+        ("camera", 10),
+        ("head", 92),
+        ("image", 24),
+        ("mfa", 13),
+        ("radar", 15),
+        ("rvt", 4),
+        ("temporal", 1),
+    ];
+    assert_eq!(rounded.into_iter().collect::<Vec<_>>(), expect);
+}
+
+/// What the int8 weights alone cost on `tiny` (3 frames): f32 activations with the int8 model's
+/// weights on their grid. Measured (docs/int8-contract.md §14): 94.58 % of the f32 detections
+/// with every int8 layer's weights rounded — below the 95 % target before any activation is
+/// quantized — and 96.9 % (RVT's 4 layers) to 99.2 % (the image backbone) with one stage's.
+#[test]
+fn int8_weights_alone_miss_the_detection_target() {
+    use crn_harness::int8::{weight_rounding_budget, weight_rounding_text};
+    let cfg = &TINY;
+    let run = SequenceRun { frames: 3, ..SequenceRun::default() };
+    let sd = synthetic_state_dict(cfg, 0);
+    let rows = weight_rounding_budget(cfg, &sd, &run, |_| {}).expect("budget");
+    println!("{}", weight_rounding_text(&rows));
+    let names: Vec<&str> = rows.iter().map(|r| r.stages).collect();
+    assert_eq!(names, ["all", "image", "camera", "radar", "rvt", "mfa", "temporal", "head"]);
+    let all = rows[0].matched;
+    assert_eq!(rows[0].layers, rows[1..].iter().map(|r| r.layers).sum::<usize>());
+    for r in &rows {
+        assert_eq!(r.matched.total, all.total, "{}", r.stages);
+        assert!(r.matched.matched < r.matched.total, "{}: rounding changed no detection", r.stages);
+    }
+    // The pins fail when the finding changes (then the docs and the closing note must say so).
+    assert!((0.93..0.95).contains(&all.ratio), "{rows:?}");
+    assert!(rows[1..].iter().all(|r| r.matched.ratio > all.ratio && r.matched.ratio < 0.995), "{rows:?}");
+    let e = weight_rounding_budget(cfg, &sd, &SequenceRun { to: Stage::Head, ..run }, |_| {})
+        .expect_err("no decode");
+    assert!(e.contains("decode"), "{e}");
+}

@@ -23,7 +23,7 @@ use crn_core::quant::{QParams, Requant, WeightScales};
 use crn_core::stages::head::{add_name, layer_name};
 use crn_core::stages::pool::BEV_HALF_NAMES;
 use crn_core::weights::blob::{DType, Precision, Quant, Rounding};
-use crn_core::weights::manifest::{layer_ids, layer_spec, LayerId, LayerKind};
+use crn_core::weights::manifest::{layer_ids, layer_spec, LayerId, LayerKind, LayerSpec};
 use crn_core::weights::model::{
     acc_output_layer, int8_image, int8_layer, real_output_layer, POOL_INPUT, POOL_OUTPUT, POOL_REQUANT,
 };
@@ -296,14 +296,7 @@ pub fn write_int8(
         // no output parameters of their own.
         let real = real_output_layer(id);
         let output = if acc_output_layer(cfg, id) { input } else { get(&output_key(cfg, id))? };
-        // Output-channel axis and elements per (input, output) channel pair.
-        let (axis, kk) = match spec.kind {
-            LayerKind::Conv2d { k, .. } => (0, k * k),
-            LayerKind::ConvTranspose2d { k } => (1, k * k),
-            LayerKind::Linear => (0, 1),
-            _ => return Err(format!("{}: int8 layers are convolutions or linear", spec.name)),
-        };
-        let oc_of = |i: usize| if axis == 0 { i / (spec.in_ch * kk) } else { (i / kk) % spec.out_ch };
+        let (axis, oc_of) = channel_layout(&spec)?;
         // The shared conv reads the four neck branches, each quantized with its own scale and
         // the common zero point: the branch's scale ratio is folded into its weights.
         // DepthNet's reduce_conv reads the image neck's four branches the same way when the
@@ -325,12 +318,7 @@ pub fn write_int8(
         } else {
             weight
         };
-        let mut max_abs = vec![0f32; spec.out_ch];
-        for (i, &v) in weight.data.iter().enumerate() {
-            let m = &mut max_abs[oc_of(i)];
-            *m = m.max(v.abs());
-        }
-        let scales: Vec<f32> = max_abs.iter().map(|&m| if m > 0.0 { m / 127.0 } else { 1.0 }).collect();
+        let scales = channel_scales(&spec, weight)?;
         let ws = WeightScales { scales: &scales };
         let wq: Vec<u8> =
             weight.data.iter().enumerate().map(|(i, &v)| ws.quantize(oc_of(i), v) as u8).collect();
@@ -427,6 +415,174 @@ fn push_pool(w: &mut BlobWriter, get: &dyn Fn(&str) -> Result<QParams, String>) 
         rq.extend_from_slice(&r.shift().to_le_bytes());
     }
     w.push(POOL_REQUANT, DType::I32, &[2, 2], Quant::None, rq).map_err(e)
+}
+
+/// Output-channel axis of an int8 layer's weight (0: conv and linear, OIHW / `[out][in]`; 1:
+/// transposed conv, IOHW) and the output channel of each flat weight index.
+fn channel_layout(spec: &LayerSpec) -> Result<(usize, impl Fn(usize) -> usize + '_), String> {
+    // Elements per (input, output) channel pair.
+    let (axis, kk) = match spec.kind {
+        LayerKind::Conv2d { k, .. } => (0, k * k),
+        LayerKind::ConvTranspose2d { k } => (1, k * k),
+        LayerKind::Linear => (0, 1),
+        _ => return Err(format!("{}: int8 layers are convolutions or linear", spec.name)),
+    };
+    let oc_of = move |i: usize| if axis == 0 { i / (spec.in_ch * kk) } else { (i / kk) % spec.out_ch };
+    Ok((axis, oc_of))
+}
+
+/// The §14 weight scales of an int8 layer: `s_w[oc] = max |w[oc]| / 127` in f32 (1 for a
+/// channel of zeros), per output channel.
+fn channel_scales(spec: &LayerSpec, weight: &crate::tensor::Tensor) -> Result<Vec<f32>, String> {
+    let (_, oc_of) = channel_layout(spec)?;
+    let mut max_abs = vec![0f32; spec.out_ch];
+    for (i, &v) in weight.data.iter().enumerate() {
+        let m = max_abs.get_mut(oc_of(i)).ok_or_else(|| format!("{}: weight shape", spec.name))?;
+        *m = m.max(v.abs());
+    }
+    Ok(max_abs.iter().map(|&m| if m > 0.0 { m / 127.0 } else { 1.0 }).collect())
+}
+
+/// The stage that runs int8 layer `id` (`None` for a layer the int8 model keeps in f16 or
+/// for a layer that is not a convolution or linear: LayerNorms, embeddings).
+pub fn layer_stage(cfg: &ModelConfig, id: LayerId) -> Option<crn_core::pipeline::Stage> {
+    use crn_core::pipeline::Stage;
+    use crn_core::weights::model::{int8_mfa_layer, int8_radar_layer};
+    let spec = layer_spec(cfg, id);
+    if !int8_layer(cfg, id)
+        || !matches!(
+            spec.kind,
+            LayerKind::Conv2d { .. } | LayerKind::ConvTranspose2d { .. } | LayerKind::Linear
+        )
+    {
+        return None;
+    }
+    Some(match id {
+        LayerId::ImgStem
+        | LayerId::ImgBlock { .. }
+        | LayerId::ImgDownsample { .. }
+        | LayerId::ImgNeck { .. } => Stage::Image,
+        LayerId::DepthReduce
+        | LayerId::DepthContextConv
+        | LayerId::DepthContextOut
+        | LayerId::DepthBlock { .. }
+        | LayerId::DepthOut => Stage::Camera,
+        LayerId::ViewAggReduce | LayerId::ViewAggConv { .. } | LayerId::ViewAggOut => Stage::Rvt,
+        LayerId::TemporalReduce => Stage::Temporal,
+        _ if int8_radar_layer(id) => Stage::Radar,
+        _ if int8_mfa_layer(cfg, id) => Stage::Mfa,
+        _ => Stage::Head,
+    })
+}
+
+/// The f32 blob of state dict `sd` with the weights of every int8 layer of the stages that
+/// `select` picks ([`layer_stage`]) replaced by their int8 grid values `s_w[oc] · w_q` (§14's
+/// weight rule on the folded weights: `s_w[oc] = max |w[oc]| / 127`, `w_q = clamp(⌊w / s_w +
+/// ½⌋, −127, 127)`; the product in f32). Biases, every other tensor and the activations stay
+/// f32, so a run of it shows what the int8 weights alone cost. Not included: the converter's
+/// input-channel folds of the neck, image-neck and radar-FPN unions (activation-dependent
+/// rescalings of some input channels before the rounding), and the biases' i32 rounding.
+pub fn weights_on_int8_grid(
+    cfg: &ModelConfig,
+    sd: &TensorMap,
+    select: impl Fn(crn_core::pipeline::Stage) -> bool,
+) -> Result<Vec<u8>, String> {
+    let mut folded = fold(cfg, sd).map_err(|r| format!("checkpoint: {r}"))?;
+    for id in layer_ids(cfg) {
+        if !layer_stage(cfg, id).is_some_and(&select) {
+            continue;
+        }
+        let spec = layer_spec(cfg, id);
+        let wname = format!("{}.weight", spec.name);
+        let weight = folded.get_mut(&wname).ok_or_else(|| format!("folded weights lack {wname}"))?;
+        let scales = channel_scales(&spec, weight)?;
+        let (_, oc_of) = channel_layout(&spec)?;
+        let ws = WeightScales { scales: &scales };
+        for (i, v) in weight.data.iter_mut().enumerate() {
+            let oc = oc_of(i);
+            *v = f32::from(ws.quantize(oc, *v)) * scales[oc];
+        }
+    }
+    crate::checkpoint::write_blob(cfg, Precision::F32, Rounding::SingleTiesUp, &folded)
+        .map_err(|e| e.to_string())
+}
+
+/// One row of [`weight_rounding_budget`].
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct WeightRoundingRow {
+    /// `all`, or the stage whose int8 layers' weights alone are rounded.
+    pub stages: &'static str,
+    /// Int8 layers rounded.
+    pub layers: usize,
+    /// f32 detections matched by the run with those weights (f32 activations).
+    pub matched: crate::sequence::BudgetMatch,
+}
+
+/// What the int8 weights alone cost in detections: the f32 model run over `run` with the
+/// weights of every int8 layer on their int8 grid ([`weights_on_int8_grid`]; activations,
+/// biases and every other value f32), then with only one stage's int8 layers rounded, each
+/// matched with the plain f32 run by the rule. No int8 activation grid is involved,
+/// so the first row bounds what any activation precision can reach with these weights.
+pub fn weight_rounding_budget(
+    cfg: &ModelConfig,
+    sd: &TensorMap,
+    run: &crate::sequence::SequenceRun,
+    mut progress: impl FnMut(&str),
+) -> Result<Vec<WeightRoundingRow>, String> {
+    use crate::sequence::{match_sequence, run_sequence};
+    use crn_core::pipeline::{Stage, STAGES};
+    if run.to != Stage::Decode {
+        return Err(format!(
+            "the weight rounding budget matches detections: run through decode, not {}",
+            run.to.name()
+        ));
+    }
+    let f32_blob = crate::checkpoint::convert(cfg, sd).map_err(|r| format!("checkpoint: {r}"))?;
+    progress("weights: f32");
+    let reference = run_sequence(cfg, &f32_blob, run, |_| {})?;
+    let from = if run.images { Stage::Image } else { Stage::Camera };
+    let counts = |pick: &dyn Fn(Stage) -> bool| {
+        layer_ids(cfg).into_iter().filter(|&id| layer_stage(cfg, id).is_some_and(pick)).count()
+    };
+    let mut rows = Vec::new();
+    let mut row = |name: &'static str, pick: &dyn Fn(Stage) -> bool| -> Result<(), String> {
+        progress(&format!("weights: {name}"));
+        let blob = weights_on_int8_grid(cfg, sd, pick)?;
+        let got = run_sequence(cfg, &blob, run, |_| {})?;
+        rows.push(WeightRoundingRow {
+            stages: name,
+            layers: counts(pick),
+            matched: (&match_sequence(&reference, &got)).into(),
+        });
+        Ok(())
+    };
+    let in_run = |s: Stage| s >= from && s <= run.to;
+    row("all", &|s| in_run(s))?;
+    for s in STAGES {
+        if in_run(s) && counts(&|t| t == s) > 0 {
+            row(s.name(), &|t| t == s)?;
+        }
+    }
+    Ok(rows)
+}
+
+/// [`weight_rounding_budget`] as an aligned text table.
+pub fn weight_rounding_text(rows: &[WeightRoundingRow]) -> String {
+    let table: Vec<Vec<String>> = rows
+        .iter()
+        .map(|r| {
+            let m = &r.matched;
+            vec![
+                r.stages.to_string(),
+                r.layers.to_string(),
+                format!("{:.2} % ({}/{})", 100.0 * m.ratio, m.matched, m.total),
+            ]
+        })
+        .collect();
+    format!(
+        "weight rounding: f32 detections matched by f32 runs whose int8 layers' weights are on their int8 grid (f32 activations)\n{}",
+        crate::report::text_table(&["weights rounded", "layers", "detections matched"], &table)
+    )
 }
 
 /// The calibration run [`convert_with_default_calibration`] uses when no calibration file is

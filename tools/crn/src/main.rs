@@ -1031,6 +1031,11 @@ struct FidelityArgs {
     /// split (`crn_harness::sequence::error_budget`).
     #[arg(long)]
     budget: bool,
+    /// fidelity, int8: also print what the int8 weights alone cost: the detections of f32 runs
+    /// whose int8 layers' weights are rounded onto their int8 grid (f32 activations), all
+    /// stages and each stage alone (`crn_harness::int8::weight_rounding_budget`).
+    #[arg(long)]
+    weight_rounding: bool,
     /// fidelity: exit with status 1 when a target of the issue is violated.
     #[arg(long)]
     check: bool,
@@ -1090,6 +1095,18 @@ fn fidelity(a: &FidelityArgs) -> Res<()> {
     } else {
         None
     };
+    let weight_rounding = if a.weight_rounding {
+        if precision != blob::Precision::Int8 {
+            return Err(
+                "--weight-rounding rounds weights onto int8 grids: use it with --precision int8".into()
+            );
+        }
+        Some(crn_harness::int8::weight_rounding_budget(cfg, &sd, &run, |what| {
+            bar.set_message(what.to_string())
+        })?)
+    } else {
+        None
+    };
     bar.finish_and_clear();
     let thresholds = Thresholds::default();
     // Detections are matched end to end only (the first report): a stage-alone report has none.
@@ -1109,7 +1126,7 @@ fn fidelity(a: &FidelityArgs) -> Res<()> {
             .iter()
             .map(|r| serde_json::from_str(&r.to_json()).unwrap_or(serde_json::Value::Null))
             .collect();
-        let out = json!({ "reports": rs, "layers": layers, "budget": budget, "thresholds": thresholds, "violations": violations });
+        let out = json!({ "reports": rs, "layers": layers, "budget": budget, "weight_rounding": weight_rounding, "thresholds": thresholds, "violations": violations });
         println!("{}", serde_json::to_string_pretty(&out).map_err(|e| e.to_string())?);
     } else {
         for r in &reports {
@@ -1120,6 +1137,9 @@ fn fidelity(a: &FidelityArgs) -> Res<()> {
         }
         if let Some(b) = &budget {
             println!("{}", crn_harness::sequence::error_budget_text(precision_name(precision), b));
+        }
+        if let Some(rows) = &weight_rounding {
+            println!("{}", crn_harness::int8::weight_rounding_text(rows));
         }
         if violations.is_empty() {
             println!("all targets met");

@@ -323,3 +323,49 @@ fn fidelity_report_prints_the_error_budget() {
     assert!(ok);
     assert!(serde_json::from_str::<serde_json::Value>(&out).unwrap()["budget"].is_null());
 }
+
+#[test]
+fn fidelity_report_prints_the_weight_rounding_rows() {
+    // int8 on `tiny`, 1 frame: one row for all int8 layers, then one per stage, text and JSON.
+    let args = [
+        "report",
+        "fidelity",
+        "--config",
+        "tiny",
+        "--precision",
+        "int8",
+        "--frames",
+        "1",
+        "--weight-rounding",
+    ];
+    let (ok, out, err) = crn(&args);
+    assert!(ok, "{err}");
+    assert!(
+        out.contains("weight rounding: f32 detections matched by f32 runs whose int8 layers' weights"),
+        "{out}"
+    );
+    assert!(out.contains("weights rounded  layers  detections matched"), "{out}");
+    let (ok, out, err) = crn(&[&args[..], &["--json"]].concat());
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let rows = v["weight_rounding"].as_array().unwrap();
+    let names: Vec<&str> = rows.iter().map(|r| r["stages"].as_str().unwrap()).collect();
+    assert_eq!(names, ["all", "image", "camera", "radar", "rvt", "mfa", "temporal", "head"]);
+    for r in rows {
+        assert_eq!(r["matched"]["total"], v["reports"][0]["detections"]["total"], "{r}");
+        assert!(r["layers"].as_u64().unwrap() > 0, "{r}");
+    }
+    // f16 has no int8 grid.
+    let (ok, _, err) = crn(&[
+        "report",
+        "fidelity",
+        "--config",
+        "tiny",
+        "--precision",
+        "f16",
+        "--frames",
+        "1",
+        "--weight-rounding",
+    ]);
+    assert!(!ok && err.contains("--weight-rounding"), "{err}");
+}
