@@ -38,6 +38,7 @@ use crn_core::plan::plan_for;
 use crn_core::stages::decode::Detection;
 
 use config::CFG;
+use rt::pmu::InstructionCounter;
 use rt::Uart;
 
 /// Bytes with the alignment the engine wants for a weight blob (16) and more (64, the blob's
@@ -68,36 +69,6 @@ const COUNTED: [&str; 1 + STAGES.len()] = {
     }
     names
 };
-
-/// Instructions retired as a 64-bit count, from the 32-bit `INST_RETIRED` counter.
-///
-/// The event counter wraps every 2^32 instructions, faster than one full-size stage runs. The
-/// number of wraps since the previous sample is taken from the 64-bit cycle counter: under
-/// `-icount shift=0` QEMU advances one cycle per instruction, so the cycle delta is the
-/// instruction delta up to the few cycles between the two register reads, and the nearest
-/// value congruent to the 32-bit delta is exact.
-struct InstructionCounter {
-    last: (u32, u64),
-    total: u64,
-}
-
-impl InstructionCounter {
-    fn start() -> Self {
-        rt::pmu::start();
-        InstructionCounter { last: rt::pmu::read(), total: 0 }
-    }
-
-    /// Instructions retired since [`InstructionCounter::start`].
-    fn now(&mut self) -> u64 {
-        let (insns, cycles) = rt::pmu::read();
-        let low = u64::from(insns.wrapping_sub(self.last.0));
-        let cycles_elapsed = cycles.wrapping_sub(self.last.1);
-        let wraps = (cycles_elapsed.saturating_sub(low) + (1 << 31)) >> 32;
-        self.total += low + (wraps << 32);
-        self.last = (insns, cycles);
-        self.total
-    }
-}
 
 /// Forwards stage outputs to a [`CrcObserver`] and sums instructions per stage over cameras.
 struct FirmwareObserver {

@@ -208,6 +208,36 @@ pub mod pmu {
         // PMEVCNTR0_EL0 is 32 bits wide on this PMU (no PMUv3p5 long event counters).
         (insns as u32, cycles)
     }
+
+    /// Instructions retired as a 64-bit count, from the 32-bit `INST_RETIRED` counter.
+    ///
+    /// The event counter wraps every 2^32 instructions, faster than one full-size stage runs. The
+    /// number of wraps since the previous sample is taken from the 64-bit cycle counter: under
+    /// `-icount shift=0` QEMU advances one cycle per instruction, so the cycle delta is the
+    /// instruction delta up to the few cycles between the two register reads, and the nearest
+    /// value congruent to the 32-bit delta is exact.
+    pub struct InstructionCounter {
+        last: (u32, u64),
+        total: u64,
+    }
+
+    impl InstructionCounter {
+        pub fn start() -> Self {
+            start();
+            InstructionCounter { last: read(), total: 0 }
+        }
+
+        /// Instructions retired since [`InstructionCounter::start`].
+        pub fn now(&mut self) -> u64 {
+            let (insns, cycles) = read();
+            let low = u64::from(insns.wrapping_sub(self.last.0));
+            let cycles_elapsed = cycles.wrapping_sub(self.last.1);
+            let wraps = (cycles_elapsed.saturating_sub(low) + (1 << 31)) >> 32;
+            self.total += low + (wraps << 32);
+            self.last = (insns, cycles);
+            self.total
+        }
+    }
 }
 
 /// `(used, total)` bytes of the stack: from its top down to the deepest word that no longer

@@ -203,7 +203,7 @@ fn pairs_dispatch(p: &Conv2dI8, input: &[i8], w: &Conv2dI8Weights<'_>, out: &mut
 }
 
 #[cfg(any(test, not(target_arch = "arm")))]
-use super::dsp::{wide_block, wide_block_portable, Taps, WIDE_OC, WIDE_OX};
+use super::dsp::{copy_bytes, wide_block, wide_block_portable, Taps, WIDE_OC, WIDE_OX};
 /// Bytes of [`wide`]'s staged input rows (a block of input channels, `k` padded rows each).
 #[cfg(any(test, not(target_arch = "arm")))]
 pub(crate) const WIDE_STAGE: usize = 8192;
@@ -362,7 +362,7 @@ fn wide(
                                 let hi = (g.pad + g.in_w).min(sw).max(lo);
                                 if hi > lo {
                                     // Then lo = pad and hi ≤ pad + in_w: both ends lie in the row.
-                                    dst[lo..hi].copy_from_slice(&row[lo - g.pad..hi - g.pad]);
+                                    copy_bytes(&mut dst[lo..hi], &row[lo - g.pad..hi - g.pad]);
                                 }
                                 for c in (0..lo).chain(hi..sw) {
                                     dst[c] = match source(c as isize - pad, g.in_w, g.mode) {

@@ -490,12 +490,12 @@ mod neon {
     ) {
         let p = acc.as_mut_ptr().cast::<i32>();
         // a[2o] holds columns 0–3 of channel o, a[2o + 1] columns 4–7.
-        let mut a: [int32x4_t; 8] = core::array::from_fn(|i| vld1q_s32(p.add(4 * i)));
+        let mut a: [int32x4_t; 8] = core::array::from_fn(|i| ld1_4s(p.add(4 * i)));
         for r in 0..rows {
             let row = x.add(r * sw + c0 * S);
             let wr = w.add(r * k).cast::<u64>();
             for kx in 0..k {
-                let v = if S == 1 { vld1_s8(row.add(kx)) } else { vld2_s8(row.add(kx)).0 };
+                let v = if S == 1 { ld1_8b(row.add(kx)) } else { vld2_s8(row.add(kx)).0 };
                 let v = vmovl_s8(v);
                 // `Taps` is 8 bytes, 8-aligned: one 64-bit load.
                 let (lo, wt) = (vget_low_s16(v), vcreate_s16(wr.add(kx).read()));
@@ -510,8 +510,100 @@ mod neon {
             }
         }
         for (i, v) in a.iter().enumerate() {
-            vst1q_s32(p.add(4 * i), *v);
+            st1_4s(p.add(4 * i), *v);
         }
+    }
+
+    // The target is built with strict alignment, and LLVM then splits a vector load or store
+    // through a pointer of smaller alignment into byte or word accesses (an unaligned `vld1_s8`
+    // became 8 `LDRB` and 7 `ORR`). `LD1` / `ST1` need only element alignment, so these name
+    // the instructions.
+
+    /// `LD1 {v.8b}`: 8 bytes from `p` (any alignment).
+    ///
+    /// # Safety
+    /// `p` must be readable for 8 bytes.
+    #[inline(always)]
+    pub(super) unsafe fn ld1_8b(p: *const i8) -> int8x8_t {
+        let v: int8x8_t;
+        core::arch::asm!("ld1 {{{v:v}.8b}}, [{p}]", v = lateout(vreg) v, p = in(reg) p,
+            options(pure, readonly, nostack, preserves_flags));
+        v
+    }
+
+    /// `LD1 {v.16b}`: 16 bytes from `p` (any alignment).
+    ///
+    /// # Safety
+    /// `p` must be readable for 16 bytes.
+    #[inline(always)]
+    pub(super) unsafe fn ld1_16b(p: *const i8) -> int8x16_t {
+        let v: int8x16_t;
+        core::arch::asm!("ld1 {{{v:v}.16b}}, [{p}]", v = lateout(vreg) v, p = in(reg) p,
+            options(pure, readonly, nostack, preserves_flags));
+        v
+    }
+
+    /// `ST1 {v.16b}`: 16 bytes to `p` (any alignment).
+    ///
+    /// # Safety
+    /// `p` must be writable for 16 bytes.
+    #[inline(always)]
+    pub(super) unsafe fn st1_16b(p: *mut i8, v: int8x16_t) {
+        core::arch::asm!("st1 {{{v:v}.16b}}, [{p}]", v = in(vreg) v, p = in(reg) p,
+            options(nostack, preserves_flags));
+    }
+
+    /// `LD1 {v.4s}`: 4 words from a 4-aligned `p`.
+    ///
+    /// # Safety
+    /// `p` must be 4-aligned and readable for 16 bytes.
+    #[inline(always)]
+    unsafe fn ld1_4s(p: *const i32) -> int32x4_t {
+        let v: int32x4_t;
+        core::arch::asm!("ld1 {{{v:v}.4s}}, [{p}]", v = lateout(vreg) v, p = in(reg) p,
+            options(pure, readonly, nostack, preserves_flags));
+        v
+    }
+
+    /// `ST1 {v.4s}`: 4 words to a 4-aligned `p`.
+    ///
+    /// # Safety
+    /// `p` must be 4-aligned and writable for 16 bytes.
+    #[inline(always)]
+    unsafe fn st1_4s(p: *mut i32, v: int32x4_t) {
+        core::arch::asm!("st1 {{{v:v}.4s}}, [{p}]", v = in(vreg) v, p = in(reg) p,
+            options(nostack, preserves_flags));
+    }
+}
+
+/// `dst.copy_from_slice(src)` for byte rows (`dst` and `src` of equal length, else nothing is
+/// copied and the result is `false`). On AArch64 in 16-byte `LD1` / `ST1` pieces (the
+/// strict-alignment build's `memcpy` copies unaligned rows byte by byte), elsewhere
+/// `copy_from_slice`.
+#[inline(always)]
+pub fn copy_bytes(dst: &mut [i8], src: &[i8]) -> bool {
+    if dst.len() != src.len() {
+        return false;
+    }
+    #[cfg(target_arch = "aarch64")]
+    {
+        let whole = dst.len() / 16 * 16;
+        let (d16, d_tail) = dst.split_at_mut(whole);
+        let (s16, s_tail) = src.split_at(whole);
+        for (d, s) in d16.chunks_exact_mut(16).zip(s16.chunks_exact(16)) {
+            // SAFETY: `d` and `s` are 16-byte chunks of the two slices: every byte of the two
+            // accesses lies inside them; LD1/ST1 of bytes need no alignment.
+            unsafe { neon::st1_16b(d.as_mut_ptr(), neon::ld1_16b(s.as_ptr())) };
+        }
+        for (d, &s) in d_tail.iter_mut().zip(s_tail) {
+            *d = s;
+        }
+        return true;
+    }
+    #[allow(unreachable_code)]
+    {
+        dst.copy_from_slice(src);
+        true
     }
 }
 

@@ -1,0 +1,194 @@
+//! Kernel benchmark for AArch64 under QEMU `virt` (Cortex-A53): instructions per
+//! multiply-accumulate of the int8 convolution and linear kernels, and their byte equality on
+//! the target.
+//!
+//! For each layer of `crn_core::kernels::bench::BENCH_LAYERS` (shapes like CRN's), the firmware
+//! fills input, weights, biases and requantization pairs with `bench_fill` (the host test fills
+//! its buffers with the same function), then runs
+//!
+//! - `spec`: the scalar specification (`conv2d_i8_spec`, `linear_i8_spec`),
+//! - `fast`: the kernel the engine runs on this target (`conv2d_i8`: the wide tiles with the
+//!   NEON block of `crn_core::kernels::dsp`; `linear_i8`),
+//!
+//! each between two reads of the PMU's instruction counter (`-icount shift=0`: exact), and
+//! compares every output with the specification's, byte for byte. Protocol (PL011 UART, one
+//! line each; the same as the Cortex-M7 bench's, with the counts in the lines themselves):
+//!
+//! ```text
+//! CRN-KERNELS target=aarch64 variants=spec,fast
+//! SPAN-EMPTY span=0 insns=<n>                the counter overhead (an empty span)
+//! LAYER <name> kind=conv in_ch= out_ch= in_h= in_w= k= stride= pad= seed= macs=
+//! LAYER <name> kind=linear n_in= n_out= seed= macs=
+//! RUN <name> <variant> span=<id> insns=<n> crc=<crc32 of the output> equal=<1|0>
+//! STACK used=<bytes> total=<bytes>
+//! DONE status=0                              (status=1 if any output differs)
+//! ```
+//!
+//! The buffers are carved out of the pipeline firmware's static arena (the same runtime).
+
+#![no_std]
+#![no_main]
+#![deny(unsafe_code)]
+
+mod rt;
+
+#[allow(dead_code)] // the pipeline firmware's configuration: only the arena size is used here
+mod config {
+    include!(concat!(env!("OUT_DIR"), "/config.rs"));
+}
+
+use core::fmt::Write;
+
+use crn_core::kernels::bench::{bench_fill, BenchKind, BENCH_LAYERS};
+use crn_core::kernels::conv2d_i8::{conv2d_i8, conv2d_i8_spec, Conv2dI8Weights};
+use crn_core::kernels::linear_i8::{linear_i8, linear_i8_spec};
+use crn_core::quant::{QuantError, Requant};
+use crn_core::weights::blob::crc32;
+
+use rt::pmu::InstructionCounter;
+use rt::Uart;
+
+/// The variants in run order: the specification first, then the ones compared with it.
+const VARIANTS: [&str; 2] = ["spec", "fast"];
+/// [`VARIANTS`] as the banner lists them.
+const VARIANTS_LINE: &str = "spec,fast";
+
+/// Largest channel count of [`BENCH_LAYERS`] (biases and requantization pairs on the stack).
+const MAX_CH: usize = 128;
+
+/// Byte buffers of one layer, carved from the arena.
+struct Buffers<'a> {
+    input: &'a mut [i8],
+    weight: &'a mut [i8],
+    spec: &'a mut [i8],
+    out: &'a mut [i8],
+}
+
+/// The largest sizes over [`BENCH_LAYERS`].
+fn largest() -> (usize, usize, usize) {
+    BENCH_LAYERS.iter().fold((0, 0, 0), |(i, w, o), (_, k)| {
+        let s = k.sizes();
+        (i.max(s.input), w.max(s.weight), o.max(s.output))
+    })
+}
+
+/// Splits `arena` into the four buffers; `None` when it is too small.
+fn carve(arena: &mut [u8]) -> Option<Buffers<'_>> {
+    let (i, w, o) = largest();
+    let arena: &mut [i8] = bytemuck::try_cast_slice_mut(arena).ok()?;
+    let (input, rest) = arena.split_at_mut_checked(i)?;
+    let (weight, rest) = rest.split_at_mut_checked(w)?;
+    let (spec, rest) = rest.split_at_mut_checked(o)?;
+    let (out, _) = rest.split_at_mut_checked(o)?;
+    Some(Buffers { input, weight, spec, out })
+}
+
+/// Span ids in order and the instruction counter; 0 is the empty span.
+struct Spans {
+    next: u32,
+    counter: InstructionCounter,
+}
+
+impl Spans {
+    /// Runs `f` between two counter reads; returns the span id, the instructions and `f`'s result.
+    fn measure<R>(&mut self, f: impl FnOnce() -> R) -> (u32, u64, R) {
+        let id = self.next;
+        self.next += 1;
+        let begin = self.counter.now();
+        let r = f();
+        let end = self.counter.now();
+        (id, end - begin, r)
+    }
+}
+
+/// Runs one layer; returns whether every variant equals the specification.
+fn layer(name: &str, kind: BenchKind, seed: u64, b: &mut Buffers<'_>, spans: &mut Spans) -> Result<bool, QuantError> {
+    let s = kind.sizes();
+    let short = QuantError::ShapeMismatch { expected: s.weight, got: b.weight.len() };
+    let mut bias = [0i32; MAX_CH];
+    let mut requant = [Requant::ZERO; MAX_CH];
+    let input = b.input.get_mut(..s.input).ok_or(short)?;
+    let weight = b.weight.get_mut(..s.weight).ok_or(short)?;
+    let spec = b.spec.get_mut(..s.output).ok_or(short)?;
+    let out = b.out.get_mut(..s.output).ok_or(short)?;
+    let (bias, requant) =
+        (bias.get_mut(..s.channels).ok_or(short)?, requant.get_mut(..s.channels).ok_or(short)?);
+    bench_fill(seed, input, weight, bias, requant)?;
+    let (input, weight, bias, requant) = (&*input, &*weight, &*bias, &*requant);
+    let mut uart = Uart;
+    match kind {
+        BenchKind::Conv { in_ch, out_ch, in_h, in_w, k, stride, pad } => {
+            let _ = writeln!(
+                uart,
+                "LAYER {name} kind=conv in_ch={in_ch} out_ch={out_ch} in_h={in_h} in_w={in_w} k={k} \
+                 stride={stride} pad={pad} seed={seed} macs={}",
+                s.macs
+            );
+        }
+        BenchKind::Linear { n_in, n_out } => {
+            let _ = writeln!(uart, "LAYER {name} kind=linear n_in={n_in} n_out={n_out} seed={seed} macs={}", s.macs);
+        }
+    }
+    let mut all_equal = true;
+    for (v, variant) in VARIANTS.iter().enumerate() {
+        let dst = if v == 0 { &mut *spec } else { &mut *out };
+        dst.fill(0);
+        // Only the kernel call is inside the span.
+        let (id, insns, r) = match (kind.conv(), kind.linear()) {
+            (Some(p), _) => {
+                let w = Conv2dI8Weights { weight, bias, requant };
+                match v {
+                    0 => spans.measure(|| conv2d_i8_spec(&p, input, &w, dst)),
+                    _ => spans.measure(|| conv2d_i8(&p, input, &w, dst)),
+                }
+            }
+            (None, Some(p)) => match v {
+                0 => spans.measure(|| linear_i8_spec(&p, input, weight, bias, requant, dst)),
+                _ => spans.measure(|| linear_i8(&p, input, weight, bias, requant, dst)),
+            },
+            (None, None) => return Err(short),
+        };
+        r?;
+        let equal = v == 0 || out == spec;
+        all_equal &= equal;
+        let crc = crc32(bytemuck::cast_slice(if v == 0 { &*spec } else { &*out }));
+        let _ = writeln!(uart, "RUN {name} {variant} span={id} insns={insns} crc={crc:08x} equal={}", equal as u8);
+    }
+    Ok(all_equal)
+}
+
+/// The benchmark's main (called by `rt` with the static arena): prints the protocol and
+/// returns the exit status.
+fn run(arena: &'static mut [u8]) -> u32 {
+    let mut uart = Uart;
+    let _ = writeln!(uart, "CRN-KERNELS target=aarch64 variants={}", VARIANTS_LINE);
+    let Some(mut b) = carve(arena) else {
+        let _ = writeln!(uart, "ERROR the arena is smaller than the benchmark's buffers");
+        return 1;
+    };
+    let mut spans = Spans { next: 0, counter: InstructionCounter::start() };
+    let (id, insns, ()) = spans.measure(|| ());
+    let _ = writeln!(uart, "SPAN-EMPTY span={id} insns={insns}");
+    let mut all_equal = true;
+    for (i, &(name, kind)) in BENCH_LAYERS.iter().enumerate() {
+        match layer(name, kind, i as u64 + 1, &mut b, &mut spans) {
+            Ok(equal) => all_equal &= equal,
+            Err(e) => {
+                let _ = writeln!(uart, "ERROR {name}: {e:?}");
+                return 1;
+            }
+        }
+    }
+    let (used, total) = rt::stack_used();
+    let _ = writeln!(uart, "STACK used={used} total={total}");
+    let status = if all_equal { 0 } else { 1 };
+    let _ = writeln!(uart, "DONE status={status}");
+    status
+}
+
+#[panic_handler]
+fn panic(info: &core::panic::PanicInfo<'_>) -> ! {
+    let mut out = Uart;
+    let _ = writeln!(out, "ERROR panic: {}", info.message());
+    rt::exit(101)
+}
