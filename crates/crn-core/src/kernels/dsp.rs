@@ -519,6 +519,22 @@ mod neon {
     // became 8 `LDRB` and 7 `ORR`). `LD1` / `ST1` need only element alignment, so these name
     // the instructions.
 
+    /// [`super::dot_i8`] over `chunks` blocks of 16 bytes.
+    ///
+    /// # Safety
+    /// `w` and `x` must be readable for `16·chunks` bytes.
+    #[inline(always)]
+    pub(super) unsafe fn dot_i8(w: *const i8, x: *const i8, chunks: usize) -> (i32, i32) {
+        let (mut d0, mut d1, mut s) = (vdupq_n_s32(0), vdupq_n_s32(0), vdupq_n_s32(0));
+        for c in 0..chunks {
+            let (wv, xv) = (ld1_16b(w.add(16 * c)), ld1_16b(x.add(16 * c)));
+            d0 = vpadalq_s16(d0, vmull_s8(vget_low_s8(wv), vget_low_s8(xv)));
+            d1 = vpadalq_s16(d1, vmull_high_s8(wv, xv));
+            s = vpadalq_s16(s, vpaddlq_s8(wv));
+        }
+        (vaddvq_s32(vaddq_s32(d0, d1)), vaddvq_s32(s))
+    }
+
     /// `LD1 {v.8b}`: 8 bytes from `p` (any alignment).
     ///
     /// # Safety
@@ -574,6 +590,36 @@ mod neon {
         core::arch::asm!("st1 {{{v:v}.4s}}, [{p}]", v = in(vreg) v, p = in(reg) p,
             options(nostack, preserves_flags));
     }
+}
+
+/// `(Σ w[i]·x[i], Σ w[i])` over the common length of `w` and `x`, in wrapping i32 (exact while
+/// the sums fit: `n ≤ 2^16` inputs keep `|Σ w·x| ≤ 2^16·127·128 < 2^31`). On AArch64 16 inputs
+/// at a time on NEON (`SMULL`/`SMULL2` of the bytes into 16-bit products, `|w·x| ≤ 127·128`
+/// fits, `SADALP` into 32-bit lanes; `SADDLP`/`SADALP` for the weight sum), the tail in plain
+/// Rust; elsewhere [`dot_i8_portable`]. The zero-point fold of an int8 linear layer:
+/// `Σ w·(x − z) = Σ w·x − z·Σ w`.
+#[inline(always)]
+pub fn dot_i8(w: &[i8], x: &[i8]) -> (i32, i32) {
+    #[cfg(target_arch = "aarch64")]
+    {
+        let n = w.len().min(x.len());
+        let whole = n / 16 * 16;
+        // SAFETY: the NEON loop reads `whole ≤ n` bytes from each slice, 16 at a time from
+        // offsets below `whole`; byte loads need no alignment.
+        let (d, sw) = unsafe { neon::dot_i8(w.as_ptr(), x.as_ptr(), whole / 16) };
+        let (td, ts) = dot_i8_portable(&w[whole..n], &x[whole..n]);
+        return (d.wrapping_add(td), sw.wrapping_add(ts));
+    }
+    #[allow(unreachable_code)]
+    dot_i8_portable(w, x)
+}
+
+/// The portable [`dot_i8`].
+#[inline(always)]
+pub fn dot_i8_portable(w: &[i8], x: &[i8]) -> (i32, i32) {
+    w.iter().zip(x).fold((0i32, 0i32), |(d, s), (&w, &x)| {
+        (d.wrapping_add(i32::from(w) * i32::from(x)), s.wrapping_add(i32::from(w)))
+    })
 }
 
 /// `dst.copy_from_slice(src)` for byte rows (`dst` and `src` of equal length, else nothing is

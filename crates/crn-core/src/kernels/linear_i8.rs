@@ -98,9 +98,33 @@ pub fn linear_i8(
     }
     #[cfg(target_arch = "x86_64")]
     dot_rows(p, x, weight, bias, requant, y);
-    #[cfg(not(target_arch = "x86_64"))]
+    #[cfg(target_arch = "aarch64")]
+    neon_rows(p, x, weight, bias, requant, y, super::dsp::dot_i8);
+    #[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
     row_pairs(p, x, weight, bias, requant, y);
     Ok(())
+}
+
+/// [`linear_i8`] on AArch64, for validated non-empty operands: per output row one
+/// [`dot`](super::dsp::dot_i8) `(Σ w·x, Σ w)` (NEON), then `bias − zx·Σ w + Σ w·x` (wrapping,
+/// equal to the specification's sum under the validated bound). `dot` is a parameter so the
+/// tests run the same code with the portable dot product on every host.
+#[cfg(any(test, target_arch = "aarch64"))]
+#[inline(always)]
+fn neon_rows(
+    p: &LinearI8,
+    x: &[i8],
+    weight: &[i8],
+    bias: &[i32],
+    requant: &[Requant],
+    y: &mut [i8],
+    dot: impl Fn(&[i8], &[i8]) -> (i32, i32),
+) {
+    let zx = p.input_zero_point;
+    for (((yo, row), &b), &rq) in y.iter_mut().zip(weight.chunks_exact(x.len())).zip(bias).zip(requant) {
+        let (d, sum_w) = dot(row, x);
+        *yo = p.finish(b.wrapping_sub(zx.wrapping_mul(sum_w)).wrapping_add(d), rq);
+    }
 }
 
 /// Words of the stack scratch the engine's int8 linear layers get on Arm with the `dsp`
@@ -148,7 +172,7 @@ fn dot_rows(p: &LinearI8, x: &[i8], weight: &[i8], bias: &[i32], requant: &[Requ
 
 /// [`linear_i8`] off x86-64 (and in the tests), for validated non-empty operands: two output
 /// rows per step, inputs in `SMLAD` pairs.
-#[cfg(any(test, not(target_arch = "x86_64")))]
+#[cfg(any(test, not(any(target_arch = "x86_64", target_arch = "aarch64"))))]
 fn row_pairs(p: &LinearI8, x: &[i8], weight: &[i8], bias: &[i32], requant: &[Requant], y: &mut [i8]) {
     let (n_in, n_out) = (x.len(), y.len());
     let zx = p.input_zero_point;
@@ -486,7 +510,7 @@ mod tests {
 
         #[test]
         fn fast_and_dsp_match_spec_byte_for_byte(
-            n_in in 0usize..40,
+            n_in in 0usize..70,
             n_out in 1usize..12,
             (zx, zy) in (prop_oneof![Just(-128i32), Just(127), -128i32..=127], -128i32..=127),
             (relu, double) in (any::<bool>(), any::<bool>()),
@@ -520,6 +544,14 @@ mod tests {
                 prop_assert_eq!(&spec, &fast);
                 fast.fill(4);
                 row_pairs(&p, &x, &w, &bias, &rq, &mut fast);
+                prop_assert_eq!(&spec, &fast);
+                // The AArch64 rows with the portable dot product (the NEON one runs on the
+                // target: the kernel bench and the firmware CRCs), and the host's dot_i8.
+                fast.fill(5);
+                neon_rows(&p, &x, &w, &bias, &rq, &mut fast, super::super::dsp::dot_i8_portable);
+                prop_assert_eq!(&spec, &fast);
+                fast.fill(6);
+                neon_rows(&p, &x, &w, &bias, &rq, &mut fast, super::super::dsp::dot_i8);
                 prop_assert_eq!(&spec, &fast);
             }
             let mut dsp = std::vec![2i8; n_out];

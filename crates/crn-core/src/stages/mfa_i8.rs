@@ -283,11 +283,12 @@ impl<'a> PosLinear<'a> {
             }
         }
         for (o, w) in q.weight.chunks_exact(n_in).enumerate().take(out) {
-            // Exact: the bound checked in `new` keeps every partial sum in i32.
-            let mut acc = q.bias[o].wrapping_add(col[o]).wrapping_add(row[o]);
-            for (&wv, &xv) in w.iter().zip(x) {
-                acc = acc.wrapping_add(wv as i32 * (xv as i32 - zx));
-            }
+            // Exact: the bound checked in `new` keeps every partial sum in i32, so the
+            // zero-point fold `Σ w·(x − zx) = Σ w·x − zx·Σ w` gives the same sum (NEON on
+            // AArch64).
+            let (d, sum_w) = crate::kernels::dsp::dot_i8(w, x);
+            let acc = q.bias[o].wrapping_add(col[o]).wrapping_add(row[o]);
+            let acc = acc.wrapping_sub(zx.wrapping_mul(sum_w)).wrapping_add(d);
             f(o, requantize(acc, self.rq[o], q.rule));
         }
         Ok(())
