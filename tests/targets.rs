@@ -672,13 +672,28 @@ fn check_kernel_bench(
         .collect();
     let mut empty_span = None;
     let mut done = None;
-    // (layer, macs, host crc) and (layer, variant, span, crc, equal)
+    // (layer, macs, host crc) and (layer, variant, span, crc, equal); a firmware that counts
+    // its own instructions (AArch64: the PMU) prints them in the lines (`insns=`), the
+    // Cortex-M7's come from the plugin's spans.
     let mut layers: Vec<(String, u64, Option<u32>)> = Vec::new();
     let mut runs: Vec<(String, String, u64, u32, bool)> = Vec::new();
+    let mut own_counts: BTreeMap<u64, u64> = BTreeMap::new();
+    let mut variants: Vec<String> = Vec::new();
     for line in stdout.lines().map(str::trim_end) {
         let mut words = line.split_whitespace();
         match words.next() {
-            Some("SPAN-EMPTY") => empty_span = num(fields(words).get("span")),
+            Some("CRN-KERNELS") => {
+                if let Some(v) = fields(words).get("variants") {
+                    variants = v.split(',').map(str::to_string).collect();
+                }
+            }
+            Some("SPAN-EMPTY") => {
+                let f = fields(words);
+                empty_span = num(f.get("span"));
+                if let (Some(s), Some(i)) = (empty_span, num(f.get("insns"))) {
+                    own_counts.insert(s, i);
+                }
+            }
             Some("LAYER") => {
                 let name = words.next().unwrap_or("?").to_string();
                 let f = fields(words);
@@ -689,6 +704,9 @@ fn check_kernel_bench(
                 let (name, variant) = (words.next().unwrap_or("?"), words.next().unwrap_or("?"));
                 let f = fields(words);
                 let crc = f.get("crc").and_then(|c| u32::from_str_radix(c, 16).ok());
+                if let (Some(s), Some(i)) = (num(f.get("span")), num(f.get("insns"))) {
+                    own_counts.insert(s, i);
+                }
                 match (num(f.get("span")), crc, f.get("equal")) {
                     (Some(s), Some(c), Some(e)) => runs.push((name.into(), variant.into(), s, c, *e == "1")),
                     _ => fail(format!("malformed line {line:?}")),
@@ -705,16 +723,25 @@ fn check_kernel_bench(
     if layers.is_empty() {
         fail("no LAYER lines".into());
     }
+    let counted = plugin.is_some() || !own_counts.is_empty();
+    let spans = if own_counts.is_empty() { spans } else { own_counts };
     let overhead = empty_span.and_then(|s| spans.get(&s).copied());
-    if plugin.is_some() && overhead.is_none() {
-        fail("the plugin reported no span for the empty span".into());
+    if counted && overhead.is_none() {
+        fail("no instruction count for the empty span".into());
     }
-    let mut table =
-        String::from("| layer | MACs | spec | fast | dsp | dsp-portable |\n|---|---:|---:|---:|---:|---:|\n");
+    if variants.is_empty() {
+        variants = ["spec", "fast", "dsp", "dsp-portable"].map(str::to_string).to_vec();
+    }
+    let mut table = format!(
+        "| layer | MACs | {} |\n|---|---:|{}\n",
+        variants.join(" | "),
+        "---:|".repeat(variants.len())
+    );
     let mut rows = Vec::new();
     for (name, macs, host) in &layers {
         let mut cells = Vec::new();
-        for variant in ["spec", "fast", "dsp", "dsp-portable"] {
+        for variant in &variants {
+            let variant = variant.as_str();
             let Some((_, _, span, crc, equal)) = runs.iter().find(|r| &r.0 == name && r.1 == variant) else {
                 fail(format!("{name}: no RUN line for {variant}"));
                 cells.push("—".to_string());
@@ -729,8 +756,8 @@ fn check_kernel_bench(
                 }
             }
             let insns = spans.get(span).map(|i| i.saturating_sub(overhead.unwrap_or(0)));
-            if plugin.is_some() && insns.is_none() {
-                fail(format!("{name} {variant}: the plugin reported no span {span}"));
+            if counted && insns.is_none() {
+                fail(format!("{name} {variant}: no instruction count for span {span}"));
             }
             rows.push(json!({ "layer": name, "variant": variant, "macs": macs, "insns": insns, "crc": format!("{crc:08x}") }));
             cells.push(match insns {
@@ -741,8 +768,8 @@ fn check_kernel_bench(
         table.push_str(&format!("| {name} | {macs} | {} |\n", cells.join(" | ")));
     }
     let text = format!(
-        "Instructions per MAC on {} (QEMU, executed instructions / (out·in·k²) MACs, marker \
-         overhead {} instructions subtracted); all outputs byte-equal to the specification: {}\n\n{table}",
+        "Instructions per MAC on {} (QEMU, executed instructions / (out·in·k²) MACs, the \
+         empty span's {} instructions subtracted); all outputs byte-equal to the specification: {}\n\n{table}",
         m.name,
         overhead.map_or("not measured".into(), |o| o.to_string()),
         if failures.is_empty() { "yes" } else { "NO" }
@@ -787,7 +814,7 @@ fn kernel_bench_matches_spec_on_target() {
         let dir = results.join("kernel-bench-plugin");
         fs::create_dir_all(&dir).expect("create plugin dir");
         let plugin = if m.plugin.is_empty() { None } else { build_plugin(&dir) };
-        if plugin.is_none() && require_qemu() {
+        if plugin.is_none() && !m.plugin.is_empty() && require_qemu() {
             failures.push(format!("{}: the QEMU instruction-count plugin could not be built", m.name));
         }
         failures.extend(check_kernel_bench(&m, &bin, timeout, plugin.as_deref(), &results));

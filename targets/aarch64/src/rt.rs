@@ -3,8 +3,11 @@
 //! hand-out of the static arena.
 //!
 //! Boot state (QEMU `virt`, `-kernel` ELF, no `secure`/`virtualization`): one core at EL1, MMU
-//! and caches off, so every data access is Device-nGnRnE and must be naturally aligned; the
-//! `aarch64-unknown-none` target is built with `+strict-align`, which the compiler honours.
+//! and caches off. `_start` turns the MMU and caches on with an identity map (the RAM Normal
+//! write-back memory, everything below it Device), as an application core of an ECU runs, so
+//! unaligned accesses to RAM are allowed and `.cargo/config.toml` builds without the target's
+//! default `strict-align` (with it, LLVM split every vector load it could not prove 16-byte
+//! aligned into byte or word loads).
 
 #![allow(unsafe_code)]
 
@@ -45,8 +48,33 @@ _start:
     b.hs 4f
     str  xzr, [x1], #8
     b    3b
+    // The MMU on, identity-mapped, as an ECU's application core runs: one level-1 table of
+    // 1 GiB blocks (4 KiB granule, 39-bit addresses). Block 0 (the UART, flash, GIC) is
+    // Device-nGnRnE; block 1 (the RAM from 0x4000_0000) is Normal write-back memory, where
+    // unaligned accesses are allowed, so the firmware is built without `strict-align`.
+4:  adrp x0, __crn_page_table
+    add  x0, x0, :lo12:__crn_page_table
+    ldr  x1, ={device_block}
+    str  x1, [x0]
+    ldr  x1, ={ram_block}
+    str  x1, [x0, #8]
+    ldr  x1, ={mair}
+    msr  mair_el1, x1
+    ldr  x1, ={tcr}
+    msr  tcr_el1, x1
+    msr  ttbr0_el1, x0
+    dsb  ish
+    tlbi vmalle1
+    dsb  ish
+    isb
+    mrs  x1, sctlr_el1
+    ldr  x2, ={sctlr_set}
+    orr  x1, x1, x2
+    bic  x1, x1, #2          // A = 0: no alignment fault on Normal memory
+    msr  sctlr_el1, x1
+    isb
     // FP/SIMD at EL1 and EL0: CPACR_EL1.FPEN = 0b11. The compiler uses NEON registers freely.
-4:  mov  x0, #(3 << 20)
+    mov  x0, #(3 << 20)
     msr  cpacr_el1, x0
     adrp x0, __crn_vectors
     add  x0, x0, :lo12:__crn_vectors
@@ -89,9 +117,33 @@ __crn_exception:
     bl   crn_exception
 6:  wfe
     b    6b
+    .section .bss.crn_page_table, "aw", %nobits
+    .balign 4096
+__crn_page_table:
+    .space 4096
 "#,
     paint = const STACK_PAINT,
+    device_block = const BLOCK | AF | ATTR_DEVICE,
+    ram_block = const 0x4000_0000 | BLOCK | AF | INNER_SHAREABLE | ATTR_NORMAL,
+    mair = const MAIR,
+    tcr = const TCR,
+    sctlr_set = const SCTLR_M | SCTLR_C | SCTLR_I,
 );
+
+// Translation: level-1 block descriptors (bits [1:0] = 0b01), the access flag set, attribute
+// index 0 = Device-nGnRnE, 1 = Normal inner/outer write-back read/write-allocate (MAIR_EL1).
+const BLOCK: u64 = 0b01;
+const AF: u64 = 1 << 10;
+const INNER_SHAREABLE: u64 = 0b11 << 8;
+const ATTR_DEVICE: u64 = 0 << 2;
+const ATTR_NORMAL: u64 = 1 << 2;
+const MAIR: u64 = 0xFF << 8;
+// TCR_EL1: T0SZ = 25 (39-bit, walks start at level 1), table walks inner/outer write-back
+// cacheable and inner shareable, 4 KiB granule, TTBR1 walks disabled (EPD1), 40-bit physical.
+const TCR: u64 = 25 | (0b01 << 8) | (0b01 << 10) | (0b11 << 12) | (1 << 23) | (0b010 << 32);
+const SCTLR_M: u64 = 1 << 0;
+const SCTLR_C: u64 = 1 << 2;
+const SCTLR_I: u64 = 1 << 12;
 
 /// The arena, sized by the const plan; 64-byte aligned as [`crn_core::arena::Arena`] requires.
 #[repr(C, align(64))]
