@@ -328,7 +328,10 @@ fn wide(
         let sum_w = weight[oc * per_oc..][..per_oc].iter().fold(0i32, |a, &v| a.wrapping_add(v as i32));
         bias[oc].wrapping_sub(zx.wrapping_mul(sum_w))
     };
-    let mut stage = [0i8; WIDE_STAGE];
+    // Every staged byte that no row copy or reflected column writes is the input zero point:
+    // zero padding, rows outside the input and the columns only the discarded outputs of a
+    // row's last tile read.
+    let mut stage = [zx as i8; WIDE_STAGE];
     let mut packed = [Taps::default(); WIDE_MAX_TAPS];
     let mut park = [[0i32; WIDE_MAX_OW]; WIDE_OC];
     let mut oc0 = 0;
@@ -356,19 +359,24 @@ fn wide(
                             None => dst.fill(zx as i8),
                             Some(iy) => {
                                 let row = &src[iy * g.in_w..][..g.in_w];
-                                // Columns [lo, hi) read the row itself (one copy); the
-                                // padding columns on either side follow the mode.
+                                // Columns [lo, hi) read the row itself (one copy). With zero
+                                // padding the columns on either side keep the zero point
+                                // they were filled with (no staging writes them); reflect
+                                // padding writes its `pad` mirrored columns on each side
+                                // (the columns beyond are read by discarded outputs only).
                                 let lo = g.pad.min(sw);
                                 let hi = (g.pad + g.in_w).min(sw).max(lo);
                                 if hi > lo {
                                     // Then lo = pad and hi ≤ pad + in_w: both ends lie in the row.
                                     copy_bytes(&mut dst[lo..hi], &row[lo - g.pad..hi - g.pad]);
                                 }
-                                for c in (0..lo).chain(hi..sw) {
-                                    dst[c] = match source(c as isize - pad, g.in_w, g.mode) {
-                                        Some(ix) => row[ix],
-                                        None => zx as i8,
-                                    };
+                                if g.mode == Padding::Reflect {
+                                    for c in (0..lo).chain(hi..(hi + g.pad).min(sw)) {
+                                        dst[c] = match source(c as isize - pad, g.in_w, g.mode) {
+                                            Some(ix) => row[ix],
+                                            None => zx as i8,
+                                        };
+                                    }
                                 }
                             }
                         }

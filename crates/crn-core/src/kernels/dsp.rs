@@ -633,15 +633,25 @@ pub fn copy_bytes(dst: &mut [i8], src: &[i8]) -> bool {
     }
     #[cfg(target_arch = "aarch64")]
     {
-        let whole = dst.len() / 16 * 16;
-        let (d16, d_tail) = dst.split_at_mut(whole);
-        let (s16, s_tail) = src.split_at(whole);
-        for (d, s) in d16.chunks_exact_mut(16).zip(s16.chunks_exact(16)) {
-            // SAFETY: `d` and `s` are 16-byte chunks of the two slices: every byte of the two
-            // accesses lies inside them; LD1/ST1 of bytes need no alignment.
-            unsafe { neon::st1_16b(d.as_mut_ptr(), neon::ld1_16b(s.as_ptr())) };
+        let n = dst.len();
+        if n >= 16 {
+            // 16-byte pieces from the start, then the last 16 bytes (overlapping the previous
+            // piece, with the same values): no byte tail.
+            let (d, s) = (dst.as_mut_ptr(), src.as_ptr());
+            let mut at = 0;
+            while at + 16 <= n {
+                // SAFETY: `at + 16 ≤ n`: the 16 bytes at `at` lie inside both slices; LD1/ST1
+                // of bytes need no alignment.
+                unsafe { neon::st1_16b(d.add(at), neon::ld1_16b(s.add(at))) };
+                at += 16;
+            }
+            if at < n {
+                // SAFETY: `n ≥ 16`: the last 16 bytes start at `n − 16 ≥ 0`.
+                unsafe { neon::st1_16b(d.add(n - 16), neon::ld1_16b(s.add(n - 16))) };
+            }
+            return true;
         }
-        for (d, &s) in d_tail.iter_mut().zip(s_tail) {
+        for (d, &s) in dst.iter_mut().zip(src) {
             *d = s;
         }
         return true;
