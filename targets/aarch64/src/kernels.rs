@@ -102,7 +102,13 @@ impl Spans {
 }
 
 /// Runs one layer; returns whether every variant equals the specification.
-fn layer(name: &str, kind: BenchKind, seed: u64, b: &mut Buffers<'_>, spans: &mut Spans) -> Result<bool, QuantError> {
+fn layer(
+    name: &str,
+    kind: BenchKind,
+    seed: u64,
+    b: &mut Buffers<'_>,
+    spans: &mut Spans,
+) -> Result<bool, QuantError> {
     let s = kind.sizes();
     let short = QuantError::ShapeMismatch { expected: s.weight, got: b.weight.len() };
     let mut bias = [0i32; MAX_CH];
@@ -126,7 +132,11 @@ fn layer(name: &str, kind: BenchKind, seed: u64, b: &mut Buffers<'_>, spans: &mu
             );
         }
         BenchKind::Linear { n_in, n_out } => {
-            let _ = writeln!(uart, "LAYER {name} kind=linear n_in={n_in} n_out={n_out} seed={seed} macs={}", s.macs);
+            let _ = writeln!(
+                uart,
+                "LAYER {name} kind=linear n_in={n_in} n_out={n_out} seed={seed} macs={}",
+                s.macs
+            );
         }
     }
     let mut all_equal = true;
@@ -152,7 +162,11 @@ fn layer(name: &str, kind: BenchKind, seed: u64, b: &mut Buffers<'_>, spans: &mu
         let equal = v == 0 || out == spec;
         all_equal &= equal;
         let crc = crc32(bytemuck::cast_slice(if v == 0 { &*spec } else { &*out }));
-        let _ = writeln!(uart, "RUN {name} {variant} span={id} insns={insns} crc={crc:08x} equal={}", equal as u8);
+        let _ = writeln!(
+            uart,
+            "RUN {name} {variant} span={id} insns={insns} crc={crc:08x} equal={}",
+            equal as u8
+        );
     }
     Ok(all_equal)
 }
