@@ -535,6 +535,55 @@ mod neon {
         (vaddvq_s32(vaddq_s32(d0, d1)), vaddvq_s32(s))
     }
 
+    /// [`super::dot2_i8`] over `chunks` blocks of 16 bytes.
+    ///
+    /// # Safety
+    /// `w0`, `w1` and `x` must be readable for `16·chunks` bytes.
+    #[inline(always)]
+    pub(super) unsafe fn dot2_i8(
+        w0: *const i8,
+        w1: *const i8,
+        x: *const i8,
+        chunks: usize,
+    ) -> [(i32, i32); 2] {
+        let z = vdupq_n_s32(0);
+        let (mut a0, mut a1, mut b0, mut b1, mut s0, mut s1) = (z, z, z, z, z, z);
+        for c in 0..chunks {
+            let xv = ld1_16b(x.add(16 * c));
+            let (u, v) = (ld1_16b(w0.add(16 * c)), ld1_16b(w1.add(16 * c)));
+            let xl = vget_low_s8(xv);
+            a0 = vpadalq_s16(a0, vmull_s8(vget_low_s8(u), xl));
+            a1 = vpadalq_s16(a1, vmull_high_s8(u, xv));
+            b0 = vpadalq_s16(b0, vmull_s8(vget_low_s8(v), xl));
+            b1 = vpadalq_s16(b1, vmull_high_s8(v, xv));
+            s0 = vpadalq_s16(s0, vpaddlq_s8(u));
+            s1 = vpadalq_s16(s1, vpaddlq_s8(v));
+        }
+        [(vaddvq_s32(vaddq_s32(a0, a1)), vaddvq_s32(s0)), (vaddvq_s32(vaddq_s32(b0, b1)), vaddvq_s32(s1))]
+    }
+
+    /// `(Σ w·h, Σ w·l)` over `chunks` blocks of 8 lanes: int8 `w`, i32 `h` and `l` whose
+    /// products with a weight fit i32 (`|w·h|, |w·l| < 2^31`), the products summed pairwise
+    /// into 64-bit lanes, reduced once at the end.
+    ///
+    /// # Safety
+    /// `w` must be readable for `8·chunks` bytes, `h` and `l` for `8·chunks` words each and
+    /// 4-aligned.
+    #[inline(always)]
+    pub(super) unsafe fn dot_split(w: *const i8, h: *const i32, l: *const i32, chunks: usize) -> (i64, i64) {
+        let (mut ah, mut al) = (vdupq_n_s64(0), vdupq_n_s64(0));
+        for c in 0..chunks {
+            let w16 = vmovl_s8(ld1_8b(w.add(8 * c)));
+            let (wl, wh) = (vmovl_s16(vget_low_s16(w16)), vmovl_high_s16(w16));
+            let (hc, lc) = (h.add(8 * c), l.add(8 * c));
+            ah = vpadalq_s32(ah, vmulq_s32(wl, ld1_4s(hc)));
+            ah = vpadalq_s32(ah, vmulq_s32(wh, ld1_4s(hc.add(4))));
+            al = vpadalq_s32(al, vmulq_s32(wl, ld1_4s(lc)));
+            al = vpadalq_s32(al, vmulq_s32(wh, ld1_4s(lc.add(4))));
+        }
+        (vaddvq_s64(ah), vaddvq_s64(al))
+    }
+
     /// `LD1 {v.8b}`: 8 bytes from `p` (any alignment).
     ///
     /// # Safety
@@ -612,6 +661,77 @@ pub fn dot_i8(w: &[i8], x: &[i8]) -> (i32, i32) {
     }
     #[allow(unreachable_code)]
     dot_i8_portable(w, x)
+}
+
+/// [`dot_i8`] of two weight rows against one input: `[(Σ w0·x, Σ w0), (Σ w1·x, Σ w1)]` (the
+/// input vector is loaded once for both rows on NEON). Every slice is cut to the shortest.
+#[inline(always)]
+pub fn dot2_i8(w0: &[i8], w1: &[i8], x: &[i8]) -> [(i32, i32); 2] {
+    #[cfg(target_arch = "aarch64")]
+    {
+        let n = w0.len().min(w1.len()).min(x.len());
+        let whole = n / 16 * 16;
+        // SAFETY: the NEON loop reads `whole ≤ n` bytes from each of the three slices, 16 at a
+        // time from offsets below `whole`; byte loads need no alignment.
+        let r = unsafe { neon::dot2_i8(w0.as_ptr(), w1.as_ptr(), x.as_ptr(), whole / 16) };
+        let (t0, t1) =
+            (dot_i8_portable(&w0[whole..n], &x[whole..n]), dot_i8_portable(&w1[whole..n], &x[whole..n]));
+        return [
+            (r[0].0.wrapping_add(t0.0), r[0].1.wrapping_add(t0.1)),
+            (r[1].0.wrapping_add(t1.0), r[1].1.wrapping_add(t1.1)),
+        ];
+    }
+    #[allow(unreachable_code)]
+    [dot_i8_portable(w0, x), dot_i8_portable(w1, x)]
+}
+
+/// Magnitude bound of the wide sums [`split_wide`] takes: `|s| < 2^43`.
+pub const WIDE_SUM_BOUND: i64 = 1 << 43;
+
+/// Splits wide sums for [`dot_i8_split`]: `s[i] = hi[i]·2^22 + lo[i]` with `lo[i] ∈ [0, 2^22)`
+/// and `hi[i] = s[i] >> 22` (arithmetic), so `|hi| ≤ 2^21` and every product of an int8 weight
+/// with either part is an exact i32 (below 2^29). `false` (nothing written) when a value is
+/// not below [`WIDE_SUM_BOUND`] in magnitude or `hi` / `lo` are shorter than `s`.
+pub fn split_wide(s: &[i64], hi: &mut [i32], lo: &mut [i32]) -> bool {
+    if hi.len() < s.len() || lo.len() < s.len() || s.iter().any(|v| v.unsigned_abs() >= WIDE_SUM_BOUND as u64)
+    {
+        return false;
+    }
+    for ((h, l), &v) in hi.iter_mut().zip(lo.iter_mut()).zip(s) {
+        *h = (v >> 22) as i32;
+        *l = (v & ((1 << 22) - 1)) as i32;
+    }
+    true
+}
+
+/// `Σ w[i]·(hi[i]·2^22 + lo[i])` in i64 over the common length: the int8 weights against wide
+/// sums split by [`split_wide`] (the sparse MFA's value projection of its sampled sums,
+/// `docs/int8-contract.md` §18.1) — the same integer as `Σ w·s`. On AArch64 8 lanes at a time on
+/// NEON (`MUL` of the i32 parts, `SADALP` into 64-bit lanes), the tail in plain Rust.
+#[inline(always)]
+pub fn dot_i8_split(w: &[i8], hi: &[i32], lo: &[i32]) -> i64 {
+    let n = w.len().min(hi.len()).min(lo.len());
+    #[allow(unused_mut)]
+    let mut done = 0;
+    let (mut sum_hi, mut sum_lo) = (0i64, 0i64);
+    #[cfg(target_arch = "aarch64")]
+    {
+        done = n / 8 * 8;
+        // SAFETY: the loop reads 8 bytes of `w` and 8 words of `hi` and `lo` (i32 slices,
+        // 4-aligned) at offsets `8·c < done ≤ n`: inside the slices.
+        (sum_hi, sum_lo) = unsafe { neon::dot_split(w.as_ptr(), hi.as_ptr(), lo.as_ptr(), done / 8) };
+    }
+    for ((&wv, &h), &l) in w[done..n].iter().zip(&hi[done..n]).zip(&lo[done..n]) {
+        sum_hi = sum_hi.wrapping_add(i64::from(wv) * i64::from(h));
+        sum_lo = sum_lo.wrapping_add(i64::from(wv) * i64::from(l));
+    }
+    sum_hi.wrapping_mul(1 << 22).wrapping_add(sum_lo)
+}
+
+/// `Σ w[i]·s[i]` in wrapping i64 (the plain form of [`dot_i8_split`]).
+#[inline(always)]
+pub fn dot_i8_i64(w: &[i8], s: &[i64]) -> i64 {
+    w.iter().zip(s).fold(0i64, |a, (&w, &v)| a.wrapping_add(i64::from(w).wrapping_mul(v)))
 }
 
 /// The portable [`dot_i8`].
@@ -752,5 +872,49 @@ mod tests {
         assert_eq!(lanes(Portable::sxtab16_ror8(splat16(-10), x)), (117, -9));
         assert_eq!(lanes(Portable::sxtab16(word(32767, 0), 0x0000_0001)), (-32768, 0));
         assert_eq!(splat16(-3), 0xfffd_fffd);
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(400))]
+
+        /// The dot products against the sums written out in i64/i128: `dot_i8`, `dot2_i8` (odd
+        /// lengths, tails, extreme bytes), and `dot_i8_split` after `split_wide` on sums up to
+        /// ±(2^43 − 1), which must equal `Σ w·s`; `split_wide` refuses 2^43.
+        #[test]
+        fn dot_products_equal_the_sums(
+            w0 in proptest::collection::vec(proptest::prelude::any::<i8>(), 0..90),
+            seed in proptest::prelude::any::<u64>(),
+        ) {
+            let n = w0.len();
+            let mut st = seed | 1;
+            let mut next = move || { st ^= st << 13; st ^= st >> 7; st ^= st << 17; st };
+            let pick = |r: u64| match r % 5 { 0 => -128i8, 1 => 127, _ => r as i8 };
+            let w1: std::vec::Vec<i8> = (0..n).map(|_| pick(next())).collect();
+            let x: std::vec::Vec<i8> = (0..n).map(|_| pick(next())).collect();
+            let want = |w: &[i8]| {
+                let d: i64 = w.iter().zip(&x).map(|(&a, &b)| i64::from(a) * i64::from(b)).sum();
+                let s: i64 = w.iter().map(|&a| i64::from(a)).sum();
+                (d as i32, s as i32)
+            };
+            proptest::prop_assert_eq!(dot_i8(&w0, &x), want(&w0));
+            proptest::prop_assert_eq!(dot2_i8(&w0, &w1, &x), [want(&w0), want(&w1)]);
+            let b = WIDE_SUM_BOUND - 1;
+            let wide: std::vec::Vec<i64> = (0..n)
+                .map(|_| match next() % 4 { 0 => b, 1 => -b, _ => (next() % (2 * b as u64)) as i64 - b })
+                .collect();
+            let exact: i128 = w0.iter().zip(&wide).map(|(&a, &v)| i128::from(a) * i128::from(v)).sum();
+            let (mut hi, mut lo) = (std::vec![0i32; n], std::vec![0i32; n]);
+            proptest::prop_assert!(split_wide(&wide, &mut hi, &mut lo));
+            for ((&h, &l), &v) in hi.iter().zip(&lo).zip(&wide) {
+                proptest::prop_assert!((0..1 << 22).contains(&l) && i64::from(h) * (1 << 22) + i64::from(l) == v);
+            }
+            proptest::prop_assert_eq!(i128::from(dot_i8_split(&w0, &hi, &lo)), exact);
+            proptest::prop_assert_eq!(i128::from(dot_i8_i64(&w0, &wide)), exact);
+            if n > 0 {
+                let mut over = wide.clone();
+                over[n - 1] = WIDE_SUM_BOUND;
+                proptest::prop_assert!(!split_wide(&over, &mut hi, &mut lo));
+            }
+        }
     }
 }

@@ -99,16 +99,17 @@ pub fn linear_i8(
     #[cfg(target_arch = "x86_64")]
     dot_rows(p, x, weight, bias, requant, y);
     #[cfg(target_arch = "aarch64")]
-    neon_rows(p, x, weight, bias, requant, y, super::dsp::dot_i8);
+    neon_rows(p, x, weight, bias, requant, y, super::dsp::dot2_i8);
     #[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
     row_pairs(p, x, weight, bias, requant, y);
     Ok(())
 }
 
-/// [`linear_i8`] on AArch64, for validated non-empty operands: per output row one
-/// [`dot`](super::dsp::dot_i8) `(Σ w·x, Σ w)` (NEON), then `bias − zx·Σ w + Σ w·x` (wrapping,
-/// equal to the specification's sum under the validated bound). `dot` is a parameter so the
-/// tests run the same code with the portable dot product on every host.
+/// [`linear_i8`] on AArch64, for validated non-empty operands: per pair of output rows one
+/// [`dot2`](super::dsp::dot2_i8) `(Σ w·x, Σ w)` each (NEON, the input loaded once), then
+/// `bias − zx·Σ w + Σ w·x` (wrapping, equal to the specification's sum under the validated
+/// bound). `dot2` is a parameter so the tests run the same code with the portable dot product
+/// on every host.
 #[cfg(any(test, target_arch = "aarch64"))]
 #[inline(always)]
 fn neon_rows(
@@ -118,12 +119,21 @@ fn neon_rows(
     bias: &[i32],
     requant: &[Requant],
     y: &mut [i8],
-    dot: impl Fn(&[i8], &[i8]) -> (i32, i32),
+    dot2: impl Fn(&[i8], &[i8], &[i8]) -> [(i32, i32); 2],
 ) {
     let zx = p.input_zero_point;
-    for (((yo, row), &b), &rq) in y.iter_mut().zip(weight.chunks_exact(x.len())).zip(bias).zip(requant) {
-        let (d, sum_w) = dot(row, x);
-        *yo = p.finish(b.wrapping_sub(zx.wrapping_mul(sum_w)).wrapping_add(d), rq);
+    let n_out = y.len();
+    let mut o = 0;
+    while o < n_out {
+        // Two rows per step (an odd last row twice, stored once).
+        let o1 = (o + 1).min(n_out - 1);
+        let (w0, w1) = (&weight[o * x.len()..][..x.len()], &weight[o1 * x.len()..][..x.len()]);
+        let sums = dot2(w0, w1, x);
+        for (r, (d, sum_w)) in [o, o1].into_iter().zip(sums).take(if o1 == o { 1 } else { 2 }) {
+            let acc = bias[r].wrapping_sub(zx.wrapping_mul(sum_w)).wrapping_add(d);
+            y[r] = p.finish(acc, requant[r]);
+        }
+        o += 2;
     }
 }
 
@@ -548,10 +558,13 @@ mod tests {
                 // The AArch64 rows with the portable dot product (the NEON one runs on the
                 // target: the kernel bench and the firmware CRCs), and the host's dot_i8.
                 fast.fill(5);
-                neon_rows(&p, &x, &w, &bias, &rq, &mut fast, super::super::dsp::dot_i8_portable);
+                let portable = |a: &[i8], b: &[i8], x: &[i8]| {
+                    [super::super::dsp::dot_i8_portable(a, x), super::super::dsp::dot_i8_portable(b, x)]
+                };
+                neon_rows(&p, &x, &w, &bias, &rq, &mut fast, portable);
                 prop_assert_eq!(&spec, &fast);
                 fast.fill(6);
-                neon_rows(&p, &x, &w, &bias, &rq, &mut fast, super::super::dsp::dot_i8);
+                neon_rows(&p, &x, &w, &bias, &rq, &mut fast, super::super::dsp::dot2_i8);
                 prop_assert_eq!(&spec, &fast);
             }
             let mut dsp = std::vec![2i8; n_out];

@@ -24,6 +24,7 @@
 use crate::arena::{cast, cast_mut, Arena};
 use crate::config::{ModelConfig, MFA_MODALITIES};
 use crate::error::{Error, Result};
+use crate::kernels::dsp::{dot_i8_i64, dot_i8_split, split_wide};
 use crate::kernels::{check_len, Activation};
 use crate::plan::{mfa_z_blocks, mfa_z_slots, BufferId, MFA_Z_BLOCK};
 use crate::quant::sampling::{accumulate_i8, corners_q8, CornersQ, SAMPLE_FRAC};
@@ -371,6 +372,7 @@ fn attend(
     let mut s = [0i64; MAX_WIDTH];
     let mut tmp = [0i32; MAX_WIDTH];
     let mut p = [[0i128; MAX_WIDTH]; MFA_MODALITIES];
+    let (mut s_hi, mut s_lo) = ([0i32; MAX_WIDTH], [0i32; MAX_WIDTH]);
     let (x, y, x1, f) = (&mut x[..e], &mut y[..e], &mut x1[..e], &mut f[..e]);
     let hidden = hidden.get_mut(..cfg.mfa_ffn).ok_or(Error::WeightShape)?;
     let (s, tmp) = (&mut s[..c], &mut tmp[..c]);
@@ -408,10 +410,14 @@ fn attend(
                 beta += ak * taps.mass() as i64;
             }
             let (wm, bm) = (layer.vw[m], layer.vb[m]);
+            // S as two i32 parts (`dsp::split_wide`; |S| < 2^43 holds by the bounds above), so
+            // the projection's products are i32 (NEON on AArch64); the same integers.
+            let split = split_wide(s, &mut s_hi, &mut s_lo);
             for (o, pv) in pm.iter_mut().enumerate().take((h + 1) * hd).skip(h * hd) {
                 let wrow = wm.get(o * c..(o + 1) * c).ok_or(Error::WeightShape)?;
                 // |W·S| ≤ C·127·2^43 < 2^58 for C ≤ 128 (2C ≤ 256).
-                let dot: i64 = wrow.iter().zip(s.iter()).map(|(&wv, &sv)| wv as i64 * sv).sum();
+                let dot =
+                    if split { dot_i8_split(wrow, &s_hi[..c], &s_lo[..c]) } else { dot_i8_i64(wrow, s) };
                 let b = *bm.get(o).ok_or(Error::WeightShape)? as i128;
                 *pv = b * beta as i128 + dot as i128;
             }
