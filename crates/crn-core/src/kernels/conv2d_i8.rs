@@ -206,7 +206,7 @@ fn pairs_dispatch(p: &Conv2dI8, input: &[i8], w: &Conv2dI8Weights<'_>, out: &mut
 use super::dsp::{copy_bytes, wide_block, wide_block_portable, Taps, WIDE_OC, WIDE_OX};
 /// Bytes of [`wide`]'s staged input rows (a block of input channels, `k` padded rows each).
 #[cfg(any(test, not(target_arch = "arm")))]
-pub(crate) const WIDE_STAGE: usize = 8192;
+pub(crate) const WIDE_STAGE: usize = 32768;
 /// Widest output row of [`wide`], rounded up to whole tiles (its parked sums are
 /// `WIDE_OC × WIDE_MAX_OW` i32, 16 KiB of stack).
 #[cfg(any(test, not(target_arch = "arm")))]
