@@ -80,6 +80,61 @@ fn f16_fidelity_report_and_targets() {
     }
 }
 
+/// Tensors above the 1e-3 target when only the weights are f16 (every activation f32:
+/// `checkpoint::f32_blob_with_f16_weights`, `crn report fidelity --precision f16
+/// --weight-rounding`), end to end on `tiny`. The f16 weights alone miss the target at these
+/// stages, whatever the activations are stored in: the "≤ 1e-3 at every stage" cannot
+/// be met with f16 weights on this model (docs/f16-contract.md).
+const ABOVE_TARGET_WEIGHTS_ALONE: &[&str] =
+    &["mfa.out", "temporal.bev", "head.heatmap", "head.reg", "head.height", "head.rot", "head.vel"];
+
+/// The f16-weights blob holds exactly the f16 blob's weights, widened: every tensor of the f16
+/// blob (read back through the blob parser) equals the same tensor of the f32-with-f16-weights
+/// blob, value for value. Then the measured finding: which stages the f16 weights alone put
+/// above 1e-3, and that each stays below the full f16 path's error there.
+#[test]
+fn f16_weights_alone_miss_the_target_at_the_deep_stages() {
+    use crn_core::weights::blob::{Blob, DType};
+    use crn_harness::aligned::AlignedBuf;
+    let cfg = &TINY;
+    let sd = synthetic_weights::synthetic_state_dict(cfg, 0);
+    let w16 = checkpoint::f32_blob_with_f16_weights(cfg, &sd).expect("f16 weights");
+    let h = blob(cfg, Precision::F16);
+    let (wb, hb) = (AlignedBuf::new(&w16), AlignedBuf::new(&h));
+    let (wb, hb) =
+        (Blob::parse(wb.as_bytes(), cfg).expect("f32"), Blob::parse(hb.as_bytes(), cfg).expect("f16"));
+    assert_eq!(wb.precision(), Precision::F32);
+    assert_eq!(wb.tensor_count(), hb.tensor_count());
+    let mut compared = 0;
+    for i in 0..hb.tensor_count() {
+        let e = hb.entry(i).expect("entry");
+        assert_eq!(e.dtype, DType::F16, "{}", e.name);
+        let wide = wb.f32(e.name, e.dims()).expect("same tensor");
+        for (k, (c, &v)) in e.data.chunks_exact(2).zip(wide).enumerate() {
+            let half = half::f16::from_le_bytes([c[0], c[1]]).to_f32();
+            assert!(half.to_bits() == v.to_bits(), "{}[{k}]: f16 blob {half}, f16-weights blob {v}", e.name);
+        }
+        compared += 1;
+    }
+    assert!(compared > 100, "{compared} tensors");
+
+    let run = SequenceRun { frames: 3, ..SequenceRun::default() };
+    let f = blob(cfg, Precision::F32);
+    let alone = fidelity_report(cfg, &f, &w16, FP::F16, &run, Comparison::EndToEnd, |_| {}).expect("weights");
+    let full = fidelity_report(cfg, &f, &h, FP::F16, &run, Comparison::EndToEnd, |_| {}).expect("f16");
+    println!("{}", alone.to_text());
+    let above: BTreeSet<String> =
+        Thresholds::default().check(&alone).into_iter().filter_map(|v| v.tensor).collect();
+    let known: BTreeSet<String> = ABOVE_TARGET_WEIGHTS_ALONE.iter().map(|s| s.to_string()).collect();
+    assert_eq!(above, known, "tensors the f16 weights alone put above 1e-3 changed");
+    for (a, b) in alone.rows.iter().zip(&full.rows) {
+        assert_eq!(a.name, b.name);
+        let (a, b) = (a.result.as_ref().expect("compared"), b.result.as_ref().expect("compared"));
+        // camera.image is computed before any weight: exactly 0 with f16 weights.
+        assert!(a.rel_l2 <= b.rel_l2, "weights alone above the whole f16 path: {a:?} vs {b:?}");
+    }
+}
+
 #[test]
 fn f16_stage_outputs_are_on_the_f16_grid_and_repeatable() {
     let cfg = &TINY;

@@ -528,6 +528,21 @@ pub fn convert_to(cfg: &ModelConfig, sd: &TensorMap, precision: Precision) -> Re
         .map_err(|e| CheckReport { invalid: vec![(e.name, e.reason)], ..CheckReport::default() })
 }
 
+/// The f32 blob of `sd` with every folded tensor rounded to its f16 value (nearest even, as
+/// [`BlobWriter::push_f16`] stores it) and widened back: the f16 model's weights, run with
+/// f32 activations. A run of it shows what the f16 weights alone cost
+/// (`crn report fidelity --precision f16 --weight-rounding`).
+pub fn f32_blob_with_f16_weights(cfg: &ModelConfig, sd: &TensorMap) -> Result<Vec<u8>, CheckReport> {
+    let mut folded = fold(cfg, sd)?;
+    for t in folded.values_mut() {
+        for v in &mut t.data {
+            *v = half::f16::from_f32(*v).to_f32();
+        }
+    }
+    write_blob(cfg, Precision::F32, Rounding::SingleTiesUp, &folded)
+        .map_err(|e| CheckReport { invalid: vec![(e.name, e.reason)], ..CheckReport::default() })
+}
+
 /// Aligned host bytes for [`blob::Blob::parse`] (the harness-wide aligned buffer).
 pub use crate::aligned::AlignedBuf as AlignedBlob;
 

@@ -1031,9 +1031,11 @@ struct FidelityArgs {
     /// split (`crn_harness::sequence::error_budget`).
     #[arg(long)]
     budget: bool,
-    /// fidelity, int8: also print what the int8 weights alone cost: the detections of f32 runs
-    /// whose int8 layers' weights are rounded onto their int8 grid (f32 activations), all
-    /// stages and each stage alone (`crn_harness::int8::weight_rounding_budget`).
+    /// fidelity: also print what the reduced-precision weights alone cost. int8: the detections
+    /// of f32 runs whose int8 layers' weights are rounded onto their int8 grid (f32
+    /// activations), all stages and each stage alone (`crn_harness::int8::weight_rounding_budget`);
+    /// f16: the per-stage report of the f32 run with the f16 model's weights
+    /// (`crn_harness::checkpoint::f32_blob_with_f16_weights`).
     #[arg(long)]
     weight_rounding: bool,
     /// fidelity: exit with status 1 when a target of the issue is violated.
@@ -1095,17 +1097,24 @@ fn fidelity(a: &FidelityArgs) -> Res<()> {
     } else {
         None
     };
-    let weight_rounding = if a.weight_rounding {
-        if precision != blob::Precision::Int8 {
-            return Err(
-                "--weight-rounding rounds weights onto int8 grids: use it with --precision int8".into()
-            );
+    // int8: the detections of f32 runs with int8-grid weights; f16: the per-stage errors of the
+    // f32 run with the f16 model's weights (every activation f32).
+    let (weight_rounding, f16_weights) = match (a.weight_rounding, precision) {
+        (false, _) => (None, None),
+        (true, blob::Precision::Int8) => {
+            let rows = crn_harness::int8::weight_rounding_budget(cfg, &sd, &run, |what| {
+                bar.set_message(what.to_string())
+            })?;
+            (Some(rows), None)
         }
-        Some(crn_harness::int8::weight_rounding_budget(cfg, &sd, &run, |what| {
-            bar.set_message(what.to_string())
-        })?)
-    } else {
-        None
+        (true, _) => {
+            let w16 = checkpoint::f32_blob_with_f16_weights(cfg, &sd).map_err(|r| r.to_string())?;
+            let mut r = fidelity_report(cfg, &reference, &w16, fp, &run, Comparison::EndToEnd, |what| {
+                bar.set_message(format!("f16 weights: {what}"))
+            })?;
+            r.scenes = format!("{}; f16 weights alone, every activation f32", r.scenes);
+            (None, Some(r))
+        }
     };
     bar.finish_and_clear();
     let thresholds = Thresholds::default();
@@ -1126,7 +1135,10 @@ fn fidelity(a: &FidelityArgs) -> Res<()> {
             .iter()
             .map(|r| serde_json::from_str(&r.to_json()).unwrap_or(serde_json::Value::Null))
             .collect();
-        let out = json!({ "reports": rs, "layers": layers, "budget": budget, "weight_rounding": weight_rounding, "thresholds": thresholds, "violations": violations });
+        let f16_json = f16_weights.as_ref().map(|r| {
+            serde_json::from_str::<serde_json::Value>(&r.to_json()).unwrap_or(serde_json::Value::Null)
+        });
+        let out = json!({ "reports": rs, "layers": layers, "budget": budget, "weight_rounding": weight_rounding, "f16_weights": f16_json, "thresholds": thresholds, "violations": violations });
         println!("{}", serde_json::to_string_pretty(&out).map_err(|e| e.to_string())?);
     } else {
         for r in &reports {
@@ -1140,6 +1152,9 @@ fn fidelity(a: &FidelityArgs) -> Res<()> {
         }
         if let Some(rows) = &weight_rounding {
             println!("{}", crn_harness::int8::weight_rounding_text(rows));
+        }
+        if let Some(r) = &f16_weights {
+            println!("{}", r.to_text());
         }
         if violations.is_empty() {
             println!("all targets met");

@@ -355,8 +355,8 @@ fn fidelity_report_prints_the_weight_rounding_rows() {
         assert_eq!(r["matched"]["total"], v["reports"][0]["detections"]["total"], "{r}");
         assert!(r["layers"].as_u64().unwrap() > 0, "{r}");
     }
-    // f16 has no int8 grid.
-    let (ok, _, err) = crn(&[
+    // f16: the per-stage report of the f32 run with the f16 weights, text and JSON.
+    let args = [
         "report",
         "fidelity",
         "--config",
@@ -366,6 +366,14 @@ fn fidelity_report_prints_the_weight_rounding_rows() {
         "--frames",
         "1",
         "--weight-rounding",
-    ]);
-    assert!(!ok && err.contains("--weight-rounding"), "{err}");
+    ];
+    let (ok, out, err) = crn(&args);
+    assert!(ok, "{err}");
+    assert!(out.contains("f16 weights alone, every activation f32"), "{out}");
+    let (ok, out, err) = crn(&[&args[..], &["--json"]].concat());
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let rows = v["f16_weights"]["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), v["reports"][0]["rows"].as_array().unwrap().len());
+    assert!(v["weight_rounding"].is_null());
 }
