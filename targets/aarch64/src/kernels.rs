@@ -39,7 +39,7 @@ mod config {
 
 use core::fmt::Write;
 
-use crn_core::kernels::bench::{bench_fill, BenchKind, BENCH_LAYERS};
+use crn_core::kernels::bench::{bench_operands, BenchBuffers, BenchKind, BenchOperands, BENCH_LAYERS};
 use crn_core::kernels::conv2d_i8::{conv2d_i8, conv2d_i8_spec, Conv2dI8Weights};
 use crn_core::kernels::linear_i8::{linear_i8, linear_i8_spec};
 use crn_core::quant::{QuantError, Requant};
@@ -111,16 +111,16 @@ fn layer(
 ) -> Result<bool, QuantError> {
     let s = kind.sizes();
     let short = QuantError::ShapeMismatch { expected: s.weight, got: b.weight.len() };
-    let mut bias = [0i32; MAX_CH];
-    let mut requant = [Requant::ZERO; MAX_CH];
-    let input = b.input.get_mut(..s.input).ok_or(short)?;
-    let weight = b.weight.get_mut(..s.weight).ok_or(short)?;
-    let spec = b.spec.get_mut(..s.output).ok_or(short)?;
-    let out = b.out.get_mut(..s.output).ok_or(short)?;
-    let (bias, requant) =
-        (bias.get_mut(..s.channels).ok_or(short)?, requant.get_mut(..s.channels).ok_or(short)?);
-    bench_fill(seed, input, weight, bias, requant)?;
-    let (input, weight, bias, requant) = (&*input, &*weight, &*bias, &*requant);
+    let (mut bias, mut requant) = ([0i32; MAX_CH], [Requant::ZERO; MAX_CH]);
+    let buffers = BenchBuffers {
+        input: &mut *b.input,
+        weight: &mut *b.weight,
+        bias: &mut bias,
+        requant: &mut requant,
+        spec: &mut *b.spec,
+        out: &mut *b.out,
+    };
+    let BenchOperands { input, weight, bias, requant, spec, out } = bench_operands(kind, seed, buffers)?;
     let mut uart = Uart;
     match kind {
         BenchKind::Conv { in_ch, out_ch, in_h, in_w, k, stride, pad } => {

@@ -37,7 +37,7 @@ mod semihost;
 mod stack;
 
 use cortex_m_rt::entry;
-use crn_core::kernels::bench::{bench_fill, BenchKind, BENCH_LAYERS};
+use crn_core::kernels::bench::{bench_operands, BenchBuffers, BenchKind, BenchOperands, BENCH_LAYERS};
 use crn_core::kernels::conv2d_i8::{
     conv2d_i8, conv2d_i8_dsp, conv2d_i8_dsp_using, conv2d_i8_spec, Conv2dI8Weights,
 };
@@ -117,17 +117,17 @@ fn layer(
     spans: &mut Spans,
 ) -> Result<bool, QuantError> {
     let s = kind.sizes();
-    let mut bias = [0i32; MAX_CH];
-    let mut requant = [Requant::ZERO; MAX_CH];
-    let short = QuantError::ShapeMismatch { expected: s.weight, got: MAX_WEIGHT };
-    let input = b.input.get_mut(..s.input).ok_or(short)?;
-    let weight = b.weight.get_mut(..s.weight).ok_or(short)?;
-    let spec = b.spec.get_mut(..s.output).ok_or(short)?;
-    let out = b.out.get_mut(..s.output).ok_or(short)?;
-    let (bias, requant) =
-        (bias.get_mut(..s.channels).ok_or(short)?, requant.get_mut(..s.channels).ok_or(short)?);
-    bench_fill(seed, input, weight, bias, requant)?;
-    let (input, weight, bias, requant) = (&*input, &*weight, &*bias, &*requant);
+    let short = QuantError::ShapeMismatch { expected: s.weight, got: b.weight.len() };
+    let (mut bias, mut requant) = ([0i32; MAX_CH], [Requant::ZERO; MAX_CH]);
+    let buffers = BenchBuffers {
+        input: &mut b.input,
+        weight: &mut b.weight,
+        bias: &mut bias,
+        requant: &mut requant,
+        spec: &mut b.spec,
+        out: &mut b.out,
+    };
+    let BenchOperands { input, weight, bias, requant, spec, out } = bench_operands(kind, seed, buffers)?;
     let scratch = match kind {
         BenchKind::Linear { n_in, .. } => {
             b.scratch.get_mut(..linear_i8_dsp_scratch_words(n_in)).ok_or(short)?

@@ -324,30 +324,38 @@ fn fidelity_report_prints_the_error_budget() {
     assert!(serde_json::from_str::<serde_json::Value>(&out).unwrap()["budget"].is_null());
 }
 
+/// `crn` with `args`, then with `args --json`: the text output and the parsed JSON (both runs
+/// must succeed).
+fn text_and_json(args: &[&str]) -> (String, serde_json::Value) {
+    let (ok, text, err) = crn(args);
+    assert!(ok, "{err}");
+    let (ok, out, err) = crn(&[args, &["--json"]].concat());
+    assert!(ok, "{err}");
+    (text, serde_json::from_str(&out).unwrap())
+}
+
 #[test]
 fn fidelity_report_prints_the_weight_rounding_rows() {
+    let args = |precision| {
+        [
+            "report",
+            "fidelity",
+            "--config",
+            "tiny",
+            "--precision",
+            precision,
+            "--frames",
+            "1",
+            "--weight-rounding",
+        ]
+    };
     // int8 on `tiny`, 1 frame: one row for all int8 layers, then one per stage, text and JSON.
-    let args = [
-        "report",
-        "fidelity",
-        "--config",
-        "tiny",
-        "--precision",
-        "int8",
-        "--frames",
-        "1",
-        "--weight-rounding",
-    ];
-    let (ok, out, err) = crn(&args);
-    assert!(ok, "{err}");
+    let (out, v) = text_and_json(&args("int8"));
     assert!(
         out.contains("weight rounding: f32 detections matched by f32 runs whose int8 layers' weights"),
         "{out}"
     );
     assert!(out.contains("weights rounded  layers  detections matched"), "{out}");
-    let (ok, out, err) = crn(&[&args[..], &["--json"]].concat());
-    assert!(ok, "{err}");
-    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     let rows = v["weight_rounding"].as_array().unwrap();
     let names: Vec<&str> = rows.iter().map(|r| r["stages"].as_str().unwrap()).collect();
     assert_eq!(names, ["all", "image", "camera", "radar", "rvt", "mfa", "temporal", "head"]);
@@ -356,23 +364,8 @@ fn fidelity_report_prints_the_weight_rounding_rows() {
         assert!(r["layers"].as_u64().unwrap() > 0, "{r}");
     }
     // f16: the per-stage report of the f32 run with the f16 weights, text and JSON.
-    let args = [
-        "report",
-        "fidelity",
-        "--config",
-        "tiny",
-        "--precision",
-        "f16",
-        "--frames",
-        "1",
-        "--weight-rounding",
-    ];
-    let (ok, out, err) = crn(&args);
-    assert!(ok, "{err}");
+    let (out, v) = text_and_json(&args("f16"));
     assert!(out.contains("f16 weights alone, every activation f32"), "{out}");
-    let (ok, out, err) = crn(&[&args[..], &["--json"]].concat());
-    assert!(ok, "{err}");
-    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     let rows = v["f16_weights"]["rows"].as_array().unwrap();
     assert_eq!(rows.len(), v["reports"][0]["rows"].as_array().unwrap().len());
     assert!(v["weight_rounding"].is_null());

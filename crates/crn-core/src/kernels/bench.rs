@@ -206,6 +206,58 @@ pub fn bench_fill(
     Ok(())
 }
 
+/// A benchmark layer's buffers as the caller owns them (each at least the layer's size).
+pub struct BenchBuffers<'a> {
+    /// Input activations.
+    pub input: &'a mut [i8],
+    /// Weights.
+    pub weight: &'a mut [i8],
+    /// Biases.
+    pub bias: &'a mut [i32],
+    /// Requantization pairs.
+    pub requant: &'a mut [Requant],
+    /// The specification's output.
+    pub spec: &'a mut [i8],
+    /// The compared kernel's output.
+    pub out: &'a mut [i8],
+}
+
+/// One layer's operands: [`BenchBuffers`] cut to `kind`'s sizes, the inputs filled by
+/// [`bench_fill`] for `seed` (the firmware kernel benches and the host test share it).
+pub struct BenchOperands<'a> {
+    /// Input activations.
+    pub input: &'a [i8],
+    /// Weights.
+    pub weight: &'a [i8],
+    /// Biases.
+    pub bias: &'a [i32],
+    /// Requantization pairs.
+    pub requant: &'a [Requant],
+    /// The specification's output.
+    pub spec: &'a mut [i8],
+    /// The compared kernel's output.
+    pub out: &'a mut [i8],
+}
+
+/// [`BenchOperands`] of `kind` for `seed` from `b`; [`QuantError::ShapeMismatch`] when a buffer
+/// is too short.
+pub fn bench_operands(
+    kind: BenchKind,
+    seed: u64,
+    b: BenchBuffers<'_>,
+) -> Result<BenchOperands<'_>, QuantError> {
+    let s = kind.sizes();
+    let short = QuantError::ShapeMismatch { expected: s.weight, got: b.weight.len() };
+    let input = b.input.get_mut(..s.input).ok_or(short)?;
+    let weight = b.weight.get_mut(..s.weight).ok_or(short)?;
+    let bias = b.bias.get_mut(..s.channels).ok_or(short)?;
+    let requant = b.requant.get_mut(..s.channels).ok_or(short)?;
+    bench_fill(seed, input, weight, bias, requant)?;
+    let spec = b.spec.get_mut(..s.output).ok_or(short)?;
+    let out = b.out.get_mut(..s.output).ok_or(short)?;
+    Ok(BenchOperands { input, weight, bias, requant, spec, out })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
