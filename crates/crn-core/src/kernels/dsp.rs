@@ -711,20 +711,22 @@ pub fn split_wide(s: &[i64], hi: &mut [i32], lo: &mut [i32]) -> bool {
 #[inline(always)]
 pub fn dot_i8_split(w: &[i8], hi: &[i32], lo: &[i32]) -> i64 {
     let n = w.len().min(hi.len()).min(lo.len());
-    #[allow(unused_mut)]
-    let mut done = 0;
-    let (mut sum_hi, mut sum_lo) = (0i64, 0i64);
+    // The NEON part: whole blocks of 8 lanes (none elsewhere).
     #[cfg(target_arch = "aarch64")]
-    {
-        done = n / 8 * 8;
+    let (done, (sum_hi, sum_lo)) = {
+        let done = n / 8 * 8;
         // SAFETY: the loop reads 8 bytes of `w` and 8 words of `hi` and `lo` (i32 slices,
         // 4-aligned) at offsets `8·c < done ≤ n`: inside the slices.
-        (sum_hi, sum_lo) = unsafe { neon::dot_split(w.as_ptr(), hi.as_ptr(), lo.as_ptr(), done / 8) };
-    }
-    for ((&wv, &h), &l) in w[done..n].iter().zip(&hi[done..n]).zip(&lo[done..n]) {
-        sum_hi = sum_hi.wrapping_add(i64::from(wv) * i64::from(h));
-        sum_lo = sum_lo.wrapping_add(i64::from(wv) * i64::from(l));
-    }
+        (done, unsafe { neon::dot_split(w.as_ptr(), hi.as_ptr(), lo.as_ptr(), done / 8) })
+    };
+    #[cfg(not(target_arch = "aarch64"))]
+    let (done, (sum_hi, sum_lo)) = (0, (0i64, 0i64));
+    let (sum_hi, sum_lo) = w[done..n].iter().zip(&hi[done..n]).zip(&lo[done..n]).fold(
+        (sum_hi, sum_lo),
+        |(a, b), ((&wv, &h), &l)| {
+            (a.wrapping_add(i64::from(wv) * i64::from(h)), b.wrapping_add(i64::from(wv) * i64::from(l)))
+        },
+    );
     sum_hi.wrapping_mul(1 << 22).wrapping_add(sum_lo)
 }
 
