@@ -679,6 +679,7 @@ fn check_kernel_bench(
     let mut runs: Vec<(String, String, u64, u32, bool)> = Vec::new();
     let mut own_counts: BTreeMap<u64, u64> = BTreeMap::new();
     let mut variants: Vec<String> = Vec::new();
+    let mut checks: Vec<String> = Vec::new();
     for line in stdout.lines().map(str::trim_end) {
         let mut words = line.split_whitespace();
         match words.next() {
@@ -713,6 +714,14 @@ fn check_kernel_bench(
                 }
             }
             Some("DONE") => done = fields(words).get("status").and_then(|s| s.parse::<i64>().ok()),
+            Some("CHECK") => {
+                let name = words.next().unwrap_or("?").to_string();
+                let f = fields(words);
+                if f.get("equal") != Some(&"1") {
+                    fail(format!("check {name} failed on the target: {line}"));
+                }
+                checks.push(line.to_string());
+            }
             Some("ERROR") => fail(format!("firmware error: {line}")),
             _ => {}
         }
@@ -774,11 +783,13 @@ fn check_kernel_bench(
         overhead.map_or("not measured".into(), |o| o.to_string()),
         if failures.is_empty() { "yes" } else { "NO" }
     );
+    let text =
+        if checks.is_empty() { text } else { format!("{text}\nTarget checks: {}\n", checks.join("; ")) };
     say(&format!("{tag}: {wall:.1} s in QEMU\n{text}"));
     let _ = fs::write(results.join(format!("{stem}.md")), &text);
     let result = json!({
         "target": m.name, "equal": failures.is_empty(), "exit_code": code, "qemu_wall_s": wall,
-        "marker_overhead_insns": overhead, "runs": rows, "failures": failures,
+        "marker_overhead_insns": overhead, "runs": rows, "checks": checks, "failures": failures,
     });
     let _ = fs::write(
         results.join(format!("{stem}.json")),

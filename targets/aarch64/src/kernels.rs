@@ -20,9 +20,16 @@
 //! LAYER <name> kind=conv in_ch= out_ch= in_h= in_w= k= stride= pad= seed= macs=
 //! LAYER <name> kind=linear n_in= n_out= seed= macs=
 //! RUN <name> <variant> span=<id> insns=<n> crc=<crc32 of the output> equal=<1|0>
+//! CHECK dot_i8_split lengths=<k> insns80=<n> equal=<1|0>
 //! STACK used=<bytes> total=<bytes>
 //! DONE status=0                              (status=1 if any output differs)
 //! ```
+//!
+//! The `CHECK` line is the sparse MFA's projection of wide sums (`dsp::split_wide`,
+//! `dsp::dot_i8_split`, NEON here) against the plain i64 sum `dsp::dot_i8_i64` over lengths
+//! that reach every path of the NEON loop (pairs of 8-lane blocks, an odd block, a scalar tail,
+//! several exact i32 blocks), on extreme and pseudo-random operands; `insns80` is one call at
+//! the full-size MFA's 80 channels.
 //!
 //! The buffers are carved out of the pipeline firmware's static arena (the same runtime).
 
@@ -41,6 +48,7 @@ use core::fmt::Write;
 
 use crn_core::kernels::bench::{bench_operands, BenchBuffers, BenchKind, BenchOperands, BENCH_LAYERS};
 use crn_core::kernels::conv2d_i8::{conv2d_i8, conv2d_i8_spec, Conv2dI8Weights};
+use crn_core::kernels::dsp::{dot_i8_i64, dot_i8_split, split_wide, WIDE_SUM_BOUND};
 use crn_core::kernels::linear_i8::{linear_i8, linear_i8_spec};
 use crn_core::quant::{QuantError, Requant};
 use crn_core::weights::blob::crc32;
@@ -193,11 +201,58 @@ fn run(arena: &'static mut [u8]) -> u32 {
             }
         }
     }
+    let (lengths, insns80, equal) = check_split_dot(&mut spans);
+    let _ = writeln!(uart, "CHECK dot_i8_split lengths={lengths} insns80={insns80} equal={}", equal as u8);
+    all_equal &= equal;
     let (used, total) = rt::stack_used();
     let _ = writeln!(uart, "STACK used={used} total={total}");
     let status = if all_equal { 0 } else { 1 };
     let _ = writeln!(uart, "DONE status={status}");
     status
+}
+
+/// Longest row of [`check_split_dot`]: three exact i32 blocks of 512 and a partial one.
+const SPLIT_MAX: usize = 1600;
+
+/// `dot_i8_split` after `split_wide` against `dot_i8_i64` over lengths that reach every path of
+/// the NEON loop; returns (lengths checked, instructions of one call at 80 inputs, all equal).
+fn check_split_dot(spans: &mut Spans) -> (usize, u64, bool) {
+    let mut w = [0i8; SPLIT_MAX];
+    let mut s = [0i64; SPLIT_MAX];
+    let mut d = [[0i16; SPLIT_MAX]; 3];
+    let mut st = 0x9E37_79B9_7F4A_7C15u64;
+    let mut next = move || {
+        st ^= st << 13;
+        st ^= st >> 7;
+        st ^= st << 17;
+        st
+    };
+    let b = WIDE_SUM_BOUND - 1;
+    let mut equal = true;
+    let mut insns80 = 0;
+    let lengths = [0usize, 1, 7, 8, 9, 15, 16, 17, 24, 31, 80, 88, 91, 511, 512, 513, 1029, SPLIT_MAX];
+    for (case, &n) in lengths.iter().enumerate() {
+        for i in 0..n {
+            let r = next();
+            // Case 0 mod 3: every operand extreme (the i32 block sums at their bound).
+            (w[i], s[i]) = match (case % 3, r % 4) {
+                (0, _) => (-128, b),
+                (_, 0) => (127, -b),
+                _ => (r as i8, ((r >> 8) % (2 * b as u64)) as i64 - b),
+            };
+        }
+        let [d0, d1, d2] = &mut d;
+        if !split_wide(&s[..n], [&mut d0[..n], &mut d1[..n], &mut d2[..n]]) {
+            equal = false;
+            continue;
+        }
+        let (_, insns, got) = spans.measure(|| dot_i8_split(&w[..n], [&d[0][..n], &d[1][..n], &d[2][..n]]));
+        if n == 80 {
+            insns80 = insns;
+        }
+        equal &= got == dot_i8_i64(&w[..n], &s[..n]);
+    }
+    (lengths.len(), insns80, equal)
 }
 
 #[panic_handler]

@@ -562,26 +562,78 @@ mod neon {
         [(vaddvq_s32(vaddq_s32(a0, a1)), vaddvq_s32(s0)), (vaddvq_s32(vaddq_s32(b0, b1)), vaddvq_s32(s1))]
     }
 
-    /// `(Σ w·h, Σ w·l)` over `chunks` blocks of 8 lanes: int8 `w`, i32 `h` and `l` whose
-    /// products with a weight fit i32 (`|w·h|, |w·l| < 2^31`), the products summed pairwise
-    /// into 64-bit lanes, reduced once at the end.
+    /// `[Σ w·d0, Σ w·d1, Σ w·d2]` over `chunks` blocks of 8 lanes: int8 `w` widened to 16
+    /// bits (`SSHLL`/`SSHLL2`), `SMLAL`/`SMLAL2` with each digit's i16 lanes into 32-bit lanes,
+    /// reduced once at the end. Two blocks per step in one assembly loop (post-indexed `LD1`,
+    /// two registers per digit load: 20 instructions per 48 MACs), an odd last block in
+    /// intrinsics. Exact while every sum fits i32 (the caller's block bound,
+    /// [`super::WIDE_DIGIT_BLOCK`]).
     ///
     /// # Safety
-    /// `w` must be readable for `8·chunks` bytes, `h` and `l` for `8·chunks` words each and
-    /// 4-aligned.
+    /// `w` must be readable for `8·chunks` bytes and each `d[k]` for `8·chunks` i16, 2-aligned.
     #[inline(always)]
-    pub(super) unsafe fn dot_split(w: *const i8, h: *const i32, l: *const i32, chunks: usize) -> (i64, i64) {
-        let (mut ah, mut al) = (vdupq_n_s64(0), vdupq_n_s64(0));
-        for c in 0..chunks {
-            let w16 = vmovl_s8(ld1_8b(w.add(8 * c)));
-            let (wl, wh) = (vmovl_s16(vget_low_s16(w16)), vmovl_high_s16(w16));
-            let (hc, lc) = (h.add(8 * c), l.add(8 * c));
-            ah = vpadalq_s32(ah, vmulq_s32(wl, ld1_4s(hc)));
-            ah = vpadalq_s32(ah, vmulq_s32(wh, ld1_4s(hc.add(4))));
-            al = vpadalq_s32(al, vmulq_s32(wl, ld1_4s(lc)));
-            al = vpadalq_s32(al, vmulq_s32(wh, ld1_4s(lc.add(4))));
+    pub(super) unsafe fn dot_digits(w: *const i8, d: [*const i16; 3], chunks: usize) -> [i32; 3] {
+        let z = vdupq_n_s32(0);
+        let (mut a0, mut a1, mut a2) = (z, z, z);
+        let pairs = chunks / 2;
+        if pairs > 0 {
+            core::arch::asm!(
+                "2:",
+                "ld1 {{v16.16b}}, [{pw}], #16",
+                "sshll v17.8h, v16.8b, #0",
+                "sshll2 v16.8h, v16.16b, #0",
+                "ld1 {{v18.8h, v19.8h}}, [{p0}], #32",
+                "ld1 {{v20.8h, v21.8h}}, [{p1}], #32",
+                "ld1 {{v22.8h, v23.8h}}, [{p2}], #32",
+                "smlal {a0:v}.4s, v18.4h, v17.4h",
+                "smlal {a1:v}.4s, v20.4h, v17.4h",
+                "smlal {a2:v}.4s, v22.4h, v17.4h",
+                "smlal2 {a0:v}.4s, v18.8h, v17.8h",
+                "smlal2 {a1:v}.4s, v20.8h, v17.8h",
+                "smlal2 {a2:v}.4s, v22.8h, v17.8h",
+                "smlal {a0:v}.4s, v19.4h, v16.4h",
+                "smlal {a1:v}.4s, v21.4h, v16.4h",
+                "smlal {a2:v}.4s, v23.4h, v16.4h",
+                "smlal2 {a0:v}.4s, v19.8h, v16.8h",
+                "smlal2 {a1:v}.4s, v21.8h, v16.8h",
+                "smlal2 {a2:v}.4s, v23.8h, v16.8h",
+                "subs {n}, {n}, #1",
+                "b.ne 2b",
+                pw = inout(reg) w => _,
+                p0 = inout(reg) d[0] => _,
+                p1 = inout(reg) d[1] => _,
+                p2 = inout(reg) d[2] => _,
+                n = inout(reg) pairs => _,
+                a0 = inout(vreg) a0,
+                a1 = inout(vreg) a1,
+                a2 = inout(vreg) a2,
+                out("v16") _, out("v17") _, out("v18") _, out("v19") _,
+                out("v20") _, out("v21") _, out("v22") _, out("v23") _,
+                options(readonly, nostack),
+            );
         }
-        (vaddvq_s64(ah), vaddvq_s64(al))
+        if chunks % 2 == 1 {
+            let c = chunks - 1;
+            let wl = vmovl_s8(ld1_8b(w.add(8 * c)));
+            for (acc, &p) in [&mut a0, &mut a1, &mut a2].into_iter().zip(&d) {
+                let x0 = ld1_8h(p.add(8 * c));
+                *acc = vmlal_s16(*acc, vget_low_s16(wl), vget_low_s16(x0));
+                *acc = vmlal_high_s16(*acc, wl, x0);
+            }
+        }
+        [vaddvq_s32(a0), vaddvq_s32(a1), vaddvq_s32(a2)]
+    }
+
+    /// `LD1 {v.8h}`: 8 halfwords from a 2-aligned `p`.
+    ///
+    /// # Safety
+    /// `p` must be 2-aligned and readable for 16 bytes.
+    #[inline(always)]
+    unsafe fn ld1_8h(p: *const i16) -> int16x8_t {
+        let v: int16x8_t;
+        core::arch::asm!("ld1 {{{v:v}.8h}}, [{p}]", v = lateout(vreg) v, p = in(reg) p,
+            options(pure, readonly, nostack, preserves_flags));
+        v
     }
 
     /// `LD1 {v.8b}`: 8 bytes from `p` (any alignment).
@@ -688,46 +740,71 @@ pub fn dot2_i8(w0: &[i8], w1: &[i8], x: &[i8]) -> [(i32, i32); 2] {
 /// Magnitude bound of the wide sums [`split_wide`] takes: `|s| < 2^43`.
 pub const WIDE_SUM_BOUND: i64 = 1 << 43;
 
-/// Splits wide sums for [`dot_i8_split`]: `s[i] = hi[i]·2^22 + lo[i]` with `lo[i] ∈ [0, 2^22)`
-/// and `hi[i] = s[i] >> 22` (arithmetic), so `|hi| ≤ 2^21` and every product of an int8 weight
-/// with either part is an exact i32 (below 2^29). `false` (nothing written) when a value is
-/// not below [`WIDE_SUM_BOUND`] in magnitude or `hi` / `lo` are shorter than `s`.
-pub fn split_wide(s: &[i64], hi: &mut [i32], lo: &mut [i32]) -> bool {
-    if hi.len() < s.len() || lo.len() < s.len() || s.iter().any(|v| v.unsigned_abs() >= WIDE_SUM_BOUND as u64)
-    {
+/// Bits of one digit of [`split_wide`].
+pub const WIDE_DIGIT_BITS: u32 = 15;
+
+/// Inputs of one exact i32 block of [`dot_i8_split`]: `512·128·(2^15 − 1) < 2^31`, so the
+/// products of one block with any digit (`|w| ≤ 128`, `|digit| < 2^15`) sum exactly in i32.
+pub const WIDE_DIGIT_BLOCK: usize = 512;
+
+/// Splits wide sums for [`dot_i8_split`] into three 15-bit digits:
+/// `s[i] = d[0][i] + d[1][i]·2^15 + d[2][i]·2^30` with `d[0][i], d[1][i] ∈ [0, 2^15)` and
+/// `d[2][i] = s[i] >> 30` (arithmetic), so `|d[2][i]| ≤ 2^13` and every digit is an i16.
+/// `false` (nothing written) when a value is not below [`WIDE_SUM_BOUND`] in magnitude or a
+/// digit slice is shorter than `s`.
+pub fn split_wide(s: &[i64], d: [&mut [i16]; 3]) -> bool {
+    if d.iter().any(|x| x.len() < s.len()) || s.iter().any(|v| v.unsigned_abs() >= WIDE_SUM_BOUND as u64) {
         return false;
     }
-    for ((h, l), &v) in hi.iter_mut().zip(lo.iter_mut()).zip(s) {
-        *h = (v >> 22) as i32;
-        *l = (v & ((1 << 22) - 1)) as i32;
+    let [d0, d1, d2] = d;
+    let mask = (1i64 << WIDE_DIGIT_BITS) - 1;
+    for (((a, b), c), &v) in d0.iter_mut().zip(d1.iter_mut()).zip(d2.iter_mut()).zip(s) {
+        *a = (v & mask) as i16;
+        *b = ((v >> WIDE_DIGIT_BITS) & mask) as i16;
+        *c = (v >> (2 * WIDE_DIGIT_BITS)) as i16;
     }
     true
 }
 
-/// `Σ w[i]·(hi[i]·2^22 + lo[i])` in i64 over the common length: the int8 weights against wide
-/// sums split by [`split_wide`] (the sparse MFA's value projection of its sampled sums,
-/// `docs/int8-contract.md` §18.1) — the same integer as `Σ w·s`. On AArch64 8 lanes at a time on
-/// NEON (`MUL` of the i32 parts, `SADALP` into 64-bit lanes), the tail in plain Rust.
+/// `Σ w[i]·(d[0][i] + d[1][i]·2^15 + d[2][i]·2^30)` in wrapping i64 over the common length: the
+/// int8 weights against wide sums split by [`split_wide`] (the sparse MFA's value projection of
+/// its sampled sums, `docs/int8-contract.md` §18.1) — the same integer as `Σ w·s`. Each digit's
+/// products are summed in i32 over blocks of [`WIDE_DIGIT_BLOCK`] inputs (exact: the bound of
+/// that constant), the block sums combined in i64. On AArch64 16 lanes at a time on NEON
+/// (`SSHLL` the weights to 16 bits, `SMLAL`/`SMLAL2` with each digit's 16-bit lanes into 32-bit
+/// lanes), then 8 lanes, the tail in plain Rust; elsewhere plain Rust.
 #[inline(always)]
-pub fn dot_i8_split(w: &[i8], hi: &[i32], lo: &[i32]) -> i64 {
-    let n = w.len().min(hi.len()).min(lo.len());
-    // The NEON part: whole blocks of 8 lanes (none elsewhere).
-    #[cfg(target_arch = "aarch64")]
-    let (done, (sum_hi, sum_lo)) = {
-        let done = n / 8 * 8;
-        // SAFETY: the loop reads 8 bytes of `w` and 8 words of `hi` and `lo` (i32 slices,
-        // 4-aligned) at offsets `8·c < done ≤ n`: inside the slices.
-        (done, unsafe { neon::dot_split(w.as_ptr(), hi.as_ptr(), lo.as_ptr(), done / 8) })
-    };
-    #[cfg(not(target_arch = "aarch64"))]
-    let (done, (sum_hi, sum_lo)) = (0, (0i64, 0i64));
-    let (sum_hi, sum_lo) = w[done..n].iter().zip(&hi[done..n]).zip(&lo[done..n]).fold(
-        (sum_hi, sum_lo),
-        |(a, b), ((&wv, &h), &l)| {
-            (a.wrapping_add(i64::from(wv) * i64::from(h)), b.wrapping_add(i64::from(wv) * i64::from(l)))
-        },
-    );
-    sum_hi.wrapping_mul(1 << 22).wrapping_add(sum_lo)
+pub fn dot_i8_split(w: &[i8], d: [&[i16]; 3]) -> i64 {
+    let n = w.len().min(d[0].len()).min(d[1].len()).min(d[2].len());
+    let mut sums = [0i64; 3];
+    let mut start = 0;
+    while start < n {
+        let end = n.min(start + WIDE_DIGIT_BLOCK);
+        // The NEON part: whole blocks of 8 lanes (none elsewhere).
+        #[cfg(target_arch = "aarch64")]
+        let (done, mut block) = {
+            let chunks = (end - start) / 8;
+            let p = |x: &[i16]| x[start..].as_ptr();
+            // SAFETY: the loop reads `8·chunks ≤ end − start` bytes of `w` and as many i16 of
+            // each digit slice (2-aligned) from `start`; `end ≤ n` bounds every slice.
+            let b = unsafe { neon::dot_digits(w[start..].as_ptr(), [p(d[0]), p(d[1]), p(d[2])], chunks) };
+            (start + 8 * chunks, b)
+        };
+        #[cfg(not(target_arch = "aarch64"))]
+        let (done, mut block) = (start, [0i32; 3]);
+        for (k, b) in block.iter_mut().enumerate() {
+            for (&wv, &x) in w[done..end].iter().zip(&d[k][done..end]) {
+                *b = b.wrapping_add(i32::from(wv) * i32::from(x));
+            }
+        }
+        for (s, b) in sums.iter_mut().zip(block) {
+            *s = s.wrapping_add(i64::from(b));
+        }
+        start = end;
+    }
+    sums[0]
+        .wrapping_add(sums[1].wrapping_mul(1 << WIDE_DIGIT_BITS))
+        .wrapping_add(sums[2].wrapping_mul(1 << (2 * WIDE_DIGIT_BITS)))
 }
 
 /// `Σ w[i]·s[i]` in wrapping i64 (the plain form of [`dot_i8_split`]).
@@ -876,6 +953,31 @@ mod tests {
         assert_eq!(splat16(-3), 0xfffd_fffd);
     }
 
+    #[test]
+    fn split_dot_of_long_rows_sums_exact_blocks() {
+        // Extreme operands over 1500 inputs (two whole blocks of 512, then 476 with a tail of
+        // 4): every block's digit sums are at the edge of i32, the total needs i64.
+        let b = WIDE_SUM_BOUND - 1;
+        for (n, wv, v) in [(1500usize, -128i8, b), (1500, 127, -b), (1029, -128, -b), (7, 3, b)] {
+            let w = std::vec![wv; n];
+            let s = std::vec![v; n];
+            let mut dg = [std::vec![0i16; n], std::vec![0i16; n], std::vec![0i16; n]];
+            let [d0, d1, d2] = &mut dg;
+            assert!(split_wide(&s, [d0, d1, d2]));
+            let want = i128::from(wv) * i128::from(v) * n as i128;
+            assert_eq!(i128::from(dot_i8_split(&w, [&dg[0], &dg[1], &dg[2]])), want, "n = {n}");
+        }
+        // Mismatched lengths: the common length counts; a short digit slice refuses the split.
+        let (w, s) = ([1i8, 2, 3], [5i64, -7, 1 << 40]);
+        let mut dg = [[0i16; 3]; 3];
+        let [d0, d1, d2] = &mut dg;
+        assert!(split_wide(&s, [d0, d1, d2]));
+        assert_eq!(dot_i8_split(&w[..2], [&dg[0], &dg[1], &dg[2]]), 5 - 14);
+        let mut short = [0i16; 2];
+        let [d0, d1, _] = &mut dg;
+        assert!(!split_wide(&s, [d0, d1, &mut short]));
+    }
+
     proptest::proptest! {
         #![proptest_config(proptest::prelude::ProptestConfig::with_cases(400))]
 
@@ -905,17 +1007,23 @@ mod tests {
                 .map(|_| match next() % 4 { 0 => b, 1 => -b, _ => (next() % (2 * b as u64)) as i64 - b })
                 .collect();
             let exact: i128 = w0.iter().zip(&wide).map(|(&a, &v)| i128::from(a) * i128::from(v)).sum();
-            let (mut hi, mut lo) = (std::vec![0i32; n], std::vec![0i32; n]);
-            proptest::prop_assert!(split_wide(&wide, &mut hi, &mut lo));
-            for ((&h, &l), &v) in hi.iter().zip(&lo).zip(&wide) {
-                proptest::prop_assert!((0..1 << 22).contains(&l) && i64::from(h) * (1 << 22) + i64::from(l) == v);
+            let mut dg = [std::vec![0i16; n], std::vec![0i16; n], std::vec![0i16; n]];
+            {
+                let [a, b, c] = &mut dg;
+                proptest::prop_assert!(split_wide(&wide, [a, b, c]));
             }
-            proptest::prop_assert_eq!(i128::from(dot_i8_split(&w0, &hi, &lo)), exact);
+            for (i, &v) in wide.iter().enumerate() {
+                let (a, b, c) = (i64::from(dg[0][i]), i64::from(dg[1][i]), i64::from(dg[2][i]));
+                proptest::prop_assert!((0..1 << 15).contains(&a) && (0..1 << 15).contains(&b));
+                proptest::prop_assert!(c.abs() <= 1 << 13 && a + (b << 15) + (c << 30) == v);
+            }
+            proptest::prop_assert_eq!(i128::from(dot_i8_split(&w0, [&dg[0], &dg[1], &dg[2]])), exact);
             proptest::prop_assert_eq!(i128::from(dot_i8_i64(&w0, &wide)), exact);
             if n > 0 {
                 let mut over = wide.clone();
                 over[n - 1] = WIDE_SUM_BOUND;
-                proptest::prop_assert!(!split_wide(&over, &mut hi, &mut lo));
+                let [a, b, c] = &mut dg;
+                proptest::prop_assert!(!split_wide(&over, [a, b, c]));
             }
         }
     }

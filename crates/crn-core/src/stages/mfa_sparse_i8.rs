@@ -372,7 +372,7 @@ fn attend(
     let mut s = [0i64; MAX_WIDTH];
     let mut tmp = [0i32; MAX_WIDTH];
     let mut p = [[0i128; MAX_WIDTH]; MFA_MODALITIES];
-    let (mut s_hi, mut s_lo) = ([0i32; MAX_WIDTH], [0i32; MAX_WIDTH]);
+    let mut digits = [[0i16; MAX_WIDTH]; 3];
     let (x, y, x1, f) = (&mut x[..e], &mut y[..e], &mut x1[..e], &mut f[..e]);
     let hidden = hidden.get_mut(..cfg.mfa_ffn).ok_or(Error::WeightShape)?;
     let (s, tmp) = (&mut s[..c], &mut tmp[..c]);
@@ -410,14 +410,19 @@ fn attend(
                 beta += ak * taps.mass() as i64;
             }
             let (wm, bm) = (layer.vw[m], layer.vb[m]);
-            // S as two i32 parts (`dsp::split_wide`; |S| < 2^43 holds by the bounds above), so
-            // the projection's products are i32 (NEON on AArch64); the same integers.
-            let split = split_wide(s, &mut s_hi, &mut s_lo);
+            // S as three 15-bit digits (`dsp::split_wide`; |S| < 2^43 holds by the bounds
+            // above), so the projection's products are 16-bit (NEON on AArch64); the same
+            // integers.
+            let [d0, d1, d2] = &mut digits;
+            let split = split_wide(s, [&mut d0[..c], &mut d1[..c], &mut d2[..c]]);
             for (o, pv) in pm.iter_mut().enumerate().take((h + 1) * hd).skip(h * hd) {
                 let wrow = wm.get(o * c..(o + 1) * c).ok_or(Error::WeightShape)?;
                 // |W·S| ≤ C·127·2^43 < 2^58 for C ≤ 128 (2C ≤ 256).
-                let dot =
-                    if split { dot_i8_split(wrow, &s_hi[..c], &s_lo[..c]) } else { dot_i8_i64(wrow, s) };
+                let dot = if split {
+                    dot_i8_split(wrow, [&digits[0][..c], &digits[1][..c], &digits[2][..c]])
+                } else {
+                    dot_i8_i64(wrow, s)
+                };
                 let b = *bm.get(o).ok_or(Error::WeightShape)? as i128;
                 *pv = b * beta as i128 + dot as i128;
             }
