@@ -21,6 +21,7 @@
 //! LAYER <name> kind=linear n_in= n_out= seed= macs=
 //! RUN <name> <variant> span=<id> insns=<n> crc=<crc32 of the output> equal=<1|0>
 //! CHECK dot_i8_split lengths=<k> insns80=<n> equal=<1|0>
+//! CHECK linear_i8_folded shapes=<k> insns128=<n> equal=<1|0>
 //! STACK used=<bytes> total=<bytes>
 //! DONE status=0                              (status=1 if any output differs)
 //! ```
@@ -29,7 +30,11 @@
 //! `dsp::dot_i8_split`, NEON here) against the plain i64 sum `dsp::dot_i8_i64` over lengths
 //! that reach every path of the NEON loop (pairs of 8-lane blocks, an odd block, a scalar tail,
 //! several exact i32 blocks), on extreme and pseudo-random operands; `insns80` is one call at
-//! the full-size MFA's 80 channels.
+//! the full-size MFA's 80 channels. The second is MFA's per-query linear layer on folded start
+//! values (`linear_i8::fold_start`, `linear_i8_folded`: `dsp::dot4_i8`, NEON here) against
+//! `linear_i8_spec`, byte for byte, over shapes with partial row groups and input tails;
+//! `insns128` is one 128 → 128 layer (compare `linear_128to128` above, the pairs with weight
+//! sums).
 //!
 //! The buffers are carved out of the pipeline firmware's static arena (the same runtime).
 
@@ -46,10 +51,13 @@ mod config {
 
 use core::fmt::Write;
 
+use crn_core::kernels::bench::bench_fill;
 use crn_core::kernels::bench::{bench_operands, BenchBuffers, BenchKind, BenchOperands, BENCH_LAYERS};
 use crn_core::kernels::conv2d_i8::{conv2d_i8, conv2d_i8_spec, Conv2dI8Weights};
 use crn_core::kernels::dsp::{dot_i8_i64, dot_i8_split, split_wide, WIDE_SUM_BOUND};
-use crn_core::kernels::linear_i8::{linear_i8, linear_i8_spec};
+use crn_core::kernels::linear_i8::{fold_start, linear_i8, linear_i8_folded, linear_i8_spec, LinearI8};
+use crn_core::kernels::Activation;
+use crn_core::quant::RoundingRule;
 use crn_core::quant::{QuantError, Requant};
 use crn_core::weights::blob::crc32;
 
@@ -204,6 +212,10 @@ fn run(arena: &'static mut [u8]) -> u32 {
     let (lengths, insns80, equal) = check_split_dot(&mut spans);
     let _ = writeln!(uart, "CHECK dot_i8_split lengths={lengths} insns80={insns80} equal={}", equal as u8);
     all_equal &= equal;
+    let (shapes, insns128, equal) = check_folded_linear(&mut b, &mut spans);
+    let _ =
+        writeln!(uart, "CHECK linear_i8_folded shapes={shapes} insns128={insns128} equal={}", equal as u8);
+    all_equal &= equal;
     let (used, total) = rt::stack_used();
     let _ = writeln!(uart, "STACK used={used} total={total}");
     let status = if all_equal { 0 } else { 1 };
@@ -253,6 +265,53 @@ fn check_split_dot(spans: &mut Spans) -> (usize, u64, bool) {
         equal &= got == dot_i8_i64(&w[..n], &s[..n]);
     }
     (lengths.len(), insns80, equal)
+}
+
+/// `linear_i8_folded` on `fold_start`'s values against `linear_i8_spec` (module docs); returns
+/// (shapes checked, instructions of the 128 → 128 layer, all equal). Buffers from the arena.
+fn check_folded_linear(b: &mut Buffers<'_>, spans: &mut Spans) -> (usize, u64, bool) {
+    // (inputs, outputs, input zero point, ReLU, double rounding): groups of 4 rows with 0–3
+    // left over, inputs with and without a tail of 16.
+    const SHAPES: [(usize, usize, i32, bool, bool); 8] = [
+        (128, 128, -3, false, false),
+        (128, 256, 5, true, false),
+        (256, 128, -128, false, true),
+        (80, 128, 127, false, false),
+        (83, 7, 0, true, true),
+        (17, 5, -1, false, false),
+        (1, 3, 9, false, true),
+        (0, 2, 0, false, false),
+    ];
+    let mut equal = true;
+    let mut insns128 = 0;
+    for (i, &(n_in, n_out, zx, relu, double)) in SHAPES.iter().enumerate() {
+        let (mut bias, mut requant, mut start) = ([0i32; 256], [Requant::ZERO; 256], [0i32; 256]);
+        let (Some(x), Some(w), Some(spec), Some(out)) = (
+            b.input.get_mut(..n_in),
+            b.weight.get_mut(..n_in * n_out),
+            b.spec.get_mut(..n_out),
+            b.out.get_mut(..n_out),
+        ) else {
+            return (i, insns128, false);
+        };
+        let (bias, requant, start) = (&mut bias[..n_out], &mut requant[..n_out], &mut start[..n_out]);
+        let p = LinearI8 {
+            input_zero_point: zx,
+            output_zero_point: 7,
+            act: if relu { Activation::Relu } else { Activation::None },
+            rule: if double { RoundingRule::DoubleRounding } else { RoundingRule::SingleRoundHalfUp },
+        };
+        let ok = bench_fill(100 + i as u64, x, w, bias, requant).is_ok()
+            && linear_i8_spec(&p, x, w, bias, requant, spec).is_ok()
+            && fold_start(&p, n_in, w, bias, requant, start).is_ok();
+        out.fill(0);
+        let (_, insns, r) = spans.measure(|| linear_i8_folded(&p, x, w, start, requant, out));
+        if (n_in, n_out) == (128, 128) {
+            insns128 = insns;
+        }
+        equal &= ok && r.is_ok() && out == spec;
+    }
+    (SHAPES.len(), insns128, equal)
 }
 
 #[panic_handler]

@@ -562,6 +562,58 @@ mod neon {
         [(vaddvq_s32(vaddq_s32(a0, a1)), vaddvq_s32(s0)), (vaddvq_s32(vaddq_s32(b0, b1)), vaddvq_s32(s1))]
     }
 
+    /// [`super::dot4_i8`] over `chunks` blocks of 16 bytes, in one assembly loop.
+    ///
+    /// # Safety
+    /// Each `w[r]` and `x` must be readable for `16·chunks` bytes.
+    #[inline(always)]
+    pub(super) unsafe fn dot4_i8(w: [*const i8; 4], x: *const i8, chunks: usize) -> [i32; 4] {
+        let z = vdupq_n_s32(0);
+        let (mut a0, mut a1, mut a2, mut a3) = (z, z, z, z);
+        if chunks > 0 {
+            core::arch::asm!(
+                "2:",
+                "ld1 {{v16.16b}}, [{x}], #16",
+                "ld1 {{v17.16b}}, [{w0}], #16",
+                "ld1 {{v18.16b}}, [{w1}], #16",
+                "ld1 {{v19.16b}}, [{w2}], #16",
+                "ld1 {{v20.16b}}, [{w3}], #16",
+                "smull v21.8h, v17.8b, v16.8b",
+                "smull2 v17.8h, v17.16b, v16.16b",
+                "smull v22.8h, v18.8b, v16.8b",
+                "smull2 v18.8h, v18.16b, v16.16b",
+                "smull v23.8h, v19.8b, v16.8b",
+                "smull2 v19.8h, v19.16b, v16.16b",
+                "smull v24.8h, v20.8b, v16.8b",
+                "smull2 v20.8h, v20.16b, v16.16b",
+                "sadalp {a0:v}.4s, v21.8h",
+                "sadalp {a1:v}.4s, v22.8h",
+                "sadalp {a2:v}.4s, v23.8h",
+                "sadalp {a3:v}.4s, v24.8h",
+                "sadalp {a0:v}.4s, v17.8h",
+                "sadalp {a1:v}.4s, v18.8h",
+                "sadalp {a2:v}.4s, v19.8h",
+                "sadalp {a3:v}.4s, v20.8h",
+                "subs {n}, {n}, #1",
+                "b.ne 2b",
+                x = inout(reg) x => _,
+                w0 = inout(reg) w[0] => _,
+                w1 = inout(reg) w[1] => _,
+                w2 = inout(reg) w[2] => _,
+                w3 = inout(reg) w[3] => _,
+                n = inout(reg) chunks => _,
+                a0 = inout(vreg) a0,
+                a1 = inout(vreg) a1,
+                a2 = inout(vreg) a2,
+                a3 = inout(vreg) a3,
+                out("v16") _, out("v17") _, out("v18") _, out("v19") _, out("v20") _,
+                out("v21") _, out("v22") _, out("v23") _, out("v24") _,
+                options(readonly, nostack),
+            );
+        }
+        [vaddvq_s32(a0), vaddvq_s32(a1), vaddvq_s32(a2), vaddvq_s32(a3)]
+    }
+
     /// `[Σ w·d0, Σ w·d1, Σ w·d2]` over `chunks` blocks of 8 lanes: int8 `w` widened to 16
     /// bits (`SSHLL`/`SSHLL2`), `SMLAL`/`SMLAL2` with each digit's i16 lanes into 32-bit lanes,
     /// reduced once at the end. Two blocks per step in one assembly loop (post-indexed `LD1`,
@@ -735,6 +787,33 @@ pub fn dot2_i8(w0: &[i8], w1: &[i8], x: &[i8]) -> [(i32, i32); 2] {
     }
     #[allow(unreachable_code)]
     [dot_i8_portable(w0, x), dot_i8_portable(w1, x)]
+}
+
+/// `[Σ w[r][i]·x[i]]` for four weight rows against one input, in wrapping i32 over the
+/// shortest slice (exact while `n ≤ 2^17`: `|w·x| ≤ 2^14`), without the weight sums of
+/// [`dot_i8`] (the int8 linear layer whose zero-point fold is done once,
+/// [`super::linear_i8::linear_i8_folded`]). On AArch64 16 inputs at a time in one assembly loop
+/// (post-indexed `LD1` of the input and the four rows, `SMULL`/`SMULL2` into 16-bit products,
+/// `SADALP` into 32-bit lanes: 23 instructions per 64 MACs), the tail in plain Rust; elsewhere
+/// plain Rust.
+#[inline(always)]
+pub fn dot4_i8(w: [&[i8]; 4], x: &[i8]) -> [i32; 4] {
+    let n = w.iter().fold(x.len(), |n, r| n.min(r.len()));
+    #[cfg(target_arch = "aarch64")]
+    let (done, mut acc) = {
+        let chunks = n / 16;
+        // SAFETY: the loop reads `16·chunks ≤ n` bytes from each of the five slices.
+        let a = unsafe {
+            neon::dot4_i8([w[0].as_ptr(), w[1].as_ptr(), w[2].as_ptr(), w[3].as_ptr()], x.as_ptr(), chunks)
+        };
+        (16 * chunks, a)
+    };
+    #[cfg(not(target_arch = "aarch64"))]
+    let (done, mut acc) = (0, [0i32; 4]);
+    for (a, r) in acc.iter_mut().zip(w) {
+        *a = a.wrapping_add(dot_i8_portable(&r[done..n], &x[done..n]).0);
+    }
+    acc
 }
 
 /// Magnitude bound of the wide sums [`split_wide`] takes: `|s| < 2^43`.

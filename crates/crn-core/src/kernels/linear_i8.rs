@@ -31,14 +31,26 @@ pub struct LinearI8 {
 
 impl LinearI8 {
     fn validate(&self, x: &[i8], weight: &[i8], bias: &[i32], requant: &[Requant], y: &[i8]) -> Result<()> {
+        self.validate_shape(x.len(), y.len(), weight, bias, requant)?;
+        check_accumulator(x.len(), bias)
+    }
+
+    /// The zero points and the lengths of `n_in` inputs and `n_out` outputs (`bias` may be
+    /// the folded start values of [`linear_i8_folded`]).
+    fn validate_shape(
+        &self,
+        n_in: usize,
+        n_out: usize,
+        weight: &[i8],
+        bias: &[i32],
+        requant: &[Requant],
+    ) -> Result<()> {
         check_zero_point(self.input_zero_point)?;
         check_zero_point(self.output_zero_point)?;
-        let n =
-            x.len().checked_mul(y.len()).ok_or(QuantError::ShapeMismatch { expected: 0, got: x.len() })?;
+        let n = n_in.checked_mul(n_out).ok_or(QuantError::ShapeMismatch { expected: 0, got: n_in })?;
         check_len(n, weight.len())?;
-        check_len(y.len(), bias.len())?;
-        check_len(y.len(), requant.len())?;
-        check_accumulator(x.len(), bias)
+        check_len(n_out, bias.len())?;
+        check_len(n_out, requant.len())
     }
 
     #[inline(always)]
@@ -210,6 +222,101 @@ fn row_pairs(p: &LinearI8, x: &[i8], weight: &[i8], bias: &[i32], requant: &[Req
             y[o1] = p.finish(a1, requant[o1]);
         }
         o0 += 2;
+    }
+}
+
+/// Folds the input zero point of an int8 linear layer into start values once, for a layer that
+/// runs on many inputs ([`linear_i8_folded`]; MFA's per-query linears):
+/// `start[o] = bias[o] − zx·Σ_i w[o][i]` in wrapping i32 (the value [`linear_i8`]'s rows start
+/// from). Validates the layer as [`linear_i8`] does for `n_in` inputs and `start.len()`
+/// outputs, the accumulator bound included; nothing is written on an error.
+pub fn fold_start(
+    p: &LinearI8,
+    n_in: usize,
+    weight: &[i8],
+    bias: &[i32],
+    requant: &[Requant],
+    start: &mut [i32],
+) -> Result<()> {
+    p.validate_shape(n_in, start.len(), weight, bias, requant)?;
+    check_accumulator(n_in, bias)?;
+    let zx = p.input_zero_point;
+    for (o, s) in start.iter_mut().enumerate() {
+        let row = &weight[o * n_in..][..n_in];
+        let sum_w = row.iter().fold(0i32, |a, &v| a.wrapping_add(v as i32));
+        *s = bias[o].wrapping_sub(zx.wrapping_mul(sum_w));
+    }
+    Ok(())
+}
+
+/// The int8 linear layer from folded start values ([`fold_start`]):
+/// `y[o] = requant(start[o] + Σ_i w[o][i]·x[i])`, four rows per step on
+/// [`dot4_i8`](super::dsp::dot4_i8) (NEON on AArch64; a last partial group repeats its last
+/// row and stores each row once). With `start` from [`fold_start`] of the same layer this is
+/// byte-identical to [`linear_i8_spec`] (the validated bound keeps every sum exact; tested).
+/// Checks the zero points and every length ([`QuantError::ShapeMismatch`]); any other start
+/// values give the wrapping sums' requantization, never a panic.
+pub fn linear_i8_folded(
+    p: &LinearI8,
+    x: &[i8],
+    weight: &[i8],
+    start: &[i32],
+    requant: &[Requant],
+    y: &mut [i8],
+) -> Result<()> {
+    let (n_in, n_out) = (x.len(), y.len());
+    p.validate_shape(n_in, n_out, weight, start, requant)?;
+    // The requantization form decided once for all rows.
+    match epi_mode(p.rule, requant) {
+        EPI_SINGLE => folded_rows::<EPI_SINGLE>(p, x, weight, start, requant, y),
+        EPI_DOUBLE => folded_rows::<EPI_DOUBLE>(p, x, weight, start, requant, y),
+        _ => folded_rows::<EPI_GENERAL>(p, x, weight, start, requant, y),
+    }
+    Ok(())
+}
+
+/// The rows of [`linear_i8_folded`] (validated lengths) with the requantization form `MODE` of
+/// [`epi_mode`]: whole groups of 4 rows, then the 1–3 left (the last one repeated to fill the
+/// group, each stored once).
+#[inline(always)]
+fn folded_rows<const MODE: u8>(
+    p: &LinearI8,
+    x: &[i8],
+    weight: &[i8],
+    start: &[i32],
+    requant: &[Requant],
+    y: &mut [i8],
+) {
+    let (n_in, n_out) = (x.len(), y.len());
+    let store = |acc: i32, rq: Requant, out: &mut i8| {
+        Epilogue::with_mode::<MODE>(rq, p.rule, p.act, p.output_zero_point)
+            .store(&[acc], core::slice::from_mut(out));
+    };
+    if n_in == 0 {
+        for ((out, &s), &rq) in y.iter_mut().zip(start).zip(requant) {
+            store(s, rq, out);
+        }
+        return;
+    }
+    let groups = weight.chunks_exact(4 * n_in).zip(start.chunks_exact(4)).zip(requant.chunks_exact(4));
+    for (((w, s), rq), out) in groups.zip(y.chunks_exact_mut(4)) {
+        let (w01, w23) = w.split_at(2 * n_in);
+        let (w0, w1) = w01.split_at(n_in);
+        let (w2, w3) = w23.split_at(n_in);
+        let dots = super::dsp::dot4_i8([w0, w1, w2, w3], x);
+        for (((o, &d), &s), &r) in out.iter_mut().zip(&dots).zip(s).zip(rq) {
+            store(s.wrapping_add(d), r, o);
+        }
+    }
+    let first = n_out / 4 * 4;
+    if first < n_out {
+        let row =
+            |o: usize| weight.get(o.min(n_out - 1) * n_in..).map_or(&[][..], |r| &r[..n_in.min(r.len())]);
+        let dots = super::dsp::dot4_i8([row(first), row(first + 1), row(first + 2), row(first + 3)], x);
+        for (k, &d) in dots.iter().enumerate().take(n_out - first) {
+            let o = first + k;
+            store(start[o].wrapping_add(d), requant[o], &mut y[o]);
+        }
     }
 }
 
@@ -400,6 +507,52 @@ mod tests {
     use std::vec::Vec;
 
     const P30: i32 = 1 << 30;
+
+    proptest! {
+        /// `linear_i8_folded` on `fold_start`'s values equals the specification byte for byte
+        /// (row counts not a multiple of 4, odd inputs, both rules, ReLU, extreme zero points);
+        /// a bound `fold_start` refuses and wrong lengths are typed errors.
+        #[test]
+        fn folded_rows_equal_the_spec(
+            n_in in 0usize..40, n_out in 1usize..11, zx in -128i32..128, zy in -128i32..128,
+            relu in any::<bool>(), double in any::<bool>(), seed in any::<u64>(),
+        ) {
+            let mut r = seed | 1;
+            let mut next = move || { r ^= r << 13; r ^= r >> 7; r ^= r << 17; r };
+            let x: Vec<i8> = (0..n_in).map(|_| next() as i8).collect();
+            let w: Vec<i8> = (0..n_in * n_out).map(|_| if next() % 7 == 0 { -128 } else { next() as i8 }).collect();
+            let bias: Vec<i32> = (0..n_out).map(|_| (next() % 200_001) as i32 - 100_000).collect();
+            let rq: Vec<Requant> = (0..n_out)
+                .map(|_| Requant::new(P30 + (next() % (1 << 29)) as i32, 8 + (next() % 10) as i32).unwrap())
+                .collect();
+            let p = LinearI8 {
+                input_zero_point: zx,
+                output_zero_point: zy,
+                act: if relu { Activation::Relu } else { Activation::None },
+                rule: if double { RoundingRule::DoubleRounding } else { RoundingRule::SingleRoundHalfUp },
+            };
+            let mut want = std::vec![0i8; n_out];
+            linear_i8_spec(&p, &x, &w, &bias, &rq, &mut want).unwrap();
+            let mut start = std::vec![0i32; n_out];
+            fold_start(&p, n_in, &w, &bias, &rq, &mut start).unwrap();
+            let mut got = std::vec![0i8; n_out];
+            linear_i8_folded(&p, &x, &w, &start, &rq, &mut got).unwrap();
+            prop_assert_eq!(&got, &want);
+            prop_assert!(linear_i8_folded(&p, &x, &w, &start[1..], &rq, &mut got).is_err());
+            if n_in > 0 {
+                prop_assert!(linear_i8_folded(&p, &x, &w[1..], &start, &rq, &mut got).is_err());
+                prop_assert!(linear_i8_folded(&p, &x[1..], &w, &start, &rq, &mut got).is_err());
+            }
+            let bad = LinearI8 { input_zero_point: 128, ..p };
+            prop_assert!(fold_start(&bad, n_in, &w, &bias, &rq, &mut start).is_err());
+            let mut huge = bias.clone();
+            huge[0] = i32::MAX;
+            let before = start.clone();
+            let r = fold_start(&p, n_in.max(1), &std::vec![0i8; n_in.max(1) * n_out], &huge, &rq, &mut start);
+            prop_assert!(matches!(r, Err(QuantError::AccumulatorOverflow { .. })), "{:?}", r);
+            prop_assert_eq!(start, before);
+        }
+    }
 
     proptest! {
         /// The raw DSP accumulators (portable twin and `Native`) equal the sums written out.

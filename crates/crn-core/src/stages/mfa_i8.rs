@@ -29,7 +29,11 @@
 use crate::arena::{cast, cast_mut, Arena};
 use crate::config::{ModelConfig, MFA_MODALITIES};
 use crate::error::{Error, Result};
-use crate::kernels::linear_i8::{linear_i8_engine, LinearI8};
+#[cfg(not(target_arch = "aarch64"))]
+use crate::kernels::linear_i8::linear_i8_engine;
+#[cfg(target_arch = "aarch64")]
+use crate::kernels::linear_i8::linear_i8_folded;
+use crate::kernels::linear_i8::{fold_start, LinearI8};
 use crate::kernels::{check_len, Activation};
 use crate::plan::BufferId;
 use crate::quant::add::AddI8;
@@ -173,6 +177,10 @@ pub(crate) struct LinQ<'a, const N: usize> {
     l: LayerW<'a>,
     p: LinearI8,
     rq: [Requant; N],
+    /// The zero-point fold `b − z_x·Σw` per output ([`fold_start`]), for
+    /// [`linear_i8_folded`] (AArch64; the layer runs once per query).
+    #[cfg_attr(not(target_arch = "aarch64"), allow(dead_code))]
+    start: [i32; N],
 }
 
 impl<'a, const N: usize> LinQ<'a, N> {
@@ -192,13 +200,23 @@ impl<'a, const N: usize> LinQ<'a, N> {
         }
         let p =
             LinearI8 { input_zero_point: zx, output_zero_point: l.output_q()?.zero_point, act, rule: q.rule };
-        Ok(LinQ { l: *l, p, rq })
+        let mut start = [0i32; N];
+        let out = start.get_mut(..l.out_ch).ok_or(Error::WeightShape)?;
+        fold_start(&p, l.in_ch, q.weight, q.bias, &rq[..l.out_ch], out)?;
+        Ok(LinQ { l: *l, p, rq, start })
     }
 
-    /// `y = requant(W·(x − z_x) + b)` ([`linear_i8_engine`]).
+    /// `y = requant(W·(x − z_x) + b)`: on AArch64 [`linear_i8_folded`] from the folded start
+    /// values (four rows per step on NEON), elsewhere [`linear_i8_engine`]; the same bytes.
     pub(crate) fn run(&self, x: &[i8], y: &mut [i8]) -> Result<()> {
         let q = self.l.q.as_ref().ok_or(Error::BlobPrecision)?;
         let rq = self.rq.get(..self.l.out_ch).ok_or(Error::WeightShape)?;
+        #[cfg(target_arch = "aarch64")]
+        {
+            let start = self.start.get(..self.l.out_ch).ok_or(Error::WeightShape)?;
+            Ok(linear_i8_folded(&self.p, x, q.weight, start, rq, y)?)
+        }
+        #[cfg(not(target_arch = "aarch64"))]
         Ok(linear_i8_engine(&self.p, x, q.weight, q.bias, rq, y)?)
     }
 }
