@@ -832,7 +832,9 @@ pub const WIDE_DIGIT_BLOCK: usize = 512;
 /// `false` (nothing written) when a value is not below [`WIDE_SUM_BOUND`] in magnitude or a
 /// digit slice is shorter than `s`.
 pub fn split_wide(s: &[i64], d: [&mut [i16]; 3]) -> bool {
-    if d.iter().any(|x| x.len() < s.len()) || s.iter().any(|v| v.unsigned_abs() >= WIDE_SUM_BOUND as u64) {
+    // A fold without early exit (vectorised), not `any`.
+    let over = s.iter().fold(false, |o, v| o | (v.unsigned_abs() >= WIDE_SUM_BOUND as u64));
+    if d.iter().any(|x| x.len() < s.len()) || over {
         return false;
     }
     let [d0, d1, d2] = d;

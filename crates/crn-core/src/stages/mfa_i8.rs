@@ -228,6 +228,9 @@ pub(crate) struct PosLinear<'a> {
     l: LayerW<'a>,
     pos: &'a [i32],
     rq: [Requant; MAX_OFFSETS],
+    /// The zero-point fold `b − z_x·Σw` per output (wrapping; off the Cortex-M DSP path).
+    #[cfg_attr(all(target_arch = "arm", feature = "dsp"), allow(dead_code))]
+    fold: [i32; MAX_OFFSETS],
 }
 
 impl<'a> PosLinear<'a> {
@@ -255,7 +258,13 @@ impl<'a> PosLinear<'a> {
         for (r, p) in rq.iter_mut().zip(q.requant.chunks_exact(2)) {
             *r = Requant::new(p[0], p[1])?;
         }
-        Ok(PosLinear { l: *l, pos, rq })
+        let mut fold = [0i32; MAX_OFFSETS];
+        for (o, (f, &b)) in fold.iter_mut().zip(q.bias).enumerate() {
+            let w = q.weight.get(o * l.in_ch..(o + 1) * l.in_ch).ok_or(Error::WeightShape)?;
+            let sum_w = w.iter().fold(0i32, |a, &v| a.wrapping_add(v as i32));
+            *f = b.wrapping_sub(zx.wrapping_mul(sum_w));
+        }
+        Ok(PosLinear { l: *l, pos, rq, fold })
     }
 
     /// The requantized outputs `f(o, requantize(acc[o]))` for the query at row `i`, column `j`.
@@ -273,9 +282,9 @@ impl<'a> PosLinear<'a> {
         let col = self.pos.get(j * out..(j + 1) * out).ok_or(Error::WeightShape)?;
         let r0 = (cfg.bev_x + i) * out;
         let row = self.pos.get(r0..r0 + out).ok_or(Error::WeightShape)?;
-        let zx = q.input.zero_point;
         #[cfg(all(target_arch = "arm", feature = "dsp"))]
         {
+            let zx = q.input.zero_point;
             // The DSP rows of the linear layers (the same exact sums, tested against them).
             use crate::kernels::linear_i8::{linear_i8_acc_dsp_using, linear_i8_dsp_scratch_words};
             let mut start = [0i32; MAX_OFFSETS];
@@ -300,14 +309,23 @@ impl<'a> PosLinear<'a> {
                 return Ok(());
             }
         }
-        for (o, w) in q.weight.chunks_exact(n_in).enumerate().take(out) {
-            // Exact: the bound checked in `new` keeps every partial sum in i32, so the
-            // zero-point fold `Σ w·(x − zx) = Σ w·x − zx·Σ w` gives the same sum (NEON on
-            // AArch64).
-            let (d, sum_w) = crate::kernels::dsp::dot_i8(w, x);
-            let acc = q.bias[o].wrapping_add(col[o]).wrapping_add(row[o]);
-            let acc = acc.wrapping_sub(zx.wrapping_mul(sum_w)).wrapping_add(d);
-            f(o, requantize(acc, self.rq[o], q.rule));
+        // Exact: the bound checked in `new` keeps every partial sum in i32, so the zero-point
+        // fold `Σ w·(x − zx) = Σ w·x − zx·Σ w`, done once in `new`, gives the same sum; four
+        // rows per step (`dot4_i8`, NEON on AArch64), a last partial group repeats its last row.
+        let w = q.weight.get(..n_in * out).ok_or(Error::WeightShape)?;
+        let rowof = |o: usize| {
+            w.get(o.min(out.saturating_sub(1)) * n_in..).map_or(&[][..], |r| &r[..n_in.min(r.len())])
+        };
+        let mut o0 = 0;
+        while o0 < out {
+            let dots =
+                crate::kernels::dsp::dot4_i8([rowof(o0), rowof(o0 + 1), rowof(o0 + 2), rowof(o0 + 3)], x);
+            for (k, &d) in dots.iter().enumerate().take(out - o0) {
+                let o = o0 + k;
+                let acc = self.fold[o].wrapping_add(col[o]).wrapping_add(row[o]).wrapping_add(d);
+                f(o, requantize(acc, self.rq[o], q.rule));
+            }
+            o0 += 4;
         }
         Ok(())
     }

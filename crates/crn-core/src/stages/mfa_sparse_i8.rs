@@ -63,11 +63,16 @@ pub fn sparse_attn_residual(
     t: u32,
 ) -> i16 {
     // Saturating: out of the engine's bounds (only reachable by a direct call) the result
-    // clamps instead of wrapping.
-    let r = p[0]
-        .saturating_mul(a[0] as i128)
-        .saturating_add(p[1].saturating_mul(a[1] as i128))
-        .saturating_add((dx as i128 * a_x as i128) << 31);
+    // clamps instead of wrapping. Within them (`|P| < 2^64`) a plain product is exact and
+    // cheaper than the saturating one (the same value).
+    let mul = |p: i128, a: i32| {
+        if p.unsigned_abs() < 1u128 << 64 {
+            p * a as i128
+        } else {
+            p.saturating_mul(a as i128)
+        }
+    };
+    let r = mul(p[0], a[0]).saturating_add(mul(p[1], a[1])).saturating_add((dx as i128 * a_x as i128) << 31);
     let sh = t.min(ATTN_SHIFT_MAX) + 31;
     let r = r.saturating_add(1i128 << (sh - 1)) >> sh;
     r.clamp(-(LN_I16_MAX as i128), LN_I16_MAX as i128) as i16
