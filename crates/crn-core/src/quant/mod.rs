@@ -300,6 +300,78 @@ impl QParams {
     }
 }
 
+/// [`QParams::quantize`] as a table of 255 thresholds, for targets without hardware f64 (the
+/// Cortex-M7 build divides in soft-float f64 per value): `t[c + 127]` is the least non-NaN
+/// f32 `x` with `quantize(x) ≥ c` for each code `c ∈ [−127, 127]`. `quantize` is monotone in
+/// `x` (an exact widening, a correctly rounded division by a positive scale, a rounded `+ ½`,
+/// `floor` and clamps), so `quantize(x) = −128 + #{c : x ≥ t[c + 127]}` for every non-NaN `x`,
+/// and NaN gives the zero point as there: the same bytes, with at most 8 f32 comparisons per
+/// value. Built once per model (a bisection over the ordered f32 values from the rounded
+/// guess `(c − z − ½)·s`, about six f64 evaluations per threshold).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct QuantThresholds {
+    t: [f32; 255],
+    zero_point: i32,
+}
+
+/// The f32 values in their numeric order as i32 keys (−∞ < … < −0 < +0 < … < +∞; NaNs
+/// beyond both ends).
+fn order_key(x: f32) -> i32 {
+    let b = x.to_bits() as i32;
+    if b < 0 {
+        b ^ i32::MAX
+    } else {
+        b
+    }
+}
+
+/// The inverse of [`order_key`].
+fn from_order_key(k: i32) -> f32 {
+    f32::from_bits((if k < 0 { k ^ i32::MAX } else { k }) as u32)
+}
+
+impl QuantThresholds {
+    /// The thresholds of `p`.
+    pub fn new(p: QParams) -> Self {
+        let mut t = [0f32; 255];
+        let (lo_all, hi_all) = (order_key(f32::NEG_INFINITY), order_key(f32::INFINITY));
+        for (i, th) in t.iter_mut().enumerate() {
+            let c = i as i32 - 127;
+            let reaches = |k: i32| p.quantize(from_order_key(k)) as i32 >= c;
+            // Invariant: `reaches(hi)`, not `reaches(lo)` (−∞ gives −128 < c).
+            let guess = order_key((((c - p.zero_point) as f64 - 0.5) * p.scale as f64) as f32);
+            let (near_lo, near_hi) =
+                (guess.saturating_sub(8).max(lo_all), guess.saturating_add(8).min(hi_all));
+            let (mut lo, mut hi) =
+                if !reaches(near_lo) && reaches(near_hi) { (near_lo, near_hi) } else { (lo_all, hi_all) };
+            if !reaches(hi) {
+                // Unreachable code (not for any positive scale: +∞ gives 127); never ≤ x.
+                *th = f32::NAN;
+                continue;
+            }
+            while hi - lo > 1 {
+                let mid = ((lo as i64 + hi as i64) / 2) as i32;
+                if reaches(mid) {
+                    hi = mid;
+                } else {
+                    lo = mid;
+                }
+            }
+            *th = from_order_key(hi);
+        }
+        QuantThresholds { t, zero_point: p.zero_point }
+    }
+
+    /// `QParams::quantize(x)` of the parameters the table was built from, byte for byte.
+    #[inline]
+    pub fn quantize(&self, x: f32) -> i8 {
+        if x.is_nan() {
+            return saturate_i8(0, self.zero_point);
+        }
+        (self.t.partition_point(|&t| t <= x) as i32 - 128) as i8
+    }
+}
+
 /// The real-value boundary of an int8 stage: the first `n` bytes of `buf` hold i8 values with
 /// parameters `q`; rewrites `buf` as `n` little-endian f32 values `(v − z) as f32 · s` (one f32
 /// multiply of two exact values), in place, last element first, so each i8 is read before its

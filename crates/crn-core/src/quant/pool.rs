@@ -22,7 +22,9 @@
 //! The multiplier's relative error is at most `2^−30` beyond the stored pair's, so `y` is the
 //! correctly rounded `sum · s_in / (s_out · n)` except within `|sum| · 2^−29` of a tie.
 
-use super::{requantize, saturate_i8, QParams, QuantError, Requant, RoundingRule, MULTIPLIER_MIN};
+use super::{
+    requantize, saturate_i8, QParams, QuantError, QuantThresholds, Requant, RoundingRule, MULTIPLIER_MIN,
+};
 
 /// The pooling parameters of an int8 model (`pool.img.*`, `pool.rad.*`, `pool.requant`).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -35,9 +37,27 @@ pub struct PoolQ {
     pub requant: [Requant; 2],
     /// The blob's rounding rule.
     pub rule: RoundingRule,
+    /// `input`'s quantization as threshold tables (used on 32-bit Arm, where f64 is soft).
+    tables: [QuantThresholds; 2],
 }
 
 impl PoolQ {
+    /// The parameters, with the input quantization's threshold tables built once.
+    pub fn new(input: [QParams; 2], output: [QParams; 2], requant: [Requant; 2], rule: RoundingRule) -> Self {
+        PoolQ { input, output, requant, rule, tables: input.map(QuantThresholds::new) }
+    }
+
+    /// `QParams::quantize(x)` with half `h`'s input parameters (the boundary of §14): on
+    /// 32-bit Arm by the threshold table (no soft-float f64 division per value), elsewhere
+    /// directly; the same bytes ([`QuantThresholds`]).
+    #[inline]
+    pub fn quantize_input(&self, h: usize, x: f32) -> i8 {
+        #[cfg(target_arch = "arm")]
+        return self.tables[h & 1].quantize(x);
+        #[cfg(not(target_arch = "arm"))]
+        self.input[h & 1].quantize(x)
+    }
+
     /// The half of channel `ch` of a `2C`-channel map.
     #[inline]
     pub const fn half(ch: usize, c: usize) -> usize {
@@ -51,8 +71,7 @@ impl PoolQ {
     /// `q − z_in` of column value `x` in half `h` (§14 boundary quantization).
     #[inline]
     pub fn term(&self, h: usize, x: f32) -> i32 {
-        let p = self.input[h & 1];
-        p.quantize(x) as i32 - p.zero_point
+        self.quantize_input(h, x) as i32 - self.input[h & 1].zero_point
     }
 
     /// The pooled value of a cell of half `h` with sum `sum` over `n` columns, on the output grid.
@@ -164,12 +183,12 @@ mod tests {
     /// within the multiplier's error of a tie; saturation at both ends.
     #[test]
     fn average_against_f64() {
-        let p = PoolQ {
-            input: [q(0.05, -10), q(0.02, 3)],
-            output: [q(0.04, -128), q(0.03, 5)],
-            requant: [Requant::from_scale(0.05 / 0.04).unwrap(), Requant::from_scale(0.02 / 0.03).unwrap()],
-            rule: RoundingRule::SingleRoundHalfUp,
-        };
+        let p = PoolQ::new(
+            [q(0.05, -10), q(0.02, 3)],
+            [q(0.04, -128), q(0.03, 5)],
+            [Requant::from_scale(0.05 / 0.04).unwrap(), Requant::from_scale(0.02 / 0.03).unwrap()],
+            RoundingRule::SingleRoundHalfUp,
+        );
         let (mut checked, mut near_tie) = (0, 0);
         for h in 0..2 {
             // The stored pair is the blob's; the reference divides its exact value by n.

@@ -382,3 +382,62 @@ proptest! {
         prop_assert!(d <= 1);
     }
 }
+
+/// The threshold table quantizes exactly as `QParams::quantize` (f64): random bit patterns
+/// (every class of f32), each threshold and its neighbours, the specials; scales from
+/// subnormal to 1e30, zero points at both ends.
+#[test]
+fn thresholds_quantize_as_the_f64_rule() {
+    let mut st = 0x2545_F491_4F6C_DD1Du64;
+    let mut next = move || {
+        st ^= st << 13;
+        st ^= st >> 7;
+        st ^= st << 17;
+        st
+    };
+    let specials = [
+        0.0f32,
+        -0.0,
+        f32::INFINITY,
+        f32::NEG_INFINITY,
+        f32::NAN,
+        f32::MAX,
+        f32::MIN,
+        f32::MIN_POSITIVE,
+        1e-45,
+        -1e-45,
+        0.5,
+        -0.5,
+    ];
+    let mut params =
+        std::vec![(1e-45f32, 0), (1e-30, -128), (1e30, 127), (0.05, -10), (0.02, 3), (1.0, 0), (3.0, -128)];
+    for _ in 0..24 {
+        let s = f32::from_bits(0x0080_0000 + (next() % 0x7E00_0000) as u32);
+        params.push((s, (next() % 256) as i32 - 128));
+    }
+    let mut checked = 0usize;
+    for (s, z) in params {
+        let p = QParams::new(s, z).unwrap();
+        let table = QuantThresholds::new(p);
+        let mut check = |x: f32| {
+            assert_eq!(table.quantize(x), p.quantize(x), "s {s:e} z {z} x {x:e} ({:08x})", x.to_bits());
+            checked += 1;
+        };
+        for &x in &specials {
+            check(x);
+        }
+        for &t in table.t.iter().filter(|t| !t.is_nan()) {
+            let k = order_key(t);
+            for d in [-2, -1, 0, 1, 2] {
+                check(from_order_key(k.saturating_add(d)));
+            }
+        }
+        for _ in 0..4000 {
+            check(f32::from_bits(next() as u32));
+            // Near the scaled codes, where the rounding decides.
+            let c = (next() % 300) as f64 - 150.0 + 0.5;
+            check((c * s as f64) as f32);
+        }
+    }
+    assert!(checked > 200_000, "{checked}");
+}

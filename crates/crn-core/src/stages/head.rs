@@ -604,10 +604,25 @@ fn bytes_prefix(buf: &mut [u8], len: usize) -> Result<&mut [u8]> {
     buf.get_mut(..len).ok_or(short(len, got))
 }
 
+/// Values from which [`quantize_into`] builds a threshold table on 32-bit Arm (its ~1 500
+/// f64 evaluations are repaid by the soft-float divisions it saves).
+#[cfg(target_arch = "arm")]
+const THRESHOLD_TABLE_MIN: usize = 4096;
+
 /// Boundary of the int8 head: `q = clamp(⌊x / s + ½⌋ + z, −128, 127)` (f64 division, the
-/// host's [`QParams::quantize`], so every target gives the same bytes).
+/// host's [`QParams::quantize`], so every target gives the same bytes). On 32-bit Arm (soft
+/// f64) a tensor of at least 4096 values goes through a [`crate::quant::QuantThresholds`] table built for
+/// the call: the same bytes, without a division per value.
 pub fn quantize_into(x: &[f32], q: QParams, out: &mut [i8]) -> Result<()> {
     check_len(x.len(), out.len())?;
+    #[cfg(target_arch = "arm")]
+    if x.len() >= THRESHOLD_TABLE_MIN {
+        let t = crate::quant::QuantThresholds::new(q);
+        for (o, &v) in out.iter_mut().zip(x) {
+            *o = t.quantize(v);
+        }
+        return Ok(());
+    }
     for (o, &v) in out.iter_mut().zip(x) {
         *o = q.quantize(v);
     }

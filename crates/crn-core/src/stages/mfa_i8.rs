@@ -258,7 +258,9 @@ impl<'a> PosLinear<'a> {
         for (r, p) in rq.iter_mut().zip(q.requant.chunks_exact(2)) {
             *r = Requant::new(p[0], p[1])?;
         }
+        #[allow(unused_mut)] // not filled on the Cortex-M DSP path, which does not read it
         let mut fold = [0i32; MAX_OFFSETS];
+        #[cfg(not(all(target_arch = "arm", feature = "dsp")))]
         for (o, (f, &b)) in fold.iter_mut().zip(q.bias).enumerate() {
             let w = q.weight.get(o * l.in_ch..(o + 1) * l.in_ch).ok_or(Error::WeightShape)?;
             let sum_w = w.iter().fold(0i32, |a, &v| a.wrapping_add(v as i32));

@@ -287,10 +287,10 @@ pub fn quantize_columns(q: &PoolQ, frustum: &[f32], radar: &[f32], dst: &mut [i8
     check_len(frustum.len() + radar.len(), dst.len())?;
     let (a, b) = dst.split_at_mut(frustum.len());
     for (o, &x) in a.iter_mut().zip(frustum) {
-        *o = q.input[0].quantize(x);
+        *o = q.quantize_input(0, x);
     }
     for (o, &x) in b.iter_mut().zip(radar) {
-        *o = q.input[1].quantize(x);
+        *o = q.quantize_input(1, x);
     }
     Ok(())
 }
@@ -419,7 +419,7 @@ mod tests {
         let (input, output) = ([qp(24.0, -100), qp(23.0, -20)], [qp(17.0, -128), qp(25.0, 3)]);
         let requant =
             [0, 1].map(|h| Requant::from_scale(input[h].scale as f64 / output[h].scale as f64).unwrap());
-        let q = PoolQ { input, output, requant, rule: RoundingRule::SingleRoundHalfUp };
+        let q = PoolQ::new(input, output, requant, RoundingRule::SingleRoundHalfUp);
         clear(cfg, &mut arena).unwrap();
         let (cn, cells, columns) = (cfg.context_channels, cfg.bev_cells(), cfg.frustum_columns());
         let mut frame = std::vec![0i8; cfg.cameras * 2 * cn * columns];

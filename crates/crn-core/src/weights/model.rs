@@ -735,12 +735,12 @@ fn pool_q(blob: &Blob<'_>, rule: RoundingRule) -> Result<PoolQ> {
         let (m, s) = (rq.get(2 * h).copied().unwrap_or(0), rq.get(2 * h + 1).copied().unwrap_or(0));
         Ok(Requant::new(m, s)?)
     };
-    Ok(PoolQ {
-        input: [blob.qparams(POOL_INPUT[0])?, blob.qparams(POOL_INPUT[1])?],
-        output: [blob.qparams(POOL_OUTPUT[0])?, blob.qparams(POOL_OUTPUT[1])?],
-        requant: [pair(0)?, pair(1)?],
+    Ok(PoolQ::new(
+        [blob.qparams(POOL_INPUT[0])?, blob.qparams(POOL_INPUT[1])?],
+        [blob.qparams(POOL_OUTPUT[0])?, blob.qparams(POOL_OUTPUT[1])?],
+        [pair(0)?, pair(1)?],
         rule,
-    })
+    ))
 }
 
 impl<'a> ModelWeights<'a> {
