@@ -22,9 +22,9 @@
 //! The multiplier's relative error is at most `2^−30` beyond the stored pair's, so `y` is the
 //! correctly rounded `sum · s_in / (s_out · n)` except within `|sum| · 2^−29` of a tie.
 
-use super::{
-    requantize, saturate_i8, QParams, QuantError, QuantThresholds, Requant, RoundingRule, MULTIPLIER_MIN,
-};
+#[cfg(target_arch = "arm")]
+use super::QuantThresholds;
+use super::{requantize, saturate_i8, QParams, QuantError, Requant, RoundingRule, MULTIPLIER_MIN};
 
 /// The pooling parameters of an int8 model (`pool.img.*`, `pool.rad.*`, `pool.requant`).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -37,19 +37,27 @@ pub struct PoolQ {
     pub requant: [Requant; 2],
     /// The blob's rounding rule.
     pub rule: RoundingRule,
-    /// `input`'s quantization as threshold tables (used on 32-bit Arm, where f64 is soft).
+    /// `input`'s quantization as threshold tables (32-bit Arm only, where f64 is soft).
+    #[cfg(target_arch = "arm")]
     tables: [QuantThresholds; 2],
 }
 
 impl PoolQ {
     /// The parameters, with the input quantization's threshold tables built once.
     pub fn new(input: [QParams; 2], output: [QParams; 2], requant: [Requant; 2], rule: RoundingRule) -> Self {
-        PoolQ { input, output, requant, rule, tables: input.map(QuantThresholds::new) }
+        PoolQ {
+            input,
+            output,
+            requant,
+            rule,
+            #[cfg(target_arch = "arm")]
+            tables: input.map(QuantThresholds::new),
+        }
     }
 
     /// `QParams::quantize(x)` with half `h`'s input parameters (the boundary of §14): on
     /// 32-bit Arm by the threshold table (no soft-float f64 division per value), elsewhere
-    /// directly; the same bytes ([`QuantThresholds`]).
+    /// directly; the same bytes ([`super::QuantThresholds`]).
     #[inline]
     pub fn quantize_input(&self, h: usize, x: f32) -> i8 {
         #[cfg(target_arch = "arm")]

@@ -31,9 +31,9 @@ use crate::config::{ModelConfig, MFA_MODALITIES};
 use crate::error::{Error, Result};
 #[cfg(not(target_arch = "aarch64"))]
 use crate::kernels::linear_i8::linear_i8_engine;
+use crate::kernels::linear_i8::LinearI8;
 #[cfg(target_arch = "aarch64")]
-use crate::kernels::linear_i8::linear_i8_folded;
-use crate::kernels::linear_i8::{fold_start, LinearI8};
+use crate::kernels::linear_i8::{fold_start, linear_i8_folded};
 use crate::kernels::{check_len, Activation};
 use crate::plan::BufferId;
 use crate::quant::add::AddI8;
@@ -177,9 +177,9 @@ pub(crate) struct LinQ<'a, const N: usize> {
     l: LayerW<'a>,
     p: LinearI8,
     rq: [Requant; N],
-    /// The zero-point fold `b − z_x·Σw` per output ([`fold_start`]), for
-    /// [`linear_i8_folded`] (AArch64; the layer runs once per query).
-    #[cfg_attr(not(target_arch = "aarch64"), allow(dead_code))]
+    /// The zero-point fold `b − z_x·Σw` per output (`linear_i8::fold_start`), for
+    /// `linear_i8_folded` (AArch64 only; the layer runs once per query).
+    #[cfg(target_arch = "aarch64")]
     start: [i32; N],
 }
 
@@ -200,10 +200,15 @@ impl<'a, const N: usize> LinQ<'a, N> {
         }
         let p =
             LinearI8 { input_zero_point: zx, output_zero_point: l.output_q()?.zero_point, act, rule: q.rule };
-        let mut start = [0i32; N];
-        let out = start.get_mut(..l.out_ch).ok_or(Error::WeightShape)?;
-        fold_start(&p, l.in_ch, q.weight, q.bias, &rq[..l.out_ch], out)?;
-        Ok(LinQ { l: *l, p, rq, start })
+        #[cfg(target_arch = "aarch64")]
+        {
+            let mut start = [0i32; N];
+            let out = start.get_mut(..l.out_ch).ok_or(Error::WeightShape)?;
+            fold_start(&p, l.in_ch, q.weight, q.bias, &rq[..l.out_ch], out)?;
+            Ok(LinQ { l: *l, p, rq, start })
+        }
+        #[cfg(not(target_arch = "aarch64"))]
+        Ok(LinQ { l: *l, p, rq })
     }
 
     /// `y = requant(W·(x − z_x) + b)`: on AArch64 [`linear_i8_folded`] from the folded start
@@ -229,7 +234,7 @@ pub(crate) struct PosLinear<'a> {
     pos: &'a [i32],
     rq: [Requant; MAX_OFFSETS],
     /// The zero-point fold `b − z_x·Σw` per output (wrapping; off the Cortex-M DSP path).
-    #[cfg_attr(all(target_arch = "arm", feature = "dsp"), allow(dead_code))]
+    #[cfg(not(all(target_arch = "arm", feature = "dsp")))]
     fold: [i32; MAX_OFFSETS],
 }
 
@@ -258,15 +263,36 @@ impl<'a> PosLinear<'a> {
         for (r, p) in rq.iter_mut().zip(q.requant.chunks_exact(2)) {
             *r = Requant::new(p[0], p[1])?;
         }
-        #[allow(unused_mut)] // not filled on the Cortex-M DSP path, which does not read it
-        let mut fold = [0i32; MAX_OFFSETS];
         #[cfg(not(all(target_arch = "arm", feature = "dsp")))]
-        for (o, (f, &b)) in fold.iter_mut().zip(q.bias).enumerate() {
-            let w = q.weight.get(o * l.in_ch..(o + 1) * l.in_ch).ok_or(Error::WeightShape)?;
-            let sum_w = w.iter().fold(0i32, |a, &v| a.wrapping_add(v as i32));
-            *f = b.wrapping_sub(zx.wrapping_mul(sum_w));
+        {
+            let mut fold = [0i32; MAX_OFFSETS];
+            for (o, (f, &b)) in fold.iter_mut().zip(q.bias).enumerate() {
+                let w = q.weight.get(o * l.in_ch..(o + 1) * l.in_ch).ok_or(Error::WeightShape)?;
+                let sum_w = w.iter().fold(0i32, |a, &v| a.wrapping_add(v as i32));
+                *f = b.wrapping_sub(zx.wrapping_mul(sum_w));
+            }
+            Ok(PosLinear { l: *l, pos, rq, fold })
         }
-        Ok(PosLinear { l: *l, pos, rq, fold })
+        #[cfg(all(target_arch = "arm", feature = "dsp"))]
+        Ok(PosLinear { l: *l, pos, rq })
+    }
+
+    /// `b − z_x·Σw` of output `o` (wrapping): stored by `new` off the Cortex-M DSP path.
+    #[cfg(not(all(target_arch = "arm", feature = "dsp")))]
+    #[inline(always)]
+    fn fold(&self, o: usize) -> i32 {
+        self.fold.get(o).copied().unwrap_or(0)
+    }
+
+    /// `b − z_x·Σw` of output `o` (wrapping), computed: on the Cortex-M DSP path only when its
+    /// scratch does not fit the input.
+    #[cfg(all(target_arch = "arm", feature = "dsp"))]
+    fn fold(&self, o: usize) -> i32 {
+        let Ok(q) = self.l.int8() else { return 0 };
+        let n = self.l.in_ch;
+        let w = q.weight.get(o * n..(o + 1) * n).unwrap_or(&[]);
+        let sum_w = w.iter().fold(0i32, |a, &v| a.wrapping_add(v as i32));
+        q.bias.get(o).copied().unwrap_or(0).wrapping_sub(q.input.zero_point.wrapping_mul(sum_w))
     }
 
     /// The requantized outputs `f(o, requantize(acc[o]))` for the query at row `i`, column `j`.
@@ -324,7 +350,7 @@ impl<'a> PosLinear<'a> {
                 crate::kernels::dsp::dot4_i8([rowof(o0), rowof(o0 + 1), rowof(o0 + 2), rowof(o0 + 3)], x);
             for (k, &d) in dots.iter().enumerate().take(out - o0) {
                 let o = o0 + k;
-                let acc = self.fold[o].wrapping_add(col[o]).wrapping_add(row[o]).wrapping_add(d);
+                let acc = self.fold(o).wrapping_add(col[o]).wrapping_add(row[o]).wrapping_add(d);
                 f(o, requantize(acc, self.rq[o], q.rule));
             }
             o0 += 4;
