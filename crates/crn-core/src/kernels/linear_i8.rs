@@ -508,6 +508,16 @@ mod tests {
 
     const P30: i32 = 1 << 30;
 
+    /// The layer's numbers from the proptests' draws.
+    fn layer(zx: i32, zy: i32, relu: bool, double: bool) -> LinearI8 {
+        LinearI8 {
+            input_zero_point: zx,
+            output_zero_point: zy,
+            act: if relu { Activation::Relu } else { Activation::None },
+            rule: if double { RoundingRule::DoubleRounding } else { RoundingRule::SingleRoundHalfUp },
+        }
+    }
+
     proptest! {
         /// `linear_i8_folded` on `fold_start`'s values equals the specification byte for byte
         /// (row counts not a multiple of 4, odd inputs, both rules, ReLU, extreme zero points);
@@ -525,12 +535,7 @@ mod tests {
             let rq: Vec<Requant> = (0..n_out)
                 .map(|_| Requant::new(P30 + (next() % (1 << 29)) as i32, 8 + (next() % 10) as i32).unwrap())
                 .collect();
-            let p = LinearI8 {
-                input_zero_point: zx,
-                output_zero_point: zy,
-                act: if relu { Activation::Relu } else { Activation::None },
-                rule: if double { RoundingRule::DoubleRounding } else { RoundingRule::SingleRoundHalfUp },
-            };
+            let p = layer(zx, zy, relu, double);
             let mut want = std::vec![0i8; n_out];
             linear_i8_spec(&p, &x, &w, &bias, &rq, &mut want).unwrap();
             let mut start = std::vec![0i32; n_out];
@@ -689,12 +694,7 @@ mod tests {
                     Requant::new(m, (rng.next() % 40) as i32 - 8).unwrap()
                 })
                 .collect();
-            let p = LinearI8 {
-                input_zero_point: zx,
-                output_zero_point: zy,
-                act: if relu { Activation::Relu } else { Activation::None },
-                rule: if double { RoundingRule::DoubleRounding } else { RoundingRule::SingleRoundHalfUp },
-            };
+            let p = layer(zx, zy, relu, double);
             let mut spec = std::vec![0i8; n_out];
             let mut fast = std::vec![1i8; n_out];
             linear_i8_spec(&p, &x, &w, &bias, &rq, &mut spec).unwrap();
