@@ -4,7 +4,9 @@
 //! stage's error is measured alone; the reference never calls crn-core kernels.
 
 use crn_core::config::{CRN_R18, CRN_R18_ONE_CAMERA, TINY};
+use crn_core::geometry::GeometryRule;
 use crn_core::pipeline::{FrameInputs, Stage, StageRange, TensorName as T};
+use crn_harness::metrics::compare;
 use crn_harness::reference as r;
 use crn_harness::rng::Rng;
 use crn_tests::{assert_close, f64s, Setup};
@@ -111,4 +113,52 @@ fn crn_r18_six_camera_pooling_matches_the_reference_geometry() {
     let hit = geom.count.iter().filter(|&&n| n > 0).count();
     println!("reference: {hit} of {} BEV cells receive frustum columns", geom.count.len());
     assert!(hit > 1000);
+}
+
+/// Frustum columns (n, d, w) whose cell differs between two tables.
+fn columns_moved(a: &r::Geometry, b: &r::Geometry) -> usize {
+    a.cell.iter().zip(&b.cell).filter(|(x, y)| x != y).count()
+}
+
+fn fp16_rule_pooling_matches_the_harness_rule(cfg: &crn_core::config::ModelConfig, seed: u64) -> usize {
+    let s = Setup::new(cfg, seed);
+    let mut rng = Rng::new(seed + 100);
+    let frustum: Vec<f32> = (0..T::RvtFrustum.len(cfg)).map(|_| rng.uniform(-1.0, 2.0) as f32).collect();
+    let radar_ctx: Vec<f32> = (0..T::RadarContext.len(cfg)).map(|_| rng.uniform(-1.0, 2.0) as f32).collect();
+    let inputs = FrameInputs {
+        rvt_frustum: Some(&frustum),
+        radar_context: Some(&radar_ctx),
+        ..FrameInputs::default()
+    };
+    let range = StageRange::new(Stage::Pool, Stage::Pool).unwrap();
+    let (out, _) = s.run_with_rule(&inputs, range, GeometryRule::ReferenceFp16).expect("pool");
+    let exact = r::geometry(cfg, &s.scene.calib).expect("geometry");
+    let fp16 = r::fp16_reference_rule(cfg, &exact);
+    let bev = r::pool(cfg, &fp16, &f64s(&frustum), &f64s(&radar_ctx));
+    let c = assert_close(&format!("{} pool.bev (fp16 rule)", cfg.name), out.get(T::PoolBev), &bev, TOL);
+    assert!(c.max_abs < 1e-5, "a column landed in another cell than the harness fp16 rule puts it: {c}");
+    // The rule matters: against the exact tables the same features pool differently.
+    let moved = columns_moved(&exact, &fp16);
+    let bev_exact = r::pool(cfg, &exact, &f64s(&frustum), &f64s(&radar_ctx));
+    let d = compare(out.get(T::PoolBev), &bev_exact);
+    println!(
+        "{}: {moved} of {} columns in another cell; pool.bev vs the exact rule: {d}",
+        cfg.name,
+        exact.cell.len()
+    );
+    if moved > 0 {
+        assert!(d.max_abs > 1e-3, "the fp16 rule moved {moved} columns but pool.bev equals the exact rule's");
+    }
+    // The default rule is unchanged by the option's existence.
+    let (out_exact, _) = s.run(&inputs, range).expect("pool");
+    assert!(compare(out_exact.get(T::PoolBev), &bev_exact).max_abs < 1e-5);
+    moved
+}
+
+#[test]
+fn reference_fp16_geometry_matches_the_harness_fp16_rule() {
+    // All six nuScenes cameras at CRN-R18 shapes (CRN-SPEC §13: ~110 of 18,480 columns move).
+    let moved = fp16_rule_pooling_matches_the_harness_rule(&CRN_R18, 5);
+    assert!(moved > 20 && moved < 1000, "{moved} columns moved on the nuScenes rig");
+    fp16_rule_pooling_matches_the_harness_rule(&TINY, 6);
 }

@@ -3,6 +3,7 @@
 use std::collections::BTreeMap;
 
 use crn_core::config::ModelConfig;
+use crn_core::geometry::GeometryRule;
 use crn_core::pipeline::{
     Engine, FrameDiagnostics, FrameInputs, ImageInput, Observer, StageRange, TensorData, TensorName,
 };
@@ -68,9 +69,20 @@ impl Setup {
         inputs: &FrameInputs<'_>,
         range: StageRange,
     ) -> crn_core::Result<(Outputs, FrameDiagnostics)> {
+        self.run_with_rule(inputs, range, GeometryRule::Exact)
+    }
+
+    /// [`Setup::run`] with the lookup tables built under `rule`.
+    pub fn run_with_rule(
+        &self,
+        inputs: &FrameInputs<'_>,
+        range: StageRange,
+        rule: GeometryRule,
+    ) -> crn_core::Result<(Outputs, FrameDiagnostics)> {
         let p = plan(&self.cfg);
         let mut arena = AlignedBuf::zeroed(p.arena_bytes);
         let mut engine = Engine::new(&self.cfg, self.blob.as_bytes(), arena.as_bytes_mut())?;
+        engine.set_geometry_rule(rule)?;
         engine.set_calibration(&self.scene.calib)?;
         let mut out = Outputs { cfg: self.cfg, tensors: BTreeMap::new() };
         let diag = engine.run(inputs, range, &mut out)?;

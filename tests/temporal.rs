@@ -91,6 +91,7 @@ fn features(run: &Run, seq: &[SequenceFrame]) -> Vec<rt::FrameFeatures> {
             camera_depth: f64s(c.get(T::CameraDepth)),
             radar_occupancy: f64s(c.get(T::RadarOccupancy)),
             ego_pose: f.ego_pose,
+            camera_poses: None,
         })
         .collect()
 }
@@ -390,4 +391,133 @@ fn int8_streaming_mode_runs_on_the_i8_stack() {
         // past its plan lifetime (fixed).
         assert!(c.cosine > 0.995 && c.rel_l2 > 1e-3, "frame {i}: {c:?}");
     }
+}
+
+// ---- Per-camera capture poses (`FrameInputs::camera_poses`) and the fp16 geometry rule ------
+
+/// Capture poses of sequence frame `k`: camera n fired `dt_n` from the frame's instant
+/// (spread growing with k, so consecutive frames differ), displaced along the heading at
+/// 12 m/s, turned at 0.3 rad/s, and 2 cm sideways per camera index.
+fn capture_poses(f: &SequenceFrame, k: usize, cameras: usize) -> Vec<crn_core::input::EgoPose> {
+    (0..cameras)
+        .map(|n| {
+            let dt = 0.008 * (n as f64 - 2.5) * (1.0 + 0.3 * k as f64);
+            let (s, c) = (0.3 * dt).sin_cos();
+            let offset = [
+                [c, -s, 0.0, 12.0 * dt],
+                [s, c, 0.0, 0.02 * n as f64],
+                [0.0, 0.0, 1.0, 0.0],
+                [0.0, 0.0, 0.0, 1.0],
+            ];
+            crn_harness::reference::geometry::mul4(&f.ego_pose, &offset)
+        })
+        .collect()
+}
+
+/// The engine over the sequence with capture poses (or without) and a geometry rule.
+fn run_captured(
+    cfg: &ModelConfig,
+    blob: &AlignedBuf,
+    seq: &[SequenceFrame],
+    poses: Option<&[Vec<crn_core::input::EgoPose>]>,
+    rule: crn_core::geometry::GeometryRule,
+) -> Vec<Collect> {
+    let mut arena = AlignedBuf::zeroed(plan(cfg).arena_bytes);
+    let mut engine = Engine::new(cfg, blob.as_bytes(), arena.as_bytes_mut()).expect("engine");
+    engine.set_calibration(&seq[0].scene.calib).expect("calibration");
+    engine.set_geometry_rule(rule).expect("rule");
+    let mut out = Vec::new();
+    for (k, f) in seq.iter().enumerate() {
+        let inputs = FrameInputs { camera_poses: poses.map(|p| p[k].as_slice()), ..neck_inputs(f) };
+        let mut c = Collect { cfg: *cfg, tensors: BTreeMap::new() };
+        engine.run(&inputs, StageRange::WITH_TEMPORAL, &mut c).expect("run");
+        out.push(c);
+    }
+    out
+}
+
+#[test]
+fn per_camera_capture_poses_match_the_f64_reference_in_radar_and_temporal_fusion() {
+    use crn_core::geometry::GeometryRule;
+    let cfg = TINY;
+    let (sd, blob) = weights(&cfg, 24);
+    let seq = synthetic_sequence(&cfg, 9, FRAMES);
+    let poses: Vec<_> = seq.iter().enumerate().map(|(k, f)| capture_poses(f, k, cfg.cameras)).collect();
+    let calib = &seq[0].scene.calib;
+    for (rule, fp16) in [(GeometryRule::Exact, false), (GeometryRule::ReferenceFp16, true)] {
+        let run = run_captured(&cfg, &blob, &seq, Some(&poses), rule);
+        let feats: Vec<rt::FrameFeatures> = run
+            .iter()
+            .zip(&seq)
+            .zip(&poses)
+            .map(|((c, f), p)| rt::FrameFeatures {
+                frustum: f64s(c.get(T::RvtFrustum)),
+                radar_context: f64s(c.get(T::RadarContext)),
+                camera_depth: f64s(c.get(T::CameraDepth)),
+                radar_occupancy: f64s(c.get(T::RadarOccupancy)),
+                ego_pose: f.ego_pose,
+                camera_poses: Some(p.clone()),
+            })
+            .collect();
+        for (i, f) in seq.iter().enumerate() {
+            // Radar: every point through global into its camera's capture pose.
+            let rad = crn_harness::reference::radar_with_capture(
+                &cfg,
+                &sd,
+                &f.scene.radar_points,
+                calib,
+                Some((&f.ego_pose, &poses[i])),
+            )
+            .expect("reference radar");
+            assert_close(&format!("radar.context frame {i}"), run[i].get(T::RadarContext), &rad.context, TOL);
+            assert_close(
+                &format!("radar.occupancy frame {i}"),
+                run[i].get(T::RadarOccupancy),
+                &rad.occupancy,
+                TOL,
+            );
+            let reference = rt::temporal_exact_with(&cfg, &sd, calib, &feats, i, fp16).expect("reference");
+            let name = format!("captured temporal.bev frame {i} ({})", rule.name());
+            assert_close(&name, run[i].get(T::TemporalBev), &reference, TOL);
+        }
+        if !fp16 {
+            // The poses matter: one pose per frame gives another radar stream and BEV.
+            let plain = run_captured(&cfg, &blob, &seq, None, rule);
+            let last = FRAMES - 1;
+            let radar = compare(plain[last].get(T::RadarContext), &f64s(run[last].get(T::RadarContext)));
+            let bev = compare(plain[last].get(T::TemporalBev), &f64s(run[last].get(T::TemporalBev)));
+            println!("one pose per frame vs capture poses, frame {last}: radar.context {radar}; temporal.bev {bev}");
+            assert!(radar.rel_l2 > 1e-3 && bev.rel_l2 > 1e-3, "capture poses ignored: {radar} / {bev}");
+        }
+    }
+}
+
+#[test]
+fn bad_capture_poses_are_typed_errors() {
+    use crn_core::error::InputName;
+    let cfg = TINY;
+    let (_, blob) = weights(&cfg, 25);
+    let seq = synthetic_sequence(&cfg, 10, 1);
+    let mut arena = AlignedBuf::zeroed(plan(&cfg).arena_bytes);
+    let mut engine = Engine::new(&cfg, blob.as_bytes(), arena.as_bytes_mut()).unwrap();
+    engine.set_calibration(&seq[0].scene.calib).unwrap();
+    let good = capture_poses(&seq[0], 0, cfg.cameras);
+    let mut run = |inputs: &FrameInputs<'_>| {
+        let mut c = Collect { cfg, tensors: BTreeMap::new() };
+        engine.run(inputs, StageRange::WITH_TEMPORAL, &mut c).err()
+    };
+    let base = neck_inputs(&seq[0]);
+    let unposed = FrameInputs { ego_pose: None, camera_poses: Some(&good), ..base };
+    assert_eq!(run(&unposed), Some(Error::MissingInput(InputName::EgoPose)));
+    assert_eq!(
+        run(&FrameInputs { camera_poses: Some(&good[..5]), ..base }),
+        Some(Error::ShapeMismatch { expected: 6, got: 5 })
+    );
+    let mut nan = good.clone();
+    nan[3][0][3] = f64::NAN;
+    assert_eq!(run(&FrameInputs { camera_poses: Some(&nan), ..base }), Some(Error::EgoPoseInvalid));
+    let mut singular = good.clone();
+    singular[1][0] = [0.0; 4];
+    assert_eq!(run(&FrameInputs { camera_poses: Some(&singular), ..base }), Some(Error::EgoPoseInvalid));
+    assert_eq!(run(&FrameInputs { camera_poses: Some(&good), ..base }), None);
 }

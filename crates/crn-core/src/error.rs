@@ -97,6 +97,8 @@ pub enum InputName {
     CameraNeck,
     /// A stage tensor supplied instead of running the stage that produces it.
     Tensor(crate::pipeline::TensorName),
+    /// `ego.pose` (needed when per-camera capture poses are given).
+    EgoPose,
 }
 
 impl InputName {
@@ -106,6 +108,7 @@ impl InputName {
             InputName::RadarPoints => "radar.points",
             InputName::CameraNeck => "camera.neck",
             InputName::Tensor(t) => t.name(),
+            InputName::EgoPose => "ego.pose",
         }
     }
 }

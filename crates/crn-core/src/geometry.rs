@@ -238,6 +238,63 @@ fn truncated_index(f: f64, n: usize) -> Option<usize> {
     }
 }
 
+/// How the frustum points are rounded before the validity mask V and the BEV cells are taken
+/// from them (docs/front-half-rules.md, "Geometry rule").
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum GeometryRule {
+    /// The points in f64 and the cell index `trunc((x − bev_min)/cell)` in f64 (the default).
+    #[default]
+    Exact,
+    /// The reference implementation's rule (CRN-SPEC §13), which a network trained with the
+    /// reference code saw: every ego-frame point rounded to f16 (via f32, as PyTorch's
+    /// `.half()` of a double tensor rounds), V from the rounded z, and the cell index in f32:
+    /// `trunc(f32(f32(x₁₆) − o) / f32(cell))` with `o = f32(f32(bev_min + cell/2) − f32(cell)/2)`
+    /// (the reference's `voxel_coord − voxel_size/2`).
+    ReferenceFp16,
+}
+
+impl GeometryRule {
+    /// The name used on the command line (`exact`, `reference-fp16`).
+    pub const fn name(self) -> &'static str {
+        match self {
+            GeometryRule::Exact => "exact",
+            GeometryRule::ReferenceFp16 => "reference-fp16",
+        }
+    }
+
+    /// The rule of a command-line name.
+    pub fn from_name(name: &str) -> Option<Self> {
+        match name {
+            "exact" => Some(GeometryRule::Exact),
+            "reference-fp16" => Some(GeometryRule::ReferenceFp16),
+            _ => None,
+        }
+    }
+
+    /// The point the rule uses: unchanged, or each coordinate rounded to f16 (through f32).
+    pub fn round(self, p: [f64; 3]) -> [f64; 3] {
+        match self {
+            GeometryRule::Exact => p,
+            GeometryRule::ReferenceFp16 => p.map(|v| half::f16::from_f32(v as f32).to_f64()),
+        }
+    }
+
+    /// BEV cell `(iy, ix)` of a point already [`GeometryRule::round`]ed.
+    pub fn cell(self, cfg: &ModelConfig, x: f64, y: f64) -> Option<(usize, usize)> {
+        match self {
+            GeometryRule::Exact => bev_cell(cfg, x, y),
+            GeometryRule::ReferenceFp16 => {
+                let size = cfg.bev_cell_m;
+                let centre = (cfg.bev_min_m as f64 + size as f64 / 2.0) as f32;
+                let origin = centre - size / 2.0;
+                let ix = truncated_index(((x as f32 - origin) / size) as f64, cfg.bev_x)?;
+                let iy = truncated_index(((y as f32 - origin) / size) as f64, cfg.bev_y)?;
+                Some((iy, ix))
+            }
+        }
+    }
+}
+
 /// Bit `index` of a packed mask (bit `i` is bit `i % 32` of word `i / 32`); false when the
 /// index lies beyond the mask.
 #[inline]
@@ -280,6 +337,16 @@ pub struct LutStats {
 /// [`Error::ShapeMismatch`] when `calib.len() != cfg.cameras`,
 /// [`Error::CalibrationNonFinite`] / [`Error::CalibrationSingular`] naming the camera.
 pub fn build_luts(cfg: &ModelConfig, calib: &[CameraCalib], arena: &mut Arena) -> Result<LutStats> {
+    build_luts_with(cfg, calib, GeometryRule::Exact, arena)
+}
+
+/// [`build_luts`] under a [`GeometryRule`].
+pub fn build_luts_with(
+    cfg: &ModelConfig,
+    calib: &[CameraCalib],
+    rule: GeometryRule,
+    arena: &mut Arena,
+) -> Result<LutStats> {
     cfg.check()?;
     check_len(cfg.cameras, calib.len())?;
     let mut geometry = [None; MAX_CAMERAS];
@@ -325,7 +392,7 @@ pub fn build_luts(cfg: &ModelConfig, calib: &[CameraCalib], arena: &mut Arena) -
             for h in 0..hn {
                 let v = frustum_v(cfg, h);
                 for w in 0..wn {
-                    let p = g.point(frustum_u(cfg, w), v, depth);
+                    let p = rule.round(g.point(frustum_u(cfg, w), v, depth));
                     if z_inside(cfg, p[2]) {
                         set_bit(cam_v, (d * hn + h) * wn + w);
                         set_bit(cam_a, h * wn + w);
@@ -333,7 +400,7 @@ pub fn build_luts(cfg: &ModelConfig, calib: &[CameraCalib], arena: &mut Arena) -
                     }
                     if h == 0 {
                         let slot = cam_cells.get_mut(d * wn + w);
-                        match (bev_cell(cfg, p[0], p[1]), slot) {
+                        match (rule.cell(cfg, p[0], p[1]), slot) {
                             (Some((iy, ix)), Some(slot)) => {
                                 let index = iy * cfg.bev_x + ix;
                                 *slot = index as i32;
@@ -363,27 +430,33 @@ pub fn build_luts(cfg: &ModelConfig, calib: &[CameraCalib], arena: &mut Arena) -
 }
 
 /// Temporal fusion (CRN-SPEC §6): the pooling table of a past frame, whose cameras are placed
-/// in the *current* ego frame by `past_to_now` (= global→ego_now · ego_past→global, f64).
+/// in the *current* ego frame by `past_to_now[n]` (f64, one per camera): global→ego_now ·
+/// ego_past→global for a frame with one ego pose, or, with per-camera capture poses, camera
+/// n's key capture pose inverted times its past capture pose (the reference's per-camera
+/// sensor2keyego, CRN-SPEC §4).
 ///
 /// For camera n the frustum geometry is that of [`build_luts`] with `cam_to_ego` replaced by
-/// `past_to_now · cam_to_ego` (the reference's sensor2keyego, multiplied in that order, then
-/// times K₄⁻¹); only the h = 0 point of each column is used (the cell), exactly as for the
-/// current frame. Writes `cells` (`[n][d][w]`, −1 outside), `count` and `recip`
+/// `past_to_now[n] · cam_to_ego` (multiplied in that order, then times K₄⁻¹); only the h = 0
+/// point of each column is used (the cell), exactly as for the current frame, under the same
+/// [`GeometryRule`]. Writes `cells` (`[n][d][w]`, −1 outside), `count` and `recip`
 /// (`1 / max(count, 1)`, one f32 division) and returns the statistics (`valid_points` is not
 /// computed: the masks of a past frame are not rebuilt, see docs/temporal.md).
 ///
-/// Errors as [`build_luts`], plus [`Error::EgoPoseInvalid`] when the transform is not finite.
+/// Errors as [`build_luts`] (also when `past_to_now` does not hold one matrix per camera),
+/// plus [`Error::EgoPoseInvalid`] when a transform is not finite.
 pub fn build_past_cells(
     cfg: &ModelConfig,
     calib: &[CameraCalib],
-    past_to_now: &[[f64; 4]; 4],
+    past_to_now: &[[[f64; 4]; 4]],
+    rule: GeometryRule,
     cells: &mut [i32],
     count: &mut [u32],
     recip: &mut [f32],
 ) -> Result<LutStats> {
     cfg.check()?;
     check_len(cfg.cameras, calib.len())?;
-    if !past_to_now.iter().flatten().all(|v| v.is_finite()) {
+    check_len(cfg.cameras, past_to_now.len())?;
+    if !past_to_now.iter().flatten().flatten().all(|v| v.is_finite()) {
         return Err(Error::EgoPoseInvalid);
     }
     let (dn, wn) = (cfg.depth_bins, cfg.feat_w());
@@ -391,11 +464,11 @@ pub fn build_past_cells(
     check_len(cfg.bev_cells(), count.len())?;
     check_len(cfg.bev_cells(), recip.len())?;
     let mut geometry = [None; MAX_CAMERAS];
-    for (cam, (slot, c)) in geometry.iter_mut().zip(calib).enumerate() {
+    for (cam, ((slot, c), rel)) in geometry.iter_mut().zip(calib).zip(past_to_now).enumerate() {
         let mut g = FrustumGeometry::new(c, cam)?;
         let singular = Error::CalibrationSingular { camera: cam as u8 };
         let k_inv = invert4(&pad_intrinsics(&c.intrinsics)).ok_or(singular)?;
-        let cam_to_now = mul4(past_to_now, &widen4(&c.cam_to_ego));
+        let cam_to_now = mul4(rel, &widen4(&c.cam_to_ego));
         g.cam_ray_to_ego = mul4(&cam_to_now, &k_inv);
         if !g.cam_ray_to_ego.iter().flatten().all(|v| v.is_finite()) {
             return Err(Error::EgoPoseInvalid);
@@ -412,8 +485,8 @@ pub fn build_past_cells(
         for (d, row) in cam_cells.chunks_exact_mut(wn).enumerate() {
             let depth = depth_bin(cfg, d);
             for (w, slot) in row.iter_mut().enumerate() {
-                let p = g.point(frustum_u(cfg, w), v0, depth);
-                match bev_cell(cfg, p[0], p[1]) {
+                let p = rule.round(g.point(frustum_u(cfg, w), v0, depth));
+                match rule.cell(cfg, p[0], p[1]) {
                     Some((iy, ix)) => {
                         let index = iy * cfg.bev_x + ix;
                         *slot = index as i32;

@@ -23,7 +23,7 @@
 use crate::arena::Arena;
 use crate::config::{ModelConfig, MAX_CAMERAS};
 use crate::error::{Error, InputName, Result};
-use crate::geometry::{self, CameraProjection, LutStats};
+use crate::geometry::{self, CameraProjection, GeometryRule, LutStats};
 use crate::input::{CameraCalib, EgoPose, RadarPoint, IDENTITY_POSE};
 use crate::plan::{plan_for, BufferId};
 use crate::stages::decode::{DecodeDiag, Detection, DetectionList};
@@ -409,6 +409,15 @@ pub struct FrameInputs<'i> {
     /// Ego pose of this frame (ego → global). `None`: the frame starts a sequence with the
     /// identity pose (single-frame use).
     pub ego_pose: Option<EgoPose>,
+    /// Per-camera capture poses (ego → global at the instant each camera fired, camera order;
+    /// `ego.pose_cam`), for cameras that do not fire together (nuScenes: up to ~40 ms apart).
+    /// Used as the reference uses them (CRN-SPEC §2, §4): the radar points (in this frame's ego
+    /// frame, [`FrameInputs::ego_pose`], which is then required) are projected into camera n
+    /// through its own capture pose, and in exact temporal fusion camera n of a past frame is
+    /// placed by `capture_now[n]⁻¹ · capture_past[n]`. The current frame's frustum stays in its
+    /// cameras' own capture frames (`cam_to_ego`), as the reference's key frame. A frame without
+    /// them has every camera at its ego pose (what happens without this field).
+    pub camera_poses: Option<&'i [EgoPose]>,
     /// This frame starts a new sequence (past frames are forgotten).
     pub new_sequence: bool,
 }
@@ -666,6 +675,9 @@ struct Sequence {
     reset: bool,
     /// Pose (ego → global) and its inverse of sequence frame j at `j % exact_slots`.
     poses: [(EgoPose, EgoPose); MAX_TEMPORAL_SLOTS],
+    /// Per-camera capture poses of sequence frame j at `j % exact_slots` (the frame pose for
+    /// every camera when the frame came without [`FrameInputs::camera_poses`]).
+    camera_poses: [[EgoPose; MAX_CAMERAS]; MAX_TEMPORAL_SLOTS],
     /// The last run stacked MFA outputs (`mfa.out` then lives in stack entry 0).
     stacked: bool,
 }
@@ -676,6 +688,7 @@ impl Sequence {
             next: 0,
             reset: true,
             poses: [(IDENTITY_POSE, IDENTITY_POSE); MAX_TEMPORAL_SLOTS],
+            camera_poses: [[IDENTITY_POSE; MAX_CAMERAS]; MAX_TEMPORAL_SLOTS],
             stacked: false,
         }
     }
@@ -689,6 +702,8 @@ pub struct Engine<'w, 'a> {
     projections: heapless::Vec<CameraProjection, MAX_CAMERAS>,
     calib: heapless::Vec<CameraCalib, MAX_CAMERAS>,
     lut: Option<LutStats>,
+    /// How the lookup tables round the frustum points.
+    geometry_rule: GeometryRule,
     /// Detections of the last run that decoded (None: no decode since the last run began).
     detections: Option<usize>,
     seq: Sequence,
@@ -716,6 +731,7 @@ impl<'w, 'a> Engine<'w, 'a> {
             projections: heapless::Vec::new(),
             calib: heapless::Vec::new(),
             lut: None,
+            geometry_rule: GeometryRule::Exact,
             detections: None,
             seq: Sequence::new(),
         })
@@ -741,7 +757,7 @@ impl<'w, 'a> Engine<'w, 'a> {
             let p = CameraProjection::new(c, n)?;
             projections.push(p).map_err(|_| Error::ShapeMismatch { expected: MAX_CAMERAS, got: n })?;
         }
-        let stats = geometry::build_luts(&self.cfg, calib, &mut self.arena)?;
+        let stats = geometry::build_luts_with(&self.cfg, calib, self.geometry_rule, &mut self.arena)?;
         self.projections = projections;
         for c in calib {
             self.calib
@@ -750,6 +766,24 @@ impl<'w, 'a> Engine<'w, 'a> {
         }
         self.lut = Some(stats);
         Ok(stats)
+    }
+
+    /// Selects the [`GeometryRule`] of the lookup tables (default [`GeometryRule::Exact`]);
+    /// [`GeometryRule::ReferenceFp16`] runs a network trained with the reference code on the
+    /// tables it saw. Rebuilds the tables of a calibration already set (and so starts a new
+    /// sequence); errors as [`Engine::set_calibration`].
+    pub fn set_geometry_rule(&mut self, rule: GeometryRule) -> Result<()> {
+        self.geometry_rule = rule;
+        if self.lut.is_some() {
+            let calib = self.calib.clone();
+            self.set_calibration(&calib)?;
+        }
+        Ok(())
+    }
+
+    /// The [`GeometryRule`] in use.
+    pub fn geometry_rule(&self) -> GeometryRule {
+        self.geometry_rule
     }
 
     /// The next frame starts a new sequence: its past frames are all the frame itself.
@@ -806,6 +840,24 @@ impl<'w, 'a> Engine<'w, 'a> {
         let pose = inputs.ego_pose.unwrap_or(IDENTITY_POSE);
         let pose_inv = if temporal_on { temporal::check_pose(&pose)? } else { IDENTITY_POSE };
         let starts = inputs.ego_pose.is_none() || inputs.new_sequence || self.seq.reset;
+        // Per-camera capture poses (validated, with their inverses), else the frame pose.
+        let mut capture = [(pose, IDENTITY_POSE); MAX_CAMERAS];
+        if let Some(cams) = inputs.camera_poses {
+            if inputs.ego_pose.is_none() {
+                return Err(Error::MissingInput(InputName::EgoPose));
+            }
+            temporal::check_pose(&pose)?;
+            if cams.len() != cfg.cameras {
+                return Err(Error::ShapeMismatch { expected: cfg.cameras, got: cams.len() });
+            }
+            for (slot, p) in capture.iter_mut().zip(cams) {
+                *slot = (*p, temporal::check_pose(p)?);
+            }
+        } else if temporal_on {
+            for slot in capture.iter_mut() {
+                slot.1 = pose_inv;
+            }
+        }
         let frame = if starts { 0 } else { self.seq.next };
         let exact_slots = cfg.temporal.exact_slots();
         let needs_lut = range.runs(Stage::Radar) || range.runs(Stage::Rvt) || range.runs(Stage::Pool);
@@ -869,10 +921,15 @@ impl<'w, 'a> Engine<'w, 'a> {
             // Radar stream.
             if range.runs(Stage::Radar) {
                 let points = inputs.radar_points.unwrap_or(&[]);
-                let proj = self.projections.get(n).ok_or(Error::LutMissing)?;
+                let mut proj = *self.projections.get(n).ok_or(Error::LutMissing)?;
+                if inputs.camera_poses.is_some() {
+                    // ego → camera = (camera → ego)⁻¹ · capture⁻¹ · ego pose of the points.
+                    let frame_to_capture = geometry::mul4(&capture[n].1, &pose);
+                    proj.ego_to_cam = geometry::mul4(&proj.ego_to_cam, &frame_to_capture);
+                }
                 let d = &mut diag.radar_per_camera[n];
                 obs.stage_begin(Stage::Radar, Some(n));
-                radar::run(&cfg, &self.weights, proj, points, n == 0, &mut self.arena, d, obs)?;
+                radar::run(&cfg, &self.weights, &proj, points, n == 0, &mut self.arena, d, obs)?;
                 obs.stage_end(Stage::Radar, Some(n));
                 self.observe(obs, Stage::Radar, n)?;
             } else {
@@ -960,9 +1017,12 @@ impl<'w, 'a> Engine<'w, 'a> {
         }
         if temporal_on {
             obs.stage_begin(Stage::Temporal, None);
-            diag.temporal = self.temporal(frame, &pose, &pose_inv, obs)?;
+            diag.temporal = self.temporal(frame, &pose, &capture, obs)?;
             obs.stage_end(Stage::Temporal, None);
             self.seq.poses[frame % exact_slots] = (pose, pose_inv);
+            for (slot, c) in self.seq.camera_poses[frame % exact_slots].iter_mut().zip(&capture) {
+                *slot = c.0;
+            }
             self.seq.next = frame + 1;
             self.seq.reset = false;
             self.seq.stacked = true;
@@ -1121,7 +1181,7 @@ impl<'w, 'a> Engine<'w, 'a> {
         &mut self,
         frame: usize,
         pose: &EgoPose,
-        pose_inv: &EgoPose,
+        capture: &[(EgoPose, EgoPose); MAX_CAMERAS],
         obs: &mut dyn Observer,
     ) -> Result<TemporalDiag> {
         let cfg = self.cfg;
@@ -1139,11 +1199,20 @@ impl<'w, 'a> Engine<'w, 'a> {
                 temporal::copy_stack(&cfg, prev, k, &mut self.arena)?;
                 continue;
             }
-            let (past_pose, past_inv) = self.seq.poses[j % t.exact_slots()];
+            let past_inv = self.seq.poses[j % t.exact_slots()].1;
             match t.mode {
                 TemporalMode::Exact => {
-                    let rel = temporal::past_to_now(pose_inv, &past_pose);
-                    temporal::build_past_lut(&cfg, &self.calib, &rel, &mut self.arena)?;
+                    // Camera n of the past frame into camera n's current capture frame.
+                    let past_cams = &self.seq.camera_poses[j % t.exact_slots()];
+                    let mut rel = [IDENTITY_POSE; MAX_CAMERAS];
+                    for ((r, now), past) in rel.iter_mut().zip(capture).zip(past_cams) {
+                        *r = temporal::past_to_now(&now.1, past);
+                    }
+                    let rel = rel
+                        .get(..cfg.cameras)
+                        .ok_or(Error::ShapeMismatch { expected: MAX_CAMERAS, got: cfg.cameras })?;
+                    let rule = self.geometry_rule;
+                    temporal::build_past_lut(&cfg, &self.calib, rel, rule, &mut self.arena)?;
                     let pool_q = self.weights.pool_q();
                     temporal::pool_past(&cfg, pool_q, j % t.exact_slots(), &mut self.arena)?;
                     if pool_q.is_none() {

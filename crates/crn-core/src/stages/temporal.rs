@@ -292,7 +292,8 @@ pub fn store_features(
 pub fn build_past_lut(
     cfg: &ModelConfig,
     calib: &[CameraCalib],
-    past_to_now: &EgoPose,
+    past_to_now: &[EgoPose],
+    rule: geometry::GeometryRule,
     arena: &mut Arena,
 ) -> Result<geometry::LutStats> {
     let [cell_b, count_b, recip_b] =
@@ -300,7 +301,7 @@ pub fn build_past_lut(
     let cells: &mut [i32] = cast_mut(cell_b)?;
     let count: &mut [u32] = cast_mut(count_b)?;
     let recip: &mut [f32] = cast_mut(recip_b)?;
-    geometry::build_past_cells(cfg, calib, past_to_now, cells, count, recip)
+    geometry::build_past_cells(cfg, calib, past_to_now, rule, cells, count, recip)
 }
 
 /// [`Step::TemporalPool`](crate::plan::Step::TemporalPool): pools ring frame `slot` through the

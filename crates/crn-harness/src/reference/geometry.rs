@@ -212,6 +212,56 @@ pub fn geometry(cfg: &ModelConfig, calib: &[CameraCalib]) -> Result<Geometry, St
     Ok(g)
 }
 
+/// The reference implementation's rounding of the frustum geometry (CRN-SPEC §13), written
+/// out on its own from the f64 tables `g` (of [`geometry`] or a past frame's
+/// `temporal::geometry_with_extrinsics`): each ego-frame point is cast to half precision the
+/// way PyTorch casts a double tensor (`.half()`: double → float → half, round to nearest
+/// even), the validity mask is `z_min < z₁₆ < z_max`, and the cell is the reference's voxel
+/// index in float32: `voxel_coord = float32(min + size/2)`, `voxel_size = float32(size)`,
+/// `((x₁₆ − (voxel_coord − voxel_size/2)) / voxel_size).int()` (toward zero), dropped
+/// outside [0, X) × [0, Y).
+pub fn fp16_reference_rule(cfg: &ModelConfig, g: &Geometry) -> Geometry {
+    let (n_cam, d_n, h_n, w_n) = (cfg.cameras, cfg.depth_bins, cfg.feat_h(), cfg.feat_w());
+    let half = |v: f64| -> f64 { f64::from(half::f16::from_f32(v as f32)) };
+    let size = cfg.bev_cell_m;
+    let voxel_coord = (f64::from(cfg.bev_min_m) + f64::from(size) / 2.0) as f32;
+    let lower = voxel_coord - size / 2.0;
+    let index = |v: f64, n: usize| -> Option<usize> {
+        let i = ((v as f32 - lower) / size) as i64; // `.int()`: toward zero
+        (i >= 0 && (i as usize) < n).then_some(i as usize)
+    };
+    let (z_min, z_max) = (f64::from(cfg.z_min_m), f64::from(cfg.z_max_m));
+    let mut out = Geometry {
+        cell: vec![-1; n_cam * d_n * w_n],
+        v_mask: vec![false; g.v_mask.len()],
+        a_mask: vec![false; g.a_mask.len()],
+        count: vec![0; cfg.bev_cells()],
+        points: g.points.iter().map(|p| p.map(half)).collect(),
+    };
+    for n in 0..n_cam {
+        for d in 0..d_n {
+            for h in 0..h_n {
+                for w in 0..w_n {
+                    let i = ((n * d_n + d) * h_n + h) * w_n + w;
+                    let p = out.points[i];
+                    if z_min < p[2] && p[2] < z_max {
+                        out.v_mask[i] = true;
+                        out.a_mask[(n * h_n + h) * w_n + w] = true;
+                    }
+                    if h == 0 {
+                        if let (Some(ix), Some(iy)) = (index(p[0], cfg.bev_x), index(p[1], cfg.bev_y)) {
+                            let c = iy * cfg.bev_x + ix;
+                            out.cell[(n * d_n + d) * w_n + w] = c as i64;
+                            out.count[c] += 1;
+                        }
+                    }
+                }
+            }
+        }
+    }
+    out
+}
+
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;

@@ -23,12 +23,12 @@ pub mod rvt;
 pub mod temporal;
 
 pub use camera::{camera, CameraOut};
-pub use geometry::{geometry, Geometry};
+pub use geometry::{fp16_reference_rule, geometry, Geometry};
 pub use image::image_neck;
 pub use mfa::{confidence_map, mfa_dense, mfa_queries, mfa_queries_rewrite, mfa_sparse, top_k, MfaDims};
 pub use nn::{batch_norm, conv2d, conv_transpose2d, linear, relu, sigmoid, softmax_channels};
 pub use pool::pool;
-pub use radar::{radar, radar_from_canvas, RadarCounts, RadarOut};
+pub use radar::{radar, radar_from_canvas, radar_with_capture, RadarCounts, RadarOut};
 pub use rvt::rvt;
 
 use crate::tensor::TensorMap;

@@ -7,7 +7,7 @@
 
 use std::collections::HashMap;
 
-use super::geometry::{apply4, calib_f64};
+use super::geometry::{apply4, calib_f64, invert4, mul4, Mat4};
 use super::nn::{conv2d, conv_transpose2d, relu, sigmoid};
 use super::{check_len, Bn, Weights, BN_EPS_HEAD, BN_EPS_NECK};
 use crate::tensor::TensorMap;
@@ -199,7 +199,30 @@ pub fn radar(
     points: &[RadarPoint],
     calib: &[CameraCalib],
 ) -> Result<RadarOut, String> {
-    let mats = calib_f64(cfg, calib)?;
+    radar_with_capture(cfg, w, points, calib, None)
+}
+
+/// [`radar`] for cameras that fired at their own instants (CRN-SPEC §2: each point goes to
+/// global and from there into the camera's ego pose): `capture = Some((frame_pose, poses))`
+/// with the ego pose of the frame the points are in and each camera's capture pose (ego →
+/// global); camera n then sees a point `X` at `cam_to_ego⁻¹ · poses[n]⁻¹ · frame_pose · X`.
+pub fn radar_with_capture(
+    cfg: &ModelConfig,
+    w: &TensorMap,
+    points: &[RadarPoint],
+    calib: &[CameraCalib],
+    capture: Option<(&Mat4, &[Mat4])>,
+) -> Result<RadarOut, String> {
+    let mut mats = calib_f64(cfg, calib)?;
+    if let Some((frame_pose, poses)) = capture {
+        if poses.len() != mats.len() {
+            return Err(format!("{} capture poses for {} cameras", poses.len(), mats.len()));
+        }
+        for (m, p) in mats.iter_mut().zip(poses) {
+            let global_to_capture = invert4(p).ok_or("capture pose singular")?;
+            m.ego_to_cam = mul4(&m.ego_to_cam, &mul4(&global_to_capture, frame_pose));
+        }
+    }
     let n_cam = cfg.cameras;
     let pfn = Pfn::load(cfg, &Weights(w))?;
     let p1 = cfg.pfn_channels[1];

@@ -35,6 +35,16 @@ pub struct FrameFeatures {
     pub radar_occupancy: Vec<f64>,
     /// Ego → global.
     pub ego_pose: Mat4,
+    /// Per-camera capture poses (ego → global when each camera fired); `None`: every camera
+    /// at `ego_pose`.
+    pub camera_poses: Option<Vec<Mat4>>,
+}
+
+impl FrameFeatures {
+    /// Capture pose of camera `n` (the ego pose when the frame has no per-camera poses).
+    pub fn camera_pose(&self, n: usize) -> Mat4 {
+        self.camera_poses.as_ref().and_then(|p| p.get(n).copied()).unwrap_or(self.ego_pose)
+    }
 }
 
 /// The sequence frames stacked at key frame `i`: `[max(i − stride·k, 0)]`, k = 0..S.
@@ -126,31 +136,31 @@ pub fn geometry_with_extrinsics(
 }
 
 /// Frame `past`'s geometry in key frame `key`'s ego frame (the key frame itself: its own
-/// calibrated geometry).
+/// calibrated geometry). Camera n of the past frame is placed by
+/// `key_capture[n]⁻¹ · past_capture[n] · cam_to_ego` (the reference's sensor2keyego with each
+/// camera's own ego poses; with one pose per frame, `key_pose⁻¹ · past_pose · cam_to_ego`).
 pub fn geometry_in_key_ego(
     cfg: &ModelConfig,
     calib: &[CameraCalib],
-    key_pose: &Mat4,
-    past_pose: &Mat4,
+    key: &FrameFeatures,
+    past: &FrameFeatures,
     same_frame: bool,
 ) -> Result<Geometry, String> {
     if same_frame {
         return geometry(cfg, calib);
     }
-    let global_to_key = invert4(key_pose).ok_or("key pose singular")?;
-    let past_to_key = mul4(&global_to_key, past_pose);
-    let mats: Vec<Mat4> = calib
-        .iter()
-        .map(|c| {
-            let mut m = [[0.0; 4]; 4];
-            for r in 0..4 {
-                for q in 0..4 {
-                    m[r][q] = c.cam_to_ego[r][q] as f64;
-                }
+    let mut mats = Vec::with_capacity(calib.len());
+    for (n, c) in calib.iter().enumerate() {
+        let global_to_key = invert4(&key.camera_pose(n)).ok_or("key pose singular")?;
+        let past_to_key = mul4(&global_to_key, &past.camera_pose(n));
+        let mut m = [[0.0; 4]; 4];
+        for r in 0..4 {
+            for q in 0..4 {
+                m[r][q] = c.cam_to_ego[r][q] as f64;
             }
-            mul4(&past_to_key, &m)
-        })
-        .collect();
+        }
+        mats.push(mul4(&past_to_key, &m));
+    }
     geometry_with_extrinsics(cfg, calib, &mats)
 }
 
@@ -194,11 +204,27 @@ pub fn temporal_exact(
     frames: &[FrameFeatures],
     i: usize,
 ) -> Result<Vec<f64>, String> {
+    temporal_exact_with(cfg, w, calib, frames, i, false)
+}
+
+/// [`temporal_exact`], with every frame's geometry under the reference's fp16 rounding
+/// ([`super::geometry::fp16_reference_rule`]) when `fp16` is set.
+pub fn temporal_exact_with(
+    cfg: &ModelConfig,
+    w: &TensorMap,
+    calib: &[CameraCalib],
+    frames: &[FrameFeatures],
+    i: usize,
+    fp16: bool,
+) -> Result<Vec<f64>, String> {
     let key = frames.get(i).ok_or("key frame out of range")?;
     let mut stack = Vec::new();
     for j in stacked_frames(cfg, i) {
         let past = &frames[j];
-        let geom = geometry_in_key_ego(cfg, calib, &key.ego_pose, &past.ego_pose, j == i)?;
+        let mut geom = geometry_in_key_ego(cfg, calib, key, past, j == i)?;
+        if fp16 {
+            geom = super::geometry::fp16_reference_rule(cfg, &geom);
+        }
         stack.extend(frame_mfa(cfg, w, &geom, past)?);
     }
     reduce_conv(cfg, w, &stack)
