@@ -172,6 +172,17 @@ struct RunArgs {
     /// ablation, or a radar failure. Default `on`.
     #[arg(long, default_value = "on")]
     radar: String,
+    /// Lookup-table geometry: `exact` (f64, the default) or `reference-fp16` (the reference
+    /// code's fp16 rounding of the frustum points, CRN-SPEC §13: what a network trained with
+    /// the reference code saw; docs/front-half-rules.md).
+    #[arg(long, default_value = "exact")]
+    geometry: String,
+    /// `on`: use the inputs' per-camera capture poses (`ego.pose_cam`, N×4×4, ego → global
+    /// when each camera fired) in the radar projection and exact temporal fusion, as the
+    /// reference does (a frame without them keeps one pose for all cameras). Default `off`:
+    /// one pose per frame (`ego.pose`), as the shipped `tiny` weights were trained.
+    #[arg(long, default_value = "off")]
+    camera_poses: String,
     /// Write every stage output (and the inputs the run read) to this safetensors file; a
     /// sequence writes one file per frame, `<stem>-<frame>.<ext>`.
     #[arg(long)]
@@ -558,6 +569,8 @@ fn crc32_f32(data: &[f32]) -> u32 {
 
 /// Name of the ego pose tensor of an input file, (4, 4) f32, ego → global.
 const EGO_POSE: &str = "ego.pose";
+/// Per-camera capture poses (ego → global when each camera fired), N×4×4.
+const EGO_POSE_CAM: &str = "ego.pose_cam";
 
 /// One frame to run: an input file (read when its turn comes) or a frame of the built-in
 /// sequence.
@@ -648,6 +661,26 @@ fn normalised_images(cfg: &ModelConfig, map: &TensorMap) -> Res<Option<Vec<f32>>
     crn_world::dataset::camera_image(cfg, &px).map(Some).map_err(|e| e.to_string())
 }
 
+/// The per-camera capture poses of an input file (`ego.pose_cam`, N×4×4), if it has them.
+fn camera_poses(cfg: &ModelConfig, map: &TensorMap) -> Res<Option<Vec<crn_core::input::EgoPose>>> {
+    let Some(t) = map.get(EGO_POSE_CAM) else { return Ok(None) };
+    if t.shape != [cfg.cameras, 4, 4] {
+        return Err(format!("input {EGO_POSE_CAM}: shape {:?}, expected [{}, 4, 4]", t.shape, cfg.cameras));
+    }
+    let poses = t
+        .data
+        .chunks_exact(16)
+        .map(|c| {
+            let mut m = [[0.0f64; 4]; 4];
+            for (i, v) in c.iter().enumerate() {
+                m[i / 4][i % 4] = f64::from(*v);
+            }
+            m
+        })
+        .collect();
+    Ok(Some(poses))
+}
+
 /// The ego pose of an input file, if it has one.
 fn ego_pose(map: &TensorMap) -> Res<Option<crn_core::input::EgoPose>> {
     let Some(t) = map.get(EGO_POSE) else { return Ok(None) };
@@ -695,6 +728,13 @@ fn run(a: RunArgs) -> Res<()> {
         "off" => false,
         other => return Err(format!("--radar {other:?}: expected on or off")),
     };
+    let geometry = crn_core::geometry::GeometryRule::from_name(&a.geometry)
+        .ok_or_else(|| format!("--geometry {:?}: expected exact or reference-fp16", a.geometry))?;
+    let use_camera_poses = match a.camera_poses.as_str() {
+        "on" => true,
+        "off" => false,
+        other => return Err(format!("--camera-poses {other:?}: expected on or off")),
+    };
     let frames = load_frames(cfg, &a)?;
     let first = frames.first().ok_or("no frames to run")?.load()?;
     // Input files with camera images (and no neck features) start at the image stage.
@@ -713,6 +753,7 @@ fn run(a: RunArgs) -> Res<()> {
     let mut arena = AlignedBuf::zeroed(p.arena_bytes);
     let mut engine =
         Engine::new(cfg, blob.as_bytes(), arena.as_bytes_mut()).map_err(|e| format!("weights: {e}"))?;
+    engine.set_geometry_rule(geometry).map_err(|e| format!("--geometry: {e}"))?;
     let setup_ms = t0.elapsed().as_secs_f64() * 1e3;
 
     let needs_calib = range.runs(Stage::Radar) || range.runs(Stage::Rvt) || range.runs(Stage::Pool);
@@ -743,6 +784,8 @@ fn run(a: RunArgs) -> Res<()> {
             None
         };
         let frame_inputs = frame_inputs(cfg, &inputs_map, range, points.as_deref(), ego_pose(&inputs_map)?)?;
+        let captured = if use_camera_poses { camera_poses(cfg, &inputs_map)? } else { None };
+        let frame_inputs = FrameInputs { camera_poses: captured.as_deref(), ..frame_inputs };
         let raw;
         let normalised;
         let images = if range.runs(Stage::Image) {
