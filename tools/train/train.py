@@ -4,7 +4,15 @@
     OMP_NUM_THREADS=1 python tools/train/train.py --config tiny --data /work/data/tiny-train-1k \
         --out /work/train-runs/run1 --epochs 24 --batch 2 --seed 0 [--ida --bda --rda] \
         [--max-steps N] [--deadline HH:MM (UTC)] [--ckpt-every N] [--log-every N] [--resume CKPT]
-        [--init WEIGHTS] [--milestones 0.7] [--threads N [--one-thread-at HH:MM]]
+        [--init WEIGHTS] [--milestones 0.7] [--threads N [--one-thread-at HH:MM]] [--procs P]
+        [--lr-drop-at HH:MM]
+
+`--data` takes one dataset directory or several, comma-separated (their keyframes concatenated;
+past frames never cross a scene). `--procs P` trains data-parallel in P processes (gloo, one
+torch thread each): every process starts from the same weights, takes its own `--batch` samples
+of each step (rank r: positions r·batch … of the step's P·batch), draws its own augmentation
+(`--data-seed` + r) and the gradients are averaged over the processes before clipping, so a step
+is one optimizer step on P·batch samples; rank 0 logs and saves.
 
 `--init WEIGHTS` starts from trained weights (a continuation): a reference-named `.safetensors`
 as export.py writes it, or a `.pth` (Lightning `{"state_dict": {"model.…"}}` or a bare
@@ -194,17 +202,52 @@ def main():
                     help="comma-separated fractions of the planned steps where lr ×0.1 (default 19/24,23/24)")
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     ap.add_argument("--one-thread-at", default=None, help="UTC HH:MM: drop to 1 thread from this time on")
+    ap.add_argument("--lr-drop-at", default=None,
+                    help="UTC HH:MM: multiply the lr by 0.1 once at this time (a wall-clock milestone)")
+    ap.add_argument("--procs", type=int, default=1, help="data-parallel processes (gloo)")
     args = ap.parse_args()
     if args.init and args.resume:
         ap.error("--init and --resume are exclusive")
+    if args.procs < 1:
+        ap.error("--procs must be at least 1")
+    if args.procs == 1:
+        run(0, args)
+    else:
+        import torch.multiprocessing as mp
+        os.environ.setdefault("MASTER_ADDR", "127.0.0.1")
+        os.environ.setdefault("MASTER_PORT", str(29500 + os.getpid() % 1000))
+        mp.spawn(run, args=(args,), nprocs=args.procs, join=True)
+
+
+def average_gradients(params, world: int):
+    """All-reduce (mean) of every gradient in one flat buffer; missing gradients count as 0."""
+    import torch.distributed as dist
+    grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in params]
+    flat = torch.cat([g.reshape(-1) for g in grads])
+    dist.all_reduce(flat)
+    flat /= world
+    off = 0
+    for p, g in zip(params, grads):
+        n = g.numel()
+        p.grad = flat[off:off + n].view_as(p).clone()
+        off += n
+
+
+def run(rank: int, args):
+    world = args.procs
+    if world > 1:
+        import torch.distributed as dist
+        dist.init_process_group("gloo", rank=rank, world_size=world)
+        if rank != 0:
+            sys.stdout = open(os.devnull, "w")
 
     torch.set_num_threads(args.threads)
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
     cfg = load_config(args.config)
-    ds = CRNDataset(cfg, args.data, ida=args.ida, bda=args.bda, rda=args.rda,
-                    seed=args.seed if args.data_seed is None else args.data_seed)
+    ds = CRNDataset(cfg, args.data.split(","), ida=args.ida, bda=args.bda, rda=args.rda,
+                    seed=(args.seed if args.data_seed is None else args.data_seed) + rank)
     wrapper = CRNLightningLike(cfg)
     crn = wrapper.model
     init_weights(crn, args.hm_bias)
@@ -213,7 +256,8 @@ def main():
         print(f"init: {n} tensors from {args.init} (strict)", flush=True)
     crn.train()
     opt = torch.optim.AdamW(crn.parameters(), lr=args.lr, weight_decay=args.wd)
-    steps_per_epoch = len(ds) // args.batch              # drop_last
+    params = list(crn.parameters())
+    steps_per_epoch = len(ds) // (args.batch * world)    # drop_last
     total = int(round(args.epochs * steps_per_epoch))
     fracs = [19 / 24, 23 / 24] if args.milestones is None else [float(f) for f in args.milestones.split(",")]
     milestones = [int(round(total * f)) for f in fracs]
@@ -225,7 +269,8 @@ def main():
         opt.load_state_dict(ck["optimizer_states"][0])
         sched.load_state_dict(ck["lr_schedulers"][0])
         step = ck["global_step"]
-    args.out.mkdir(parents=True, exist_ok=True)
+    if rank == 0:
+        args.out.mkdir(parents=True, exist_ok=True)
     def utc_at(hhmm):
         if not hhmm:
             return None
@@ -234,8 +279,9 @@ def main():
         t = now.replace(hour=hh, minute=mm, second=0, microsecond=0)
         return t + dt.timedelta(days=1) if t < now else t
     deadline = utc_at(args.deadline)
+    drop_at = utc_at(args.lr_drop_at)
     one_thread_at = utc_at(args.one_thread_at) if args.threads > 1 else None
-    log_path = args.out / "train_log.csv"
+    log_path = args.out / "train_log.csv" if rank == 0 else Path(os.devnull)
     fields = ["step", "epoch", "total", "hm", "box", "depth"] + \
              [f"hm_{t}" for t in range(6)] + [f"box_{t}" for t in range(6)] + ["lr", "grad_norm", "step_s", "wall_s"]
     new = not log_path.exists() or not args.resume
@@ -243,7 +289,7 @@ def main():
     wr = csv.DictWriter(logf, fieldnames=fields)
     if new:
         wr.writeheader()
-    print(f"{len(ds)} samples, batch {args.batch}, {steps_per_epoch} steps/epoch, planned {total} steps, "
+    print(f"{len(ds)} samples, batch {args.batch} × {world} processes, {steps_per_epoch} steps/epoch, planned {total} steps, "
           f"lr milestones {milestones}, threads {torch.get_num_threads()}", flush=True)
     t0 = time.time()
     acc, n_acc = {}, 0
@@ -252,24 +298,28 @@ def main():
     while step < total and not stop:
         epoch = step // steps_per_epoch
         order = rng.permutation(len(ds)) if args.shuffle else np.arange(len(ds))
-        start = (step % steps_per_epoch) * args.batch
-        for b0 in range(start, steps_per_epoch * args.batch, args.batch):
+        gb = args.batch * world                          # samples per optimizer step
+        start = (step % steps_per_epoch) * gb
+        for b0 in range(start, steps_per_epoch * gb, gb):
             if one_thread_at and dt.datetime.now(dt.timezone.utc) >= one_thread_at:
                 torch.set_num_threads(1)
                 one_thread_at = None
                 print(f"step {step}: now {torch.get_num_threads()} thread", flush=True)
             ts = time.time()
-            samples = [ds[int(i)] for i in order[b0:b0 + args.batch]]
+            mine = order[b0 + rank * args.batch:b0 + (rank + 1) * args.batch]
+            samples = [ds[int(i)] for i in mine]
             losses = train_step(crn, cfg, samples)
             total_loss = sum(losses.values())
             opt.zero_grad(set_to_none=True)
             total_loss.backward()
+            if world > 1:
+                average_gradients(params, world)
             gn = torch.nn.utils.clip_grad_norm_(crn.parameters(), args.clip)
             opt.step()
             lr = opt.param_groups[0]["lr"]
             sched.step()
             step += 1
-            vals = {k: float(v) for k, v in losses.items()}
+            vals = {k: float(v.detach()) for k, v in losses.items()}
             vals["hm"] = sum(vals[f"hm_{t}"] for t in range(6))
             vals["box"] = sum(vals[f"box_{t}"] for t in range(6))
             vals["total"] = float(total_loss)
@@ -289,16 +339,29 @@ def main():
                       f"{(time.time() - t0) / max(1, step - (ck['global_step'] if args.resume else 0)):.2f} s/step",
                       flush=True)
                 acc, n_acc = {}, 0
-            if step % args.ckpt_every == 0:
+            if step % args.ckpt_every == 0 and rank == 0:
                 save_ckpt(args.out / f"ckpt_step{step}.pth", wrapper, opt, sched, epoch, step, args)
                 plot(log_path, args.out / "loss_curve.png")
             if (args.max_steps and step >= args.max_steps) or step >= total:
                 stop = True
-            if deadline and dt.datetime.now(dt.timezone.utc) >= deadline:
-                print("deadline reached", flush=True)
-                stop = True
+            if deadline or drop_at:
+                now = dt.datetime.now(dt.timezone.utc)
+                flags = torch.tensor([bool(deadline and now >= deadline),
+                                      bool(drop_at and now >= drop_at)], dtype=torch.int32)
+                if world > 1:
+                    torch.distributed.broadcast(flags, 0)  # every rank acts at the same step
+                if bool(flags[1]):
+                    for g in opt.param_groups:
+                        g["lr"] *= 0.1
+                    print(f"step {step}: lr ×0.1 (--lr-drop-at)", flush=True)
+                    drop_at = None
+                if bool(flags[0]):
+                    print("deadline reached", flush=True)
+                    stop = True
             if stop:
                 break
+    if rank != 0:
+        return
     save_ckpt(args.out / "last.pth", wrapper, opt, sched, step // steps_per_epoch, step, args)
     plot(log_path, args.out / "loss_curve.png")
     print(f"done: {step} steps in {time.time() - t0:.1f} s", flush=True)

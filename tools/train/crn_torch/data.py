@@ -73,19 +73,26 @@ def bda_boxes(boxes: np.ndarray, theta, s, fx, fy) -> np.ndarray:
 
 
 class CRNDataset:
+    """One dataset directory, or a list of them (keyframes concatenated, scenes kept apart)."""
     def __init__(self, cfg: Config, root, ida: bool = False, bda: bool = False, rda: bool = False,
                  seed: int = 0, cache: bool = True):
         self.cfg = cfg
-        self.root = Path(root)
-        meta = json.loads((self.root / "dataset.json").read_text())
+        roots = [Path(r) for r in ([root] if isinstance(root, (str, Path)) else root)]
+        self.root = roots[0]
         self.files, self.scene_of, self.first_of = [], [], []
-        for sc in meta["scenes"]:
-            start = len(self.files)
-            for f in range(sc["frames"]):
-                self.files.append(self.root / "frames" / f"{sc['name']}-{f:03d}.safetensors")
-                self.scene_of.append(sc["name"])
-                self.first_of.append(start)
-        self.stored_scale = float(meta["camera_pixels"]["scale"])
+        scales = set()
+        for rt in roots:
+            meta = json.loads((rt / "dataset.json").read_text())
+            scales.add(float(meta["camera_pixels"]["scale"]))
+            for sc in meta["scenes"]:
+                start = len(self.files)
+                for f in range(sc["frames"]):
+                    self.files.append(rt / "frames" / f"{sc['name']}-{f:03d}.safetensors")
+                    self.scene_of.append((str(rt), sc["name"]))
+                    self.first_of.append(start)
+        if len(scales) != 1:
+            raise ValueError(f"datasets stored at different camera scales: {sorted(scales)}")
+        self.stored_scale = scales.pop()
         self.ida, self.bda, self.rda = ida, bda, rda
         self.rng = np.random.default_rng(seed)
         self.cache = {} if cache else None
