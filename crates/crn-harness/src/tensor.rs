@@ -180,7 +180,32 @@ pub fn write_typed_safetensors_bytes(
         views.push((n.clone(), v));
     }
     let meta = metadata.map(|m| m.iter().map(|(k, v)| (k.clone(), v.clone())).collect());
-    safetensors::serialize(views, &meta).map_err(|e| IoError::Format(e.to_string()))
+    let mut out = safetensors::serialize(views, &meta).map_err(|e| IoError::Format(e.to_string()))?;
+    if let Some(m) = metadata {
+        sort_metadata(&mut out, m);
+    }
+    Ok(out)
+}
+
+/// Rewrites the `__metadata__` object of serialised safetensors bytes with its keys in sorted
+/// order. `safetensors::serialize` takes the metadata as a `HashMap`, so its key order (and the
+/// file's bytes) would change from process to process; the sorted object has the same entries
+/// and length, so nothing else moves. Left unchanged if the header is not laid out as expected.
+fn sort_metadata(bytes: &mut [u8], meta: &BTreeMap<String, String>) {
+    const START: &[u8] = b"{\"__metadata__\":";
+    let Some(len) = bytes.get(..8).map(|b| u64::from_le_bytes(b.try_into().unwrap_or([0; 8])) as usize)
+    else {
+        return;
+    };
+    let Ok(sorted) = serde_json::to_vec(meta) else { return };
+    let (from, to) = (8 + START.len(), 8 + START.len() + sorted.len());
+    if to > 8 + len.min(bytes.len() - 8) || !bytes[8..].starts_with(START) {
+        return;
+    }
+    match serde_json::from_slice::<BTreeMap<String, String>>(&bytes[from..to]) {
+        Ok(m) if &m == meta => bytes[from..to].copy_from_slice(&sorted),
+        _ => {}
+    }
 }
 
 /// The `__metadata__` entries of safetensors bytes (empty when there are none).
@@ -204,6 +229,24 @@ pub fn write_safetensors(path: &Path, tensors: &TensorMap) -> Result<(), IoError
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn typed_bytes_with_metadata_are_deterministic() {
+        let mut t = TypedTensorMap::new();
+        t.insert("x".into(), (vec![2], TypedData::F32(vec![1.0, 2.0])));
+        let meta: BTreeMap<String, String> = ["token", "scene", "frame", "timestamp_us", "a"]
+            .iter()
+            .map(|k| (k.to_string(), format!("v-{k}\"")))
+            .collect();
+        let first = write_typed_safetensors_bytes(&t, Some(&meta)).unwrap();
+        for _ in 0..20 {
+            assert_eq!(write_typed_safetensors_bytes(&t, Some(&meta)).unwrap(), first);
+        }
+        let text = String::from_utf8_lossy(&first);
+        assert!(text.contains(r#"{"__metadata__":{"a":"v-a\"","frame":"#), "{text}");
+        assert_eq!(read_safetensors_metadata(&first).unwrap(), meta);
+        assert_eq!(read_safetensors_bytes(&first).unwrap()["x"].data, vec![1.0, 2.0]);
+    }
 
     #[test]
     fn roundtrip() {
