@@ -22,6 +22,8 @@ use std::path::Path;
 
 use crate::nuscenes::DetectionBox;
 
+pub mod font;
+
 /// Largest image side accepted, pixels.
 pub const MAX_SIDE_PX: usize = 8192;
 
@@ -234,6 +236,44 @@ impl RgbImage {
         }
     }
 
+    /// Filled rectangle of `w × h` pixels from (column, row), clipped.
+    pub fn fill_rect(&mut self, col: i64, row: i64, w: usize, h: usize, rgb: [u8; 3]) {
+        for r in 0..h as i64 {
+            for c in 0..w as i64 {
+                self.set(col + c, row + r, rgb);
+            }
+        }
+    }
+
+    /// Copies `src` with its top-left pixel at (column, row), clipped.
+    pub fn blit(&mut self, col: usize, row: usize, src: &RgbImage) {
+        let w = src.width.min(self.width.saturating_sub(col));
+        for r in 0..src.height.min(self.height.saturating_sub(row)) {
+            let s = 3 * r * src.width;
+            let d = 3 * ((row + r) * self.width + col);
+            self.pixels[d..d + 3 * w].copy_from_slice(&src.pixels[s..s + 3 * w]);
+        }
+    }
+
+    /// Draws `text` in the 5 × 7 [`font`] with its top-left corner at (column, row), each font
+    /// pixel `scale × scale` pixels, one font pixel between characters; returns the width drawn
+    /// ([`text_width`]).
+    pub fn text(&mut self, col: i64, row: i64, text: &str, scale: usize, rgb: [u8; 3]) -> usize {
+        let step = (font::GLYPH_W + 1) * scale;
+        for (i, ch) in text.chars().enumerate() {
+            let x0 = col + (i * step) as i64;
+            for (r, bits) in font::glyph(ch).iter().enumerate() {
+                for c in 0..font::GLYPH_W {
+                    if bits & (1 << (font::GLYPH_W - 1 - c)) != 0 {
+                        let (x, y) = (x0 + (c * scale) as i64, row + (r * scale) as i64);
+                        self.fill_rect(x, y, scale, scale, rgb);
+                    }
+                }
+            }
+        }
+        text_width(text, scale)
+    }
+
     /// Encode as an 8-bit RGB PNG.
     pub fn to_png(&self) -> Result<Vec<u8>, BevPngError> {
         let mut out = Vec::new();
@@ -247,6 +287,18 @@ impl RgbImage {
         }
         Ok(out)
     }
+}
+
+/// Width in pixels of `text` drawn by [`RgbImage::text`] at `scale` (no spacing after the last
+/// character).
+pub fn text_width(text: &str, scale: usize) -> usize {
+    let n = text.chars().count();
+    (n * (font::GLYPH_W + 1)).saturating_sub(1) * scale
+}
+
+/// Height in pixels of a line of text at `scale`.
+pub fn text_height(scale: usize) -> usize {
+    font::GLYPH_H * scale
 }
 
 /// Colour of a heat value: a linear ramp from [`BACKGROUND`] to (255, 230, 140).
@@ -518,5 +570,28 @@ mod tests {
             .filter(|&(c, r)| img.get(c, r) == Some([9; 3]))
             .collect();
         assert_eq!(lit, [(0, 0), (1, 0), (2, 1), (3, 1), (4, 1), (5, 1), (6, 2), (7, 2)]);
+    }
+
+    #[test]
+    fn text_blit_and_rectangles() {
+        let mut img = RgbImage::new(40, 20, [0; 3]);
+        // "I" at scale 2: top bar 3 font pixels wide (cols 1..4 → pixels 2..8), a stem below.
+        let w = img.text(0, 0, "Ii", 2, [9; 3]);
+        assert_eq!(w, text_width("II", 2));
+        assert_eq!(w, (2 * 6 - 1) * 2);
+        assert_eq!(img.get(2, 0), Some([9; 3]));
+        assert_eq!(img.get(1, 0), Some([0; 3]));
+        assert_eq!(img.get(4, 6), Some([9; 3]), "stem");
+        assert_eq!(img.get(12 + 4, 6), Some([9; 3]), "lower case drawn as upper case");
+        assert_eq!(text_height(2), 14);
+        let mut small = RgbImage::new(3, 2, [1; 3]);
+        small.fill_rect(2, 1, 5, 5, [7; 3]);
+        assert_eq!(small.get(2, 1), Some([7; 3]));
+        img.blit(38, 19, &small);
+        assert_eq!((img.get(38, 19), img.get(39, 19)), (Some([1; 3]), Some([1; 3])));
+        // Every glyph of the font fits its 5 columns.
+        for c in (' '..='~').chain(['≥']) {
+            assert!(font::glyph(c).iter().all(|&row| row < 32), "{c}");
+        }
     }
 }

@@ -485,6 +485,18 @@ fn io(p: &Path) -> impl Fn(std::io::Error) -> DatasetError + '_ {
     move |e| DatasetError::Io(p.to_path_buf(), e)
 }
 
+/// The bytes of a keyframe's file `frames/<token>.safetensors`: its tensors with the metadata
+/// `token`, `scene`, `frame` and `timestamp_us`. `crn run` runs a world scene from these bytes
+/// in memory, so its frames are the files [`write_dataset`] writes.
+pub fn keyframe_file_bytes(kf: &Keyframe) -> Result<Vec<u8>, DatasetError> {
+    let mut meta = BTreeMap::new();
+    meta.insert("token".to_string(), kf.token.clone());
+    meta.insert("scene".to_string(), kf.scene.clone());
+    meta.insert("frame".to_string(), kf.frame.to_string());
+    meta.insert("timestamp_us".to_string(), kf.timestamp_us.to_string());
+    write_typed_safetensors_bytes(&kf.tensors, Some(&meta)).map_err(|e| DatasetError::Format(e.to_string()))
+}
+
 /// Writes a dataset into `out` (created if missing; existing frame files of the same tokens are
 /// overwritten). `progress(done, total)` is called after every keyframe.
 pub fn write_dataset(
@@ -511,13 +523,7 @@ pub fn write_dataset(
         scenes.push(json!({ "name": name, "world_seed": seed, "frames": opts.frames }));
         for k in 0..opts.frames {
             let kf = make_keyframe(cfg, &scene, &name, k, &rig, opts.supersample);
-            let mut meta = BTreeMap::new();
-            meta.insert("token".to_string(), kf.token.clone());
-            meta.insert("scene".to_string(), kf.scene.clone());
-            meta.insert("frame".to_string(), kf.frame.to_string());
-            meta.insert("timestamp_us".to_string(), kf.timestamp_us.to_string());
-            let bytes = write_typed_safetensors_bytes(&kf.tensors, Some(&meta))
-                .map_err(|e| DatasetError::Format(e.to_string()))?;
+            let bytes = keyframe_file_bytes(&kf)?;
             let path = frames_dir.join(format!("{}.safetensors", kf.token));
             std::fs::write(&path, &bytes).map_err(io(&path))?;
             stats.bytes += bytes.len() as u64;

@@ -10,7 +10,9 @@
 use std::path::Path;
 
 use crn_core::ModelConfig;
-use crn_harness::bev_png::CLASS_COLORS;
+use crn_harness::bev_png::{self, BevPngConfig, HeatmapView, RgbImage, CLASS_COLORS};
+use crn_harness::nuscenes::{DetectionBox, CLASS_NAMES};
+use crn_harness::scene::CAMERA_NAMES;
 
 use crate::dataset::{rig, DatasetError};
 use crate::geom::{mat_mul, widen};
@@ -73,6 +75,187 @@ impl Picture {
     }
 }
 
+impl From<Picture> for RgbImage {
+    fn from(p: Picture) -> RgbImage {
+        RgbImage { width: p.width, height: p.height, pixels: p.rgb }
+    }
+}
+
+/// Cameras per row of [`camera_mosaic`].
+pub const MOSAIC_COLUMNS: usize = 3;
+
+/// The camera images (each `w × h` RGB) in rows of [`MOSAIC_COLUMNS`], in model order
+/// (FRONT_LEFT, FRONT, FRONT_RIGHT / BACK_LEFT, BACK, BACK_RIGHT for the six cameras).
+pub fn camera_mosaic(w: usize, h: usize, cameras: &[&[u8]]) -> Picture {
+    let rows = cameras.len().div_ceil(MOSAIC_COLUMNS).max(1);
+    let mut pic = Picture::new(MOSAIC_COLUMNS * w, rows * h, [0, 0, 0]);
+    for (i, img) in cameras.iter().enumerate() {
+        pic.blit((i % MOSAIC_COLUMNS) * w, (i / MOSAIC_COLUMNS) * h, w, h, img);
+    }
+    pic
+}
+
+/// What [`frame_picture`] draws: one frame's camera images, radar points, ground truth and
+/// detections.
+#[derive(Clone, Copy, Debug)]
+pub struct FrameView<'a> {
+    /// The camera images as a dataset stores them (`camera.pixels`: N × rows × cols × 3 RGB).
+    pub pixels: &'a [u8],
+    /// Rows of one camera image.
+    pub rows: usize,
+    /// Columns of one camera image.
+    pub cols: usize,
+    /// Radar points (ego x, y), metres.
+    pub radar_xy_m: &'a [[f32; 2]],
+    /// Ground-truth boxes (ego frame; `score` unused).
+    pub ground_truth: &'a [DetectionBox],
+    /// The detections drawn (already filtered by the caller).
+    pub detections: &'a [DetectionBox],
+    /// The class-max sigmoid heatmap under the detections, if any.
+    pub heatmap: Option<HeatmapView<'a>>,
+    /// The score threshold the detections were filtered with (printed in the panel title).
+    pub min_score: f32,
+    /// A title line (e.g. the sample token).
+    pub title: &'a str,
+}
+
+/// Picture width the camera mosaic is enlarged towards (by an integer factor).
+const FRAME_PICTURE_WIDTH: usize = 1100;
+/// Text scale of the labels (5 × 7 font pixels → 10 × 14).
+const TEXT_SCALE: usize = 2;
+/// Height of a text strip.
+const STRIP: usize = 22;
+/// Gap between the two BEV panels.
+const PANEL_GAP: usize = 8;
+/// Background of the strips.
+const STRIP_BG: [u8; 3] = [0, 0, 0];
+/// Label colour.
+const TEXT: [u8; 3] = [235, 235, 235];
+
+/// Size (width, height) of [`frame_picture`] for cameras of `rows × cols` pixels: the camera
+/// mosaic (enlarged by the integer factor that brings it closest to 1100 px wide, at least 1)
+/// under a title strip, then a strip of panel titles, the two square BEV panels side by side
+/// and the legend strips.
+pub fn frame_picture_size(cameras: usize, rows: usize, cols: usize) -> (usize, usize) {
+    let l = FrameLayout::new(cameras, rows, cols);
+    (l.width, l.height)
+}
+
+struct FrameLayout {
+    up: usize,
+    mosaic_h: usize,
+    width: usize,
+    side: usize,
+    legend_rows: usize,
+    height: usize,
+}
+
+impl FrameLayout {
+    fn new(cameras: usize, rows: usize, cols: usize) -> FrameLayout {
+        let mosaic_w = MOSAIC_COLUMNS * cols;
+        let up = (FRAME_PICTURE_WIDTH / mosaic_w.max(1)).max(1);
+        let width = up * mosaic_w;
+        let mosaic_h = up * rows * cameras.div_ceil(MOSAIC_COLUMNS).max(1);
+        let side = (width - PANEL_GAP.min(width)) / 2;
+        let legend_rows = legend_items().len().div_ceil(legend_per_row(width)).max(1);
+        let height = STRIP + mosaic_h + STRIP + side + legend_rows * STRIP;
+        FrameLayout { up, mosaic_h, width, side, legend_rows, height }
+    }
+}
+
+fn legend_items() -> Vec<(String, [u8; 3])> {
+    let mut items: Vec<(String, [u8; 3])> =
+        CLASS_NAMES.iter().zip(CLASS_COLORS).map(|(n, c)| (n.to_string(), c)).collect();
+    items.push(("radar".into(), bev_png::RADAR));
+    items.push(("ego".into(), bev_png::EGO));
+    items
+}
+
+/// Legend entries per row: a fixed cell of a swatch and the longest name.
+fn legend_cell() -> usize {
+    let longest = legend_items().iter().map(|(n, _)| n.len()).max().unwrap_or(0);
+    14 + 6 + bev_png::text_width(&"m".repeat(longest), TEXT_SCALE) + 16
+}
+
+fn legend_per_row(width: usize) -> usize {
+    (width / legend_cell()).max(1)
+}
+
+/// `crn run --bev-png` on a frame with ground truth: the six camera images on top (enlarged,
+/// each with its name), below them two BEV panels of `cfg`'s range at the same scale — ground
+/// truth (left) and the detections over the heatmap (right), both with the radar points, the
+/// 10 m grid and the ego, drawn by [`crn_harness::bev_png::render`] — and a legend of the class
+/// colours. Orientation as the BEV picture: ego +x right, +y up.
+pub fn frame_picture(cfg: &ModelConfig, v: &FrameView<'_>) -> Result<RgbImage, DatasetError> {
+    let n = v.pixels.len() / (3 * v.rows * v.cols).max(1);
+    if n == 0 || v.pixels.len() != n * v.rows * v.cols * 3 {
+        return Err(DatasetError::Format(format!(
+            "camera pixels: {} bytes is not a whole number of {}×{} RGB images",
+            v.pixels.len(),
+            v.rows,
+            v.cols
+        )));
+    }
+    let l = FrameLayout::new(n, v.rows, v.cols);
+    let mut img = RgbImage::new(l.width, l.height, STRIP_BG);
+    let s = TEXT_SCALE;
+    let text_row = |strip_top: usize| (strip_top + (STRIP - bev_png::text_height(s)) / 2) as i64;
+    img.text(4, text_row(0), v.title, s, TEXT);
+
+    // Cameras, enlarged by an integer factor, each labelled with its name.
+    let per = v.rows * v.cols * 3;
+    let views: Vec<&[u8]> = v.pixels.chunks_exact(per).collect();
+    let mosaic = camera_mosaic(v.cols, v.rows, &views);
+    let mut big = RgbImage::new(mosaic.width * l.up, mosaic.height * l.up, STRIP_BG);
+    for r in 0..big.height {
+        for c in 0..big.width {
+            let i = 3 * ((r / l.up) * mosaic.width + c / l.up);
+            big.set(c as i64, r as i64, [mosaic.rgb[i], mosaic.rgb[i + 1], mosaic.rgb[i + 2]]);
+        }
+    }
+    for i in 0..n {
+        let name = CAMERA_NAMES.get(i).map(|c| c.trim_start_matches("CAM_")).unwrap_or("?");
+        let (x, y) = ((i % MOSAIC_COLUMNS) * v.cols * l.up, (i / MOSAIC_COLUMNS) * v.rows * l.up);
+        let w = bev_png::text_width(name, s);
+        big.fill_rect(x as i64, y as i64, w + 6, bev_png::text_height(s) + 6, STRIP_BG);
+        big.text(x as i64 + 3, y as i64 + 3, name, s, TEXT);
+    }
+    img.blit(0, STRIP, &big);
+
+    // The two BEV panels at one scale.
+    let range = BevPngConfig::for_model(cfg);
+    let extent = range.bev_max_m - range.bev_min_m;
+    let bev = BevPngConfig { px_per_m: l.side as f32 / extent, ego_radius_px: 4, ..range };
+    let panel_err = |e: bev_png::BevPngError| DatasetError::Format(e.to_string());
+    let gt = bev_png::render(&bev, None, v.radar_xy_m, v.ground_truth).map_err(panel_err)?;
+    let det = bev_png::render(&bev, v.heatmap, v.radar_xy_m, v.detections).map_err(panel_err)?;
+    let top = STRIP + l.mosaic_h;
+    let right = l.width - l.side;
+    // Counted in the BEV range (boxes across its edge are drawn clipped).
+    let inside = |b: &&DetectionBox| {
+        let r = bev.bev_min_m..bev.bev_max_m;
+        r.contains(&b.center_m[0]) && r.contains(&b.center_m[1])
+    };
+    let gt_title = format!("ground truth: {} boxes", v.ground_truth.iter().filter(inside).count());
+    let det_title =
+        format!("detections, score >= {:.2}: {}", v.min_score, v.detections.iter().filter(inside).count());
+    img.text(4, text_row(top), &gt_title, s, TEXT);
+    img.text(right as i64 + 4, text_row(top), &det_title, s, TEXT);
+    img.blit(0, top + STRIP, &gt);
+    img.blit(right, top + STRIP, &det);
+
+    // Legend: a swatch and the name of every class, the radar points and the ego.
+    let legend_top = top + STRIP + l.side;
+    let (cell, per_row) = (legend_cell(), legend_per_row(l.width));
+    for (i, (name, colour)) in legend_items().iter().enumerate() {
+        let (x, strip) = (4 + (i % per_row) * cell, legend_top + (i / per_row) * STRIP);
+        img.fill_rect(x as i64, (strip + (STRIP - 14) / 2) as i64, 14, 14, *colour);
+        img.text(x as i64 + 20, text_row(strip), name, s, TEXT);
+    }
+    debug_assert!(legend_top + l.legend_rows * STRIP == l.height);
+    Ok(img)
+}
+
 fn material_colour(m: Material) -> [u8; 3] {
     match m {
         Material::Terrain => [34, 48, 30],
@@ -98,14 +281,13 @@ pub fn preview(cfg: &ModelConfig, scene: &WorldScene, k: usize, scale: f64) -> R
         cams.push(render_camera(scene, &scene.states_at(t), &view, &opts).0);
     }
     let (cw, ch) = cams.first().map(|c| (c.width, c.height)).unwrap_or((0, 0));
-    let cols = 3;
-    let rows = rig.len().div_ceil(cols).max(1);
-    let bev = rows * ch;
+    let views: Vec<&[u8]> = cams.iter().map(|c| &c.rgb[..]).collect();
+    let mosaic = camera_mosaic(cw, ch, &views);
+    let cols = MOSAIC_COLUMNS;
+    let bev = mosaic.height;
     let gap = 4;
     let mut pic = Picture::new(cols * cw + gap + bev, bev, [0, 0, 0]);
-    for (i, img) in cams.iter().enumerate() {
-        pic.blit((i % cols) * cw, (i / cols) * ch, img.width, img.height, &img.rgb);
-    }
+    pic.blit(0, 0, mosaic.width, mosaic.height, &mosaic.rgb);
 
     // Bird's-eye view.
     let range = f64::from(cfg.range_m());
@@ -181,5 +363,55 @@ mod tests {
             .filter(|&x| pic.rgb[(row * pic.width + x) * 3..][..3] == [255, 255, 255])
             .count();
         assert!(white >= 2, "{white}");
+    }
+
+    #[test]
+    fn frame_picture_puts_cameras_over_two_panels() {
+        // Six 176 × 99 cameras (tiny's stored pixels): mosaic 528 × 198, enlarged × 2.
+        let (rows, cols) = (99, 176);
+        let mut pixels = vec![0u8; 6 * rows * cols * 3];
+        let corner = 3 * (98 * cols + 175); // FRONT_LEFT's bottom-right pixel
+        pixels[corner..corner + 3].copy_from_slice(&[200, 10, 10]);
+        let gt = DetectionBox {
+            label: 0,
+            score: 1.0,
+            center_m: [5.0, 0.0, 0.0],
+            size_m: [4.0, 2.0, 1.5],
+            yaw_rad: 0.0,
+            velocity_mps: [0.0; 2],
+        };
+        let v = FrameView {
+            pixels: &pixels,
+            rows,
+            cols,
+            radar_xy_m: &[],
+            ground_truth: &[gt],
+            detections: &[],
+            heatmap: None,
+            min_score: 0.3,
+            title: "val-1000000000-000",
+        };
+        let img = frame_picture(&TINY, &v).unwrap();
+        let (w, h) = frame_picture_size(6, rows, cols);
+        assert_eq!((img.width, img.height), (w, h));
+        assert_eq!(w, 1056);
+        let side = (1056 - 8) / 2;
+        let legend = (legend_items().len()).div_ceil(legend_per_row(w));
+        assert_eq!(h, 22 + 2 * 198 + 22 + side + 22 * legend);
+        // The enlarged camera pixel and the car's box in the left panel in the car colour; the
+        // right panel has no box there.
+        for (c, r) in [(350, 22 + 196), (351, 22 + 197)] {
+            assert_eq!(img.get(c, r), Some([200, 10, 10]));
+        }
+        assert_eq!(img.get(352, 22 + 197), Some([0, 0, 0]));
+        let panel_top = 22 + 396 + 22;
+        let ppm = side as f32 / 25.6;
+        let front = ((12.8 + 7.0) * ppm) as usize; // the box's front edge at x = 7 m
+        let rows_lit =
+            (panel_top..panel_top + side).filter(|&r| img.get(front, r) == Some(CLASS_COLORS[0])).count();
+        assert!(rows_lit > 10, "{rows_lit}");
+        let right = w - side;
+        assert!((panel_top..panel_top + side).all(|r| img.get(right + front, r) != Some(CLASS_COLORS[0])));
+        assert!(frame_picture(&TINY, &FrameView { pixels: &pixels[1..], ..v }).is_err());
     }
 }
