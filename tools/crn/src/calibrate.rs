@@ -17,8 +17,9 @@ pub(crate) struct CalibrateArgs {
     /// Configuration name.
     #[arg(long, default_value = "crn-r18")]
     config: String,
-    /// Weights: a safetensors checkpoint with reference names, or an f32 engine blob. Default:
-    /// the built-in synthetic weights of `--seed`.
+    /// Weights: a safetensors checkpoint with reference names, or an f32 engine blob (the
+    /// trained `tiny` weights: `weights/tiny.safetensors`). Default (or `random`): the built-in
+    /// synthetic weights of `--seed`.
     #[arg(long)]
     weights: Option<PathBuf>,
     /// Frames of the built-in synthetic sequence (planar ego motion on the nuScenes rig).
@@ -103,7 +104,7 @@ pub(crate) fn calibrate(a: CalibrateArgs) -> Res<()> {
     )?;
     let blob = load_blob(
         cfg,
-        a.weights.as_ref(),
+        &crate::trained::Weights::random_by_default(a.weights.as_deref()),
         a.seed,
         crn_core::weights::blob::Precision::F32,
         &Default::default(),

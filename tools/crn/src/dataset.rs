@@ -10,6 +10,9 @@ use crn_world::world::WorldScene;
 
 use crate::{config_by_name, Res};
 
+/// `crn dataset`'s camera supersampling, which `crn run`'s world scene uses too.
+pub(crate) const DEFAULT_SUPERSAMPLE: usize = 2;
+
 #[derive(clap::Args)]
 pub(crate) struct DatasetArgs {
     /// Configuration the frames are made for (camera count, image size, BEV range).
@@ -43,7 +46,7 @@ pub(crate) struct DatasetArgs {
     #[arg(long, default_value_t = 0.25)]
     preview_scale: f64,
     /// Camera supersampling per axis (anti-aliasing), 1–4.
-    #[arg(long, default_value_t = 2)]
+    #[arg(long, default_value_t = DEFAULT_SUPERSAMPLE)]
     supersample: usize,
 }
 

@@ -15,9 +15,7 @@ use crn_core::plan::{plan, plan_for, Plan};
 use crn_core::stages::decode::Detection;
 use crn_core::weights::blob;
 use crn_harness::aligned::AlignedBuf;
-use crn_harness::tensor::{
-    read_safetensors, read_safetensors_bytes, read_safetensors_metadata, write_safetensors, Tensor, TensorMap,
-};
+use crn_harness::tensor::{read_safetensors, write_safetensors, Tensor, TensorMap};
 use crn_harness::{bev_png, checkpoint, inputs, nuscenes, scene, synthetic_weights};
 use serde_json::json;
 
@@ -25,6 +23,9 @@ mod calibrate;
 mod configs;
 mod dataset;
 mod eval;
+mod picture;
+mod trained;
+mod world_scene;
 
 #[derive(Parser)]
 #[command(name = "crn", version, about = "CRN (Camera Radar Net) inference engine: run, plan, convert")]
@@ -35,8 +36,9 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Cmd {
-    /// Run the stages of one frame or a sequence of frames (default: camera features to
-    /// detections on the built-in synthetic scene) and print a summary of every stage output.
+    /// Run the stages of one frame or a sequence of frames (default: camera images to
+    /// detections of the trained `tiny` weights on the world's first validation scene) and
+    /// print a summary of every stage output.
     Run(Box<RunArgs>),
     /// Print the arena plan of a configuration (buffers of `--precision`) and its arena in f32,
     /// f16 and int8 side by side.
@@ -138,8 +140,10 @@ struct RunArgs {
     /// Configuration name.
     #[arg(long, default_value = "crn-r18")]
     config: String,
-    /// Weights: a safetensors checkpoint with reference names, or an engine blob. Default:
-    /// the built-in synthetic weights of `--seed`.
+    /// Weights: a safetensors checkpoint with reference names, an engine blob, or `random`
+    /// (the built-in synthetic weights of `--seed`). Default: the trained `tiny` weights built
+    /// into the binary (`weights/tiny.safetensors`) on configurations with `tiny`'s weight
+    /// shapes (`tiny`, `tiny-sparse`, any `--top-k` or `--temporal`), else `random`.
     #[arg(long)]
     weights: Option<PathBuf>,
     /// Precision of the run: `f32`, `f16` or `int8` (the synthetic or safetensors weights are
@@ -152,15 +156,27 @@ struct RunArgs {
     #[arg(long)]
     calibration: Option<PathBuf>,
     /// Inputs safetensors (calibration, radar points, neck features, `camera.image`, `ego.pose`
-    /// or any stage tensor). Repeat for a sequence (one file per keyframe, in order). Default:
-    /// `--frames` frames of the built-in synthetic sequence of `--seed`.
+    /// or any stage tensor) or a `crn dataset` directory. Repeat for a sequence (one file per
+    /// keyframe, in order). Default: `--frames` frames of the built-in `--scene`.
     #[arg(long)]
     inputs: Vec<PathBuf>,
-    /// Frames of the built-in synthetic sequence (planar ego motion on the nuScenes rig).
+    /// Built-in scene without `--inputs`: `world` (default: validation scene `--world-seed` of
+    /// the synthetic world, generated in memory exactly as `crn dataset --split val` writes it:
+    /// camera images, radar, ground truth) or `synthetic` (the synthetic sequence of `--seed`:
+    /// planar ego motion on the nuScenes rig, neck features, no ground truth).
+    #[arg(long)]
+    scene: Option<String>,
+    /// `--scene world`: which validation scene (world seed 1e9 + N, as `crn dataset --split
+    /// val --seed N`). Default 0.
+    #[arg(long)]
+    world_seed: Option<u64>,
+    /// Frames of the built-in scene (keyframes of the world scene at 2 Hz, or frames of the
+    /// synthetic sequence).
     #[arg(long, default_value_t = 1)]
     frames: usize,
     /// Start from camera images (Stage `image`: pre-processing, ResNet backbone and neck): the
-    /// built-in synthetic raw 1600×900 images, or `camera.image` from `--inputs`.
+    /// built-in synthetic raw 1600×900 images with `--scene synthetic`, else `camera.image` or
+    /// `camera.pixels` of the frames (which start there anyway when they have no neck features).
     #[arg(long)]
     images: bool,
     /// Temporal fusion mode: `exact` (re-pool the past keyframes) or `streaming` (warp cached
@@ -180,7 +196,8 @@ struct RunArgs {
     #[arg(long)]
     detections: Option<PathBuf>,
     /// Draw the last frame's BEV (heatmap underneath, radar points, boxes with headings) to
-    /// this PNG file.
+    /// this PNG file. Frames with ground truth (`gt.boxes`, `gt.labels`: the world scene, a
+    /// dataset) get the six camera images above two BEV panels, ground truth | detections.
     #[arg(long)]
     bev_png: Option<PathBuf>,
     /// Boxes drawn in the BEV picture: detections with at least this score (at most 200, best
@@ -193,7 +210,7 @@ struct RunArgs {
     /// Last stage to run (a stage name, or a tensor name: stop after its producer).
     #[arg(long)]
     to: Option<String>,
-    /// Seed of the built-in weights and scene.
+    /// Seed of the random weights and of the synthetic scene.
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Print a JSON summary instead of text.
@@ -449,45 +466,46 @@ fn convert_state_dict(
 
 fn load_blob(
     cfg: &ModelConfig,
-    path: Option<&PathBuf>,
+    weights: &trained::Weights,
     seed: u64,
     precision: blob::Precision,
     int8: &Int8Choice,
 ) -> Res<AlignedBuf> {
-    let bytes = match path {
-        None => {
+    let file;
+    let (raw, name): (&[u8], String) = match weights {
+        trained::Weights::Random => {
             let sd = synthetic_weights::synthetic_state_dict(cfg, seed);
-            convert_state_dict(cfg, &sd, precision, seed, int8)
-                .map_err(|r| format!("synthetic weights: {r}"))?
+            let bytes = convert_state_dict(cfg, &sd, precision, seed, int8)
+                .map_err(|r| format!("synthetic weights: {r}"))?;
+            return Ok(AlignedBuf::new(&bytes));
         }
-        Some(p) => {
-            let raw = std::fs::read(p).map_err(|e| format!("{}: {e}", p.display()))?;
-            if raw.starts_with(&blob::MAGIC) {
-                let got = raw.get(blob::header::PRECISION).copied().and_then(blob::Precision::from_u8);
-                if got != Some(precision) {
-                    return Err(format!(
-                        "{}: a {:?} blob, but --precision asks for {precision:?} (convert it with `crn convert --precision`)",
-                        p.display(),
-                        got
-                    ));
-                }
-                raw
-            } else {
-                let sd = crn_harness::tensor::read_safetensors_bytes(&raw)
-                    .map_err(|e| format!("{}: {e}", p.display()))?;
-                let report = checkpoint::check_state_dict(cfg, &sd);
-                if !report.unexpected.is_empty() {
-                    eprintln!(
-                        "note: {} tensors in {} are not used by this engine (first: {})",
-                        report.unexpected.len(),
-                        p.display(),
-                        report.unexpected[0]
-                    );
-                }
-                convert_state_dict(cfg, &sd, precision, seed, int8)
-                    .map_err(|r| format!("{}: {r}", p.display()))?
-            }
+        trained::Weights::TrainedTiny => {
+            (trained::TINY_SAFETENSORS, format!("{} (embedded)", trained::TINY_SAFETENSORS_PATH))
         }
+        trained::Weights::File(p) => {
+            file = std::fs::read(p).map_err(|e| format!("{}: {e}", p.display()))?;
+            (&file, p.display().to_string())
+        }
+    };
+    let bytes = if raw.starts_with(&blob::MAGIC) {
+        let got = raw.get(blob::header::PRECISION).copied().and_then(blob::Precision::from_u8);
+        if got != Some(precision) {
+            return Err(format!(
+                "{name}: a {got:?} blob, but --precision asks for {precision:?} (convert it with `crn convert --precision`)"
+            ));
+        }
+        raw.to_vec()
+    } else {
+        let sd = crn_harness::tensor::read_safetensors_bytes(raw).map_err(|e| format!("{name}: {e}"))?;
+        let report = checkpoint::check_state_dict(cfg, &sd);
+        if !report.unexpected.is_empty() {
+            eprintln!(
+                "note: {} tensors in {name} are not used by this engine (first: {})",
+                report.unexpected.len(),
+                report.unexpected[0]
+            );
+        }
+        convert_state_dict(cfg, &sd, precision, seed, int8).map_err(|r| format!("{name}: {r}"))?
     };
     Ok(AlignedBuf::new(&bytes))
 }
@@ -566,6 +584,8 @@ enum FrameSource {
     File(PathBuf),
     /// A built-in frame: token and tensors.
     Built(String, TensorMap),
+    /// A keyframe of a world scene, generated when its turn comes.
+    World(world_scene::WorldFrame),
 }
 
 /// A loaded frame: its token (the dataset's sample token from the file's metadata, else the
@@ -584,21 +604,25 @@ impl FrameSource {
             }
             FrameSource::File(p) => {
                 let bytes = std::fs::read(p).map_err(|e| format!("{}: {e}", p.display()))?;
-                let map = read_safetensors_bytes(&bytes).map_err(|e| format!("{}: {e}", p.display()))?;
-                let meta = read_safetensors_metadata(&bytes).unwrap_or_default();
                 let stem = p.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
-                let token = meta.get("token").cloned().unwrap_or(stem);
-                Ok(LoadedFrame { token, scene: meta.get("scene").cloned(), map })
+                world_scene::frame_from_bytes(&bytes, &p.display().to_string(), stem)
             }
+            FrameSource::World(w) => w.load(),
         }
     }
 }
 
 /// The frames to run: the `--inputs` files (a directory stands for its `*.safetensors` files,
 /// or those of its `frames/` folder for a dataset, in name order), or `frames` frames of the
-/// built-in sequence (each with its `ego.pose`).
-fn load_frames(cfg: &ModelConfig, a: &RunArgs) -> Res<Vec<FrameSource>> {
-    if !a.inputs.is_empty() {
+/// built-in scene (the synthetic sequence's each with its `ego.pose`), with a description of
+/// the built-in scene.
+fn load_frames(cfg: &ModelConfig, a: &RunArgs) -> Res<(Vec<FrameSource>, Option<String>)> {
+    let built_in = world_scene::built_in(a)?;
+    if let Some(world_scene::BuiltIn::World(index)) = built_in {
+        let (frames, described) = world_scene::world_frames(cfg, index, a.frames.max(1))?;
+        return Ok((frames.into_iter().map(FrameSource::World).collect(), Some(described)));
+    }
+    if built_in.is_none() {
         let mut out = Vec::new();
         for p in &a.inputs {
             if p.is_dir() {
@@ -617,10 +641,11 @@ fn load_frames(cfg: &ModelConfig, a: &RunArgs) -> Res<Vec<FrameSource>> {
                 out.push(FrameSource::File(p.clone()));
             }
         }
-        return Ok(out);
+        return Ok((out, None));
     }
     let seq = scene::synthetic_sequence(cfg, a.seed, a.frames.max(1));
-    Ok(seq
+    let described = format!("the synthetic sequence of seed {} ({} frames)", a.seed, a.frames.max(1));
+    let frames = seq
         .iter()
         .enumerate()
         .map(|(i, f)| {
@@ -629,7 +654,8 @@ fn load_frames(cfg: &ModelConfig, a: &RunArgs) -> Res<Vec<FrameSource>> {
             m.insert(EGO_POSE.to_string(), Tensor { shape: vec![4, 4], data: pose });
             FrameSource::Built(format!("synthetic-seed{}-frame{i}", a.seed), m)
         })
-        .collect())
+        .collect();
+    Ok((frames, Some(described)))
 }
 
 /// The normalised camera images of a frame: `camera.image`, or the dataset's `camera.pixels`
@@ -689,18 +715,26 @@ fn run(a: RunArgs) -> Res<()> {
     let t0 = Instant::now();
     let precision = parse_precision(&a.precision)?;
     let int8 = Int8Choice { calibration: a.calibration.clone(), ..Int8Choice::default() };
-    let blob = load_blob(cfg, a.weights.as_ref(), a.seed, precision, &int8)?;
+    let weights = trained::Weights::for_run(cfg, a.weights.as_deref());
+    let blob = load_blob(cfg, &weights, a.seed, precision, &int8)?;
     let radar_on = match a.radar.as_str() {
         "on" => true,
         "off" => false,
         other => return Err(format!("--radar {other:?}: expected on or off")),
     };
-    let frames = load_frames(cfg, &a)?;
+    let (frames, scene_described) = load_frames(cfg, &a)?;
+    if !a.json {
+        println!("weights: {}", weights.describe(a.seed));
+        if let Some(s) = &scene_described {
+            println!("scene: {s}");
+        }
+    }
+    // The built-in synthetic sequence (neck features; raw images are generated for --images).
+    let synthetic = matches!(frames.first(), Some(FrameSource::Built(..)));
     let first = frames.first().ok_or("no frames to run")?.load()?;
     // Input files with camera images (and no neck features) start at the image stage.
     let has_images = first.map.contains_key("camera.image") || first.map.contains_key("camera.pixels");
-    let images_in =
-        a.images || (!a.inputs.is_empty() && has_images && !first.map.contains_key("camera.neck"));
+    let images_in = a.images || (!synthetic && has_images && !first.map.contains_key("camera.neck"));
     let default_from = if images_in { Stage::Image } else { Stage::Camera };
     let from = a.from.as_deref().map(|s| parse_stage(s, true)).transpose()?.unwrap_or(default_from);
     let to = a.to.as_deref().map(|s| parse_stage(s, false)).transpose()?.unwrap_or(Stage::Decode);
@@ -726,7 +760,7 @@ fn run(a: RunArgs) -> Res<()> {
     let mut submission = nuscenes::Submission::new(nuscenes::Meta::default());
     let last = frames.len() - 1;
     let (mut col, mut diag, mut run_ms, mut radar) = (None, None, 0.0, Vec::new());
-    let mut last_map = TensorMap::new();
+    let (mut last_map, mut last_token) = (TensorMap::new(), String::new());
     let mut scene_of_last: Option<String> = None;
     for (i, source) in frames.iter().enumerate() {
         let LoadedFrame { token, scene: frame_scene, map: inputs_map } = source.load()?;
@@ -749,7 +783,7 @@ fn run(a: RunArgs) -> Res<()> {
             normalised = normalised_images(cfg, &inputs_map)?;
             match &normalised {
                 Some(x) => Some(ImageInput::Normalised(x)),
-                None if a.inputs.is_empty() => {
+                None if synthetic => {
                     raw = crn_harness::images::raw_images(cfg, a.seed.wrapping_mul(1000) + i as u64);
                     Some(ImageInput::Raw(&raw))
                 }
@@ -802,6 +836,7 @@ fn run(a: RunArgs) -> Res<()> {
             col = Some(c);
             diag = Some(d);
             last_map = inputs_map;
+            last_token = token.clone();
         }
     }
     let (Some(mut col), Some(diag)) = (col, diag) else { return Err("no frame ran".into()) };
@@ -851,7 +886,8 @@ fn run(a: RunArgs) -> Res<()> {
     });
     if a.json {
         let out = json!({
-            "config": cfg.name, "frames": frames.len(), "stages": summary, "radar": radar_json,
+            "config": cfg.name, "weights": weights.describe(a.seed), "scene": scene_described,
+            "frames": frames.len(), "stages": summary, "radar": radar_json,
             "arena_bytes": p.arena_bytes, "setup_ms": setup_ms, "run_ms": run_ms,
             "stage_ms": col.stage_ms,
             "mfa": json!({"top_k": cfg.mfa_top_k, "queries": diag.mfa.queries, "samples": diag.mfa.samples,
@@ -975,8 +1011,12 @@ fn run(a: RunArgs) -> Res<()> {
             heat.as_ref().map(|v| bev_png::HeatmapView { values: v, rows: cfg.bev_y, cols: cfg.bev_x });
         let xy: Vec<[f32; 2]> = radar.iter().map(|p| [p[0], p[1]]).collect();
         let boxes: Vec<_> = dets.iter().filter(|d| d.score >= a.bev_min_score).take(200).copied().collect();
-        bev_png::write_png(path, &bev_png::BevPngConfig::for_model(cfg), view, &xy, &boxes)
-            .map_err(|e| format!("{}: {e}", path.display()))?;
+        if let Some(gt) = picture::ground_truth(inputs_map)? {
+            picture::write(path, cfg, inputs_map, &last_token, &gt, view, &xy, &boxes, a.bev_min_score)?;
+        } else {
+            bev_png::write_png(path, &bev_png::BevPngConfig::for_model(cfg), view, &xy, &boxes)
+                .map_err(|e| format!("{}: {e}", path.display()))?;
+        }
         if !a.json {
             println!("wrote the BEV picture to {}", path.display());
         }

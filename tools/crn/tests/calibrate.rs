@@ -29,7 +29,19 @@ fn ranges_match_an_independent_pass_over_the_dumps() {
         crn(&["calibrate", "--config", "tiny", "--frames", "2", "--percentile", "99.9", "--out", &s(&out)]);
     assert!(ok, "{err}");
     assert!(stdout.contains("wrote the ranges"), "{stdout}");
-    let (ok, _, err) = crn(&["run", "--config", "tiny", "--frames", "2", "--dump", &s(&dump)]);
+    let (ok, _, err) = crn(&[
+        "run",
+        "--config",
+        "tiny",
+        "--weights",
+        "random",
+        "--scene",
+        "synthetic",
+        "--frames",
+        "2",
+        "--dump",
+        &s(&dump),
+    ]);
     assert!(ok, "{err}");
 
     let file = CalibrationFile::read(&out).unwrap();
@@ -186,8 +198,17 @@ fn inputs_directory_and_bad_arguments() {
     assert!(file.tensors.iter().all(|t| t.p_lo.is_none() && t.min.unwrap() <= t.max.unwrap()));
     // Compare with a dump of the same file.
     let dump = tmp("dir-dump.safetensors");
-    let (ok, _, err) =
-        crn(&["run", "--config", "tiny", "--inputs", x.to_str().unwrap(), "--dump", dump.to_str().unwrap()]);
+    let (ok, _, err) = crn(&[
+        "run",
+        "--config",
+        "tiny",
+        "--weights",
+        "random",
+        "--inputs",
+        x.to_str().unwrap(),
+        "--dump",
+        dump.to_str().unwrap(),
+    ]);
     assert!(ok, "{err}");
     let m = read_safetensors(&dump).unwrap();
     let bev = &m["pool.bev"].data;
@@ -264,8 +285,19 @@ fn int8_convert_from_a_calibration_file_and_run() {
     assert!(out.contains("precision int8"), "{out}");
     let bytes = std::fs::read(&blob).unwrap();
     assert_eq!(bytes[crn_core::weights::blob::header::PRECISION], 2);
-    let (ok, _, err) =
-        crn(&["run", "--config", "tiny", "--weights", &s(&blob), "--precision", "int8", "--dump", &s(&dump)]);
+    let (ok, _, err) = crn(&[
+        "run",
+        "--config",
+        "tiny",
+        "--weights",
+        &s(&blob),
+        "--scene",
+        "synthetic",
+        "--precision",
+        "int8",
+        "--dump",
+        &s(&dump),
+    ]);
     assert!(ok, "{err}");
     let (ok, _, err) = crn(&[
         "run",
@@ -273,6 +305,8 @@ fn int8_convert_from_a_calibration_file_and_run() {
         "tiny",
         "--weights",
         &s(&w),
+        "--scene",
+        "synthetic",
         "--precision",
         "int8",
         "--calibration",

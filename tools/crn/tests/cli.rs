@@ -135,7 +135,17 @@ fn synth_convert_and_run_from_files_and_from_a_stage() {
     assert_eq!(names, after_pool);
 
     // Weights for another configuration: a typed error, not a crash.
-    let (ok, _, err) = crn(&["run", "--config", "crn-r18", "--weights", &s(&blob), "--to", "camera"]);
+    let (ok, _, err) = crn(&[
+        "run",
+        "--config",
+        "crn-r18",
+        "--weights",
+        &s(&blob),
+        "--scene",
+        "synthetic",
+        "--to",
+        "camera",
+    ]);
     assert!(!ok && err.contains("another configuration"), "{err}");
 }
 
@@ -231,7 +241,20 @@ fn report_targets_reads_the_results_of_the_equality_test() {
 
 #[test]
 fn sparse_and_dense_mfa_side_by_side() {
-    let (ok, out, err) = crn(&["run", "--config", "tiny", "--top-k", "256", "--also-top-k", "all", "--json"]);
+    let (ok, out, err) = crn(&[
+        "run",
+        "--config",
+        "tiny",
+        "--weights",
+        "random",
+        "--scene",
+        "synthetic",
+        "--top-k",
+        "256",
+        "--also-top-k",
+        "all",
+        "--json",
+    ]);
     assert!(ok, "{err}");
     // Two JSON documents: the run, then the comparison.
     let mut docs = serde_json::Deserializer::from_str(&out).into_iter::<serde_json::Value>();
@@ -240,7 +263,17 @@ fn sparse_and_dense_mfa_side_by_side() {
     let cmp = docs.next().unwrap().unwrap();
     assert_eq!(cmp["selected_cells"], 256);
     assert!(cmp["rel_l2_at_selected"].as_f64().unwrap() < 1e-5, "{cmp}");
-    let (ok, _, err) = crn(&["run", "--config", "tiny", "--also-top-k", "64"]);
+    let (ok, _, err) = crn(&[
+        "run",
+        "--config",
+        "tiny",
+        "--weights",
+        "random",
+        "--scene",
+        "synthetic",
+        "--also-top-k",
+        "64",
+    ]);
     assert!(!ok && err.contains("sparse first run"), "{err}");
 }
 
@@ -252,6 +285,10 @@ fn sequence_from_images_to_detections_json_png_and_dump() {
         "run",
         "--config",
         "tiny",
+        "--weights",
+        "random",
+        "--scene",
+        "synthetic",
         "--frames",
         "3",
         "--images",
