@@ -78,8 +78,8 @@ def make_cases(binary, config, work: Path, seed: int):
     (work / "synth-summary.json").write_text(run([binary, "run", "--config", config, "--weights", w, "--inputs",
                                                  work / "synth-in.safetensors", "--json"]))
     # built-in sequence from images, re-run from its own inputs
-    run([binary, "run", "--config", config, "--weights", w, "--images", "--frames", 3, "--seed", seed,
-         "--dump", work / "gen.safetensors"])
+    run([binary, "run", "--config", config, "--weights", w, "--scene", "synthetic", "--images", "--frames", 3,
+         "--seed", seed, "--dump", work / "gen.safetensors"])
     ins = []
     for f in range(3):
         d = load_file(str(work / f"gen-{f}.safetensors"))

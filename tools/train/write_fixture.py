@@ -99,7 +99,7 @@ def main():
         w = Path(a.weights_out) if a.weights_out else tmp / "w.safetensors"
         run([binary, "synth", "--config", a.config, "--seed", a.seed, "--weights-out", w])
         sha = hashlib.sha256(w.read_bytes()).hexdigest()
-        run([binary, "run", "--config", a.config, "--weights", w, "--images", "--frames", a.frames,
+        run([binary, "run", "--config", a.config, "--weights", w, "--scene", "synthetic", "--images", "--frames", a.frames,
              "--seed", a.seed, "--dump", tmp / "gen.safetensors"])
         gen = [load_file(str(tmp / f"gen-{i}.safetensors")) for i in range(a.frames)]
         wrapper = CRNLightningLike(cfg)
@@ -150,7 +150,7 @@ def main():
         "config": a.config, "seed": str(a.seed), "frames": str(a.frames),
         "weights": f"crn synth --config {a.config} --seed {a.seed} --weights-out W.safetensors",
         "weights_sha256": sha, "torch": torch.__version__,
-        "scene": f"crn run --config {a.config} --seed {a.seed} --images --frames {a.frames} (built-in sequence)",
+        "scene": f"crn run --config {a.config} --scene synthetic --seed {a.seed} --images --frames {a.frames} (built-in sequence)",
         "rel_l2_vs_engine": json.dumps(errors),
         "tensors": "see tools/train/write_fixture.py",
     }

@@ -68,6 +68,8 @@ pub struct BevPngConfig {
     pub grid_step_m: f32,
     /// Radar point disc radius in pixels (0 = a single pixel).
     pub radar_radius_px: u32,
+    /// Radar point colour ([`RADAR`] by default).
+    pub radar_rgb: [u8; 3],
     /// Ego marker disc radius in pixels.
     pub ego_radius_px: u32,
 }
@@ -81,6 +83,7 @@ impl Default for BevPngConfig {
             px_per_m: 5.0,
             grid_step_m: 10.0,
             radar_radius_px: 1,
+            radar_rgb: RADAR,
             ego_radius_px: 3,
         }
     }
@@ -378,7 +381,7 @@ pub fn render(
 
     for p in radar_xy_m {
         if p[0].is_finite() && p[1].is_finite() {
-            img.disc(pixel(cfg, p[0], p[1]), cfg.radar_radius_px, RADAR);
+            img.disc(pixel(cfg, p[0], p[1]), cfg.radar_radius_px, cfg.radar_rgb);
         }
     }
 

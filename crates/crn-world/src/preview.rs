@@ -131,9 +131,12 @@ const PANEL_GAP: usize = 8;
 const STRIP_BG: [u8; 3] = [0, 0, 0];
 /// Label colour.
 const TEXT: [u8; 3] = [235, 235, 235];
+/// Radar points in the panels: light grey, apart from the cyan of the barriers and the grey of
+/// the bicycles.
+const RADAR_GREY: [u8; 3] = [200, 200, 200];
 
 /// Size (width, height) of [`frame_picture`] for cameras of `rows × cols` pixels: the camera
-/// mosaic (enlarged by the integer factor that brings it closest to 1100 px wide, at least 1)
+/// mosaic (enlarged by the largest integer factor that keeps it within 1100 px, at least 1)
 /// under a title strip, then a strip of panel titles, the two square BEV panels side by side
 /// and the legend strips.
 pub fn frame_picture_size(cameras: usize, rows: usize, cols: usize) -> (usize, usize) {
@@ -166,7 +169,7 @@ impl FrameLayout {
 fn legend_items() -> Vec<(String, [u8; 3])> {
     let mut items: Vec<(String, [u8; 3])> =
         CLASS_NAMES.iter().zip(CLASS_COLORS).map(|(n, c)| (n.to_string(), c)).collect();
-    items.push(("radar".into(), bev_png::RADAR));
+    items.push(("radar".into(), RADAR_GREY));
     items.push(("ego".into(), bev_png::EGO));
     items
 }
@@ -183,9 +186,9 @@ fn legend_per_row(width: usize) -> usize {
 
 /// `crn run --bev-png` on a frame with ground truth: the six camera images on top (enlarged,
 /// each with its name), below them two BEV panels of `cfg`'s range at the same scale — ground
-/// truth (left) and the detections over the heatmap (right), both with the radar points, the
-/// 10 m grid and the ego, drawn by [`crn_harness::bev_png::render`] — and a legend of the class
-/// colours. Orientation as the BEV picture: ego +x right, +y up.
+/// truth (left) and the detections over the heatmap (right), both with the radar points (grey),
+/// the 10 m grid and the ego, drawn by [`crn_harness::bev_png::render`] — and a legend of the
+/// class colours. Orientation as the BEV picture: ego +x right, +y up.
 pub fn frame_picture(cfg: &ModelConfig, v: &FrameView<'_>) -> Result<RgbImage, DatasetError> {
     let n = v.pixels.len() / (3 * v.rows * v.cols).max(1);
     if n == 0 || v.pixels.len() != n * v.rows * v.cols * 3 {
@@ -225,7 +228,8 @@ pub fn frame_picture(cfg: &ModelConfig, v: &FrameView<'_>) -> Result<RgbImage, D
     // The two BEV panels at one scale.
     let range = BevPngConfig::for_model(cfg);
     let extent = range.bev_max_m - range.bev_min_m;
-    let bev = BevPngConfig { px_per_m: l.side as f32 / extent, ego_radius_px: 4, ..range };
+    let bev =
+        BevPngConfig { px_per_m: l.side as f32 / extent, ego_radius_px: 4, radar_rgb: RADAR_GREY, ..range };
     let panel_err = |e: bev_png::BevPngError| DatasetError::Format(e.to_string());
     let gt = bev_png::render(&bev, None, v.radar_xy_m, v.ground_truth).map_err(panel_err)?;
     let det = bev_png::render(&bev, v.heatmap, v.radar_xy_m, v.detections).map_err(panel_err)?;

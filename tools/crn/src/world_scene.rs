@@ -58,7 +58,7 @@ pub(crate) fn frame_from_bytes(bytes: &[u8], what: &str, stem: String) -> Res<Lo
 
 /// One keyframe of a world scene, generated when its turn comes.
 pub(crate) struct WorldFrame {
-    cfg: ModelConfig,
+    cfg: Rc<ModelConfig>,
     scene: Rc<WorldScene>,
     name: Rc<str>,
     rig: Rc<[CameraCalib]>,
@@ -94,11 +94,18 @@ pub(crate) fn world_frames(cfg: &ModelConfig, index: u64, frames: usize) -> Res<
     let seed = opts.scene_seed(0);
     let scene = Rc::new(WorldScene::generate(seed, &opts.world_params()));
     let name: Rc<str> = scene_name(Split::Val, seed).into();
+    let cfg = Rc::new(*cfg);
     let described = format!(
         "world validation scene {name} ({frames} keyframes, as `crn dataset --split val --seed {index} --scenes 1 --frames {frames}` writes them)"
     );
     let out = (0..frames)
-        .map(|k| WorldFrame { cfg: *cfg, scene: scene.clone(), name: name.clone(), rig: rig.clone(), k })
+        .map(|k| WorldFrame {
+            cfg: cfg.clone(),
+            scene: scene.clone(),
+            name: name.clone(),
+            rig: rig.clone(),
+            k,
+        })
         .collect();
     Ok((out, described))
 }
