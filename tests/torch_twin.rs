@@ -3,9 +3,9 @@
 //! - `tests/fixtures/torch/tiny-seq.safetensors`: the built-in `tiny` weights of seed 0 on a
 //!   three-frame sequence (`tools/train/write_fixture.py`): the image stream from frame 0's
 //!   pixels, and camera → head over the sequence (exact temporal fusion);
-//! - `tests/fixtures/torch/tiny-trained-val.safetensors`: the trained weights of
-//!   `tools/train/runs/tiny-run1` on the first three keyframes of a validation scene
-//!   (`tools/train/write_trained_fixture.py`), images → detections.
+//! - `tests/fixtures/torch/tiny-trained-val.safetensors`: the shipped trained weights
+//!   (`weights/tiny.safetensors`, `tools/train/runs/tiny-run3`) on the first three keyframes
+//!   of a validation scene (`tools/train/write_trained_fixture.py`), images → detections.
 //!
 //! The f32 engine must give every stage output within relative L2 1e-4 of PyTorch's, and the
 //! same decoded boxes.
@@ -148,7 +148,12 @@ fn pose(t: &crn_harness::Tensor) -> [[f64; 4]; 4] {
 fn trained_engine_equals_the_pytorch_twin_on_validation_frames() {
     let fx = read("fixtures/torch/tiny-trained-val.safetensors");
     let cfg = TINY;
-    let sd = read("../tools/train/runs/tiny-run1/last.safetensors");
+    // The fixture names the weights it was written with; they must be the shipped ones.
+    let meta_path =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/torch/tiny-trained-val.safetensors");
+    let meta = crn_harness::tensor::read_safetensors_metadata(&std::fs::read(meta_path).unwrap()).unwrap();
+    assert_eq!(meta["weights"], "weights/tiny.safetensors", "the fixture was written with other weights");
+    let sd = read("../weights/tiny.safetensors");
     let blob = AlignedBuf::new(&checkpoint::convert(&cfg, &sd).expect("convert the trained weights"));
     let mut arena = AlignedBuf::zeroed(plan(&cfg).arena_bytes);
     let mut engine = Engine::new(&cfg, blob.as_bytes(), arena.as_bytes_mut()).expect("engine");

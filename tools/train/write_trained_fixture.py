@@ -4,7 +4,7 @@ trained `tiny` weights on validation keyframes, from the camera images through e
 fusion to the head and the decoded detections, with the inputs it used, small enough to commit.
 
     OMP_NUM_THREADS=1 python tools/train/write_trained_fixture.py [--config tiny]
-        [--weights tools/train/runs/tiny-run1/last.safetensors] [--data /work/data/tiny-val-200]
+        [--weights weights/tiny.safetensors] [--data /work/data/tiny-val-600]
         [--scene NAME (default: the dataset's first)] [--frames 3] [--min-score 0.1]
         [--out tests/fixtures/torch/tiny-trained-val.safetensors]
 
@@ -102,9 +102,9 @@ def compare_detections(mine: np.ndarray, theirs: list[dict], score_tol=1e-5):
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", default="tiny")
-    ap.add_argument("--weights", default="tools/train/runs/tiny-run1/last.safetensors",
+    ap.add_argument("--weights", default="weights/tiny.safetensors",
                     help="trained state_dict (relative to the repository root unless absolute)")
-    ap.add_argument("--data", default="/work/data/tiny-val-200")
+    ap.add_argument("--data", default="/work/data/tiny-val-600")
     ap.add_argument("--scene", help="scene name (default: the dataset's first)")
     ap.add_argument("--frames", type=int, default=3)
     ap.add_argument("--min-score", type=float, default=0.1)
