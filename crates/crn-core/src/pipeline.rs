@@ -924,7 +924,8 @@ impl<'w, 'a> Engine<'w, 'a> {
                 let mut proj = *self.projections.get(n).ok_or(Error::LutMissing)?;
                 if inputs.camera_poses.is_some() {
                     // ego → camera = (camera → ego)⁻¹ · capture⁻¹ · ego pose of the points.
-                    let frame_to_capture = geometry::mul4(&capture[n].1, &pose);
+                    let inv = capture.get(n).ok_or(Error::ShapeMismatch { expected: MAX_CAMERAS, got: n })?.1;
+                    let frame_to_capture = geometry::mul4(&inv, &pose);
                     proj.ego_to_cam = geometry::mul4(&proj.ego_to_cam, &frame_to_capture);
                 }
                 let d = &mut diag.radar_per_camera[n];
