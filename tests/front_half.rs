@@ -91,19 +91,26 @@ fn crn_r18_full_size_single_camera_matches_the_f64_reference() {
     check_all_stages(&Setup::new(&CRN_R18_ONE_CAMERA, 3));
 }
 
+/// Random `rvt.frustum` and `radar.context` of `cfg` (uniform in [−1, 2)).
+fn random_pool_inputs(cfg: &crn_core::config::ModelConfig, seed: u64) -> (Vec<f32>, Vec<f32>) {
+    let mut rng = Rng::new(seed);
+    let frustum = (0..T::RvtFrustum.len(cfg)).map(|_| rng.uniform(-1.0, 2.0) as f32).collect();
+    let radar_ctx = (0..T::RadarContext.len(cfg)).map(|_| rng.uniform(-1.0, 2.0) as f32).collect();
+    (frustum, radar_ctx)
+}
+
+/// Inputs of a pooling-only run.
+fn pool_inputs<'a>(frustum: &'a [f32], radar_ctx: &'a [f32]) -> FrameInputs<'a> {
+    FrameInputs { rvt_frustum: Some(frustum), radar_context: Some(radar_ctx), ..FrameInputs::default() }
+}
+
 #[test]
 fn crn_r18_six_camera_pooling_matches_the_reference_geometry() {
     // All six nuScenes cameras: lookup tables and pooling from random frustum features.
     let s = Setup::new(&CRN_R18, 5);
     let cfg = &s.cfg;
-    let mut rng = Rng::new(11);
-    let frustum: Vec<f32> = (0..T::RvtFrustum.len(cfg)).map(|_| rng.uniform(-1.0, 2.0) as f32).collect();
-    let radar_ctx: Vec<f32> = (0..T::RadarContext.len(cfg)).map(|_| rng.uniform(-1.0, 2.0) as f32).collect();
-    let inputs = FrameInputs {
-        rvt_frustum: Some(&frustum),
-        radar_context: Some(&radar_ctx),
-        ..FrameInputs::default()
-    };
+    let (frustum, radar_ctx) = random_pool_inputs(cfg, 11);
+    let inputs = pool_inputs(&frustum, &radar_ctx);
     let (out, _) = s.run(&inputs, StageRange::new(Stage::Pool, Stage::Pool).unwrap()).expect("pool");
     let geom = r::geometry(cfg, &s.scene.calib).expect("geometry");
     let bev = r::pool(cfg, &geom, &f64s(&frustum), &f64s(&radar_ctx));
@@ -122,14 +129,8 @@ fn columns_moved(a: &r::Geometry, b: &r::Geometry) -> usize {
 
 fn fp16_rule_pooling_matches_the_harness_rule(cfg: &crn_core::config::ModelConfig, seed: u64) -> usize {
     let s = Setup::new(cfg, seed);
-    let mut rng = Rng::new(seed + 100);
-    let frustum: Vec<f32> = (0..T::RvtFrustum.len(cfg)).map(|_| rng.uniform(-1.0, 2.0) as f32).collect();
-    let radar_ctx: Vec<f32> = (0..T::RadarContext.len(cfg)).map(|_| rng.uniform(-1.0, 2.0) as f32).collect();
-    let inputs = FrameInputs {
-        rvt_frustum: Some(&frustum),
-        radar_context: Some(&radar_ctx),
-        ..FrameInputs::default()
-    };
+    let (frustum, radar_ctx) = random_pool_inputs(cfg, seed + 100);
+    let inputs = pool_inputs(&frustum, &radar_ctx);
     let range = StageRange::new(Stage::Pool, Stage::Pool).unwrap();
     let (out, _) = s.run_with_rule(&inputs, range, GeometryRule::ReferenceFp16).expect("pool");
     let exact = r::geometry(cfg, &s.scene.calib).expect("geometry");
