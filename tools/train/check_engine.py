@@ -41,12 +41,12 @@ from crn_torch import CRNLightningLike, load_config  # noqa: E402
 from crn_torch.config import REPO, find_crn_binary  # noqa: E402
 from crn_torch.decode import decode, detections_from_json, to_submission_order  # noqa: E402
 from crn_torch.images import normalise_pixels  # noqa: E402
-from crn_torch.geometry import geometry, sensor_to_key_ego  # noqa: E402
+from crn_torch.geometry import capture_poses, frame_to_capture, geometry, sensor_to_key_ego  # noqa: E402
 from crn_torch.pipeline import run_sequence  # noqa: E402
 from crn_torch.radar import radar_pillars  # noqa: E402
 
 INPUT_NAMES = ("calib.intrinsics", "calib.cam_to_ego", "calib.ida", "radar.points", "camera.image",
-               "camera.pixels", "camera.neck", "ego.pose")
+               "camera.pixels", "camera.neck", "ego.pose", "ego.pose_cam")
 HEAD = ("head.heatmap", "head.reg", "head.height", "head.dim", "head.rot", "head.vel")
 
 
@@ -121,6 +121,10 @@ def make_cases(binary, config, work: Path, seed: int):
     except RuntimeError:
         run(cmd + ["--images"])
     cases["dataset"] = sorted(work.glob("ds-*.safetensors"), key=lambda p: int(p.stem.split("-")[-1]))
+    # the same scene with the cameras' own capture poses (`ego.pose_cam`)
+    run([binary, "run", "--config", config, "--weights", w, "--dump", work / "dscam.safetensors",
+         "--detections", work / "dscam-det.json", "--inputs", ds, "--camera-poses", "on"])
+    cases["dataset-cams"] = sorted(work.glob("dscam-*.safetensors"), key=lambda p: int(p.stem.split("-")[-1]))
     return w, cases
 
 
@@ -159,17 +163,18 @@ def radar_count_mismatch(pil, summary) -> float:
     return float(len(bad))
 
 
-def check_case(model, cfg, case, dumps, rep: Report, dt, det_json=None, summary=None):
+def check_case(model, cfg, case, dumps, rep: Report, dt, det_json=None, summary=None, camera_poses=False):
     T = lambda a: torch.as_tensor(np.asarray(a)).to(dt)
     frames = [load_file(str(p)) for p in dumps]
     calib = frames[0]
     K, c2e, ida = calib["calib.intrinsics"], calib["calib.cam_to_ego"], calib["calib.ida"]
     g0 = geometry(cfg, K, c2e, ida)
     S, stride = cfg.temporal["frames"], cfg.temporal["keyframe_stride"]
-    poses = []
+    poses, cams = [], []
     with torch.no_grad():
         for i, d in enumerate(frames):
             poses.append(np.asarray(d["ego.pose"], np.float64) if "ego.pose" in d else np.eye(4))
+            cams.append(capture_poses(d, cfg.cameras, camera_poses))
             if "camera.image" in d:
                 rep.add(case, i, "stage", "camera.neck", model.image(T(d["camera.image"])), d["camera.neck"])
             elif "camera.pixels" in d:
@@ -178,7 +183,8 @@ def check_case(model, cfg, case, dumps, rep: Report, dt, det_json=None, summary=
             depth, ctx = model.camera(T(d["camera.neck"]))
             rep.add(case, i, "stage", "camera.depth", depth, d["camera.depth"])
             rep.add(case, i, "stage", "camera.context", ctx, d["camera.context"])
-            pil = radar_pillars(cfg, d["radar.points"], K, c2e, ida)
+            pil = radar_pillars(cfg, d["radar.points"], K, c2e, ida,
+                                frame_to_capture(d, cfg.cameras) if camera_poses else None)
             rc, ro = model.radar(pil)
             if summary is not None and i == 0:
                 rep.rows.append((case, i, "stage", "radar.counts", radar_count_mismatch(pil, summary["radar"])))
@@ -198,7 +204,7 @@ def check_case(model, cfg, case, dumps, rep: Report, dt, det_json=None, summary=
                     if j == i:
                         done[j] = T(d["mfa.out"])
                     else:
-                        s2k = sensor_to_key_ego(c2e, poses[i], poses[j])
+                        s2k = sensor_to_key_ego(c2e, cams[i], cams[j])
                         gp = geometry(cfg, K, c2e, ida, sensor_to_key=s2k)
                         pb = model.pool(T(frames[j]["rvt.frustum"]), T(frames[j]["radar.context"]), gp)
                         done[j] = model.mfa(pb)
@@ -216,7 +222,7 @@ def check_case(model, cfg, case, dumps, rep: Report, dt, det_json=None, summary=
         has_img = lambda d: "camera.image" in d or "camera.pixels" in d
         inputs = [{k: v for k, v in d.items() if k in INPUT_NAMES and not (k == "camera.neck" and has_img(d))}
                   for d in frames]
-        outs = run_sequence(model, inputs)
+        outs = run_sequence(model, inputs, camera_poses=camera_poses)
         for i, (o, d) in enumerate(zip(outs, frames)):
             for name in ["camera.neck", "camera.depth", "camera.context", "radar.context", "radar.occupancy",
                          "rvt.frustum", "pool.bev", "mfa.out", "temporal.bev", *HEAD]:
@@ -273,7 +279,8 @@ def main():
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--weights")
     ap.add_argument("--dump", nargs="*", help="engine dumps of one sequence, in order")
-    ap.add_argument("--cases", nargs="*", default=["synth", "stress", "seq", "dataset"])
+    ap.add_argument("--cases", nargs="*", default=["synth", "stress", "seq", "dataset", "dataset-cams"])
+    ap.add_argument("--camera-poses", action="store_true", help="with --dump: the dumps were run with --camera-poses on")
     ap.add_argument("--tol", type=float, default=1e-4)
     ap.add_argument("--json", help="write the rows to this JSON file")
     a = ap.parse_args()
@@ -291,13 +298,14 @@ def main():
     wrapper = wrapper.to(dt).eval()
     model = wrapper.model
     rep = Report()
-    det = {"synth": "synth-det.json", "stress": "stress-det.json", "seq": "seq-det.json", "dataset": "ds-det.json"}
+    det = {"synth": "synth-det.json", "stress": "stress-det.json", "seq": "seq-det.json", "dataset": "ds-det.json",
+           "dataset-cams": "dscam-det.json"}
     for case, dumps in cases.items():
         dj = Path(a.work) / det[case] if case in det else None
         sj = Path(a.work) / f"{case}-summary.json"
         summary = json.loads(sj.read_text()) if sj.is_file() and not a.dump else None
         check_case(model, cfg, case, dumps, rep, dt, det_json=dj if dj and dj.is_file() else None,
-                   summary=summary)
+                   summary=summary, camera_poses=case == "dataset-cams" or (case == "dump" and a.camera_poses))
     worst = rep.print(a.tol)
     if a.json:
         Path(a.json).write_text(json.dumps(rep.rows, indent=1))

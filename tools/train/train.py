@@ -204,6 +204,8 @@ def main():
     ap.add_argument("--one-thread-at", default=None, help="UTC HH:MM: drop to 1 thread from this time on")
     ap.add_argument("--lr-drop-at", default=None,
                     help="UTC HH:MM: multiply the lr by 0.1 once at this time (a wall-clock milestone)")
+    ap.add_argument("--camera-poses", action="store_true",
+                    help="use ego.pose_cam (per-camera capture poses) as crn run --camera-poses on")
     ap.add_argument("--procs", type=int, default=1, help="data-parallel processes (gloo)")
     args = ap.parse_args()
     if args.init and args.resume:
@@ -247,7 +249,8 @@ def run(rank: int, args):
     torch.manual_seed(args.seed)
     cfg = load_config(args.config)
     ds = CRNDataset(cfg, args.data.split(","), ida=args.ida, bda=args.bda, rda=args.rda,
-                    seed=(args.seed if args.data_seed is None else args.data_seed) + rank)
+                    seed=(args.seed if args.data_seed is None else args.data_seed) + rank,
+                    camera_poses=args.camera_poses)
     wrapper = CRNLightningLike(cfg)
     crn = wrapper.model
     init_weights(crn, args.hm_bias)

@@ -20,6 +20,8 @@ Augmentation (flags, all off by default = the eval pipeline exactly):
 * `bda`: θ ~ U(±22.5°), s ~ U(0.9, 1.1), flip x / y p 0.5; M = F·S·R left-multiplies the
   camera → key-ego transform of every frame (the frustum geometry) and transforms the boxes;
   radar points stay in perspective (not transformed).
+* `camera_poses`: use `ego.pose_cam` as the engine's `--camera-poses on` does (radar through
+  each camera's capture pose, past frames per camera); off: one pose per keyframe.
 * `rda`: per frame keep `radar_sweeps − 1` of the sweeps (random subset) and drop each point with
   p 0.1 (the reference draws per camera; here per frame, on the ego-frame points).
 """
@@ -35,7 +37,7 @@ import torch
 import torch.nn.functional as F
 
 from .config import Config
-from .geometry import geometry, sensor_to_key_ego
+from .geometry import capture_poses, frame_to_capture, geometry, sensor_to_key_ego
 from .images import MEAN, STD_INV
 from .pipeline import load_frame
 from .radar import radar_pillars
@@ -75,7 +77,7 @@ def bda_boxes(boxes: np.ndarray, theta, s, fx, fy) -> np.ndarray:
 class CRNDataset:
     """One dataset directory, or a list of them (keyframes concatenated, scenes kept apart)."""
     def __init__(self, cfg: Config, root, ida: bool = False, bda: bool = False, rda: bool = False,
-                 seed: int = 0, cache: bool = True):
+                 seed: int = 0, cache: bool = True, camera_poses: bool = False):
         self.cfg = cfg
         roots = [Path(r) for r in ([root] if isinstance(root, (str, Path)) else root)]
         self.root = roots[0]
@@ -94,6 +96,7 @@ class CRNDataset:
             raise ValueError(f"datasets stored at different camera scales: {sorted(scales)}")
         self.stored_scale = scales.pop()
         self.ida, self.bda, self.rda = ida, bda, rda
+        self.camera_poses = camera_poses
         self.rng = np.random.default_rng(seed)
         self.cache = {} if cache else None
 
@@ -105,7 +108,7 @@ class CRNDataset:
             return self.cache[i]
         d = load_frame(self.files[i])
         d = {k: d[k] for k in ("calib.intrinsics", "calib.cam_to_ego", "calib.ida", "radar.points",
-                               "camera.pixels", "ego.pose", "gt.depth", "gt.boxes", "gt.labels",
+                               "camera.pixels", "ego.pose", "ego.pose_cam", "gt.depth", "gt.boxes", "gt.labels",
                                "gt.num_lidar_pts", "gt.num_radar_pts")}
         if self.cache is not None:
             self.cache[i] = d
@@ -228,7 +231,7 @@ class CRNDataset:
         bda = bda_matrix(theta, s, fx, fy)
         K, c2e = key["calib.intrinsics"], key["calib.cam_to_ego"]
         ida = self.ida_matrices(key["calib.ida"], draws)
-        key_pose = key["ego.pose"].astype(np.float64)
+        key_cams = capture_poses(key, cfg.cameras, self.camera_poses)
         frames, cached = [], {}
         for j in idx:
             if j in cached:
@@ -238,10 +241,11 @@ class CRNDataset:
             if j == i:
                 s2k = torch.as_tensor(c2e.astype(np.float64))
             else:
-                s2k = sensor_to_key_ego(c2e, key_pose, fr["ego.pose"])
+                s2k = sensor_to_key_ego(c2e, key_cams, capture_poses(fr, cfg.cameras, self.camera_poses))
             s2k = torch.as_tensor(bda) @ s2k
             g = geometry(cfg, K, c2e, ida, sensor_to_key=s2k)
-            pil = radar_pillars(cfg, self.radar_points(fr["radar.points"]), K, c2e, ida)
+            f2c = frame_to_capture(fr, cfg.cameras) if self.camera_poses else None
+            pil = radar_pillars(cfg, self.radar_points(fr["radar.points"]), K, c2e, ida, f2c)
             img = torch.from_numpy(self.image(fr["camera.pixels"], draws))
             cached[j] = {"image": img, "pillars": pil, "geom": g}
             frames.append(cached[j])

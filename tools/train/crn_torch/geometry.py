@@ -96,9 +96,33 @@ def geometry(cfg: Config, intrinsics, cam_to_ego, ida, sensor_to_key=None) -> Ge
 
 
 def sensor_to_key_ego(cam_to_ego, key_pose, past_pose) -> torch.Tensor:
-    """Camera → key ego of a past frame: global→ego_key · ego_past→global · sensor→ego (f64)."""
+    """Camera → key ego of a past frame: global→ego_key · ego_past→global · sensor→ego (f64).
+    The poses are (4, 4) (one per frame) or (N, 4, 4) (per-camera capture poses: camera n of
+    the past frame into camera n's key capture frame, as the reference and the engine's
+    `FrameInputs::camera_poses` do)."""
     c2e = torch.as_tensor(np.asarray(cam_to_ego)).to(torch.float64)
     key = torch.as_tensor(np.asarray(key_pose)).to(torch.float64)
     past = torch.as_tensor(np.asarray(past_pose)).to(torch.float64)
     past_to_key = torch.linalg.inv(key) @ past
-    return past_to_key.unsqueeze(0) @ c2e
+    if past_to_key.dim() == 2:
+        past_to_key = past_to_key.unsqueeze(0)
+    return past_to_key @ c2e
+
+
+def capture_poses(frame: dict, cameras: int, use: bool) -> np.ndarray:
+    """(N, 4, 4) capture poses of a frame: `ego.pose_cam` when `use` and present, else the
+    frame's `ego.pose` (identity without one) for every camera."""
+    pose = np.asarray(frame["ego.pose"], np.float64) if "ego.pose" in frame else np.eye(4)
+    if use and "ego.pose_cam" in frame:
+        return np.asarray(frame["ego.pose_cam"], np.float64).reshape(cameras, 4, 4)
+    return np.repeat(pose[None], cameras, axis=0)
+
+
+def frame_to_capture(frame: dict, cameras: int) -> np.ndarray | None:
+    """(N, 4, 4) `capture[n]⁻¹ · ego.pose` for the radar projection when the frame has
+    `ego.pose_cam` and `ego.pose`, else None (one pose for every camera)."""
+    if "ego.pose_cam" not in frame or "ego.pose" not in frame:
+        return None
+    cams = np.asarray(frame["ego.pose_cam"], np.float64).reshape(cameras, 4, 4)
+    pose = np.asarray(frame["ego.pose"], np.float64)
+    return np.stack([np.linalg.inv(c) @ pose for c in cams])

@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .geometry import geometry, sensor_to_key_ego
+from .geometry import capture_poses, frame_to_capture, geometry, sensor_to_key_ego
 from .model import CRN
 from .images import normalise_pixels
 from .radar import radar_pillars
@@ -42,15 +42,17 @@ def load_frame(path) -> dict:
     return d
 
 
-def frame_outputs(model: CRN, inp: dict, calib: dict | None = None, geom=None) -> dict:
+def frame_outputs(model: CRN, inp: dict, calib: dict | None = None, geom=None, camera_poses: bool = False) -> dict:
     """Per-frame stages up to `pool.bev` and `mfa.out` (no temporal). Returns tensors by name
-    plus `_geom` and `_pillars`."""
+    plus `_geom` and `_pillars`. `camera_poses`: project the radar through `ego.pose_cam`
+    (as `crn run --camera-poses on`)."""
     cfg = model.cfg
     dt = model.dtype
     calib = calib or inp
     K, c2e, ida = calib["calib.intrinsics"], calib["calib.cam_to_ego"], calib["calib.ida"]
     g = geom if geom is not None else geometry(cfg, K, c2e, ida)
-    pillars = radar_pillars(cfg, inp["radar.points"], K, c2e, ida)
+    f2c = frame_to_capture(inp, cfg.cameras) if camera_poses else None
+    pillars = radar_pillars(cfg, inp["radar.points"], K, c2e, ida, f2c)
     if "camera.image" in inp:
         out = model.front(pillars, g, image=_t(inp["camera.image"], dt))
     elif "camera.pixels" in inp:
@@ -63,8 +65,10 @@ def frame_outputs(model: CRN, inp: dict, calib: dict | None = None, geom=None) -
     return out
 
 
-def run_sequence(model: CRN, frames: list[dict], decode_fn=None) -> list[dict]:
-    """Every frame end to end (image or neck → head), exact temporal fusion."""
+def run_sequence(model: CRN, frames: list[dict], decode_fn=None, camera_poses: bool = False) -> list[dict]:
+    """Every frame end to end (image or neck → head), exact temporal fusion. `camera_poses`:
+    use the frames' `ego.pose_cam` (radar projection, past frames per camera), as the engine
+    with `--camera-poses on`."""
     cfg = model.cfg
     S, stride = cfg.temporal["frames"], cfg.temporal["keyframe_stride"]
     calib = frames[0]
@@ -82,8 +86,10 @@ def run_sequence(model: CRN, frames: list[dict], decode_fn=None) -> list[dict]:
             pose = np.eye(4)
         else:
             pose = np.asarray(inp["ego.pose"], dtype=np.float64)
-        out = frame_outputs(model, inp, calib=calib, geom=g0)
+        out = frame_outputs(model, inp, calib=calib, geom=g0, camera_poses=camera_poses)
         out["_pose"] = pose
+        out["_pose_cam"] = capture_poses(inp, cfg.cameras, camera_poses) if "ego.pose" in inp else \
+            np.repeat(np.eye(4)[None], cfg.cameras, axis=0)
         seq.append(out)
         i = len(seq) - 1
         stack, done = [], {}
@@ -94,7 +100,7 @@ def run_sequence(model: CRN, frames: list[dict], decode_fn=None) -> list[dict]:
                     done[j] = out["mfa.out"]
                 else:
                     past = seq[j]
-                    s2k = sensor_to_key_ego(c2e, pose, past["_pose"])
+                    s2k = sensor_to_key_ego(c2e, out["_pose_cam"], past["_pose_cam"])
                     gp = geometry(cfg, K, c2e, ida, sensor_to_key=s2k)
                     bev = model.pool(past["rvt.frustum"], past["radar.context"], gp)
                     done[j] = model.mfa(bev)

@@ -47,9 +47,11 @@ def _inv4_f64(m: np.ndarray) -> np.ndarray:
 
 
 def project_points(cfg: Config, points: np.ndarray, intrinsics: np.ndarray, cam_to_ego: np.ndarray,
-                   ida: np.ndarray) -> tuple[list[np.ndarray], dict]:
+                   ida: np.ndarray, frame_to_capture: np.ndarray | None = None) -> tuple[list[np.ndarray], dict]:
     """Per camera, the kept points `(u', depth, 1, rcs_n, spd_n)` (f32), sweep grouped, capped,
-    with the dummy point for an empty camera. Returns (list of (k, 5) f32 arrays, counts)."""
+    with the dummy point for an empty camera. Returns (list of (k, 5) f32 arrays, counts).
+    `frame_to_capture` (N, 4, 4): per-camera capture poses, camera n sees the points through
+    `cam_to_ego⁻¹ · frame_to_capture[n]` (geometry.frame_to_capture)."""
     pts = np.asarray(points, dtype=F32).reshape(-1, 7)
     n_cam = cfg.cameras
     counts: dict = {k: [0] * n_cam for k in
@@ -76,6 +78,10 @@ def project_points(cfg: Config, points: np.ndarray, intrinsics: np.ndarray, cam_
     out = []
     for n in range(n_cam):
         e2c = _inv4_f64(cam_to_ego[n])
+        if frame_to_capture is not None:
+            m = np.asarray(frame_to_capture[n], np.float64)
+            e2c = np.array([[((e2c[r, 0] * m[0, q] + e2c[r, 1] * m[1, q]) + e2c[r, 2] * m[2, q]) + e2c[r, 3] * m[3, q]
+                             for q in range(4)] for r in range(4)])
         k = intrinsics[n].astype(np.float64)
         x = pts[:, 0].astype(np.float64)
         y = pts[:, 1].astype(np.float64)
@@ -176,7 +182,8 @@ def voxelize(cfg: Config, pv: list[np.ndarray], counts: dict | None = None) -> P
 
 
 def radar_pillars(cfg: Config, points: np.ndarray, intrinsics: np.ndarray, cam_to_ego: np.ndarray,
-                  ida: np.ndarray) -> Pillars:
-    """Projection + voxelization of one frame's radar points."""
-    pv, counts = project_points(cfg, points, intrinsics, cam_to_ego, ida)
+                  ida: np.ndarray, frame_to_capture: np.ndarray | None = None) -> Pillars:
+    """Projection + voxelization of one frame's radar points (optionally through per-camera
+    capture poses, see `project_points`)."""
+    pv, counts = project_points(cfg, points, intrinsics, cam_to_ego, ida, frame_to_capture)
     return voxelize(cfg, pv, counts)
