@@ -8,7 +8,7 @@ use crn_harness::calibration::{CalibrationFile, HISTOGRAM_BINS};
 use crn_harness::tensor::read_safetensors;
 
 mod common;
-use common::crn;
+use common::{crn, run_tiny_random};
 
 fn tmp(name: &str) -> PathBuf {
     common::tmp_in("crn-calibrate", name)
@@ -29,19 +29,7 @@ fn ranges_match_an_independent_pass_over_the_dumps() {
         crn(&["calibrate", "--config", "tiny", "--frames", "2", "--percentile", "99.9", "--out", &s(&out)]);
     assert!(ok, "{err}");
     assert!(stdout.contains("wrote the ranges"), "{stdout}");
-    let (ok, _, err) = crn(&[
-        "run",
-        "--config",
-        "tiny",
-        "--weights",
-        "random",
-        "--scene",
-        "synthetic",
-        "--frames",
-        "2",
-        "--dump",
-        &s(&dump),
-    ]);
+    let (ok, _, err) = run_tiny_random(&["--scene", "synthetic", "--frames", "2", "--dump", &s(&dump)]);
     assert!(ok, "{err}");
 
     let file = CalibrationFile::read(&out).unwrap();
@@ -198,17 +186,7 @@ fn inputs_directory_and_bad_arguments() {
     assert!(file.tensors.iter().all(|t| t.p_lo.is_none() && t.min.unwrap() <= t.max.unwrap()));
     // Compare with a dump of the same file.
     let dump = tmp("dir-dump.safetensors");
-    let (ok, _, err) = crn(&[
-        "run",
-        "--config",
-        "tiny",
-        "--weights",
-        "random",
-        "--inputs",
-        x.to_str().unwrap(),
-        "--dump",
-        dump.to_str().unwrap(),
-    ]);
+    let (ok, _, err) = run_tiny_random(&["--inputs", x.to_str().unwrap(), "--dump", dump.to_str().unwrap()]);
     assert!(ok, "{err}");
     let m = read_safetensors(&dump).unwrap();
     let bev = &m["pool.bev"].data;

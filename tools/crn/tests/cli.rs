@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use crn_harness::tensor::{read_safetensors, write_safetensors};
 
 mod common;
-use common::crn;
+use common::{crn, run_tiny_random};
 
 fn tmp(name: &str) -> PathBuf {
     common::tmp_in("crn-cli", name)
@@ -241,20 +241,8 @@ fn report_targets_reads_the_results_of_the_equality_test() {
 
 #[test]
 fn sparse_and_dense_mfa_side_by_side() {
-    let (ok, out, err) = crn(&[
-        "run",
-        "--config",
-        "tiny",
-        "--weights",
-        "random",
-        "--scene",
-        "synthetic",
-        "--top-k",
-        "256",
-        "--also-top-k",
-        "all",
-        "--json",
-    ]);
+    let (ok, out, err) =
+        run_tiny_random(&["--scene", "synthetic", "--top-k", "256", "--also-top-k", "all", "--json"]);
     assert!(ok, "{err}");
     // Two JSON documents: the run, then the comparison.
     let mut docs = serde_json::Deserializer::from_str(&out).into_iter::<serde_json::Value>();
@@ -263,17 +251,7 @@ fn sparse_and_dense_mfa_side_by_side() {
     let cmp = docs.next().unwrap().unwrap();
     assert_eq!(cmp["selected_cells"], 256);
     assert!(cmp["rel_l2_at_selected"].as_f64().unwrap() < 1e-5, "{cmp}");
-    let (ok, _, err) = crn(&[
-        "run",
-        "--config",
-        "tiny",
-        "--weights",
-        "random",
-        "--scene",
-        "synthetic",
-        "--also-top-k",
-        "64",
-    ]);
+    let (ok, _, err) = run_tiny_random(&["--scene", "synthetic", "--also-top-k", "64"]);
     assert!(!ok && err.contains("sparse first run"), "{err}");
 }
 
@@ -281,12 +259,7 @@ fn sparse_and_dense_mfa_side_by_side() {
 fn sequence_from_images_to_detections_json_png_and_dump() {
     let (det, png, dump) = (tmp("det.json"), tmp("bev.png"), tmp("last.safetensors"));
     let s = |p: &std::path::Path| p.to_str().unwrap().to_string();
-    let (ok, out, err) = crn(&[
-        "run",
-        "--config",
-        "tiny",
-        "--weights",
-        "random",
+    let (ok, out, err) = run_tiny_random(&[
         "--scene",
         "synthetic",
         "--frames",

@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use crn_harness::tensor::{read_safetensors, read_safetensors_metadata};
 
 mod common;
-use common::crn;
+use common::{crn, run_tiny_random};
 
 fn tmp(name: &str) -> PathBuf {
     common::tmp_in("crn-dataset", name)
@@ -61,17 +61,7 @@ fn dataset_is_written_and_runs_through_the_engine() {
 
     // The engine reads the directory unchanged: images → detections for every sample.
     let det = tmp("val-det.json");
-    let (ok, out, err) = crn(&[
-        "run",
-        "--config",
-        "tiny",
-        "--weights",
-        "random",
-        "--inputs",
-        d,
-        "--detections",
-        det.to_str().unwrap(),
-    ]);
+    let (ok, out, err) = run_tiny_random(&["--inputs", d, "--detections", det.to_str().unwrap()]);
     assert!(ok, "{err}");
     assert!(out.contains("detections of 6 frames"), "{out}");
     let sub: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&det).unwrap()).unwrap();
@@ -264,8 +254,7 @@ fn radar_off_runs_every_camera_on_its_dummy_point() {
     ]);
     assert!(ok, "{err}");
     let run = |radar: &str| {
-        let (ok, out, err) =
-            crn(&["run", "--config", "tiny", "--weights", "random", "--inputs", d, "--radar", radar]);
+        let (ok, out, err) = run_tiny_random(&["--inputs", d, "--radar", radar]);
         assert!(ok, "{err}");
         out.lines().find(|l| l.starts_with("radar:")).unwrap_or_default().to_string()
     };

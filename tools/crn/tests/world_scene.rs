@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use crn_harness::tensor::read_safetensors;
 
 mod common;
-use common::crn;
+use common::{crn, run_tiny_random};
 
 fn tmp(name: &str) -> PathBuf {
     common::tmp_in("crn-world-scene", name)
@@ -159,8 +159,7 @@ fn world_frames_equal_the_dataset_files_tensor_by_tensor() {
 #[test]
 fn bev_png_with_ground_truth_and_the_synthetic_scene() {
     let png_path = tmp("frame.png");
-    let (ok, out, err) =
-        crn(&["run", "--config", "tiny", "--weights", "random", "--frames", "1", "--bev-png", &s(&png_path)]);
+    let (ok, out, err) = run_tiny_random(&["--frames", "1", "--bev-png", &s(&png_path)]);
     assert!(ok, "{err}");
     assert!(out.contains("wrote the BEV picture"), "{out}");
     let size = |p: &Path| {

@@ -19,3 +19,12 @@ pub fn tmp_in(group: &str, name: &str) -> PathBuf {
     std::fs::create_dir_all(&dir).unwrap();
     dir.join(name)
 }
+
+/// `crn run --config tiny --weights random` followed by `args`: the seeded random weights of
+/// the CLI tests that check plumbing, not accuracy.
+#[allow(dead_code)]
+pub fn run_tiny_random(args: &[&str]) -> (bool, String, String) {
+    let mut all = vec!["run", "--config", "tiny", "--weights", "random"];
+    all.extend_from_slice(args);
+    crn(&all)
+}
